@@ -1,0 +1,59 @@
+"""PX4 parameters that the simulated vehicle really uses: names, units, ranges, meaning.
+
+The values live in ``configs/vehicle.toml`` (section ``[px4]``); this table is what the loader
+checks them against and what the MAVLink parameter protocol serves. Ranges follow PX4's
+parameter metadata where PX4 documents one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One PX4 parameter: unit (PX4's), inclusive range and a one-line description."""
+
+    unit: str
+    min: float
+    max: float
+    description: str
+
+
+def _rate_loop(axis: str, prefix: str, lim: str) -> dict[str, ParamSpec]:
+    return {
+        f"MC_{prefix}RATE_P": ParamSpec("", 0.0, 0.6, f"{axis} rate P gain"),
+        f"MC_{prefix}RATE_I": ParamSpec("", 0.0, 10.0, f"{axis} rate I gain"),
+        f"MC_{prefix}RATE_D": ParamSpec("", 0.0, 0.1, f"{axis} rate D gain"),
+        f"MC_{prefix}RATE_K": ParamSpec("", 0.01, 5.0, f"{axis} rate controller overall gain"),
+        f"MC_{lim}_INT_LIM": ParamSpec("", 0.0, 1.0, f"{axis} rate integrator limit"),
+    }
+
+
+PARAMS: dict[str, ParamSpec] = {
+    "MC_ROLL_P": ParamSpec("1/s", 0.0, 12.0, "Roll angle P gain"),
+    "MC_PITCH_P": ParamSpec("1/s", 0.0, 12.0, "Pitch angle P gain"),
+    "MC_YAW_P": ParamSpec("1/s", 0.0, 5.0, "Yaw angle P gain"),
+    "MC_YAW_WEIGHT": ParamSpec("", 0.0, 1.0, "Yaw weight against roll and pitch"),
+    "MC_ROLLRATE_MAX": ParamSpec("deg/s", 0.0, 1800.0, "Max roll rate"),
+    "MC_PITCHRATE_MAX": ParamSpec("deg/s", 0.0, 1800.0, "Max pitch rate"),
+    "MC_YAWRATE_MAX": ParamSpec("deg/s", 0.0, 1800.0, "Max yaw rate"),
+    **_rate_loop("Roll", "ROLL", "RR"),
+    **_rate_loop("Pitch", "PITCH", "PR"),
+    **_rate_loop("Yaw", "YAW", "YR"),
+    "MPC_XY_P": ParamSpec("1/s", 0.0, 2.0, "Horizontal position P gain"),
+    "MPC_Z_P": ParamSpec("1/s", 0.0, 2.0, "Vertical position P gain"),
+    "MPC_XY_VEL_P_ACC": ParamSpec("1/s", 1.2, 5.0, "Horizontal velocity P gain"),
+    "MPC_XY_VEL_I_ACC": ParamSpec("1/s^2", 0.0, 60.0, "Horizontal velocity I gain"),
+    "MPC_XY_VEL_D_ACC": ParamSpec("", 0.0, 2.0, "Horizontal velocity D gain"),
+    "MPC_Z_VEL_P_ACC": ParamSpec("1/s", 2.0, 15.0, "Vertical velocity P gain"),
+    "MPC_Z_VEL_I_ACC": ParamSpec("1/s^2", 0.2, 3.0, "Vertical velocity I gain"),
+    "MPC_Z_VEL_D_ACC": ParamSpec("", 0.0, 2.0, "Vertical velocity D gain"),
+    "MPC_XY_VEL_MAX": ParamSpec("m/s", 0.0, 20.0, "Max horizontal velocity"),
+    "MPC_Z_VEL_MAX_UP": ParamSpec("m/s", 0.5, 8.0, "Max ascent velocity"),
+    "MPC_Z_VEL_MAX_DN": ParamSpec("m/s", 0.5, 4.0, "Max descent velocity"),
+    "MPC_TILTMAX_AIR": ParamSpec("deg", 20.0, 89.0, "Max tilt in air"),
+    "MPC_THR_HOVER": ParamSpec("norm", 0.1, 0.8, "Hover thrust"),
+    "MPC_THR_MIN": ParamSpec("norm", 0.05, 1.0, "Min collective thrust in position modes"),
+    "MPC_THR_MAX": ParamSpec("norm", 0.0, 1.0, "Max collective thrust in position modes"),
+}
