@@ -56,6 +56,19 @@ def _identify(args) -> int:
     return 0
 
 
+def _add_sitl(sub) -> None:
+    from sitl import app
+
+    p = sub.add_parser(
+        "sitl", help="run a simulated quadrotor that speaks MAVLink like PX4 SITL",
+        description="A simulated quadrotor that behaves on the wire like a PX4 autopilot in SITL: "
+                    "MAVSDK, QGroundControl and MAVProxy work with it unchanged. Offboard link: binds "
+                    "udp 127.0.0.1:14580+I, sends to 14540+I (MAVSDK: udpin://0.0.0.0:14540+I). GCS link: "
+                    "binds 18570+I, sends to 14550. Stops cleanly on SIGINT/SIGTERM.")
+    app.add_arguments(p)
+    p.set_defaults(func=app.main)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cmpc",
@@ -63,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_identify, _add_bench):
+    for add in (_add_sitl, _add_identify, _add_bench):
         add(sub)
     return parser
 

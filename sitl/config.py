@@ -21,6 +21,7 @@ from sitl.params import PARAMS
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 DEFAULT_VEHICLE_CONFIG = CONFIG_DIR / "vehicle.toml"
+DEFAULT_FIELD_CONFIG = CONFIG_DIR / "field.toml"
 
 Vec3 = tuple[float, float, float]
 
@@ -100,6 +101,34 @@ class VehicleConfig:
     @property
     def physics_dt_s(self) -> float:
         return 1.0 / self.simulation.physics_rate_hz
+
+
+@dataclass(frozen=True)
+class FieldOrigin:
+    """The geodetic point at local NED (0, 0, 0); WGS-84, height above the ellipsoid."""
+
+    lat_deg: float = field(metadata={"ge": -90.0, "le": 90.0})
+    lon_deg: float = field(metadata={"ge": -180.0, "le": 180.0})
+    alt_m: float = field(metadata={"ge": -1000.0, "le": 10000.0})
+
+
+def load_field_origin(path: str | Path | None = None) -> FieldOrigin:
+    """Read ``[origin]`` from a field TOML file (default ``configs/field.toml``)."""
+    path = Path(path) if path is not None else DEFAULT_FIELD_CONFIG
+    doc = _read_toml(path)
+    _check_keys(doc, {"origin"}, path, "")
+    return _build(FieldOrigin, doc["origin"], path, "origin")
+
+
+def parse_origin(text: str) -> FieldOrigin:
+    """``LAT,LON,ALT`` (degrees, degrees, metres) from the command line."""
+    parts = text.split(",")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise ConfigError(f"--origin: expected LAT,LON,ALT (deg,deg,m), got {text!r}") from None
+    table = {"lat_deg": lat, "lon_deg": lon, "alt_m": alt}
+    return _build(FieldOrigin, table, Path("--origin"), "")
 
 
 _SECTIONS: dict[str, type] = {
@@ -213,6 +242,8 @@ def _read_px4(table: object, path: Path) -> dict[str, float]:
     for name, spec in PARAMS.items():
         where = _where(path, "px4", name)
         value = _as_float(table[name], where)
+        if spec.type == "int" and not float(value).is_integer():
+            raise ConfigError(f"{where}: expected an integer, got {table[name]!r}")
         _check_range(value, {"ge": spec.min, "le": spec.max}, f"{where} ({spec.unit or 'no unit'})")
         out[name] = value
     return out

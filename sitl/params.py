@@ -12,12 +12,14 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class ParamSpec:
-    """One PX4 parameter: unit (PX4's), inclusive range and a one-line description."""
+    """One PX4 parameter: unit (PX4's), inclusive range, a one-line description, and its MAVLink
+    type: ``float`` (MAV_PARAM_TYPE_REAL32) or ``int`` (MAV_PARAM_TYPE_INT32)."""
 
     unit: str
     min: float
     max: float
     description: str
+    type: str = "float"
 
 
 def _rate_loop(axis: str, prefix: str, lim: str) -> dict[str, ParamSpec]:
@@ -56,4 +58,15 @@ PARAMS: dict[str, ParamSpec] = {
     "MPC_THR_HOVER": ParamSpec("norm", 0.1, 0.8, "Hover thrust"),
     "MPC_THR_MIN": ParamSpec("norm", 0.05, 1.0, "Min collective thrust in position modes"),
     "MPC_THR_MAX": ParamSpec("norm", 0.0, 1.0, "Max collective thrust in position modes"),
+    "MPC_TKO_SPEED": ParamSpec("m/s", 1.0, 5.0, "Takeoff climb rate"),
+    "MPC_LAND_SPEED": ParamSpec("m/s", 0.6, 4.0, "Landing descent rate"),
+    "MIS_TAKEOFF_ALT": ParamSpec("m", 0.0, 100.0, "Takeoff altitude above home"),
+    "COM_OF_LOSS_T": ParamSpec("s", 0.0, 60.0, "Offboard setpoint loss timeout"),
+    "COM_OBL_RC_ACT": ParamSpec("", 0, 7, "Offboard loss failsafe mode (4 Land, 5 Hold; others: Hold)", "int"),
+    "COM_DISARM_LAND": ParamSpec("s", -1.0, 20.0, "Auto-disarm delay after landing (-1: never)"),
+    "COM_DISARM_PRFLT": ParamSpec("s", -1.0, 20.0, "Auto-disarm if not taking off after arming (-1: never)"),
 }
+
+# COM_OBL_RC_ACT values (PX4's enum) that this vehicle implements; the others fall back to Hold.
+OBL_ACT_LAND = 4
+OBL_ACT_HOLD = 5

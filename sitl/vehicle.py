@@ -119,37 +119,26 @@ class Vehicle:
 
     def set_attitude_target(self, q_wxyz, thrust: float) -> None:
         """Fly attitude ``q_wxyz`` (unit quaternion, body FRD -> NED) at normalized ``thrust``."""
-        q = np.asarray(q_wxyz, dtype=float)
-        _check_finite("attitude quaternion", q, 4)
-        norm = float(np.linalg.norm(q))
-        if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
-            raise SetpointError(f"attitude quaternion must be unit length, got norm {norm:.6g}")
-        thrust = _check_thrust(thrust)
-        self._mode, self._q_sp, self._thrust = "attitude", q / norm, thrust
+        q, thrust = check_attitude_setpoint(q_wxyz, thrust)
+        self._mode, self._q_sp, self._thrust = "attitude", q, thrust
 
     def set_rate_target(self, rate_body_rad_s, thrust: float) -> None:
         """Fly body rates (rad/s, FRD) at normalized ``thrust``."""
-        rates = np.asarray(rate_body_rad_s, dtype=float)
-        _check_finite("body rates", rates, 3)
-        thrust = _check_thrust(thrust)
-        self._mode, self._rate_sp, self._thrust = "rates", rates.copy(), thrust
+        rates, thrust = check_rate_setpoint(rate_body_rad_s, thrust)
+        self._mode, self._rate_sp, self._thrust = "rates", rates, thrust
 
     def set_position_target(self, pos_ned_m=None, vel_ned_m_s=None, yaw_rad: float | None = None) -> None:
-        """Hold a position and/or follow a velocity (NED). ``None`` for position means "here".
+        """Hold a position and/or follow a velocity (NED). ``None`` for position means "here",
+        ``None`` for yaw means the current heading.
 
         An element of ``pos_ned_m`` may be NaN: that axis is then velocity-controlled only.
         """
-        pos = self.position if pos_ned_m is None else np.asarray(pos_ned_m, dtype=float)
-        vel = np.zeros(3) if vel_ned_m_s is None else np.asarray(vel_ned_m_s, dtype=float)
-        if pos.shape != (3,) or np.isinf(pos).any():
-            raise SetpointError(f"position setpoint must be 3 numbers (NaN allowed), got {pos_ned_m!r}")
-        _check_finite("velocity setpoint", vel, 3)
-        yaw = self.euler[2] if yaw_rad is None else float(yaw_rad)
-        if not math.isfinite(yaw):
-            raise SetpointError(f"yaw setpoint must be finite, got {yaw_rad!r}")
+        pos, vel, yaw = check_position_setpoint(pos_ned_m, vel_ned_m_s, yaw_rad)
+        pos = self.position if pos is None else pos
+        yaw = self.euler[2] if yaw is None else yaw
         if self._mode != "position":
             self._pos_ctl.reset()
-        self._mode, self._pos_sp, self._vel_sp, self._yaw_sp = "position", pos.copy(), vel.copy(), yaw
+        self._mode, self._pos_sp, self._vel_sp, self._yaw_sp = "position", pos, vel, yaw
 
     # --- parameters -----------------------------------------------------------------------
 
@@ -164,6 +153,8 @@ class Vehicle:
         value = float(value)
         if not (math.isfinite(value) and spec.min <= value <= spec.max):
             raise ValueError(f"{name} must be within [{spec.min}, {spec.max}] {spec.unit}, got {value}")
+        if spec.type == "int" and not value.is_integer():
+            raise ValueError(f"{name} is an integer parameter, got {value}")
         self._params[name] = value
         self._gains = gain_vector(self._params)
 
@@ -240,6 +231,35 @@ class Vehicle:
         return self._rng.normal(0.0, sigma, 3) if sigma > 0.0 else np.zeros(3)
 
 
+def check_attitude_setpoint(q_wxyz, thrust) -> tuple[np.ndarray, float]:
+    """Validated (normalized quaternion, thrust); raises :class:`SetpointError`."""
+    q = np.asarray(q_wxyz, dtype=float)
+    _check_finite("attitude quaternion", q, 4)
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+        raise SetpointError(f"attitude quaternion must be unit length, got norm {norm:.6g}")
+    return q / norm, _check_thrust(thrust)
+
+
+def check_rate_setpoint(rate_body_rad_s, thrust) -> tuple[np.ndarray, float]:
+    """Validated (body rates, thrust); raises :class:`SetpointError`."""
+    rates = np.array(rate_body_rad_s, dtype=float)
+    _check_finite("body rates", rates, 3)
+    return rates, _check_thrust(thrust)
+
+
+def check_position_setpoint(pos_ned_m, vel_ned_m_s, yaw_rad):
+    """Validated (position or None, velocity, yaw or None); NaN is allowed in the position only."""
+    pos = None if pos_ned_m is None else np.array(pos_ned_m, dtype=float)
+    if pos is not None and (pos.shape != (3,) or np.isinf(pos).any()):
+        raise SetpointError(f"position setpoint must be 3 numbers (NaN allowed), got {pos_ned_m!r}")
+    vel = np.zeros(3) if vel_ned_m_s is None else np.array(vel_ned_m_s, dtype=float)
+    _check_finite("velocity setpoint", vel, 3)
+    if yaw_rad is not None and not math.isfinite(yaw_rad):
+        raise SetpointError(f"yaw setpoint must be finite, got {yaw_rad!r}")
+    return pos, vel, None if yaw_rad is None else float(yaw_rad)
+
+
 def _check_finite(what: str, arr: np.ndarray, n: int) -> None:
     if arr.shape != (n,):
         raise SetpointError(f"{what} must have {n} elements, got shape {arr.shape}")
@@ -247,7 +267,7 @@ def _check_finite(what: str, arr: np.ndarray, n: int) -> None:
         raise SetpointError(f"{what} must be finite, got {arr.tolist()}")
 
 
-def _check_thrust(thrust: float) -> float:
+def _check_thrust(thrust) -> float:
     try:
         thrust = float(thrust)
     except (TypeError, ValueError):

@@ -1,0 +1,215 @@
+"""`cmpc sitl`: the simulated vehicle as a process, paced in real time (or ``--speed`` times it).
+
+One thread, one loop: wait on both sockets until the next physics step is due, handle what
+arrived, advance the physics to where wall time says the simulated clock should be (stopping at
+every telemetry and commander deadline on the way), send what is due. Simulated time drives
+everything the vehicle reports (``time_boot_ms``) and every timeout the autopilot applies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import select
+import signal
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+from sitl.autopilot import Autopilot
+from sitl.config import ConfigError, FieldOrigin, load_field_origin, load_vehicle_config, parse_origin
+from sitl.mavlink_endpoint import GCS_RATES_HZ, OFFBOARD_RATES_HZ, MavlinkEndpoint
+from sitl.mavlink_link import Link, read_signing_key
+from sitl.vehicle import Vehicle
+
+log = logging.getLogger("cmpc.sitl")
+
+HOST = "127.0.0.1"
+COMMANDER_PERIOD_US = 20_000   # autopilot update at 50 Hz of simulated time
+MAX_LAG_S = 0.25               # behind wall time by more than this, the simulation slows down instead
+
+
+@dataclass(frozen=True)
+class SitlOptions:
+    instance: int = 0
+    vehicle_file: str | None = None
+    spawn_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    airborne: bool = False
+    speed: float = 1.0
+    origin: FieldOrigin | None = None
+    offboard_bind_port: int | None = None
+    offboard_remote_port: int | None = None
+    gcs_bind_port: int | None = None
+    gcs_port: int = 14550
+    signing_key_file: str | None = None
+    duration_s: float | None = None
+
+    @property
+    def system_id(self) -> int:
+        return 1 + self.instance
+
+
+class Sitl:
+    """The vehicle process: construct, then :meth:`run` (which opens and always closes the sockets)."""
+
+    def __init__(self, opts: SitlOptions):
+        self.opts = opts
+        cfg = load_vehicle_config(opts.vehicle_file)
+        origin = opts.origin or load_field_origin()
+        key = read_signing_key(opts.signing_key_file) if opts.signing_key_file else None
+        i = opts.instance
+        self.vehicle = Vehicle(cfg, spawn_ned_m=opts.spawn_ned_m, airborne=opts.airborne)
+        self.autopilot = Autopilot(self.vehicle)
+        sysid = opts.system_id
+        self.links = [
+            Link("offboard", (HOST, _port(opts.offboard_bind_port, 14580 + i)),
+                 (HOST, _port(opts.offboard_remote_port, 14540 + i)), sysid, 1, OFFBOARD_RATES_HZ, key),
+            Link("gcs", (HOST, _port(opts.gcs_bind_port, 18570 + i)), (HOST, opts.gcs_port), sysid, 1,
+                 GCS_RATES_HZ, key),
+        ]
+        self.endpoint = MavlinkEndpoint(self.autopilot, self.links, origin, sysid)
+        self.lag_events = 0
+        self._stop = False
+
+    def stop(self, *_args) -> None:
+        self._stop = True
+
+    def run(self) -> Counter:
+        """Fly until :meth:`stop` (or ``duration_s`` of simulated time); returns the counters."""
+        try:
+            for link in self.links:
+                link.open()
+            self._announce()
+            self._loop()
+        finally:
+            for link in self.links:
+                link.close()
+        return self.counters()
+
+    def counters(self) -> Counter:
+        total = Counter()
+        for link in self.links:
+            total.update({f"{link.name}.{k}": v for k, v in link.counters.items()})
+        total["lag_events"] = self.lag_events
+        return total
+
+    def _announce(self) -> None:
+        o, lk = self.opts, self.links
+        state = "airborne in Hold" if o.airborne else "landed, disarmed"
+        log.info("vehicle sysid %d %s at N,E,D %s; offboard udp %s:%d -> %d, GCS udp %s:%d -> %d; speed %gx%s",
+                 o.system_id, state, ",".join(f"{x:g}" for x in o.spawn_ned_m), HOST, lk[0].bind[1],
+                 lk[0].remote[1], HOST, lk[1].bind[1], lk[1].remote[1], o.speed,
+                 "; MAVLink 2 signing on" if o.signing_key_file else "")
+
+    def _loop(self) -> None:
+        clock, rate = self.vehicle.clock, self.vehicle.cfg.simulation.physics_rate_hz
+        steps_per_s = rate * self.opts.speed
+        end_steps = math.inf if self.opts.duration_s is None else self.opts.duration_s * rate
+        wall0 = time.monotonic()
+        next_commander_us = 0
+        socks = {link.sock: link for link in self.links}
+        while not self._stop and clock.steps < end_steps:
+            target = min(int((time.monotonic() - wall0) * steps_per_s), end_steps)
+            if target - clock.steps > MAX_LAG_S * steps_per_s:
+                # Too far behind (a stall, an overloaded machine): slow down rather than jump.
+                self.lag_events += 1
+                wall0 += (target - clock.steps) / steps_per_s
+                target = clock.steps
+            while clock.steps < target:
+                due_us = min(next_commander_us, self.endpoint.next_due_us() or next_commander_us)
+                due_step = max(clock.steps + 1, -(-due_us * rate // 1_000_000))
+                self.vehicle.step(int(min(target, due_step) - clock.steps))
+                t_us = clock.t_us
+                if t_us >= next_commander_us:
+                    self.autopilot.update(t_us)
+                    next_commander_us = t_us + COMMANDER_PERIOD_US
+                self.endpoint.send_telemetry(t_us)
+            wait = (clock.steps + 1) / steps_per_s - (time.monotonic() - wall0)
+            readable, _, _ = select.select(list(socks), [], [], max(0.0, min(wait, 0.05)))
+            for sock in readable:
+                self.endpoint.poll(socks[sock], clock.t_us)
+
+
+def _port(value: int | None, default: int) -> int:
+    return default if value is None else value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--instance", type=int, default=0, metavar="I",
+                   help="vehicle instance: system id 1+I, ports shifted by I (default 0)")
+    p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: configs/vehicle.toml)")
+    p.add_argument("--spawn", default="0,0,0", metavar="N,E,D",
+                   help="start position, metres NED about the field origin (default 0,0,0)")
+    p.add_argument("--airborne", action="store_true",
+                   help="start armed and hovering in Hold at the spawn point (D must be below 0)")
+    p.add_argument("--speed", type=float, default=1.0, metavar="K",
+                   help="simulated seconds per wall second, 0.1 to 100 (default 1)")
+    p.add_argument("--origin", metavar="LAT,LON,ALT",
+                   help="field origin: degrees, degrees, metres above the WGS-84 ellipsoid "
+                        "(default: configs/field.toml)")
+    p.add_argument("--gcs-port", type=int, default=14550, metavar="P",
+                   help="UDP port on 127.0.0.1 the GCS link sends to (default 14550)")
+    p.add_argument("--gcs-bind-port", type=int, metavar="P", help="UDP port the GCS link binds (default 18570+I)")
+    p.add_argument("--offboard-port", type=int, metavar="P",
+                   help="UDP port the offboard link sends to, where MAVSDK listens (default 14540+I)")
+    p.add_argument("--offboard-bind-port", type=int, metavar="P",
+                   help="UDP port the offboard link binds (default 14580+I)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing key: 64 hex digits, or a passphrase (SHA-256, as MAVProxy); "
+                        "unsigned commands and setpoints are then rejected")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds (default: run)")
+
+
+def options_from_args(args: argparse.Namespace) -> SitlOptions:
+    """Validated options; raises ConfigError with the option's name on bad values."""
+    if args.instance < 0 or args.instance > 200:
+        raise ConfigError(f"--instance must be within [0, 200], got {args.instance}")
+    if not (math.isfinite(args.speed) and 0.1 <= args.speed <= 100.0):
+        raise ConfigError(f"--speed must be within [0.1, 100], got {args.speed}")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration}")
+    for name in ("gcs_port", "gcs_bind_port", "offboard_port", "offboard_bind_port"):
+        value = getattr(args, name)
+        if value is not None and not 1 <= value <= 65535:
+            raise ConfigError(f"--{name.replace('_', '-')} must be a UDP port (1-65535), got {value}")
+    spawn = parse_ned(args.spawn, "--spawn")
+    if args.airborne and spawn[2] >= 0.0:
+        raise ConfigError(f"--airborne needs a spawn point above the ground (D < 0), got {args.spawn}")
+    return SitlOptions(
+        instance=args.instance, vehicle_file=args.vehicle, spawn_ned_m=spawn, airborne=args.airborne,
+        speed=args.speed, origin=parse_origin(args.origin) if args.origin else None,
+        offboard_bind_port=args.offboard_bind_port, offboard_remote_port=args.offboard_port,
+        gcs_bind_port=args.gcs_bind_port, gcs_port=args.gcs_port, signing_key_file=args.signing_key,
+        duration_s=args.duration)
+
+
+def parse_ned(text: str, option: str) -> tuple[float, float, float]:
+    try:
+        n, e, d = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{option}: expected N,E,D in metres, got {text!r}") from None
+    if not all(math.isfinite(x) for x in (n, e, d)):
+        raise ConfigError(f"{option}: values must be finite, got {text!r}")
+    return n, e, d
+
+
+def main(args: argparse.Namespace) -> int:
+    opts = options_from_args(args)
+    try:
+        sitl = Sitl(opts)
+    except (OSError, ValueError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        log.error("%s", e)
+        return 2
+    signal.signal(signal.SIGINT, sitl.stop)
+    signal.signal(signal.SIGTERM, sitl.stop)
+    try:
+        counters = sitl.run()
+    except OSError as e:
+        log.error("%s", e)
+        return 1
+    summary = ", ".join(f"{k} {v}" for k, v in sorted(counters.items()) if v)
+    log.info("stopped at t=%.1f s; %s", sitl.vehicle.clock.t_s, summary or "no traffic")
+    return 0

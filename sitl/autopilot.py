@@ -1,0 +1,333 @@
+"""The simulated autopilot's commander: PX4's flight modes, arming rules and failsafes.
+
+Pure: it owns a :class:`~sitl.vehicle.Vehicle`, takes commands and setpoints with the simulated
+time passed in (microseconds), and says what it did through return values and :attr:`events`
+(STATUSTEXT-like messages). The MAVLink endpoint translates the wire to these calls.
+
+PX4 behaviours reproduced:
+
+* modes OFFBOARD, POSCTL (sticks centred: holds position), AUTO.LOITER (Hold), AUTO.TAKEOFF (to
+  ``MIS_TAKEOFF_ALT`` at ``MPC_TKO_SPEED``, then Hold) and AUTO.LAND (``MPC_LAND_SPEED``, land
+  detection, auto-disarm after ``COM_DISARM_LAND``), with PX4's custom mode numbers;
+* OFFBOARD is refused unless a setpoint arrived in the last 0.5 s; in OFFBOARD, setpoints that
+  stop for ``COM_OF_LOSS_T`` trigger the ``COM_OBL_RC_ACT`` failsafe (Hold, or Land);
+* arming is refused in the air and during a failsafe; disarming is refused in the air unless forced;
+  an armed vehicle that never takes off disarms after ``COM_DISARM_PRFLT``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sitl.params import OBL_ACT_LAND
+from sitl.vehicle import (
+    SetpointError,
+    Vehicle,
+    check_attitude_setpoint,
+    check_position_setpoint,
+    check_rate_setpoint,
+)
+
+OFFBOARD_FRESH_US = 500_000  # OFFBOARD needs a setpoint this recent to engage
+LAND_DETECT_US = 300_000     # resting on the ground this long counts as landed
+TAKEOFF_DONE_M = 0.1         # within this of the takeoff altitude, takeoff is complete
+FORCE_MAGIC = 21196          # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces (dis)arming
+
+
+class Result(enum.IntEnum):
+    """MAV_RESULT values."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+
+
+class Severity(enum.IntEnum):
+    """MAV_SEVERITY values used here."""
+
+    CRITICAL = 2
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+
+
+class Mode(enum.Enum):
+    """Flight modes as PX4 custom (main, sub) modes."""
+
+    POSCTL = (3, 0)
+    HOLD = (4, 3)
+    TAKEOFF = (4, 2)
+    LAND = (4, 6)
+    OFFBOARD = (6, 0)
+
+    @property
+    def custom_mode(self) -> int:
+        """HEARTBEAT.custom_mode: main << 16 | sub << 24."""
+        main, sub = self.value
+        return (main << 16) | (sub << 24)
+
+    @property
+    def label(self) -> str:
+        return {"POSCTL": "Position", "HOLD": "Hold", "TAKEOFF": "Takeoff", "LAND": "Land",
+                "OFFBOARD": "Offboard"}[self.name]
+
+    @classmethod
+    def from_px4(cls, main: int, sub: int) -> Mode | None:
+        for mode in cls:
+            m, s = mode.value
+            if m == main and (m != 4 or s == sub):
+                return mode
+        return None
+
+
+class LandedState(enum.IntEnum):
+    """MAV_LANDED_STATE values."""
+
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+@dataclass(frozen=True)
+class Event:
+    severity: Severity
+    text: str
+
+
+class Autopilot:
+    """PX4-like commander around one simulated vehicle.
+
+    Args:
+        vehicle: the vehicle it flies; an airborne vehicle starts in Hold, a landed one disarmed.
+        t_us: the simulated time now.
+    """
+
+    def __init__(self, vehicle: Vehicle, t_us: int = 0):
+        self.vehicle = vehicle
+        self.events: list[Event] = []
+        self.failsafe = False
+        self.mode = Mode.HOLD
+        self.mode_changes = 0  # bumps on every change of mode or arming, for an immediate heartbeat
+        self.home_ned_m = vehicle.position.copy()
+        if not vehicle.landed:
+            self.home_ned_m[2] = vehicle.cfg.simulation.ground_down_m
+        self._offboard_sp: tuple | None = None
+        self._offboard_t_us: int | None = None
+        self._airborne_since_arming = not vehicle.landed
+        self._armed_t_us = t_us
+        self._landed_since_us: int | None = None
+        self._takeoff_xy = np.zeros(2)
+        self._takeoff_target_d = 0.0
+        self._takeoff_sp_d = 0.0
+        self._takeoff_yaw = 0.0
+        self._last_update_us = t_us
+        self._enter(Mode.HOLD, t_us, announce=False)
+
+    # --- parameters -------------------------------------------------------------------------
+
+    def param(self, name: str) -> float:
+        return self.vehicle.params[name]
+
+    # --- state ------------------------------------------------------------------------------
+
+    @property
+    def armed(self) -> bool:
+        return self.vehicle.armed
+
+    @property
+    def landed_state(self) -> LandedState:
+        if self.vehicle.landed:
+            return LandedState.ON_GROUND
+        if self.mode is Mode.TAKEOFF:
+            return LandedState.TAKEOFF
+        if self.mode is Mode.LAND:
+            return LandedState.LANDING
+        return LandedState.IN_AIR
+
+    def offboard_fresh(self, t_us: int) -> bool:
+        return self._offboard_t_us is not None and t_us - self._offboard_t_us <= OFFBOARD_FRESH_US
+
+    # --- commands ---------------------------------------------------------------------------
+
+    def arm(self, t_us: int, force: bool = False) -> Result:
+        if self.armed:
+            return Result.ACCEPTED
+        if not force and not self.vehicle.landed:
+            return self._reject("Arming denied: not landed")
+        if not force and self.failsafe:
+            return self._reject("Arming denied: failsafe active, change mode first")
+        self.vehicle.arm()
+        self._armed_t_us = t_us
+        self._airborne_since_arming = not self.vehicle.landed
+        self.home_ned_m = self.vehicle.position.copy()
+        self.mode_changes += 1
+        self._say(Severity.INFO, "Armed by external command")
+        self._apply_mode(t_us)
+        return Result.ACCEPTED
+
+    def disarm(self, t_us: int, force: bool = False, reason: str = "external command") -> Result:
+        if not self.armed:
+            return Result.ACCEPTED
+        if not force and not self.vehicle.landed:
+            return self._reject("Disarming denied: not landed")
+        self.vehicle.disarm()
+        self.mode_changes += 1
+        self._say(Severity.INFO, f"Disarmed by {reason}")
+        return Result.ACCEPTED
+
+    def set_mode(self, t_us: int, main: int, sub: int) -> Result:
+        mode = Mode.from_px4(main, sub)
+        if mode is None:
+            return self._reject(f"Mode {main}.{sub} is not supported by this vehicle", Result.UNSUPPORTED)
+        if mode is Mode.OFFBOARD and not self.offboard_fresh(t_us):
+            return self._reject("Switching to Offboard is currently not possible: no recent setpoints")
+        if mode is Mode.TAKEOFF:
+            return self.takeoff(t_us)
+        if mode is Mode.LAND:
+            return self.land(t_us)
+        self._enter(mode, t_us)
+        return Result.ACCEPTED
+
+    def takeoff(self, t_us: int, target_down_m: float | None = None) -> Result:
+        """Climb to ``target_down_m`` (NED down), default ``MIS_TAKEOFF_ALT`` above home, then Hold."""
+        if not self.armed:
+            return self._reject("Takeoff denied: disarmed")
+        if target_down_m is None or not math.isfinite(target_down_m):
+            target_down_m = self.home_ned_m[2] - self.param("MIS_TAKEOFF_ALT")
+        pos = self.vehicle.position
+        if target_down_m > pos[2]:
+            return self._reject("Takeoff denied: target altitude is below the vehicle", Result.DENIED)
+        self._takeoff_xy = pos[:2].copy()
+        self._takeoff_target_d = float(target_down_m)
+        self._takeoff_sp_d = float(pos[2])
+        self._takeoff_yaw = float(self.vehicle.euler[2])
+        self._enter(Mode.TAKEOFF, t_us)
+        return Result.ACCEPTED
+
+    def land(self, t_us: int) -> Result:
+        self._enter(Mode.LAND, t_us)
+        return Result.ACCEPTED
+
+    # --- offboard setpoints -----------------------------------------------------------------
+
+    def offboard_attitude(self, t_us: int, q_wxyz, thrust: float) -> None:
+        """Store (and in OFFBOARD fly) an attitude setpoint; raises SetpointError if invalid."""
+        self._offboard(t_us, ("attitude", *check_attitude_setpoint(q_wxyz, thrust)))
+
+    def offboard_rates(self, t_us: int, rate_body_rad_s, thrust: float) -> None:
+        self._offboard(t_us, ("rates", *check_rate_setpoint(rate_body_rad_s, thrust)))
+
+    def offboard_position(self, t_us: int, pos_ned_m, vel_ned_m_s, yaw_rad) -> None:
+        """Position (NaN axes free) / velocity / yaw (None = keep heading) setpoint."""
+        pos, vel, yaw = check_position_setpoint(pos_ned_m, vel_ned_m_s, yaw_rad)
+        if pos is None:
+            raise SetpointError("offboard position setpoint needs a position (NaN for free axes)")
+        self._offboard(t_us, ("position", pos, vel, yaw))
+
+    def _offboard(self, t_us: int, setpoint: tuple) -> None:
+        self._offboard_sp, self._offboard_t_us = setpoint, t_us
+        if self.mode is Mode.OFFBOARD:
+            self._fly_offboard()
+
+    def _fly_offboard(self) -> None:
+        kind, *args = self._offboard_sp
+        if kind == "attitude":
+            self.vehicle.set_attitude_target(*args)
+        elif kind == "rates":
+            self.vehicle.set_rate_target(*args)
+        else:
+            self.vehicle.set_position_target(*args)
+
+    # --- the periodic update ----------------------------------------------------------------
+
+    def update(self, t_us: int) -> None:
+        """Failsafes, mode progress and land detection; call at a steady rate (e.g. 50 Hz)."""
+        dt = (t_us - self._last_update_us) * 1e-6
+        self._last_update_us = t_us
+        if self.mode is Mode.OFFBOARD:
+            loss_us = self.param("COM_OF_LOSS_T") * 1e6
+            if self._offboard_t_us is None or t_us - self._offboard_t_us > loss_us:
+                self._offboard_lost(t_us)
+        if self.mode is Mode.TAKEOFF:
+            self._takeoff_progress(t_us, dt)
+        self._land_detector(t_us)
+
+    def _offboard_lost(self, t_us: int) -> None:
+        action = Mode.LAND if int(self.param("COM_OBL_RC_ACT")) == OBL_ACT_LAND else Mode.HOLD
+        self._say(Severity.CRITICAL, f"Failsafe: offboard control lost, activating {action.label}")
+        self._enter(action, t_us, announce=False)
+        self.failsafe = True
+
+    def _takeoff_progress(self, t_us: int, dt: float) -> None:
+        step = self.param("MPC_TKO_SPEED") * dt
+        self._takeoff_sp_d = max(self._takeoff_target_d, self._takeoff_sp_d - step)
+        if self.armed:
+            self.vehicle.set_position_target([*self._takeoff_xy, self._takeoff_sp_d], yaw_rad=self._takeoff_yaw)
+        if abs(self.vehicle.position[2] - self._takeoff_target_d) < TAKEOFF_DONE_M:
+            self._say(Severity.INFO, "Takeoff complete, holding")
+            self._enter(Mode.HOLD, t_us, announce=False)
+
+    def _land_detector(self, t_us: int) -> None:
+        if not self.armed:
+            self._landed_since_us = None
+            return
+        if not self.vehicle.landed:
+            self._landed_since_us = None
+            self._airborne_since_arming = True
+            return
+        if self._landed_since_us is None:
+            self._landed_since_us = t_us
+            if self._airborne_since_arming:
+                self._say(Severity.INFO, "Landing detected")
+            self._apply_mode(t_us)  # on the ground the motors idle
+        if self._airborne_since_arming:
+            delay = self.param("COM_DISARM_LAND")
+            since = self._landed_since_us + LAND_DETECT_US
+            reason = "auto disarm after landing"
+        else:
+            delay = self.param("COM_DISARM_PRFLT")
+            since = self._armed_t_us
+            reason = "auto disarm: no takeoff"
+        if delay >= 0.0 and t_us - since >= delay * 1e6:
+            self.disarm(t_us, reason=reason)
+
+    # --- mode plumbing ----------------------------------------------------------------------
+
+    def _enter(self, mode: Mode, t_us: int, announce: bool = True) -> None:
+        if mode is not self.mode:
+            self.mode_changes += 1
+            if announce:
+                self._say(Severity.INFO, f"Mode: {mode.label}")
+        self.mode = mode
+        self.failsafe = False
+        self._apply_mode(t_us)
+
+    def _apply_mode(self, t_us: int) -> None:
+        """Point the vehicle's controllers at what the current mode wants."""
+        v = self.vehicle
+        if self.mode is Mode.OFFBOARD:
+            self._fly_offboard()
+        elif v.landed and self.mode is not Mode.TAKEOFF:
+            yaw = v.euler[2]
+            v.set_attitude_target([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)], 0.0)  # idle
+        elif self.mode in (Mode.HOLD, Mode.POSCTL):
+            v.set_position_target(v.position, yaw_rad=None)
+        elif self.mode is Mode.LAND:
+            pos = v.position
+            v.set_position_target([pos[0], pos[1], math.nan], [0.0, 0.0, self.param("MPC_LAND_SPEED")])
+        elif self.mode is Mode.TAKEOFF:
+            self._takeoff_progress(t_us, 0.0)
+
+    def _reject(self, text: str, result: Result = Result.TEMPORARILY_REJECTED) -> Result:
+        self._say(Severity.WARNING if result is Result.TEMPORARILY_REJECTED else Severity.NOTICE, text)
+        return result
+
+    def _say(self, severity: Severity, text: str) -> None:
+        self.events.append(Event(severity, text))
