@@ -28,7 +28,9 @@ from sitl.vehicle import SetpointError, VehicleState
 log = logging.getLogger(__name__)
 M = mavlink
 
-THRUST_BODY_SET = 32  # ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET, missing from pymavlink's common
+# Newer common.xml values that pymavlink's dialect lacks.
+THRUST_BODY_SET = 32             # ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET
+PARAM_ERROR_TYPE_MISMATCH = 7    # MAV_PARAM_ERROR_TYPE_MISMATCH
 ATTITUDE_RATES_IGNORE = (M.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
                          | M.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
                          | M.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
@@ -249,7 +251,7 @@ class MavlinkEndpoint:
             return
         expected = M.MAV_PARAM_TYPE_INT32 if spec.type == "int" else M.MAV_PARAM_TYPE_REAL32
         if msg.param_type != expected:
-            self._param_error(link, msg, msg.param_id, -1, M.MAV_PARAM_ERROR_TYPE_MISMATCH)
+            self._param_error(link, msg, msg.param_id, -1, PARAM_ERROR_TYPE_MISMATCH)
             return
         value = _decode_int(msg.param_value) if spec.type == "int" else msg.param_value
         try:

@@ -12,6 +12,7 @@ import errno
 import hashlib
 import logging
 import socket
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink
 log = logging.getLogger(__name__)
 
 MAX_DATAGRAMS_PER_POLL = 200  # bounds the work one poll can take, so a flood cannot stall physics
+SIGNING_EPOCH = 1420070400  # 2015-01-01T00:00:00Z
 UNSIGNED_ALLOWED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
 
 
@@ -73,6 +75,8 @@ class Link:
             self.mav.signing.secret_key = signing_key
             self.mav.signing.link_id = 0
             self.mav.signing.sign_outgoing = True
+            # The MAVLink 2 signing clock: 10 us units since 2015-01-01; peers drop older stamps.
+            self.mav.signing.timestamp = int((time.time() - SIGNING_EPOCH) * 100_000)
             self.mav.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id in UNSIGNED_ALLOWED
         self._defaults = {mid: _interval_us(hz) for mid, hz in default_rates_hz.items()}
         self.intervals_us: dict[int, int] = dict(self._defaults)  # -1 = off
@@ -125,7 +129,12 @@ class Link:
         except Exception as e:  # noqa: BLE001 - pymavlink raises assorted errors on hostile bytes
             self.counters["rx_malformed"] += 1
             log.debug("%s: unparsable datagram: %s", self.name, e)
-            return []
+            msgs = []
+        if self.mav.buf_len() > 0:
+            # On UDP a datagram ends every frame: a partial frame left over is truncated, and must
+            # not swallow the start of the next datagram.
+            self.counters["rx_truncated"] += 1
+            self._reset_parser()
         good = []
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
@@ -138,6 +147,12 @@ class Link:
             self.counters["rx_messages"] += 1
             good.append(msg)
         return good
+
+    def _reset_parser(self) -> None:
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        self.mav.have_prefix_error = False
 
     # --- telemetry schedule -----------------------------------------------------------------
 

@@ -1,0 +1,69 @@
+"""Start `cmpc sitl` as a real process on free loopback ports, and always stop it."""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+
+def free_udp_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@dataclass
+class SitlPorts:
+    offboard: int       # where MAVSDK listens (udpin)
+    offboard_bind: int  # where the vehicle's offboard link listens
+    gcs: int            # where a ground station listens
+    gcs_bind: int
+    proc: subprocess.Popen
+    stderr: str = ""
+
+    @property
+    def mavsdk_url(self) -> str:
+        return f"udpin://127.0.0.1:{self.offboard}"
+
+
+@contextlib.contextmanager
+def sitl_process(*extra: str, airborne: bool = True, spawn: str = "0,0,-10", timeout_s: float = 5.0):
+    offboard, offboard_bind, gcs, gcs_bind = free_udp_ports(4)
+    cmd = [sys.executable, "-m", "ground.cli", "sitl", "--spawn", spawn,
+           "--offboard-port", str(offboard), "--offboard-bind-port", str(offboard_bind),
+           "--gcs-port", str(gcs), "--gcs-bind-port", str(gcs_bind), *extra]
+    if airborne:
+        cmd.append("--airborne")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ports = SitlPorts(offboard, offboard_bind, gcs, gcs_bind, proc)
+    try:
+        yield ports
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            _, ports.stderr = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, ports.stderr = proc.communicate()
+            raise AssertionError(f"cmpc sitl did not stop within {timeout_s} s of SIGTERM") from None
+
+
+def wait_for(predicate, timeout_s: float, what: str, period_s: float = 0.02):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(period_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
