@@ -69,6 +69,7 @@ class Sitl:
                  GCS_RATES_HZ, key),
         ]
         self.endpoint = MavlinkEndpoint(self.autopilot, self.links, origin, sysid)
+        self.vehicle.warm_up()  # before the clock starts, so pacing starts on time
         self.lag_events = 0
         self._stop = False
 

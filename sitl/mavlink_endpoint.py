@@ -186,7 +186,7 @@ class MavlinkEndpoint:
         mask = msg.type_mask
         try:
             if mask & THRUST_BODY_SET:
-                thrust = -float(msg.thrust_body[2])  # multicopter: thrust along body -z
+                thrust = -_thrust_body(msg)[2]  # multicopter: thrust along body -z
             elif mask & M.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
                 raise SetpointError("a setpoint without thrust is not supported")
             else:
@@ -400,6 +400,17 @@ class MavlinkEndpoint:
     def _current_ca(self) -> int:
         """Current in centiamperes: proportional to thrust, 0 when disarmed."""
         return int(self.ap.vehicle.command[2] * 4000) if self.ap.armed else 0
+
+
+def _thrust_body(msg) -> tuple[float, float, float]:
+    """SET_ATTITUDE_TARGET's ``thrust_body`` extension (float[3] at payload offset 39), which
+    pymavlink's dialect predates; MAVLink 2 trims trailing zero bytes, so pad before reading."""
+    buf = bytes(msg.get_msgbuf())
+    if buf[0] == 0xFD:  # MAVLink 2: 10-byte header, optional 13-byte signature
+        payload = buf[10:len(buf) - 2 - (13 if buf[2] & 0x01 else 0)]
+    else:
+        payload = buf[6:-2]
+    return struct.unpack_from("<3f", payload.ljust(51, b"\0"), 39)
 
 
 def _param_name(param_id) -> str:

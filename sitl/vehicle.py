@@ -160,6 +160,11 @@ class Vehicle:
 
     # --- simulation -----------------------------------------------------------------------
 
+    def warm_up(self) -> None:
+        """Load (or compile) the physics kernels now, so that the first real step is not slow."""
+        run(self._x.copy(), self._ctrl.copy(), self._q_sp, self._rate_sp, True, self._thrust, self._p,
+            self._gains, self.cfg.physics_dt_s, 0, self.armed, self.landed)
+
     def step(self, n: int = 1) -> None:
         """Advance the simulation by ``n`` physics steps (1 / physics_rate_hz each)."""
         dt = self.cfg.physics_dt_s

@@ -4,22 +4,11 @@ from __future__ import annotations
 
 import contextlib
 import signal
-import socket
 import subprocess
 import sys
-import time
 from dataclasses import dataclass
 
-
-def free_udp_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
+from ground.ports import free_udp_ports
 
 
 @dataclass
@@ -57,13 +46,3 @@ def sitl_process(*extra: str, airborne: bool = True, spawn: str = "0,0,-10", tim
             proc.kill()
             _, ports.stderr = proc.communicate()
             raise AssertionError(f"cmpc sitl did not stop within {timeout_s} s of SIGTERM") from None
-
-
-def wait_for(predicate, timeout_s: float, what: str, period_s: float = 0.02):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(period_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")

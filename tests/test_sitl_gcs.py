@@ -10,10 +10,11 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from ground.ports import free_udp_ports
 from sitl.mavlink_endpoint import PARAM_ERROR_TYPE_MISMATCH
 from sitl.params import PARAMS
 from tests.gcs import GroundStation, int_from_param
-from tests.sitl_process import free_udp_ports, sitl_process
+from tests.sitl_process import sitl_process
 
 M = mavlink
 HOLD = (4 << 16) | (3 << 24)
