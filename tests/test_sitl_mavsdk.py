@@ -116,3 +116,33 @@ def test_offboard_loss_puts_the_vehicle_in_hold_within_com_of_loss_t():
         assert 0.9 <= elapsed <= 1.0 + 0.3, f"Hold after {elapsed:.2f} s"
         assert hb.system_status == 5  # MAV_STATE_CRITICAL while the failsafe holds
         assert any("offboard control lost" in t for t in gcs.statustexts)
+
+
+def test_offboard_position_setpoints_fly_to_a_point():
+    from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
+
+    async def fly(url):
+        mavsdk, system = await connect(url)
+        try:
+            offboard, tel = OffboardAsync(system), TelemetryAsync(system)
+            await first(tel.subscribe_health(), lambda h: h.is_local_position_ok)
+            await offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -10.0, 0.0))
+            await offboard.start()
+            await offboard.set_position_ned(PositionNedYaw(2.0, -1.0, -11.0, 45.0))
+            reached = await first(tel.subscribe_position_velocity_ned(),
+                                  lambda pv: abs(pv.position.north_m - 2.0) < 0.1
+                                  and abs(pv.position.east_m + 1.0) < 0.1 and abs(pv.position.down_m + 11.0) < 0.1,
+                                  timeout_s=20)
+            assert reached
+            assert (await first(tel.subscribe_attitude_euler())).yaw_deg == pytest.approx(45.0, abs=3.0)
+            # Velocity setpoints (position ignored) move the vehicle at that velocity.
+            await offboard.set_velocity_ned(VelocityNedYaw(0.0, 1.0, 0.0, 45.0))
+            await asyncio.sleep(4.0)
+            v = (await ned(tel)).velocity
+            assert v.east_m_s == pytest.approx(1.0, abs=0.1) and abs(v.down_m_s) < 0.1
+        finally:
+            mavsdk.destroy()
+
+    with sitl_process() as sitl:
+        run(fly(sitl.mavsdk_url), 60)
+    assert "Traceback" not in sitl.stderr
