@@ -11,6 +11,7 @@ import json
 import logging
 import sys
 
+from fc.cmpc.config import ConfigError as CmpcConfigError
 from sitl.config import ConfigError
 
 
@@ -69,6 +70,64 @@ def _add_sitl(sub) -> None:
     p.set_defaults(func=app.main)
 
 
+def _add_model(sub) -> None:
+    p = sub.add_parser(
+        "model", help="print the controller's model, weights and bounds",
+        description="The controller's linear model x+ = A x + B u + c at dt, with names, cost weights, bounds, "
+                    "tau, gamma, r0 and how x_ref/u_ref are formed.")
+    p.add_argument("--json", action="store_true", required=True, help="as JSON on stdout (the only format)")
+    p.add_argument("--config", metavar="FILE", help="controller TOML (default: configs/cmpc.toml)")
+    p.set_defaults(func=_model)
+
+
+def _model(args) -> int:
+    from fc.cmpc.config import load_cmpc_config
+    from fc.cmpc.controller import horizons_for
+    from fc.cmpc.instance import model_json
+    from fc.cmpc.solver import CmpcSolver
+
+    cfg = load_cmpc_config(args.config)
+    solver = CmpcSolver(cfg, horizons_for("none", (), cfg))
+    margin = CmpcSolver(cfg.replace({"reachability_margin": True}), horizons_for("none", (), cfg)).reach_margin_m
+    print(json.dumps(model_json(cfg, solver.model, margin if cfg.reachability_margin else 0.0), indent=1))
+    return 0
+
+
+def _add_solve(sub) -> None:
+    p = sub.add_parser(
+        "solve", help="solve one CMPC instance (JSON in, JSON plan out)",
+        description="Solve one instance: {x0: {pos_ned_m, vel_ned_m_s, roll_rad, pitch_rad}, goal: {pos_ned_m}, "
+                    "controller, contingency, intruders: [{id, pos_ned_m, vel_ned_m_s, radius_m, max_speed_m_s}], "
+                    "config: {overrides}}. Prints the plan as JSON; exit 2 on a bad instance.")
+    p.add_argument("instance", metavar="INSTANCE.json", help="the instance file ('-' for standard input)")
+    p.add_argument("--mode", choices=("fast", "exact"), default="fast",
+                   help="fast: the 10 Hz loop's solve; exact: branch and bound to the certified optimum")
+    p.add_argument("--config", metavar="FILE", help="controller TOML (default: configs/cmpc.toml)")
+    p.set_defaults(func=_solve)
+
+
+def _solve(args) -> int:
+    from fc.cmpc.config import load_cmpc_config
+    from fc.cmpc.instance import InstanceError, parse_instance, plan_json
+
+    try:
+        text = sys.stdin.read() if args.instance == "-" else open(args.instance).read()
+        doc = json.loads(text)
+        solver, problem, _ = parse_instance(doc, load_cmpc_config(args.config))
+    except OSError as e:
+        print(f"cmpc solve: {args.instance}: {e.strerror}", file=sys.stderr)
+        return 2
+    except json.JSONDecodeError as e:
+        print(f"cmpc solve: {args.instance}: not valid JSON: {e}", file=sys.stderr)
+        return 2
+    except InstanceError as e:
+        print(f"cmpc solve: {args.instance}: {e}", file=sys.stderr)
+        return 2
+    plan = solver.solve_fast(problem) if args.mode == "fast" else solver.solve_exact(problem)
+    print(json.dumps(plan_json(plan)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cmpc",
@@ -76,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_sitl, _add_identify, _add_bench):
+    for add in (_add_sitl, _add_model, _add_solve, _add_identify, _add_bench):
         add(sub)
     return parser
 
@@ -87,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         return args.func(args)
-    except ConfigError as e:
+    except (ConfigError, CmpcConfigError) as e:
         print(f"cmpc {args.command}: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,136 @@
+"""The controllers of the paper, and the safety net around their solves.
+
+* ``none``: one horizon tracking the goal, no intruder.
+* ``mpc``: one horizon that assumes every intruder behaves as the hypothesis predicts (the
+  paper's vanilla MPC).
+* ``cmpc``: a nominal horizon without intruders plus one contingency horizon per hypothesis, each
+  holding every intruder; all share x0 and u0 (the paper's CMPC; more than one contingency as its
+  conclusion proposes).
+
+:class:`Controller` runs the fast solve each tick and never hands out an unchecked input: when a
+solve is infeasible (or the caller says it was late) it falls back to the previous plan's next
+contingency input, then to a level hover command, and says which. Pure: no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from fc.cmpc.config import CmpcConfig
+from fc.cmpc.model import NU
+from fc.cmpc.predictors import PREDICTORS, Intruder
+from fc.cmpc.solver import CmpcSolver, HorizonSpec, Plan, Problem
+
+CONTROLLERS = ("none", "mpc", "cmpc")
+
+
+def horizons_for(controller: str, contingencies: tuple[str, ...], cfg: CmpcConfig) -> list[HorizonSpec]:
+    """The horizons of a controller; ``contingencies`` name predictors (see :data:`PREDICTORS`)."""
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    unknown = [c for c in contingencies if c not in PREDICTORS]
+    if unknown:
+        raise ValueError(f"unknown contingency {unknown[0]!r}: expected one of {', '.join(PREDICTORS)}")
+    if controller == "none":
+        return [HorizonSpec("nominal", cfg.nominal_weight, None)]
+    if not contingencies:
+        raise ValueError(f"controller {controller!r} needs at least one contingency hypothesis")
+    if controller == "mpc":
+        return [HorizonSpec(contingencies[0], cfg.nominal_weight, PREDICTORS[contingencies[0]])]
+    return [HorizonSpec("nominal", cfg.nominal_weight, None)] + [
+        HorizonSpec(c, cfg.contingency_weight, PREDICTORS[c]) for c in contingencies]
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What to fly this tick: ``u`` (roll_cmd rad, pitch_cmd rad, normalized thrust), always finite
+    and within bounds, with the plan it came from and, if it is a fallback, which one."""
+
+    u: np.ndarray
+    plan: Plan
+    fallback: str | None  # None | "previous-contingency" | "hover"
+
+
+class Controller:
+    """One controller structure, stepped at the control rate.
+
+    Args:
+        cfg: controller configuration.
+        controller: ``none``, ``mpc`` or ``cmpc``.
+        contingencies: hypotheses, e.g. ``("constant-velocity",)`` or ``("ballistic",)``.
+    """
+
+    def __init__(self, cfg: CmpcConfig, controller: str = "cmpc",
+                 contingencies: tuple[str, ...] = ("constant-velocity",)):
+        self.cfg = cfg
+        self.name = controller
+        self.solver = CmpcSolver(cfg, horizons_for(controller, tuple(contingencies), cfg))
+        self.model = self.solver.model
+        self.fallbacks = 0
+        self._previous: Plan | None = None  # the last plan that was found
+        self._since_previous = 0            # ticks since that plan was made
+        self._ticks = 0
+        contingency = self.solver.obstacle_horizons
+        self._contingency = contingency[0] if contingency else 0
+
+    def warm_up(self) -> None:
+        self.solver.warm_up(self.cfg.max_intruders)
+
+    def step(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = ()) -> Decision:
+        """Plan from the measured state and decide the input. Intruders beyond ``max_intruders``
+        are dropped, farthest first."""
+        intruders = self._nearest(x0, intruders)
+        problem = Problem(np.asarray(x0, float), np.asarray(goal_ned_m, float), intruders)
+        prev = self._previous
+        changed = prev is None or prev.intruder_ids != tuple(i.id for i in intruders)
+        every = self.cfg.fast_explore_every
+        if changed or self._since_previous > 0:
+            explore: str | int = "all"
+        elif self._ticks % every == 0:
+            explore = self._ticks // every
+        else:
+            explore = "none"
+        self._ticks += 1
+        plan = self.solver.solve_fast(problem, prev if self._since_previous == 0 else None, explore)
+        if plan.found and self._valid(plan.u0):
+            self._previous, self._since_previous = plan, 0
+            return Decision(self._clip(plan.u0), plan, None)
+        return self.fallback(plan)
+
+    def fallback(self, plan: Plan | None = None) -> Decision:
+        """The safe input when there is no new plan (infeasible, or late: then pass ``plan=None``)."""
+        self.fallbacks += 1
+        self._since_previous += 1
+        prev = self._previous
+        k = self._since_previous
+        if prev is not None and prev.horizons and k < len(prev.horizons[self._contingency].u):
+            u = prev.horizons[self._contingency].u[k]
+            if self._valid(u):
+                return Decision(self._clip(u), self._mark(plan or prev, "previous-contingency"), "previous-contingency")
+        hover = self.model.u_hover.copy()
+        return Decision(hover, self._mark(plan or prev, "hover"), "hover")
+
+    def _mark(self, plan: Plan | None, kind: str) -> Plan:
+        if plan is None:
+            m = self.model
+            return Plan("fallback", "fast", float("inf"), m.u_hover.copy(), 0.0, 0, None, np.zeros(8),
+                        m.u_hover.copy(), [], fallback=kind)
+        return replace(plan, status="fallback", fallback=kind)
+
+    def _clip(self, u: np.ndarray) -> np.ndarray:
+        return np.clip(u, self.model.u_min, self.model.u_max)
+
+    def _valid(self, u: np.ndarray) -> bool:
+        m = self.model
+        return u.shape == (NU,) and bool(np.all(np.isfinite(u))) and bool(
+            np.all(u >= m.u_min - 1e-3) and np.all(u <= m.u_max + 1e-3))
+
+    def _nearest(self, x0, intruders) -> tuple[Intruder, ...]:
+        intruders = tuple(intruders)
+        if len(intruders) <= self.cfg.max_intruders:
+            return intruders
+        own = np.asarray(x0, float)[:3]
+        ranked = sorted(intruders, key=lambda i: float(np.linalg.norm(i.pos_ned_m - own)))
+        return tuple(ranked[:self.cfg.max_intruders])

@@ -1,0 +1,97 @@
+"""The controller's model: the vehicle at its attitude-setpoint interface, linearized about hover.
+
+State ``x`` = (pos_n, pos_e, pos_d, vel_n, vel_e, vel_d, roll, pitch), NED metres, m/s, radians.
+Input ``u`` = (roll_cmd, pitch_cmd, thrust), radians and normalized thrust (1 = max_thrust_to_weight
+x weight). Yaw is held at 0: the roll/pitch tilt the thrust in the NED frame directly.
+
+Continuous time, small angles about hover (thrust = weight, level)::
+
+    d pos/dt   = vel
+    d vel_n/dt = -g pitch          - k vel_n
+    d vel_e/dt =  g roll           - k vel_e
+    d vel_d/dt =  g - g T thrust   - k vel_d        (T = max_thrust_to_weight)
+    d roll/dt  = (roll_cmd - roll) / tau,  d pitch/dt = (pitch_cmd - pitch) / tau
+
+with the drag ``k`` = A / m of the vehicle. Discretized exactly with a zero-order hold on ``u``:
+``x+ = A x + B u + c``. Hover ``(x_ref, u_ref)`` is an equilibrium of ``(A, B, c)``. Pure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from fc.cmpc.config import CmpcConfig
+
+STATE_NAMES = ("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "roll", "pitch")
+INPUT_NAMES = ("roll_cmd", "pitch_cmd", "thrust")
+NX, NU = len(STATE_NAMES), len(INPUT_NAMES)
+POS = slice(0, 3)
+
+
+@dataclass(frozen=True)
+class LinearModel:
+    """``x+ = A x + B u + c`` at step ``dt``, with hover input and bounds (+-inf where unbounded)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    c: np.ndarray
+    dt: float
+    tau: float
+    u_hover: np.ndarray
+    x_min: np.ndarray
+    x_max: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+
+    def x_ref(self, goal_ned_m) -> np.ndarray:
+        """The reference state: at the goal, at rest, level."""
+        x = np.zeros(NX)
+        x[POS] = goal_ned_m
+        return x
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self.A @ x + self.B @ u + self.c
+
+
+def continuous(cfg: CmpcConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(Ac, Bc, cc) of the continuous-time affine model."""
+    g, k, tau = cfg.gravity_m_s2, cfg.linear_drag_per_mass_1_s, cfg.attitude_tau_s
+    ac = np.zeros((NX, NX))
+    bc = np.zeros((NX, NU))
+    cc = np.zeros(NX)
+    ac[0:3, 3:6] = np.eye(3)
+    ac[3:6, 3:6] = -k * np.eye(3)
+    ac[3, 7] = -g
+    ac[4, 6] = g
+    bc[5, 2] = -g * cfg.max_thrust_to_weight
+    cc[5] = g
+    ac[6, 6] = ac[7, 7] = -1.0 / tau
+    bc[6, 0] = bc[7, 1] = 1.0 / tau
+    return ac, bc, cc
+
+
+def discretize(ac: np.ndarray, bc: np.ndarray, cc: np.ndarray, dt: float):
+    """Exact zero-order-hold discretization of ``dx/dt = Ac x + Bc u + cc``."""
+    n, m = bc.shape
+    block = np.zeros((n + m + 1, n + m + 1))
+    block[:n, :n] = ac
+    block[:n, n:n + m] = bc
+    block[:n, n + m] = cc
+    e = expm(block * dt)
+    return e[:n, :n], e[:n, n:n + m], e[:n, n + m]
+
+
+def build_model(cfg: CmpcConfig) -> LinearModel:
+    a, b, c = discretize(*continuous(cfg), cfg.dt_s)
+    inf = np.inf
+    tilt, tilt_cmd = cfg.tilt_max_rad, cfg.tilt_cmd_max_rad
+    return LinearModel(
+        A=a, B=b, c=c, dt=cfg.dt_s, tau=cfg.attitude_tau_s,
+        u_hover=np.array([0.0, 0.0, cfg.hover_thrust]),
+        x_min=np.array([-inf] * 6 + [-tilt, -tilt]), x_max=np.array([inf] * 6 + [tilt, tilt]),
+        u_min=np.array([-tilt_cmd, -tilt_cmd, cfg.thrust_min]),
+        u_max=np.array([tilt_cmd, tilt_cmd, cfg.thrust_max]),
+    )

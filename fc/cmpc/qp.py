@@ -1,0 +1,299 @@
+"""The CMPC quadratic program: layout built once, data updated in place, one OSQP workspace.
+
+Variables ``z`` = [u_0 | for each horizon h: x_{h,1..N}, u_{h,1..N-1}]: every horizon starts at
+the measured x_0 (a constant, never a variable, so never bounded) and shares the first input u_0
+(the paper's eq. 6).
+
+Rows, in order:
+  dynamics      x_{h,t+1} - A x_{h,t} - B u_{h,t} = c        (x_{h,0} = x_0 moves to the bounds)
+  input bounds  u_min <= u <= u_max for u_0 and every u_{h,t>=1}
+  state bounds  x_min <= x_{h,t} <= x_max, t = 1..N, for the components with a finite bound
+  obstacles     a_f . p_{h,t} >= a_f . o_{j,t} + R_{j,t}  for each obstacle horizon h, intruder
+                slot j, step t = 1..N and each of the 8 facets f of the L1 ball (a_f in {-1,1}^3)
+
+The outside of the L1 ball ``||p - o||_1 >= R`` is the union of the 8 half-spaces; a plan picks one
+facet per (h, j, t). All 8 rows exist from the start and a facet is switched on or off through its
+lower bound only, so the matrix -- and OSQP's KKT factorization -- never changes.
+
+Cost: sum_h w_h [ sum_{t=1..N} |x_{h,t} - x_ref|_Q^2 + sum_{t=0..N-1} |u_{h,t} - u_ref|_R^2 ].
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from fc.cmpc.model import NU, NX, LinearModel
+
+ACCEPT_RESIDUAL = 1e-3  # an unconverged iterate is usable if no constraint is off by more than this
+FACETS = np.array(list(itertools.product((1.0, -1.0), repeat=3)))  # 8 sign vectors, NED order
+N_FACETS = len(FACETS)
+
+
+def facet_of(offset: np.ndarray) -> np.ndarray:
+    """Index of the facet whose half-space contains ``offset`` deepest (sign pattern; 0 -> +1).
+    Works on (..., 3) arrays."""
+    signs = offset < 0  # True where the facet's sign is -1
+    return (signs[..., 0] * 4 + signs[..., 1] * 2 + signs[..., 2]).astype(int)
+
+
+@dataclass(frozen=True)
+class QpResult:
+    status: str          # OSQP's status string, e.g. "solved"
+    x: np.ndarray | None
+    y: np.ndarray | None
+    obj: float           # OSQP objective (without the constant term)
+    iters: int
+    solve_s: float
+
+    @property
+    def solved(self) -> bool:
+        """Converged, or stopped early at an iterate that meets every constraint (checked)."""
+        return self.x is not None
+
+
+class QpLayout:
+    """Index bookkeeping and constant matrices for K horizons of N steps and ``n_intruders`` slots.
+
+    Args:
+        model: the discrete model.
+        n_horizons: K.
+        steps: N.
+        obstacle_horizons: which horizons (indices) carry obstacle rows.
+        n_intruders: intruder slots per obstacle horizon.
+        weights: w_h per horizon.
+        q_diag, r_diag: state and input weights.
+    """
+
+    def __init__(self, model: LinearModel, n_horizons: int, steps: int, obstacle_horizons: tuple[int, ...],
+                 n_intruders: int, weights: tuple[float, ...], q_diag, r_diag):
+        self.model = model
+        self.K, self.N = n_horizons, steps
+        self.obstacle_horizons = obstacle_horizons
+        self.n_intruders = n_intruders if obstacle_horizons else 0
+        self.weights = np.asarray(weights, float)
+        self.Q = np.diag(q_diag)
+        self.R = np.diag(r_diag)
+        N, K = steps, n_horizons
+        self.per_h = N * NX + (N - 1) * NU
+        self.n_var = NU + K * self.per_h
+        self._x_bounded = np.nonzero(np.isfinite(model.x_min) | np.isfinite(model.x_max))[0]
+        n_dyn = K * N * NX
+        n_ub = NU + K * (N - 1) * NU
+        n_xb = K * N * len(self._x_bounded)
+        self.row_dyn, self.row_ub, self.row_xb = 0, n_dyn, n_dyn + n_ub
+        self.row_obs = n_dyn + n_ub + n_xb
+        self.n_obs_rows = len(obstacle_horizons) * self.n_intruders * N * N_FACETS
+        self.n_con = self.row_obs + self.n_obs_rows
+        self.P = self._build_p()
+        self.A = self._build_a()
+        self.l0, self.u0 = self._base_bounds()
+
+    # --- indices ----------------------------------------------------------------------------
+
+    def x_index(self, h: int, t: int) -> int:
+        """First variable index of x_{h,t}, t = 1..N."""
+        return NU + h * self.per_h + (t - 1) * NX
+
+    def u_index(self, h: int, t: int) -> int:
+        """First variable index of u_{h,t}, t = 0..N-1 (t = 0 is shared by all horizons)."""
+        return 0 if t == 0 else NU + h * self.per_h + self.N * NX + (t - 1) * NU
+
+    def obs_row(self, k: int, j: int, t: int, f: int = 0) -> int:
+        """Row of facet f of intruder slot j at step t (1..N) in the k-th obstacle horizon."""
+        return self.row_obs + (((k * self.n_intruders + j) * self.N + (t - 1)) * N_FACETS) + f
+
+    def trajectories(self, z: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (K, N+1, NX) including x0, and inputs (K, N, NU), from a solution vector."""
+        xs = np.empty((self.K, self.N + 1, NX))
+        us = np.empty((self.K, self.N, NU))
+        for h in range(self.K):
+            xs[h, 0] = x0
+            s = self.x_index(h, 1)
+            xs[h, 1:] = z[s:s + self.N * NX].reshape(self.N, NX)
+            us[h, 0] = z[0:NU]
+            if self.N > 1:
+                s = self.u_index(h, 1)
+                us[h, 1:] = z[s:s + (self.N - 1) * NU].reshape(self.N - 1, NU)
+        return xs, us
+
+    def shift(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A solution (primal ``z``, dual ``y``) moved one step ahead in time, the last step
+        repeated: the warm start for the next tick's QP."""
+        K, N, nb = self.K, self.N, len(self._x_bounded)
+        zs = z.copy()
+        ys = y.copy()
+
+        def roll(vec, start, shape):
+            block = vec[start:start + int(np.prod(shape))].reshape(shape)
+            block[..., :-1, :] = block[..., 1:, :].copy()
+
+        for h in range(K):
+            roll(zs, self.x_index(h, 1), (N, NX))
+            if N > 1:
+                zs[0:NU] = z[self.u_index(0, 1):self.u_index(0, 1) + NU]
+                roll(zs, self.u_index(h, 1), (N - 1, NU))
+        roll(ys, self.row_dyn, (K, N, NX))
+        if N > 1:
+            ys[self.row_ub:self.row_ub + NU] = y[self.row_ub + NU:self.row_ub + 2 * NU]
+            roll(ys, self.row_ub + NU, (K, N - 1, NU))
+        if nb:
+            roll(ys, self.row_xb, (K, N, nb))
+        if self.n_obs_rows:
+            roll(ys, self.row_obs, (len(self.obstacle_horizons) * self.n_intruders, N, N_FACETS))
+        return zs, ys
+
+    # --- constant matrices ------------------------------------------------------------------
+
+    def _build_p(self) -> sp.csc_matrix:
+        diag = np.zeros(self.n_var)
+        diag[0:NU] = 2.0 * self.weights.sum() * np.diag(self.R)
+        for h, w in enumerate(self.weights):
+            for t in range(1, self.N + 1):
+                i = self.x_index(h, t)
+                diag[i:i + NX] = 2.0 * w * np.diag(self.Q)
+            for t in range(1, self.N):
+                i = self.u_index(h, t)
+                diag[i:i + NU] = 2.0 * w * np.diag(self.R)
+        return sp.diags(diag).tocsc()
+
+    def _build_a(self) -> sp.csc_matrix:
+        m = self.model
+        rows, cols, vals = [], [], []
+
+        def put(r0: int, c0: int, block: np.ndarray) -> None:
+            rr, cc = np.nonzero(block)
+            rows.extend(r0 + rr)
+            cols.extend(c0 + cc)
+            vals.extend(block[rr, cc])
+
+        eye_x = np.eye(NX)
+        for h in range(self.K):
+            for t in range(self.N):  # x_{t+1} - A x_t - B u_t = c
+                r = self.row_dyn + (h * self.N + t) * NX
+                put(r, self.x_index(h, t + 1), eye_x)
+                if t > 0:
+                    put(r, self.x_index(h, t), -m.A)
+                put(r, self.u_index(h, t), -m.B)
+        put(self.row_ub, 0, np.eye(NU))
+        for h in range(self.K):
+            for t in range(1, self.N):
+                put(self.row_ub + NU + (h * (self.N - 1) + t - 1) * NU, self.u_index(h, t), np.eye(NU))
+        nb = len(self._x_bounded)
+        sel = np.eye(NX)[self._x_bounded]
+        for h in range(self.K):
+            for t in range(1, self.N + 1):
+                put(self.row_xb + (h * self.N + t - 1) * nb, self.x_index(h, t), sel)
+        for k, h in enumerate(self.obstacle_horizons):
+            for j in range(self.n_intruders):
+                for t in range(1, self.N + 1):
+                    put(self.obs_row(k, j, t), self.x_index(h, t), np.hstack([FACETS, np.zeros((N_FACETS, NX - 3))]))
+        return sp.csc_matrix((vals, (rows, cols)), shape=(self.n_con, self.n_var))
+
+    def _base_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        m = self.model
+        lo = np.full(self.n_con, -np.inf)
+        hi = np.full(self.n_con, np.inf)
+        n_ub = NU + self.K * (self.N - 1) * NU
+        lo[self.row_ub:self.row_ub + n_ub] = np.tile(m.u_min, n_ub // NU)
+        hi[self.row_ub:self.row_ub + n_ub] = np.tile(m.u_max, n_ub // NU)
+        n_xb = self.row_obs - self.row_xb
+        nb = max(len(self._x_bounded), 1)
+        lo[self.row_xb:self.row_obs] = np.tile(m.x_min[self._x_bounded], n_xb // nb)
+        hi[self.row_xb:self.row_obs] = np.tile(m.x_max[self._x_bounded], n_xb // nb)
+        return lo, hi
+
+    def position_curvature(self) -> np.ndarray | None:
+        """(K, N, 3, 3): the position blocks of M = Z (Z' P Z)^-1 Z', the inverse Hessian on the
+        dynamics' null space. Adding one violated row a . p_{h,t} >= b (violated by d at a node's
+        optimum) raises that node's QP value by at least d^2 / (2 a' M a): a free lower bound for
+        branching. None when the cost is not strictly convex in the inputs."""
+        if hasattr(self, "_curv"):
+            return self._curv
+        n_dyn = self.K * self.N * NX
+        e = self.A[self.row_dyn:self.row_dyn + n_dyn]
+        kkt = sp.bmat([[self.P, e.T], [e, None]]).tocsc()
+        cols = np.array([self.x_index(h, t) + i for h in range(self.K) for t in range(1, self.N + 1)
+                         for i in range(3)])
+        rhs = np.zeros((self.n_var + n_dyn, len(cols)))
+        rhs[cols, np.arange(len(cols))] = 1.0
+        try:
+            sol = spla.splu(kkt).solve(rhs)
+        except RuntimeError:  # singular: some input has no cost
+            self._curv = None
+            return None
+        m = sol[cols].reshape(self.K, self.N, 3, self.K, self.N, 3)
+        idx = np.arange(self.K)[:, None], np.arange(self.N)[None, :]
+        self._curv = m[idx[0], idx[1], :, idx[0], idx[1], :]  # (K, N, 3, 3) diagonal blocks
+        return self._curv
+
+    # --- per-solve data ---------------------------------------------------------------------
+
+    def linear_cost(self, x_ref: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, float]:
+        """q and the constant term such that the QP objective + constant is the true cost."""
+        q = np.zeros(self.n_var)
+        qx, ru = self.Q @ x_ref, self.R @ u_ref
+        q[0:NU] = -2.0 * self.weights.sum() * ru
+        for h, w in enumerate(self.weights):
+            for t in range(1, self.N + 1):
+                i = self.x_index(h, t)
+                q[i:i + NX] = -2.0 * w * qx
+            for t in range(1, self.N):
+                i = self.u_index(h, t)
+                q[i:i + NU] = -2.0 * w * ru
+        const = self.weights.sum() * (self.N * x_ref @ qx + self.N * u_ref @ ru)
+        return q, float(const)
+
+    def dynamics_bounds(self, lo: np.ndarray, hi: np.ndarray, x0: np.ndarray) -> None:
+        """Write the dynamics right-hand sides for initial state ``x0`` into ``lo``/``hi`` in place."""
+        m = self.model
+        first = m.A @ x0 + m.c
+        for h in range(self.K):
+            r = self.row_dyn + h * self.N * NX
+            rhs = np.tile(m.c, self.N)
+            rhs[0:NX] = first
+            lo[r:r + self.N * NX] = rhs
+            hi[r:r + self.N * NX] = rhs
+
+    def obstacle_bounds(self, lo: np.ndarray, facets: np.ndarray, rhs: np.ndarray) -> None:
+        """Switch facets on in ``lo`` (in place): ``facets`` (K_obs, n, N) holds a facet index per
+        (horizon, slot, step) or -1 for none; ``rhs`` (K_obs, n, N, 8) holds a_f . o + R for each."""
+        block = lo[self.row_obs:self.row_obs + self.n_obs_rows].reshape(rhs.shape)
+        block[...] = -np.inf
+        on = facets >= 0
+        k, j, t = np.nonzero(on)
+        block[k, j, t, facets[on]] = rhs[k, j, t, facets[on]]
+
+
+class QpSolver:
+    """One OSQP workspace for one layout: ``setup`` once, then vectors only."""
+
+    def __init__(self, layout: QpLayout, eps_abs: float, eps_rel: float, max_iter: int, polish: bool,
+                 rho: float = 0.1):
+        self.layout = layout
+        self._osqp = osqp.OSQP()
+        self._osqp.setup(layout.P, np.zeros(layout.n_var), layout.A, layout.l0.copy(), layout.u0.copy(),
+                         eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter, polishing=polish, verbose=False,
+                         warm_starting=True, rho=rho)
+
+    def solve(self, q, lo, hi, warm_x=None, warm_y=None) -> QpResult:
+        t0 = time.perf_counter()
+        self._osqp.update(q=q, l=lo, u=hi)
+        if warm_x is not None:
+            self._osqp.warm_start(x=warm_x, y=warm_y)
+        res = self._osqp.solve(raise_error=False)
+        status = str(res.info.status)
+        ok = status == "solved"
+        if not ok and status in ("solved inaccurate", "maximum iterations reached", "run time limit reached") \
+                and res.x is not None and np.all(np.isfinite(res.x)):
+            az = self.layout.A @ res.x
+            ok = float(max(np.max(lo - az), np.max(az - hi), 0.0)) <= ACCEPT_RESIDUAL
+        elapsed = time.perf_counter() - t0
+        return QpResult(status, res.x.copy() if ok else None, res.y.copy() if ok else None,
+                        float(res.info.obj_val) if ok else float("inf"), int(res.info.iter), elapsed)
