@@ -169,9 +169,190 @@ def bench_sitl(cfg: VehicleConfig, quick: bool) -> Section:
     return s
 
 
+def _encounter(n_intruders: int) -> list:
+    """Intruders converging on the ownship's path (0,0,0) -> (2,2,0): head-on first, then crossers."""
+    from fc.cmpc.predictors import Intruder
+
+    starts = [([2.0, 2.0, 0.0], [-0.7, -0.7, 0.0]), ([2.0, 0.0, 0.0], [-0.5, 0.5, 0.0]),
+              ([0.0, 2.0, 0.0], [0.5, -0.5, 0.0]), ([1.0, 1.0, -1.6], [0.0, 0.0, 0.6])]
+    return [Intruder(f"i{j}", np.array(p), np.array(v), 0.3, 2.0) for j, (p, v) in enumerate(starts[:n_intruders])]
+
+
+def _closed_loop_solve_times(controller, n_intruders: int, ticks: int) -> tuple[np.ndarray, int]:
+    """Solve times (ms) of the fast mode along a closed-loop encounter on the controller's own model."""
+    m = controller.model
+    x = np.zeros(8)
+    intruders = _encounter(n_intruders)
+    times = []
+    for _ in range(ticks):
+        d = controller.step(x, np.array([2.0, 2.0, 0.0]), tuple(intruders))
+        times.append(d.plan.solve_ms)
+        x = m.step(x, d.u)
+        intruders = [type(i)(i.id, i.pos_ned_m + 0.1 * i.vel_ned_m_s, i.vel_ned_m_s, i.radius_m, i.max_speed_m_s)
+                     for i in intruders]
+    return np.array(times), controller.fallbacks
+
+
+def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
+    """CMPC solve times: fast by structure, glue overhead against bare OSQP, exact against SCIP and CPLEX."""
+    from fc.cmpc.config import load_cmpc_config
+    from fc.cmpc.controller import Controller
+    from fc.cmpc.solver import Problem
+
+    s = Section("cmpc: fast solve along closed-loop encounters; exact against independent MIQP solvers")
+    ccfg = load_cmpc_config()
+    ticks = 40 if quick else 60
+    structures = {1: ("mpc", ("constant-velocity",)), 2: ("cmpc", ("constant-velocity",)),
+                  3: ("cmpc", ("constant-velocity", "ballistic"))}
+    for k, (name, conts) in structures.items():
+        for n in (1, 2, 4):
+            ctl = Controller(ccfg.replace({"max_intruders": 4}), name, conts)
+            ctl.warm_up()
+            times, fallbacks = _closed_loop_solve_times(ctl, n, ticks)
+            s.add(f"fast_K{k}_n{n}_p50_ms", f"fast K={k} ({name}), {n} intruder(s): p50 / p99 ms, fallbacks",
+                  float(np.percentile(times, 50)), "{:.2f}")
+            p50, p99 = np.percentile(times, 50), np.percentile(times, 99)
+            s.rows[-1] = (s.rows[-1][0], f"{p50:.2f} / {p99:.2f}  ({fallbacks})")
+            s.values[f"fast_K{k}_n{n}_p99_ms"] = float(np.percentile(times, 99))
+            s.values[f"fast_K{k}_n{n}_fallbacks"] = fallbacks
+    s.rows.append(("target", "K=2, 1 intruder: p50 <= 1 ms, p99 <= 5 ms"))
+
+    # Glue overhead: our single-candidate fast solve (one QP) against a bare OSQP solve of the same QP.
+    ctl = Controller(ccfg.replace({"fast_refine_rounds": 1}), "cmpc", ("constant-velocity",))
+    solver = ctl.solver
+    x = np.zeros(8)
+    problem = Problem(x, np.array([2.0, 2.0, 0.0]), tuple(_encounter(1)))
+    previous = solver.solve_fast(problem)
+    prep = solver.prepare(problem)
+    lo = prep.lo.copy()
+    prep.layout.obstacle_bounds(lo, previous.facets, prep.rhs)
+    warm = prep.layout.shift(*previous.qp_solution)
+    import osqp
+
+    bare = osqp.OSQP()
+    bare.setup(prep.layout.P, prep.q, prep.layout.A, lo, prep.hi, eps_abs=ccfg.eps_abs, eps_rel=ccfg.eps_rel,
+               max_iter=ccfg.max_iter, polishing=False, verbose=False, rho=ccfg.osqp_rho)
+    ours_ms, bare_ms = [], []
+    shifted_prev = previous
+    for _ in range(100 if quick else 300):
+        t0 = time.perf_counter()
+        solver.solve_fast(problem, shifted_prev, explore="none")
+        ours_ms.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        bare.update(q=prep.q, l=lo, u=prep.hi)
+        bare.warm_start(x=warm[0], y=warm[1])
+        bare.solve(raise_error=False)
+        bare_ms.append((time.perf_counter() - t0) * 1e3)
+    s.add("glue_ours_ms", "single-candidate fast solve, median ms", float(np.median(ours_ms)), "{:.3f}")
+    s.add("glue_bare_osqp_ms", "bare OSQP solve of the same QP, median ms", float(np.median(bare_ms)), "{:.3f}")
+    s.add("glue_ratio", "ratio: ours / bare OSQP (target <= 1.5)", float(np.median(ours_ms) / np.median(bare_ms)),
+          "{:.2f}")
+
+    # Exact against SCIP and CPLEX on N = 30 collision instances.
+    from ground.miqp_reference import cplex_optimum, scip_optimum
+
+    instances = _exact_instances()[: 2 if quick else 4]
+    scip_limit = 10.0 if quick else 60.0
+    for k, (name, conts) in ((1, structures[1]), (2, structures[2])):
+        ours_t, ours_nodes, scip_t, cplex_t, cplex_nodes, agree, gaps = [], [], [], [], [], [], []
+        for problem in instances:
+            ctl = Controller(ccfg, name, conts)
+            fast = ctl.solver.solve_fast(problem)
+            t0 = time.perf_counter()
+            exact = ctl.solver.solve_exact(problem)
+            ours_t.append(time.perf_counter() - t0)
+            ours_nodes.append(exact.nodes)
+            gaps.append((fast.cost - exact.cost) / exact.cost if fast.found else float("nan"))
+            t0 = time.perf_counter()
+            scip_value, scip_status = scip_optimum(ctl.solver, problem, scip_limit)
+            scip_t.append(time.perf_counter() - t0)
+            try:
+                value, status, nodes, wall = cplex_optimum(ctl.solver, problem, 60.0)
+                cplex_t.append(wall)
+                cplex_nodes.append(nodes)
+                agree.append(abs(value - exact.cost) <= 1e-4 * abs(exact.cost))
+            except Exception as e:  # noqa: BLE001 - e.g. the Community Edition's size limit
+                s.rows.append((f"cplex K={k}", f"failed: {str(e)[:60]}"))
+        s.add(f"exact_K{k}_ours_median_s", f"exact K={k}: ours median s (nodes)", float(np.median(ours_t)), "{:.3f}")
+        s.rows[-1] = (s.rows[-1][0], f"{np.median(ours_t):.3f}  ({int(np.median(ours_nodes))})")
+        if cplex_t:
+            s.add(f"exact_K{k}_cplex_median_s", f"exact K={k}: CPLEX median s (nodes)", float(np.median(cplex_t)),
+                  "{:.3f}")
+            s.rows[-1] = (s.rows[-1][0], f"{np.median(cplex_t):.3f}  ({int(np.median(cplex_nodes))})")
+            s.add(f"exact_K{k}_ratio_cplex_over_ours", f"ratio: CPLEX / ours, K={k}",
+                  float(np.median(cplex_t) / np.median(ours_t)), "{:.1f}x")
+            s.add(f"exact_K{k}_same_optimum", f"same optimum as CPLEX (within 1e-4), K={k}", float(all(agree)),
+                  "{:.0f}")
+        s.add(f"exact_K{k}_scip_median_s", f"exact K={k}: SCIP median s (limit {scip_limit:g} s)",
+              float(np.median(scip_t)), "{:.2f}")
+        s.add(f"fast_K{k}_cost_gap", f"fast cost above exact, K={k}: median / max",
+              float(np.nanmedian(gaps)), "{:.4f}")
+        s.rows[-1] = (s.rows[-1][0], f"{np.nanmedian(gaps):.4f} / {np.nanmax(gaps):.4f}")
+    return s
+
+
+def _fly_headon(vcfg: VehicleConfig, ccfg, ticks: int = 50) -> tuple[int, float, int]:
+    """The paper's head-on encounter flown by the simulated vehicle (nonlinear, 400 Hz inner loops)
+    under the CMPC at 10 Hz: (fallback ticks, minimum centre distance m, infeasible solves)."""
+    from fc.cmpc.controller import Controller
+    from fc.cmpc.predictors import Intruder
+    from sitl import quat
+
+    base = np.array([0.0, 0.0, -10.0])
+    v = Vehicle(vcfg, spawn_ned_m=base, airborne=True)
+    ctl = Controller(ccfg, "cmpc", ("constant-velocity",))
+    ctl.warm_up()
+    pos, vel = base + [2.0, 2.0, 0.0], np.array([-0.7, -0.7, 0.0])
+    steps = int(round(ccfg.dt_s * vcfg.simulation.physics_rate_hz))
+    min_dist, infeasible = np.inf, 0
+    for _ in range(ticks):
+        x0 = np.concatenate([v.position, v.velocity, v.euler[:2]])
+        d = ctl.step(x0, base + [2.0, 2.0, 0.0], (Intruder("i", pos.copy(), vel, 0.3, 2.0),))
+        infeasible += d.plan.status == "infeasible" or (d.fallback is not None and d.plan.status == "fallback")
+        v.set_attitude_target(quat.from_euler(d.u[0], d.u[1], 0.0), float(d.u[2]))
+        for _ in range(steps):
+            v.step(1)
+            pos = pos + vel / vcfg.simulation.physics_rate_hz
+            min_dist = min(min_dist, float(np.linalg.norm(v.position - pos)))
+    return ctl.fallbacks, min_dist, infeasible
+
+
+def bench_gamma(cfg: VehicleConfig, quick: bool) -> Section:
+    """Is the paper's radius growth (gamma) still needed when the one-step reachability check is on?"""
+    from fc.cmpc.config import load_cmpc_config
+
+    s = Section("gamma and the reachability check: head-on, CMPC flying the simulated vehicle (fallback ticks, "
+                "min distance; collision below 0.6 m)")
+    ccfg = load_cmpc_config()
+    for label, over in (("gamma 1.1, check off (default)", {}), ("gamma 1.0, check off", {"gamma": 1.0}),
+                        ("gamma 1.0, check on", {"gamma": 1.0, "reachability_margin": True}),
+                        ("gamma 1.1, check on", {"reachability_margin": True}),
+                        ("gamma 1.0, l1 clearance, check off", {"gamma": 1.0, "clearance": "l1"}),
+                        ("gamma 1.1, l1 clearance (the paper)", {"clearance": "l1"})):
+        fallbacks, dist, _ = _fly_headon(cfg, ccfg.replace(over), 40 if quick else 60)
+        key = label.split(" (")[0].replace(" ", "_").replace(",", "").replace(".", "")
+        s.add(f"{key}_fallbacks", f"{label}: fallbacks, min distance m", fallbacks, "{:.0f}")
+        s.rows[-1] = (s.rows[-1][0], f"{fallbacks}, {dist:.3f}")
+        s.values[f"{key}_min_distance_m"] = dist
+    return s
+
+
+def _exact_instances() -> list:
+    from fc.cmpc.predictors import Intruder
+    from fc.cmpc.solver import Problem
+
+    x0 = np.zeros(8)
+    goal = np.array([2.0, 2.0, 0.0])
+    cases = [([2.0, 2.0, 0.0], [-0.7, -0.7, 0.0]), ([2.0, 1.6, 0.0], [-0.8, -0.5, 0.0]),
+             ([2.2, 0.0, 0.0], [-0.4, 0.6, 0.0]), ([2.0, 2.0, -0.3], [-0.6, -0.6, 0.1])]
+    return [Problem(x0, goal, (Intruder("i", np.array(p), np.array(v), 0.3, 2.0),)) for p, v in cases]
+
+
 SECTIONS: dict[str, Callable[[VehicleConfig, bool], Section]] = {
     "physics": bench_physics,
     "sitl": bench_sitl,
+    "cmpc": bench_cmpc,
+    "gamma": bench_gamma,
 }
 
 

@@ -50,6 +50,7 @@ class CmpcConfig:
     max_intruders: int = 8
     # [solver]
     fast_max_qps: int = 8
+    fast_refine_rounds: int = 4
     fast_explore_every: int = 10
     fast_time_budget_ms: float = 50.0
     exact_time_limit_s: float = 30.0
@@ -82,8 +83,9 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "cost": ("state_weights", "input_weights", "nominal_weight", "contingency_weight"),
     "obstacles": ("ownship_radius_m", "gamma", "gamma_time", "safety_margin_m", "clearance",
                   "reachability_margin", "max_intruders"),
-    "solver": ("fast_max_qps", "fast_explore_every", "fast_time_budget_ms", "exact_time_limit_s", "exact_gap",
-               "eps_abs", "eps_rel", "max_iter", "osqp_rho", "ballistic_max_speed_m_s"),
+    "solver": ("fast_max_qps", "fast_refine_rounds", "fast_explore_every", "fast_time_budget_ms",
+               "exact_time_limit_s", "exact_gap", "eps_abs", "eps_rel", "max_iter", "osqp_rho",
+               "ballistic_max_speed_m_s"),
 }
 
 # key -> (low, high) inclusive; None = unbounded on that side. Non-numeric keys are checked below.
@@ -93,7 +95,8 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "tilt_cmd_max_rad": (0.01, 1.5), "thrust_min": (0.0, 1.0), "thrust_max": (0.0, 1.0), "tilt_max_rad": (0.01, 1.5),
     "nominal_weight": (0.0, 1e6), "contingency_weight": (0.0, 1e6), "ownship_radius_m": (0.0, 100.0),
     "gamma": (1.0, 2.0), "safety_margin_m": (0.0, 100.0), "max_intruders": (1, 64),
-    "fast_max_qps": (1, 256), "fast_explore_every": (1, 1000), "fast_time_budget_ms": (0.1, 10_000.0),
+    "fast_max_qps": (1, 256), "fast_refine_rounds": (1, 10), "fast_explore_every": (1, 1000),
+    "fast_time_budget_ms": (0.1, 10_000.0),
     "exact_time_limit_s": (0.01, 3600.0), "exact_gap": (0.0, 1.0), "eps_abs": (1e-10, 1.0), "eps_rel": (1e-10, 1.0),
     "max_iter": (10, 1_000_000), "osqp_rho": (1e-6, 1e6), "ballistic_max_speed_m_s": (0.0, 100.0),
 }

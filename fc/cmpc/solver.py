@@ -252,7 +252,7 @@ class CmpcSolver:
             for facets in chosen:
                 if search.tried >= self.cfg.fast_max_qps or time.perf_counter() > budget_end:
                     break
-                self._refine(solver, prep, facets, None, search, max_rounds=2)
+                self._refine(solver, prep, facets, None, search, max_rounds=min(2, self.cfg.fast_refine_rounds))
         if search.best is None:
             return self._infeasible(problem, prep, "fast", _ms(t0), search.tried)
         _, facets, res = search.best
@@ -262,9 +262,9 @@ class CmpcSolver:
                           0.0 if status == "optimal" else None, res.y)
 
     def _refine(self, solver: QpSolver, prep: _Prepared, facets: np.ndarray, warm, search: _Search,
-                max_rounds: int = 4) -> None:
+                max_rounds: int | None = None) -> None:
         """Solve with ``facets``, then with the facets the solution lies in, until they settle."""
-        for _ in range(max_rounds):
+        for _ in range(self.cfg.fast_refine_rounds if max_rounds is None else max_rounds):
             if search.tried >= self.cfg.fast_max_qps:
                 return
             res = self._solve_with(solver, prep, facets, warm)

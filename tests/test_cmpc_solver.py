@@ -1,0 +1,183 @@
+"""The CMPC solves: structure, feasibility of what they return, optimality against SCIP, fallbacks."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fc.cmpc.config import load_cmpc_config
+from fc.cmpc.controller import Controller, horizons_for
+from fc.cmpc.predictors import Intruder
+from fc.cmpc.solver import CmpcSolver, Problem
+from ground.miqp_reference import scip_optimum
+
+BASE = load_cmpc_config()
+HEADON = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]),
+                 (Intruder("i1", np.array([2.0, 2.0, 0.0]), np.array([-0.7, -0.7, 0.0]), 0.3, 2.0),))
+
+
+def solver(controller="cmpc", contingencies=("constant-velocity",), **overrides):
+    cfg = BASE.replace(overrides)
+    return CmpcSolver(cfg, horizons_for(controller, contingencies, cfg))
+
+
+def check_plan(s, plan, tol=2e-3):
+    """Dynamics, bounds and every chosen obstacle facet hold along every returned horizon."""
+    m = s.model
+    assert plan.found
+    for h in plan.horizons:
+        assert h.x.shape == (s.cfg.horizon_steps + 1, 8) and h.u.shape == (s.cfg.horizon_steps, 3)
+        for t in range(s.cfg.horizon_steps):
+            assert m.step(h.x[t], h.u[t]) == pytest.approx(h.x[t + 1], abs=tol)
+        assert np.all(h.u >= m.u_min - tol) and np.all(h.u <= m.u_max + tol)
+        assert np.all(np.abs(h.x[1:, 6:]) <= s.cfg.tilt_max_rad + tol)
+        for o in h.obstacles:
+            for t in range(1, s.cfg.horizon_steps + 1):
+                a = np.array(o.facets[t])
+                assert a @ (h.x[t, :3] - o.predicted_ned_m[t]) >= o.radii_m[t] - tol, (h.name, o.id, t)
+            assert o.facets[0] is None
+
+
+@pytest.mark.parametrize("contingencies", [("constant-velocity",), ("constant-velocity", "ballistic")])
+def test_every_horizon_starts_at_x0_and_shares_u0(contingencies):
+    s = solver("cmpc", contingencies)
+    for plan in (s.solve_fast(HEADON), s.solve_exact(HEADON)):
+        assert len(plan.horizons) == 1 + len(contingencies)
+        for h in plan.horizons:
+            assert h.x[0] == pytest.approx(HEADON.x0)
+            assert h.u[0] == pytest.approx(plan.u0, abs=1e-12)
+        check_plan(s, plan)
+        assert plan.cost == pytest.approx(sum(h.weight * h.cost for h in plan.horizons))
+
+
+def test_radii_are_r0_gamma_t_plus_s_and_guarantee_euclidean_clearance():
+    s = solver("mpc")
+    plan = s.solve_exact(HEADON)
+    o = plan.horizons[0].obstacles[0]
+    r0 = 0.6
+    t = np.arange(31) * 0.1
+    assert o.r0_m == pytest.approx(r0)
+    assert o.radii_m == pytest.approx(r0 * 1.1 ** t + o.safety_margin_m)
+    assert o.safety_margin_m == pytest.approx((math.sqrt(3) - 1) * r0)  # the Euclidean setting
+    dist = np.linalg.norm(plan.horizons[0].x[1:, :3] - o.predicted_ned_m[1:], axis=1)
+    assert dist.min() >= r0 - 1e-3
+    l1 = solver("mpc", clearance="l1").solve_exact(HEADON).horizons[0].obstacles[0]
+    assert l1.safety_margin_m == 0.0 and l1.radii_m[0] == pytest.approx(r0)
+
+
+def test_no_intruder_tracks_the_goal_and_is_certified():
+    s = solver("none")
+    plan = s.solve_fast(Problem(np.zeros(8), np.array([1.0, 0.0, 0.0])))
+    assert plan.status == "optimal" and plan.u0[1] < 0  # pitch down to go north
+    check_plan(s, plan)
+
+
+def test_a_far_intruder_changes_nothing():
+    far = Problem(np.zeros(8), np.array([1.0, 0.0, 0.0]),
+                  (Intruder("far", np.array([50.0, 50.0, 0.0]), np.zeros(3), 0.3, 2.0),))
+    with_far = solver("cmpc").solve_fast(far)
+    without = solver("none").solve_fast(Problem(np.zeros(8), np.array([1.0, 0.0, 0.0])))
+    assert with_far.status == "optimal" and with_far.u0 == pytest.approx(without.u0, abs=1e-3)
+
+
+@st.composite
+def encounters(draw):
+    n = draw(st.integers(1, 2))
+    intruders = []
+    for j in range(n):
+        pos = draw(st.lists(st.floats(-3, 3), min_size=3, max_size=3))
+        pos[2] = draw(st.floats(-0.5, 0.5))
+        if np.abs(pos).sum() < 1.2:
+            pos[0] += 2.0  # start outside the avoidance region: otherwise infeasible by design
+        vel = draw(st.lists(st.floats(-1, 1), min_size=3, max_size=3))
+        intruders.append(Intruder(f"i{j}", np.array(pos), np.array(vel), 0.3, 2.0))
+    goal = np.array(draw(st.lists(st.floats(-3, 3), min_size=3, max_size=3)))
+    return Problem(np.zeros(8), goal, tuple(intruders))
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(problem=encounters(), controller=st.sampled_from(["mpc", "cmpc"]))
+def test_fast_never_returns_a_plan_that_violates_its_own_obstacle_rows(problem, controller):
+    s = _cached(controller)
+    plan = s.solve_fast(problem)
+    if plan.found:
+        check_plan(s, plan)
+    else:
+        assert plan.status == "infeasible"
+
+
+_SOLVERS = {}
+
+
+def _cached(controller):
+    if controller not in _SOLVERS:
+        _SOLVERS[controller] = solver(controller)
+    return _SOLVERS[controller]
+
+
+def reference_instances():
+    """20 generated encounters, N from 10 to 30, sized so that SCIP proves optimality in seconds."""
+    rng = np.random.default_rng(7)
+    out = []
+    plan = [(10, "mpc")] * 8 + [(10, "cmpc")] * 5 + [(12, "mpc")] * 3 + [(15, "mpc")] * 2 + [(20, "mpc"), (30, "mpc")]
+    for i, (n_steps, controller) in enumerate(plan):
+        if n_steps >= 20:
+            # A crossing that binds only briefly, so that SCIP finishes at long horizons too.
+            pos, vel = np.array([3.0, -1.5, 0.0]), np.array([-0.2, 1.0, 0.0])
+            goal = np.array([1.5, 0.0, 0.0])
+        else:
+            ang = rng.uniform(0, 2 * np.pi)
+            pos = np.array([2.0 * np.cos(ang), 2.0 * np.sin(ang), rng.uniform(-0.3, 0.3)])
+            vel = -pos / np.linalg.norm(pos) * rng.uniform(0.3, 1.0)
+            goal = rng.uniform(-2, 2, 3) * [1, 1, 0.2]
+        out.append(pytest.param(n_steps, controller, Problem(np.zeros(8), goal, (Intruder("i", pos, vel, 0.3, 2.0),)),
+                                id=f"{i}-N{n_steps}-{controller}"))
+    return out
+
+
+@pytest.mark.parametrize(("n_steps", "controller", "problem"), reference_instances())
+def test_exact_equals_an_independent_miqp_optimum(n_steps, controller, problem):
+    s = solver(controller, horizon_steps=n_steps)
+    plan = s.solve_exact(problem)
+    assert plan.status == "optimal" and plan.gap <= 1e-4
+    check_plan(s, plan)
+    reference, status = scip_optimum(s, problem, time_limit_s=120.0)
+    assert status in ("optimal", "gaplimit")  # gaplimit: proved within SCIP's gap of 1e-6
+    assert plan.cost == pytest.approx(reference, rel=1e-4)
+    fast = s.solve_fast(problem)
+    assert fast.cost >= plan.cost * (1 - 1e-4)  # fast is never better than the certified optimum
+
+
+def test_infeasible_instance_falls_back_safely():
+    inside = Problem(np.zeros(8), np.array([1.0, 0.0, 0.0]),
+                     (Intruder("on-top", np.array([0.1, 0.0, 0.0]), np.zeros(3), 0.3, 2.0),))
+    s = solver("cmpc")
+    assert s.solve_fast(inside).status == "infeasible"
+    assert s.solve_exact(inside).status == "infeasible"
+    ctl = Controller(BASE, "cmpc")
+    first = ctl.step(inside.x0, inside.goal_ned_m, inside.intruders)
+    assert first.fallback == "hover" and first.plan.status == "fallback"
+    assert first.u == pytest.approx([0.0, 0.0, 0.25])
+    # With a previous plan, the next contingency input of that plan is flown instead.
+    ctl = Controller(BASE, "cmpc")
+    good = ctl.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders)
+    assert good.fallback is None
+    nxt = ctl.step(inside.x0, inside.goal_ned_m, HEADON.intruders[:0] + inside.intruders)
+    assert nxt.fallback in ("previous-contingency", "hover")
+    late = Controller(BASE, "cmpc")
+    late.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders)
+    d = late.fallback()  # the caller's deadline passed
+    assert d.fallback == "previous-contingency" and np.all(np.isfinite(d.u)) and late.fallbacks == 1
+    assert d.u == pytest.approx(good.plan.horizons[1].u[1], abs=1e-5)  # clipped to the bounds
+
+
+def test_reachability_margin_is_the_one_step_reach_of_the_inputs():
+    s = solver("mpc", reachability_margin=True)
+    bp = s.model.B[:3]
+    span = s.model.u_max - s.model.u_min
+    assert s.reach_margin_m == pytest.approx(max(np.abs(np.array(a) @ bp) @ span
+                                                 for a in np.array(np.meshgrid(*[[1, -1]] * 3)).T.reshape(-1, 3)))
+    plan = s.solve_fast(HEADON)
+    assert plan.horizons[0].obstacles[0].safety_margin_m == pytest.approx((math.sqrt(3) - 1) * 0.6 + s.reach_margin_m)
