@@ -231,7 +231,8 @@ def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
 
     bare = osqp.OSQP()
     bare.setup(prep.layout.P, prep.q, prep.layout.A, lo, prep.hi, eps_abs=ccfg.eps_abs, eps_rel=ccfg.eps_rel,
-               max_iter=ccfg.max_iter, polishing=False, verbose=False, rho=ccfg.osqp_rho)
+               max_iter=ccfg.max_iter, polishing=False, verbose=False, rho=ccfg.osqp_rho,
+               adaptive_rho_tolerance=ccfg.osqp_rho_tolerance)
     ours_ms, bare_ms = [], []
     shifted_prev = previous
     for _ in range(100 if quick else 300):

@@ -59,6 +59,7 @@ class CmpcConfig:
     eps_rel: float = 1e-4
     max_iter: int = 600
     osqp_rho: float = 10.0
+    osqp_rho_tolerance: float = 20.0
     ballistic_max_speed_m_s: float = 2.0
 
     @property
@@ -85,7 +86,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
                   "reachability_margin", "max_intruders"),
     "solver": ("fast_max_qps", "fast_refine_rounds", "fast_explore_every", "fast_time_budget_ms",
                "exact_time_limit_s", "exact_gap", "eps_abs", "eps_rel", "max_iter", "osqp_rho",
-               "ballistic_max_speed_m_s"),
+               "osqp_rho_tolerance", "ballistic_max_speed_m_s"),
 }
 
 # key -> (low, high) inclusive; None = unbounded on that side. Non-numeric keys are checked below.
@@ -98,7 +99,8 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "fast_max_qps": (1, 256), "fast_refine_rounds": (1, 10), "fast_explore_every": (1, 1000),
     "fast_time_budget_ms": (0.1, 10_000.0),
     "exact_time_limit_s": (0.01, 3600.0), "exact_gap": (0.0, 1.0), "eps_abs": (1e-10, 1.0), "eps_rel": (1e-10, 1.0),
-    "max_iter": (10, 1_000_000), "osqp_rho": (1e-6, 1e6), "ballistic_max_speed_m_s": (0.0, 100.0),
+    "max_iter": (10, 1_000_000), "osqp_rho": (1e-6, 1e6), "osqp_rho_tolerance": (1.0, 1e6),
+    "ballistic_max_speed_m_s": (0.0, 100.0),
 }
 _CHOICES = {"gamma_time": ("seconds", "steps"), "clearance": ("euclidean", "l1")}
 _VECTORS = {"state_weights": 8, "input_weights": 3}

@@ -275,12 +275,12 @@ class QpSolver:
     """One OSQP workspace for one layout: ``setup`` once, then vectors only."""
 
     def __init__(self, layout: QpLayout, eps_abs: float, eps_rel: float, max_iter: int, polish: bool,
-                 rho: float = 0.1):
+                 rho: float = 0.1, rho_tolerance: float = 5.0):
         self.layout = layout
         self._osqp = osqp.OSQP()
         self._osqp.setup(layout.P, np.zeros(layout.n_var), layout.A, layout.l0.copy(), layout.u0.copy(),
                          eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter, polishing=polish, verbose=False,
-                         warm_starting=True, rho=rho)
+                         warm_starting=True, rho=rho, adaptive_rho_tolerance=rho_tolerance)
 
     def solve(self, q, lo, hi, warm_x=None, warm_y=None) -> QpResult:
         t0 = time.perf_counter()

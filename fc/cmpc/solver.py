@@ -164,12 +164,13 @@ class CmpcSolver:
         key = n if self.obstacle_horizons else 0
         if key not in cache:
             c, lay = self.cfg, self.layout(n)
+            rho = (c.osqp_rho, c.osqp_rho_tolerance)
             if kind == "fast":
-                cache[key] = QpSolver(lay, c.eps_abs, c.eps_rel, c.max_iter, polish=False, rho=c.osqp_rho)
+                cache[key] = QpSolver(lay, c.eps_abs, c.eps_rel, c.max_iter, False, *rho)
             elif kind == "node":
-                cache[key] = QpSolver(lay, EXACT_NODE_EPS, EXACT_NODE_EPS, 20000, polish=False, rho=c.osqp_rho)
+                cache[key] = QpSolver(lay, EXACT_NODE_EPS, EXACT_NODE_EPS, 20000, False, *rho)
             else:
-                cache[key] = QpSolver(lay, 1e-8, 1e-8, 50000, polish=True, rho=c.osqp_rho)
+                cache[key] = QpSolver(lay, 1e-8, 1e-8, 50000, True, *rho)
         return cache[key]
 
     def _reachability_margin(self) -> float:
