@@ -12,6 +12,7 @@ import logging
 import sys
 
 from fc.cmpc.config import ConfigError as CmpcConfigError
+from ground.traffic import TrafficError
 from sitl.config import ConfigError
 
 
@@ -128,6 +129,29 @@ def _solve(args) -> int:
     return 0
 
 
+def _add_router(sub) -> None:
+    from ground import router
+
+    p = sub.add_parser("router", help="run a Zenoh router for this machine",
+                       description="A Zenoh router (a session in router mode) that the processes of a flight "
+                                   "connect to. Multicast scouting is off. Stops cleanly on SIGINT/SIGTERM.")
+    router.add_arguments(p)
+    p.set_defaults(func=router.main)
+
+
+def _add_traffic(sub) -> None:
+    from ground import traffic
+
+    p = sub.add_parser(
+        "traffic", help="fly simulated intruders that broadcast their state over Zenoh",
+        description="Simulated intruders (point masses with maximum speed and acceleration) that broadcast "
+                    "their state on <ns>/traffic/<id>/state as aircraft do (ADS-B / Remote ID). Behaviors: "
+                    "line, divert, pursuit, hold, waypoints, replay. Positions are metres NED about the field "
+                    "origin. Clean by default: no noise, latency or drops unless asked.")
+    traffic.add_arguments(p)
+    p.set_defaults(func=traffic.main)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cmpc",
@@ -135,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_sitl, _add_model, _add_solve, _add_identify, _add_bench):
+    for add in (_add_sitl, _add_router, _add_traffic, _add_model, _add_solve, _add_identify, _add_bench):
         add(sub)
     return parser
 
@@ -146,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         return args.func(args)
-    except (ConfigError, CmpcConfigError) as e:
+    except (ConfigError, CmpcConfigError, TrafficError) as e:
         print(f"cmpc {args.command}: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

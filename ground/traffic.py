@@ -1,0 +1,366 @@
+"""`cmpc traffic`: simulated intruders that broadcast their state over Zenoh like real aircraft.
+
+One intruder from the command line, or several from a scenario file's ``[[intruders]]`` tables;
+both go through :func:`intruder_from_spec`, which validates every field and names the bad one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import threading
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fc import wire
+from fc.bus import ZenohBus
+from fc.frames import Origin, geodetic_to_ned, ned_to_geodetic
+from ground.intruders import Broadcast, Divert, Hold, Intruder, Line, Pursuit, Replay, Shaping, Waypoints
+
+log = logging.getLogger("cmpc.traffic")
+STEP_S = 0.02         # kinematics at 50 Hz
+PROGRESS_S = 5.0
+
+
+class TrafficError(ValueError):
+    """A bad traffic option or scenario entry; the message names it."""
+
+
+@dataclass
+class Aircraft:
+    intruder: Intruder
+    broadcast: Broadcast
+    rate_hz: float
+    seq: int = 0
+    last_t_us: int = 0
+    reports: int = 0          # reports offered so far; report k is due at k / rate_hz
+
+
+COMMON = {"id", "behavior", "radius_m", "rate_hz", "max_speed_m_s", "max_accel_m_s2", "pos_noise_m",
+          "vel_noise_m_s", "latency_s", "drop_probability", "seed"}
+BEHAVIORS = {
+    "line": ({"from", "to", "speed_m_s"}, {"start_delay_s"}),
+    "divert": ({"from", "to", "speed_m_s", "divert_at_s", "divert_to"}, {"start_delay_s"}),
+    "pursuit": ({"target", "from"}, set()),
+    "hold": ({"at"}, set()),
+    "waypoints": ({"file"}, set()),
+    "replay": ({"file"}, set()),
+}
+
+
+def _ned(value, where: str) -> np.ndarray:
+    """N,E,D from a list or a comma-separated string; ``where`` is the key (or file:line) for errors."""
+    if isinstance(value, str):
+        value = value.split(",")
+    try:
+        vec = np.array([float(v) for v in value])
+    except (TypeError, ValueError):
+        raise _Field(where, f"expected N,E,D in metres, got {value!r}") from None
+    if vec.shape != (3,) or not np.all(np.isfinite(vec)):
+        raise _Field(where, f"expected 3 finite numbers N,E,D, got {value!r}")
+    return vec
+
+
+def _num(spec: dict, key: str, default, lo: float, hi: float, where: str) -> float:
+    value = spec.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
+            or not lo <= value <= hi:
+        raise _Field(key, f"expected a number within [{lo}, {hi}], got {value!r}")
+    return float(value)
+
+
+def intruder_from_spec(spec: dict, where: str, base_dir: Path | None = None, names=None) -> Aircraft:
+    """One aircraft from a flat table (scenario entry or command-line options).
+
+    ``names`` maps a key to how the user wrote it (``--speed`` for ``speed_m_s`` on the command
+    line); by default errors say ``<where>.<key>``.
+    """
+    try:
+        return _from_spec(spec, where, base_dir)
+    except _Field as e:
+        label = names.get(e.key, e.key) if names else f"{where}.{e.key}"
+        raise TrafficError(f"{label}: {e.message}") from None
+
+
+class _Field(Exception):  # noqa: N818 - internal: carries the key, becomes a TrafficError
+    def __init__(self, key: str, message: str):
+        self.key, self.message = key, message
+
+
+def _from_spec(spec: dict, where: str, base_dir: Path | None) -> Aircraft:
+    behavior = spec.get("behavior")
+    if behavior not in BEHAVIORS:
+        raise _Field("behavior", f"expected one of {', '.join(BEHAVIORS)}, got {behavior!r}")
+    try:
+        aircraft_id = wire.check_id(spec.get("id"))
+    except ValueError as e:
+        raise _Field("id", str(e)) from None
+    required, optional = BEHAVIORS[behavior]
+    unknown = set(spec) - COMMON - required - optional
+    if unknown:
+        raise _Field(sorted(unknown)[0], f"not an option of behavior {behavior!r}")
+    missing = required - set(spec)
+    if missing:
+        raise _Field(sorted(missing)[0], f"required by behavior {behavior!r}")
+    max_speed = _num(spec, "max_speed_m_s", 2.0, 0.01, 100.0, where)
+    speed = _num(spec, "speed_m_s", max_speed, 0.01, 100.0, where) if "speed_m_s" in spec else max_speed
+    max_speed = max(max_speed, speed)
+    if behavior == "line":
+        b = Line(_ned(spec["from"], "from"), _ned(spec["to"], "to"), speed,
+                 _num(spec, "start_delay_s", 0.0, 0.0, 3600.0, where))
+        start = b.start
+    elif behavior == "divert":
+        b = Divert(_ned(spec["from"], "from"), _ned(spec["to"], "to"), speed,
+                   _num(spec, "divert_at_s", 0.0, 0.0, 3600.0, where), _ned(spec["divert_to"], "divert_to"),
+                   _num(spec, "start_delay_s", 0.0, 0.0, 3600.0, where))
+        start = b.start
+    elif behavior == "pursuit":
+        try:
+            target = wire.check_id(spec["target"])
+        except ValueError as e:
+            raise _Field("target", str(e)) from None
+        b = Pursuit(target, _ned(spec["from"], "from"), max_speed)
+        start = b.start
+    elif behavior == "hold":
+        b = Hold(_ned(spec["at"], "at"), max_speed)
+        start = b.at
+    elif behavior == "waypoints":
+        b = Waypoints(_read_waypoints(_path(spec["file"], base_dir), speed))
+        start = b.points[0][0]
+    else:
+        b = Replay(_read_replay(_path(spec["file"], base_dir)))
+        start = b.pos[0]
+    shaping = Shaping(_num(spec, "pos_noise_m", 0.0, 0.0, 100.0, where),
+                      _num(spec, "vel_noise_m_s", 0.0, 0.0, 100.0, where),
+                      _num(spec, "latency_s", 0.0, 0.0, 10.0, where),
+                      _num(spec, "drop_probability", 0.0, 0.0, 1.0, where))
+    seed = spec.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise _Field("seed", f"expected a non-negative integer, got {seed!r}")
+    intruder = Intruder(aircraft_id, b, np.array(start, float), _num(spec, "radius_m", 0.3, 0.0, 1000.0, where),
+                        max_speed, _num(spec, "max_accel_m_s2", 3.0, 0.01, 100.0, where))
+    return Aircraft(intruder, Broadcast(shaping, seed), _num(spec, "rate_hz", 10.0, 0.1, 200.0, where))
+
+
+def _path(value, base_dir: Path | None) -> Path:
+    p = Path(str(value))
+    return p if p.is_absolute() or base_dir is None else base_dir / p
+
+
+def _read_waypoints(path: Path, speed: float) -> list:
+    """JSON list of [N, E, D] or [N, E, D, speed_m_s]."""
+    try:
+        rows = json.loads(path.read_text())
+        points = [(_ned(r[:3], "file"), float(r[3]) if len(r) > 3 else speed) for r in rows]
+    except (OSError, ValueError, TypeError, IndexError) as e:
+        raise _Field("file", f"{path}: {e}") from None
+    if not points:
+        raise _Field("file", f"{path}: no waypoints")
+    return points
+
+
+def _read_replay(path: Path) -> list:
+    """JSONL of recorded traffic: {"t_s", "pos_ned_m", "vel_ned_m_s"} per line."""
+    rows = []
+    try:
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if line.strip():
+                d = json.loads(line)
+                where = f"file ({path}:{n})"
+                rows.append((float(d["t_s"]), _ned(d["pos_ned_m"], where), _ned(d["vel_ned_m_s"], where)))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise _Field("file", f"{path}: {e}") from None
+    if not rows:
+        raise _Field("file", f"{path}: empty recording")
+    return rows
+
+
+def aircraft_from_scenario(path: str | Path) -> list[Aircraft]:
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise TrafficError(f"{path}: {e}") from None
+    entries = doc.get("intruders")
+    if not isinstance(entries, list) or not entries:
+        raise TrafficError(f"{path}: expected one or more [[intruders]] tables")
+    out = [intruder_from_spec(e, f"{path}: intruders[{i}]", path.parent) for i, e in enumerate(entries)]
+    ids = [a.intruder.id for a in out]
+    if len(set(ids)) != len(ids):
+        raise TrafficError(f"{path}: intruder ids must be unique, got {ids}")
+    return out
+
+
+class TrafficProcess:
+    """Flies the aircraft in real time and publishes their broadcasts until stopped."""
+
+    def __init__(self, aircraft: list[Aircraft], bus: ZenohBus, origin: Origin, duration_s: float | None,
+                 fleet_key: bytes | None = None):
+        self.aircraft, self.bus, self.origin = aircraft, bus, origin
+        self.duration_s, self.fleet_key = duration_s, fleet_key
+        self._targets: dict[str, np.ndarray] = {}
+        self._stop = threading.Event()
+
+    def stop(self, *_args) -> None:
+        self._stop.set()
+
+    def _on_target(self, key: str, payload: bytes) -> None:
+        state = wire.decode_traffic(payload, wire.id_from_key(key), self.fleet_key)
+        if state:
+            self._targets[state.id] = geodetic_to_ned(state.lat_deg, state.lon_deg, state.alt_m, self.origin)
+
+    def run(self) -> tuple[int, int]:
+        targets = {a.intruder.behavior.target_id for a in self.aircraft if isinstance(a.intruder.behavior, Pursuit)}
+        for target in targets:
+            self.bus.subscribe(wire.traffic_key(self.bus.ns, target), self._on_target)
+        t0 = time.monotonic()
+        next_progress = PROGRESS_S
+        step = 0
+        while not self._stop.is_set():
+            t_s = step * STEP_S
+            if self.duration_s is not None and t_s >= self.duration_s:
+                break
+            for a in self.aircraft:
+                if t_s + 1e-9 >= a.reports / a.rate_hz:
+                    a.broadcast.offer(t_s, a.intruder.pos, a.intruder.vel)
+                    a.reports += 1
+                for _, pos, vel in a.broadcast.due(t_s):
+                    self._publish(a, pos, vel)
+                target = self._targets.get(getattr(a.intruder.behavior, "target_id", None))
+                a.intruder.step(t_s, STEP_S, target)
+            if t_s >= next_progress:
+                sent, dropped = self.totals()
+                log.info("t=%.0f s: %d aircraft, sent %d, dropped %d", t_s, len(self.aircraft), sent, dropped)
+                next_progress += PROGRESS_S
+            step += 1
+            self._stop.wait(max(0.0, t0 + step * STEP_S - time.monotonic()))
+        return self.totals()
+
+    def totals(self) -> tuple[int, int]:
+        return sum(a.broadcast.sent for a in self.aircraft), sum(a.broadcast.dropped for a in self.aircraft)
+
+    def _publish(self, a: Aircraft, pos, vel) -> None:
+        t_us = max(int(time.time() * 1e6), a.last_t_us + 1)
+        lat, lon, alt = ned_to_geodetic(pos, self.origin)
+        s = a.broadcast.shaping
+        state = wire.TrafficState(a.intruder.id, t_us, lat, lon, alt, tuple(float(v) for v in vel),
+                                  a.intruder.radius_m, s.pos_noise_m, s.pos_noise_m, s.vel_noise_m_s, a.seq)
+        self.bus.put(wire.traffic_key(self.bus.ns, a.intruder.id), state.encode(self.fleet_key))
+        a.seq += 1
+        a.last_t_us = t_us
+
+
+def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ns", default="cmpc", metavar="NS", help="Zenoh key namespace (default cmpc)")
+    p.add_argument("--zenoh-connect", action="append", metavar="EP",
+                   help="Zenoh endpoint to connect to, repeatable (default tcp/127.0.0.1:7447, the local router)")
+    p.add_argument("--zenoh-listen", action="append", metavar="EP",
+                   help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:0)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (default configs/zenoh.json5)")
+    p.add_argument("--fleet-key", metavar="FILE",
+                   help="shared fleet key: sign what is sent, accept only correctly signed reports")
+
+
+def add_origin_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--origin", metavar="LAT,LON,ALT",
+                   help="field origin: degrees, degrees, metres above the WGS-84 ellipsoid "
+                        "(default configs/field.toml)")
+
+
+def bus_from_args(args, mode: str = "peer") -> ZenohBus:
+    try:
+        return ZenohBus(args.ns, mode, args.zenoh_connect, args.zenoh_listen, args.zenoh_config)
+    except ValueError as e:
+        raise TrafficError(str(e)) from None
+
+
+def origin_from_args(args) -> Origin:
+    try:
+        return Origin.parse(args.origin) if args.origin else Origin.load()
+    except ValueError as e:
+        raise TrafficError(str(e)) from None
+
+
+def fleet_key_from_args(args) -> bytes | None:
+    if not args.fleet_key:
+        return None
+    try:
+        return wire.read_fleet_key(args.fleet_key)
+    except (OSError, ValueError) as e:
+        raise TrafficError(f"--fleet-key: {e}") from None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", metavar="FILE", help="fly every [[intruders]] entry of a scenario TOML file")
+    p.add_argument("--id", metavar="ID", help="aircraft id on Zenoh (A-Z a-z 0-9 _ -)")
+    p.add_argument("--behavior", choices=sorted(BEHAVIORS), help="what the intruder does")
+    p.add_argument("--from", dest="from_", metavar="N,E,D", help="start, metres NED (line, divert, pursuit)")
+    p.add_argument("--to", metavar="N,E,D", help="end of the line, metres NED (line, divert)")
+    p.add_argument("--speed", type=float, metavar="V", help="speed along the line, m/s (line, divert)")
+    p.add_argument("--start-delay", type=float, metavar="S", help="wait at the start this long, s (line, divert)")
+    p.add_argument("--divert-at", type=float, metavar="T", help="time of the diversion, s (divert)")
+    p.add_argument("--divert-to", metavar="N,E,D", help="new target after the diversion, metres NED (divert)")
+    p.add_argument("--target", metavar="ID", help="aircraft to pursue, by its broadcast id (pursuit)")
+    p.add_argument("--max-speed", type=float, metavar="V", help="maximum speed, m/s (default 2)")
+    p.add_argument("--max-accel", type=float, metavar="A", help="maximum acceleration, m/s^2 (default 3)")
+    p.add_argument("--at", metavar="N,E,D", help="where to hold, metres NED (hold)")
+    p.add_argument("--file", metavar="F", help="waypoints JSON [[N,E,D(,speed)],...] or replay JSONL")
+    p.add_argument("--rate", type=float, metavar="HZ", help="broadcast rate, Hz (default 10)")
+    p.add_argument("--radius", type=float, metavar="M", help="the aircraft's radius, m (default 0.3)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until stopped)")
+    p.add_argument("--pos-noise", type=float, metavar="M", help="broadcast position noise, 1-sigma m (default 0)")
+    p.add_argument("--vel-noise", type=float, metavar="M/S", help="broadcast velocity noise, 1-sigma m/s (default 0)")
+    p.add_argument("--latency", type=float, metavar="S", help="broadcast latency, s (default 0)")
+    p.add_argument("--drop", type=float, metavar="P", help="probability of dropping a broadcast (default 0)")
+    p.add_argument("--seed", type=int, metavar="S", help="seed of noise and drops (default 0)")
+    add_zenoh_arguments(p)
+    add_origin_argument(p)
+
+
+_FLAG_KEYS = {"id": "id", "behavior": "behavior", "from_": "from", "to": "to", "speed": "speed_m_s",
+              "start_delay": "start_delay_s", "divert_at": "divert_at_s", "divert_to": "divert_to", "target": "target",
+              "max_speed": "max_speed_m_s", "max_accel": "max_accel_m_s2", "at": "at", "file": "file",
+              "rate": "rate_hz", "radius": "radius_m", "pos_noise": "pos_noise_m", "vel_noise": "vel_noise_m_s",
+              "latency": "latency_s", "drop": "drop_probability", "seed": "seed"}
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise TrafficError(f"--duration must be a positive number of seconds, got {args.duration}")
+    if args.scenario:
+        given = [f for f in _FLAG_KEYS if f not in ("seed",) and getattr(args, f) is not None]
+        if given:
+            raise TrafficError(f"--scenario takes no per-intruder options (got --{given[0].rstrip('_')})")
+        aircraft = aircraft_from_scenario(args.scenario)
+    else:
+        if not args.id or not args.behavior:
+            raise TrafficError("give --id and --behavior, or --scenario FILE")
+        spec = {key: getattr(args, flag) for flag, key in _FLAG_KEYS.items() if getattr(args, flag) is not None}
+        flags = {key: "--" + flag.rstrip("_").replace("_", "-") for flag, key in _FLAG_KEYS.items()}
+        aircraft = [intruder_from_spec(spec, "cmpc traffic", names=flags)]
+    origin = origin_from_args(args)
+    fleet_key = fleet_key_from_args(args)
+    bus = bus_from_args(args)
+    try:
+        bus.open()
+    except OSError as e:
+        log.error("%s", e)
+        return 1
+    proc = TrafficProcess(aircraft, bus, origin, args.duration, fleet_key)
+    signal.signal(signal.SIGINT, proc.stop)
+    signal.signal(signal.SIGTERM, proc.stop)
+    log.info("flying %s on %s/traffic/*/state", ", ".join(f"{a.intruder.id} ({a.intruder.behavior.name})"
+                                                          for a in aircraft), bus.ns)
+    try:
+        sent, dropped = proc.run()
+    finally:
+        bus.close()
+    log.info("stopped: sent %d, dropped %d", sent, dropped)
+    return 0

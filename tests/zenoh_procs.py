@@ -1,0 +1,65 @@
+"""Real `cmpc router` / `cmpc traffic` processes on loopback, each test with its own port and namespace."""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+
+CMPC = [sys.executable, "-m", "ground.cli"]
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def unique_ns() -> str:
+    return f"test-{uuid.uuid4().hex[:10]}"
+
+
+@contextlib.contextmanager
+def process(*args: str, timeout_s: float = 5.0):
+    proc = subprocess.Popen([*CMPC, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.stdout_text, proc.stderr_text = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.stdout_text, proc.stderr_text = proc.communicate()
+            raise AssertionError(f"cmpc {args[0]} did not stop within {timeout_s} s of SIGTERM") from None
+
+
+@contextlib.contextmanager
+def router():
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with process("router", "--listen", endpoint) as proc:
+        deadline = time.monotonic() + 15.0
+        while True:  # wait until it listens
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError("cmpc router did not start")
+            time.sleep(0.05)
+        yield endpoint, proc
+
+
+def wait_for(predicate, timeout_s: float, what: str, period_s: float = 0.05):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(period_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
