@@ -5,7 +5,8 @@ consistent snapshot (:meth:`TrackTable.snapshot`); a lock hands them over. Every
 validated; a refused one is counted by reason and never reaches a track:
 
 * the payload does not decode (see :mod:`fc.wire`), or is unsigned / badly signed with a fleet key;
-* the key's id and the payload's id differ, or the report is our own broadcast ("own");
+* the key's id and the payload's id differ ("id-mismatch"); our own broadcast is ignored, and
+  counted apart (``ignored_own``);
 * it is older than or as old as the track's last report ("out-of-order", "duplicate");
 * its time is further in the future than ``future_tolerance_us`` ("future");
 * the table is full of live tracks ("capacity").
@@ -49,6 +50,7 @@ class TrackTable:
         self.future_tolerance_us = future_tolerance_us
         self.fleet_key = fleet_key
         self.accepted = 0
+        self.ignored_own = 0  # our own broadcasts: expected, not an error
         self.rejected: Counter[str] = Counter()
         self._tracks: dict[str, Track] = {}
         self._lock = threading.Lock()
@@ -62,7 +64,9 @@ class TrackTable:
         if not state:
             return self._reject(state.reason)
         if state.id == self.own_id:
-            return self._reject("own")
+            with self._lock:
+                self.ignored_own += 1
+            return False
         if state.t_us > now_us + self.future_tolerance_us:
             return self._reject("future")
         pos = geodetic_to_ned(state.lat_deg, state.lon_deg, state.alt_m, self.origin)

@@ -302,7 +302,7 @@ def decode_plan(payload: bytes, key_id: str | None = None, fleet_key: bytes | No
                     "horizons"})
         if d["status"] not in PLAN_STATUSES:
             raise _BadPayloadError("range", f"status {d['status']!r}")
-        if d["fallback"] not in (None, "previous-contingency", "hover"):
+        if d["fallback"] not in (None, "recovery", "previous-contingency", "hover"):
             raise _BadPayloadError("range", f"fallback {d['fallback']!r}")
         nearest = None if d["nearest_intruder_m"] is None else _f(d, "nearest_intruder_m", 0.0, 1e7)
         horizons = d["horizons"]

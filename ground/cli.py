@@ -9,10 +9,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import sys
 
 from fc.cmpc.config import ConfigError as CmpcConfigError
-from ground.traffic import TrafficError
+from fc.options import OptionError
 from sitl.config import ConfigError
 
 
@@ -23,7 +24,7 @@ def _add_bench(sub) -> None:
     p.add_argument("--quick", action="store_true", help="shorter runs (for a smoke check)")
     p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
     p.add_argument("--only", metavar="SECTION", action="append",
-                   help="run only this section (repeatable): physics, sitl, cmpc, gamma, traffic")
+                   help="run only this section (repeatable): physics, sitl, cmpc, gamma, traffic, fc")
     p.set_defaults(func=_bench)
 
 
@@ -67,6 +68,19 @@ def _add_sitl(sub) -> None:
                     "MAVSDK, QGroundControl and MAVProxy work with it unchanged. Offboard link: binds "
                     "udp 127.0.0.1:14580+I, sends to 14540+I (MAVSDK: udpin://0.0.0.0:14540+I). GCS link: "
                     "binds 18570+I, sends to 14550. Stops cleanly on SIGINT/SIGTERM.")
+    app.add_arguments(p)
+    p.set_defaults(func=app.main)
+
+
+def _add_fc(sub) -> None:
+    from fc import app
+
+    p = sub.add_parser(
+        "fc", help="run the offboard flight controller (CMPC over MAVSDK, traffic over Zenoh)",
+        description="The offboard flight controller: connects to the vehicle with MAVSDK, takes off or takes "
+                    "over, and flies the contingency MPC at 10 Hz with attitude + thrust setpoints, avoiding the "
+                    "aircraft it hears on <ns>/traffic/*/state. Publishes its own state and its plan; takes new "
+                    "goals on <ns>/fc/<id>/goal. SIGINT/SIGTERM: Hold, then exit 0 with a summary.")
     app.add_arguments(p)
     p.set_defaults(func=app.main)
 
@@ -159,18 +173,33 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_sitl, _add_router, _add_traffic, _add_model, _add_solve, _add_identify, _add_bench):
+    for add in (_add_sitl, _add_fc, _add_router, _add_traffic, _add_model, _add_solve, _add_identify, _add_bench):
         add(sub)
     return parser
 
 
+_NEGATIVE_VECTOR = re.compile(r"^-[0-9.]")
+
+
+def glue_negative_vectors(argv: list[str]) -> list[str]:
+    """``--to -4,-4,-10`` -> ``--to=-4,-4,-10``: argparse takes a value that starts with '-' for an
+    option unless it is a plain number, and NED vectors often start with a minus."""
+    out: list[str] = []
+    for arg in argv:
+        if out and "," in arg and _NEGATIVE_VECTOR.match(arg) and out[-1].startswith("--") and "=" not in out[-1]:
+            out[-1] = f"{out[-1]}={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(glue_negative_vectors(sys.argv[1:] if argv is None else argv))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         return args.func(args)
-    except (ConfigError, CmpcConfigError, TrafficError) as e:
+    except (ConfigError, CmpcConfigError, OptionError) as e:
         print(f"cmpc {args.command}: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

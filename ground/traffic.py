@@ -22,6 +22,14 @@ import numpy as np
 from fc import wire
 from fc.bus import ZenohBus
 from fc.frames import Origin, geodetic_to_ned, ned_to_geodetic
+from fc.options import (
+    OptionError,
+    add_origin_argument,
+    add_zenoh_arguments,
+    bus_from_args,
+    fleet_key_from_args,
+    origin_from_args,
+)
 from ground.intruders import Broadcast, Divert, Hold, Intruder, Line, Pursuit, Replay, Shaping, Waypoints
 
 log = logging.getLogger("cmpc.traffic")
@@ -29,7 +37,7 @@ STEP_S = 0.02         # kinematics at 50 Hz
 PROGRESS_S = 5.0
 
 
-class TrafficError(ValueError):
+class TrafficError(OptionError):
     """A bad traffic option or scenario entry; the message names it."""
 
 
@@ -255,46 +263,6 @@ class TrafficProcess:
         self.bus.put(wire.traffic_key(self.bus.ns, a.intruder.id), state.encode(self.fleet_key))
         a.seq += 1
         a.last_t_us = t_us
-
-
-def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--ns", default="cmpc", metavar="NS", help="Zenoh key namespace (default cmpc)")
-    p.add_argument("--zenoh-connect", action="append", metavar="EP",
-                   help="Zenoh endpoint to connect to, repeatable (default tcp/127.0.0.1:7447, the local router)")
-    p.add_argument("--zenoh-listen", action="append", metavar="EP",
-                   help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:0)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (default configs/zenoh.json5)")
-    p.add_argument("--fleet-key", metavar="FILE",
-                   help="shared fleet key: sign what is sent, accept only correctly signed reports")
-
-
-def add_origin_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--origin", metavar="LAT,LON,ALT",
-                   help="field origin: degrees, degrees, metres above the WGS-84 ellipsoid "
-                        "(default configs/field.toml)")
-
-
-def bus_from_args(args, mode: str = "peer") -> ZenohBus:
-    try:
-        return ZenohBus(args.ns, mode, args.zenoh_connect, args.zenoh_listen, args.zenoh_config)
-    except ValueError as e:
-        raise TrafficError(str(e)) from None
-
-
-def origin_from_args(args) -> Origin:
-    try:
-        return Origin.parse(args.origin) if args.origin else Origin.load()
-    except ValueError as e:
-        raise TrafficError(str(e)) from None
-
-
-def fleet_key_from_args(args) -> bytes | None:
-    if not args.fleet_key:
-        return None
-    try:
-        return wire.read_fleet_key(args.fleet_key)
-    except (OSError, ValueError) as e:
-        raise TrafficError(f"--fleet-key: {e}") from None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -60,10 +60,10 @@ def test_radii_are_r0_gamma_t_plus_s_and_guarantee_euclidean_clearance():
     t = np.arange(31) * 0.1
     assert o.r0_m == pytest.approx(r0)
     assert o.radii_m == pytest.approx(r0 * 1.1 ** t + o.safety_margin_m)
-    assert o.safety_margin_m == pytest.approx((math.sqrt(3) - 1) * r0)  # the Euclidean setting
+    assert o.safety_margin_m == pytest.approx((math.sqrt(3) - 1) * r0 + BASE.safety_margin_m)  # Euclidean
     dist = np.linalg.norm(plan.horizons[0].x[1:, :3] - o.predicted_ned_m[1:], axis=1)
     assert dist.min() >= r0 - 1e-3
-    l1 = solver("mpc", clearance="l1").solve_exact(HEADON).horizons[0].obstacles[0]
+    l1 = solver("mpc", clearance="l1", safety_margin_m=0.0).solve_exact(HEADON).horizons[0].obstacles[0]
     assert l1.safety_margin_m == 0.0 and l1.radii_m[0] == pytest.approx(r0)
 
 
@@ -156,20 +156,23 @@ def test_infeasible_instance_falls_back_safely():
     s = solver("cmpc")
     assert s.solve_fast(inside).status == "infeasible"
     assert s.solve_exact(inside).status == "infeasible"
+    # Inside the avoidance region the controller plans not to get any closer, and says so.
     ctl = Controller(BASE, "cmpc")
-    first = ctl.step(inside.x0, inside.goal_ned_m, inside.intruders)
-    assert first.fallback == "hover" and first.plan.status == "fallback"
-    assert first.u == pytest.approx([0.0, 0.0, 0.25])
-    # With a previous plan, the next contingency input of that plan is flown instead.
-    ctl = Controller(BASE, "cmpc")
-    good = ctl.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders)
-    assert good.fallback is None
-    nxt = ctl.step(inside.x0, inside.goal_ned_m, HEADON.intruders[:0] + inside.intruders)
-    assert nxt.fallback in ("previous-contingency", "hover")
+    d = ctl.step(inside.x0, inside.goal_ned_m, inside.intruders)
+    assert d.fallback == "recovery" and d.plan.status == "fallback" and ctl.fallbacks == 1
+    o = d.plan.horizons[1].obstacles[0]
+    l1 = np.abs(d.plan.horizons[1].x[1:, :3] - o.predicted_ned_m[1:]).sum(axis=1)
+    assert l1.min() >= 0.1 - 2e-3  # never closer than the 0.1 m it is at now
+    assert np.all(np.isfinite(d.u)) and np.all(d.u >= ctl.model.u_min) and np.all(d.u <= ctl.model.u_max)
+    # A late solve with no plan to fall back on: level hover.
     late = Controller(BASE, "cmpc")
-    late.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders)
-    d = late.fallback()  # the caller's deadline passed
-    assert d.fallback == "previous-contingency" and np.all(np.isfinite(d.u)) and late.fallbacks == 1
+    assert late.fallback().fallback == "hover" and late.fallback().u == pytest.approx([0.0, 0.0, 0.25])
+    # A late solve after a good plan: that plan's next contingency input.
+    late = Controller(BASE, "cmpc")
+    good = late.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders)
+    assert good.fallback is None
+    d = late.fallback()
+    assert d.fallback == "previous-contingency" and late.fallbacks == 1
     assert d.u == pytest.approx(good.plan.horizons[1].u[1], abs=1e-5)  # clipped to the bounds
 
 
@@ -180,4 +183,5 @@ def test_reachability_margin_is_the_one_step_reach_of_the_inputs():
     assert s.reach_margin_m == pytest.approx(max(np.abs(np.array(a) @ bp) @ span
                                                  for a in np.array(np.meshgrid(*[[1, -1]] * 3)).T.reshape(-1, 3)))
     plan = s.solve_fast(HEADON)
-    assert plan.horizons[0].obstacles[0].safety_margin_m == pytest.approx((math.sqrt(3) - 1) * 0.6 + s.reach_margin_m)
+    expected = (math.sqrt(3) - 1) * 0.6 + s.reach_margin_m + BASE.safety_margin_m
+    assert plan.horizons[0].obstacles[0].safety_margin_m == pytest.approx(expected)

@@ -41,9 +41,9 @@ def test_refusals_are_counted_by_reason():
     assert table.offer(*report("i2"), NOW)
     assert not table.offer(*report("i4"), NOW)                           # full of live tracks
     c = table.counters()
-    assert c["accepted"] == 2
+    assert c["accepted"] == 2 and table.ignored_own == 1
     assert {k: v for k, v in c.items() if k != "accepted"} == {
-        "rejected_duplicate": 1, "rejected_out-of-order": 1, "rejected_own": 1, "rejected_future": 1,
+        "rejected_duplicate": 1, "rejected_out-of-order": 1, "rejected_future": 1,
         "rejected_not-json": 1, "rejected_id-mismatch": 1, "rejected_bad-key": 1, "rejected_capacity": 1}
 
 

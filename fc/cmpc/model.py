@@ -84,6 +84,15 @@ def discretize(ac: np.ndarray, bc: np.ndarray, cc: np.ndarray, dt: float):
     return e[:n, :n], e[:n, n:n + m], e[:n, n + m]
 
 
+def predict(cfg: CmpcConfig, x: np.ndarray, u: np.ndarray, delay_s: float) -> np.ndarray:
+    """The state ``delay_s`` seconds ahead with input ``u`` held (exact, continuous model): the
+    controller plans from where the vehicle will be when its command lands, not where it was seen."""
+    if delay_s <= 0.0:
+        return np.asarray(x, float).copy()
+    a, b, c = discretize(*continuous(cfg), delay_s)
+    return a @ x + b @ u + c
+
+
 def build_model(cfg: CmpcConfig) -> LinearModel:
     a, b, c = discretize(*continuous(cfg), cfg.dt_s)
     inf = np.inf

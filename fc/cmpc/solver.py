@@ -50,6 +50,9 @@ class Problem:
     x0: np.ndarray
     goal_ned_m: np.ndarray
     intruders: tuple[Intruder, ...] = ()
+    # Recovery: per intruder, a cap on r0 + s (None: no cap), so that an ownship already inside an
+    # avoidance region is asked not to get closer rather than to be outside at once.
+    radius_caps: tuple[float | None, ...] | None = None
 
 
 @dataclass
@@ -203,6 +206,10 @@ class CmpcSolver:
             (math.sqrt(3.0) - 1.0) * r0 if c.clearance == "euclidean" else np.zeros(n))
         t = np.arange(N + 1) * (c.dt_s if c.gamma_time == "seconds" else 1.0)
         radii = r0[:, None] * c.gamma ** t[None, :] + np.asarray(margin)[:, None]
+        if problem.radius_caps is not None:
+            for j, cap in enumerate(problem.radius_caps[:n]):
+                if cap is not None:
+                    radii[j] = np.minimum(radii[j], cap * c.gamma ** t)
         # rhs[k, j, t-1, f] = a_f . o_{k,j,t} + R_{j,t}
         rhs = np.einsum("kjtd,fd->kjtf", preds[:, :, 1:], FACETS) + radii[None, :, 1:, None]
         return _Prepared(lay, q, const, lo, hi, preds, radii, rhs, r0, np.asarray(margin, float), x_ref, u_ref)

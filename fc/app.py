@@ -1,0 +1,436 @@
+"""`cmpc fc`: the offboard flight controller. MAVSDK to the vehicle, Zenoh to the other aircraft.
+
+Start-up follows MAVSDK's offboard examples: connect -> wait for the autopilot and a local
+position -> read the hover thrust -> take off if landed (or take over if airborne) -> send a first
+setpoint -> start offboard. Then :meth:`FlightController.tick` runs at 10 Hz, one visible order:
+
+    read telemetry -> track table -> CMPC (predict, fill QP, solve) -> plan or fallback
+    -> attitude setpoint -> broadcast our state -> publish the plan -> log the tick
+
+Link health: telemetry older than 0.5 s is not trusted; the controller stops the setpoint stream
+(so the vehicle's offboard-loss failsafe acts, as it would if this computer died) and restarts
+offboard when telemetry returns. SIGINT/SIGTERM command Hold, then exit 0 with a summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fc import wire
+from fc.bus import OwnshipBroadcaster, ZenohBus
+from fc.cmpc.config import ConfigError, load_cmpc_config
+from fc.cmpc.controller import CONTROLLERS, Controller
+from fc.cmpc.model import predict
+from fc.cmpc.predictors import PREDICTORS, Intruder
+from fc.frames import Origin
+from fc.options import (
+    OptionError,
+    add_origin_argument,
+    add_zenoh_arguments,
+    fleet_key_from_args,
+    origin_from_args,
+    parse_ned,
+)
+from fc.traffic import TrackTable
+
+log = logging.getLogger("cmpc.fc")
+
+PERIOD_S = 0.1
+DEADLINE_MS = 90.0          # a solve later than this is not flown: the previous plan's next input is
+TELEMETRY_STALE_S = 0.5
+MAX_PREDICTION_S = 0.1      # never extrapolate the measured state further than one control step
+CONNECT_TIMEOUT_S = 30.0
+
+
+@dataclass(frozen=True)
+class FcOptions:
+    instance: int = 0
+    config_file: str | None = None
+    controller: str = "cmpc"
+    contingency: str = "constant-velocity"
+    goal_ned_m: tuple[float, float, float] | None = None
+    mavlink_url: str | None = None
+    aircraft_id: str | None = None
+    ns: str = "cmpc"
+    zenoh_connect: list[str] | None = None
+    zenoh_listen: list[str] | None = None
+    zenoh_config: str | None = None
+    origin: Origin | None = None
+    fleet_key: bytes | None = None
+    log_file: str | None = None
+    duration_s: float | None = None
+    connect_timeout_s: float = CONNECT_TIMEOUT_S
+
+    @property
+    def url(self) -> str:
+        return self.mavlink_url or f"udpin://0.0.0.0:{14540 + self.instance}"
+
+    @property
+    def id(self) -> str:
+        return self.aircraft_id or f"ownship-{self.instance}"
+
+
+@dataclass
+class Telemetry:
+    """The latest telemetry, written by the MAVSDK stream tasks, with its arrival (monotonic s)."""
+
+    pos_ned_m: np.ndarray | None = None
+    vel_ned_m_s: np.ndarray | None = None
+    euler_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    t_position: float = -math.inf
+    in_air: bool = False
+    flight_mode: str = "?"
+
+    def age_s(self, now: float) -> float:
+        return now - self.t_position
+
+
+class FlightController:
+    def __init__(self, opts: FcOptions):
+        self.opts = opts
+        self.cfg = load_cmpc_config(opts.config_file)
+        self.controller = Controller(self.cfg, opts.controller, (opts.contingency,))
+        self.origin = opts.origin or Origin.load()
+        self.tracks = TrackTable(self.origin, own_id=opts.id, fleet_key=opts.fleet_key)
+        self.bus = ZenohBus(opts.ns, "peer", opts.zenoh_connect, opts.zenoh_listen, opts.zenoh_config)
+        self.telemetry = Telemetry()
+        self.goal = np.asarray(opts.goal_ned_m, float) if opts.goal_ned_m is not None else None
+        self._goal_lock = threading.Lock()
+        self._pending_goal: np.ndarray | None = None
+        self.goal_rejected = 0
+        self.stop_event = asyncio.Event()
+        self.hover_thrust_vehicle = self.cfg.hover_thrust
+        self.ticks = 0
+        self.overruns = 0
+        self.stale_ticks = 0
+        self.solve_ms: list[float] = []
+        self._log_file = None
+        self._system = None
+        self._offboard_active = False
+        self._u_applied = self.controller.model.u_hover.copy()
+
+    # --- the process --------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+        self.controller.warm_up()
+        self.bus.open()
+        self.bus.subscribe(wire.traffic_selector(self.opts.ns), self._on_traffic)
+        self.bus.subscribe(wire.goal_key(self.opts.ns, self.opts.id), self._on_goal)
+        self.broadcaster = OwnshipBroadcaster(self.bus, self.opts.id, self.origin, self.cfg.ownship_radius_m,
+                                              20.0, self.opts.fleet_key)
+        if self.opts.log_file:
+            self._log_file = open(self.opts.log_file, "w", buffering=1)  # line-buffered: a kill loses <= 1 line
+        mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        tasks: list[asyncio.Task] = []
+        try:
+            await mavsdk.add_any_connection(self.opts.url)
+            log.info("waiting for a vehicle on %s", self.opts.url)
+            system = await mavsdk.first_autopilot(timeout_s=self.opts.connect_timeout_s)
+            if system is None:
+                log.error("no vehicle on %s within %.0f s", self.opts.url, self.opts.connect_timeout_s)
+                return 1
+            self._system = system
+            tasks = self._start_telemetry(system)
+            if not await self._take_control(system):
+                return 1
+            await self._loop(system)
+            return 0
+        finally:
+            await self._shutdown(system=self._system)
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            mavsdk.destroy()
+            self.bus.close()
+            if self._log_file:
+                self._log_file.close()
+            self._summary()
+
+    def _start_telemetry(self, system) -> list[asyncio.Task]:
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        tel = TelemetryAsync(system)
+        t = self.telemetry
+
+        async def position():
+            async for pv in tel.subscribe_position_velocity_ned():
+                p, v = pv.position, pv.velocity
+                t.pos_ned_m = np.array([p.north_m, p.east_m, p.down_m])
+                t.vel_ned_m_s = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
+                t.t_position = time.monotonic()
+
+        async def attitude():
+            async for e in tel.subscribe_attitude_euler():
+                t.euler_rad = np.radians([e.roll_deg, e.pitch_deg, e.yaw_deg])
+
+        async def in_air():
+            async for a in tel.subscribe_in_air():
+                t.in_air = bool(a)
+
+        async def mode():
+            async for m in tel.subscribe_flight_mode():
+                t.flight_mode = getattr(m, "name", str(m))
+
+        return [asyncio.create_task(f()) for f in (position, attitude, in_air, mode)]
+
+    async def _take_control(self, system) -> bool:
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.param import ParamAsync
+
+        action = ActionAsync(system)
+        deadline = time.monotonic() + CONNECT_TIMEOUT_S
+        while self.telemetry.pos_ned_m is None or self.telemetry.age_s(time.monotonic()) > TELEMETRY_STALE_S:
+            if time.monotonic() > deadline:
+                log.error("no local position from the vehicle")
+                return False
+            await asyncio.sleep(0.05)
+        try:
+            self.hover_thrust_vehicle = await ParamAsync(system).get_param_float("MPC_THR_HOVER")
+        except Exception as e:  # noqa: BLE001 - a PX4 without it: fly the model's hover
+            log.warning("MPC_THR_HOVER not readable (%s); using %.3f", e, self.hover_thrust_vehicle)
+        if self.goal is None:
+            self.goal = self.telemetry.pos_ned_m.copy()
+        if not self.telemetry.in_air:
+            log.info("landed: arming and taking off")
+            try:
+                await action.arm()
+                await action.takeoff()
+            except Exception as e:  # noqa: BLE001
+                log.error("arm/takeoff refused: %s", e)
+                return False
+            while not self.telemetry.in_air or self.telemetry.flight_mode != "HOLD":
+                if time.monotonic() > deadline + CONNECT_TIMEOUT_S:
+                    log.error("takeoff did not complete")
+                    return False
+                await asyncio.sleep(0.1)
+        return await self._start_offboard(system)
+
+    async def _start_offboard(self, system) -> bool:
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError
+
+        off = OffboardAsync(system)
+        await off.set_attitude(self._attitude(self.controller.model.u_hover))
+        try:
+            await off.start()
+        except OffboardError as e:
+            log.error("offboard refused: %s; holding", e)
+            try:
+                await ActionAsync(system).hold()
+            except Exception:  # noqa: BLE001
+                pass
+            return False
+        self._offboard_active = True
+        log.info("offboard started; goal N,E,D %s", ",".join(f"{g:g}" for g in self.goal))
+        return True
+
+    async def _loop(self, system) -> None:
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+
+        off = OffboardAsync(system)
+        t0 = time.monotonic()
+        n = 0
+        while not self.stop_event.is_set():
+            if self.opts.duration_s is not None and time.monotonic() - t0 >= self.opts.duration_s:
+                break
+            await self.tick(off, system)
+            n += 1
+            delay = t0 + n * PERIOD_S - time.monotonic()
+            if delay < 0:
+                n = int((time.monotonic() - t0) / PERIOD_S) + 1  # skip missed slots instead of bursting
+                delay = t0 + n * PERIOD_S - time.monotonic()
+            try:
+                await asyncio.wait_for(self.stop_event.wait(), timeout=max(0.0, delay))
+            except TimeoutError:
+                pass
+
+    # --- one tick ---------------------------------------------------------------------------
+
+    async def tick(self, off, system) -> None:
+        t_start = time.perf_counter()
+        now, now_us = time.monotonic(), int(time.time() * 1e6)
+        tel = self.telemetry
+        # 1. read telemetry; stale telemetry is not flown on
+        if tel.pos_ned_m is None or tel.age_s(now) > TELEMETRY_STALE_S:
+            self.stale_ticks += 1
+            if self._offboard_active:
+                log.warning("telemetry stale (%.2f s): stopping setpoints, the vehicle's failsafe takes over",
+                            tel.age_s(now))
+                await self._stop_stream(off)
+            return
+        if not self._offboard_active:
+            log.info("telemetry back: restarting offboard")
+            if not await self._start_offboard(system):
+                return
+        self._apply_pending_goal()
+        age_s = tel.age_s(now)  # now: at read time; later stream updates must not make it negative
+        measured = np.concatenate([tel.pos_ned_m, tel.vel_ned_m_s, tel.euler_rad[:2]])
+        # Plan from where the vehicle will be when this tick's command lands: the measurement's age
+        # plus the time a solve takes, under the command now in force.
+        delay_s = min(age_s + np.median(self.solve_ms[-20:] or [0.0]) * 1e-3, MAX_PREDICTION_S)
+        x0 = predict(self.cfg, measured, self._u_applied, delay_s)
+        t_read = time.perf_counter()
+        # 2. track table
+        tracks = self.tracks.snapshot(now_us)
+        intruders = tuple(Intruder(t.id, t.pos_ned_m, t.vel_ned_m_s, t.radius_m, self.cfg.ballistic_max_speed_m_s)
+                          for t in tracks)
+        t_tracks = time.perf_counter()
+        # 3.-4. CMPC and the choice of plan or fallback
+        decision = self.controller.step(x0, self.goal, intruders)
+        solve_ms = (time.perf_counter() - t_tracks) * 1e3
+        if solve_ms > DEADLINE_MS:
+            self.overruns += 1
+            decision = self.controller.fallback()
+        self.solve_ms.append(decision.plan.solve_ms)
+        t_solve = time.perf_counter()
+        # 5. setpoint
+        await off.set_attitude(self._attitude(decision.u))
+        self._u_applied = decision.u
+        t_send = time.perf_counter()
+        # 6.-7. broadcast and plan
+        self.broadcaster.maybe_publish(now_us, x0[:3], x0[3:6])
+        nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)
+        self._publish_plan(now_us, decision, nearest)
+        t_pub = time.perf_counter()
+        self.ticks += 1
+        self._log_tick(now_us, x0, intruders, decision, {
+            "read": (t_read - t_start) * 1e3, "tracks": (t_tracks - t_read) * 1e3, "solve": (t_solve - t_tracks) * 1e3,
+            "send": (t_send - t_solve) * 1e3, "publish": (t_pub - t_send) * 1e3}, age_s, nearest)
+
+    def _attitude(self, u):
+        from mavsdk.plugins.offboard import Attitude
+
+        # The model's normalized thrust is 1 = max thrust; the vehicle's is scaled by its hover thrust.
+        thrust = float(np.clip(u[2] * self.hover_thrust_vehicle / self.cfg.hover_thrust, 0.0, 1.0))
+        return Attitude(math.degrees(float(u[0])), math.degrees(float(u[1])), 0.0, thrust)
+
+    async def _stop_stream(self, off) -> None:
+        self._offboard_active = False
+        try:
+            await asyncio.wait_for(off.stop(), timeout=1.0)
+        except Exception:  # noqa: BLE001 - the link may be down: the stream stops all the same
+            pass
+
+    def _publish_plan(self, now_us: int, decision, nearest) -> None:
+        plan = decision.plan
+        horizons = tuple((h.name, tuple(tuple(float(v) for v in p) for p in h.x[:, :3])) for h in plan.horizons)
+        msg = wire.PlanMessage(self.opts.id, now_us, plan.status, decision.fallback, float(plan.solve_ms),
+                               tuple(float(v) for v in decision.u), tuple(float(v) for v in self.goal), nearest,
+                               horizons)
+        self.bus.put(wire.plan_key(self.opts.ns, self.opts.id), msg.encode(self.opts.fleet_key))
+
+    def _log_tick(self, now_us, x0, intruders, decision, stages, age_s, nearest) -> None:
+        if self._log_file is None:
+            return
+        line = {"t_us": now_us, "tick": self.ticks, "mode": self.telemetry.flight_mode,
+                "pos_ned_m": self.telemetry.pos_ned_m.tolist(), "planned_from_ned_m": x0[:3].tolist(),
+                "vel_ned_m_s": self.telemetry.vel_ned_m_s.tolist(), "roll_rad": float(x0[6]),
+                "pitch_rad": float(x0[7]), "goal_ned_m": self.goal.tolist(),
+                "intruders": [{"id": i.id, "pos_ned_m": i.pos_ned_m.tolist(), "vel_ned_m_s": i.vel_ned_m_s.tolist(),
+                               "radius_m": i.radius_m} for i in intruders],
+                "u0": decision.u.tolist(), "status": decision.plan.status, "fallback": decision.fallback,
+                "solve_ms": decision.plan.solve_ms, "stages_ms": stages, "telemetry_age_ms": age_s * 1e3,
+                "nearest_intruder_m": nearest}
+        self._log_file.write(json.dumps(line) + "\n")
+
+    # --- Zenoh callbacks (Zenoh's threads: hand over only) -------------------------------------
+
+    def _on_traffic(self, key: str, payload: bytes) -> None:
+        self.tracks.offer(key, payload, int(time.time() * 1e6))
+
+    def _on_goal(self, key: str, payload: bytes) -> None:
+        goal = wire.decode_goal(payload, self.opts.id, self.opts.fleet_key)
+        with self._goal_lock:
+            if goal:
+                self._pending_goal = np.array(goal.goal_ned_m)
+            else:
+                self.goal_rejected += 1
+                log.warning("goal rejected: %s %s", goal.reason, goal.detail)
+
+    def _apply_pending_goal(self) -> None:
+        with self._goal_lock:
+            if self._pending_goal is not None:
+                self.goal, self._pending_goal = self._pending_goal, None
+                log.info("new goal N,E,D %s", ",".join(f"{g:g}" for g in self.goal))
+
+    # --- shutdown -----------------------------------------------------------------------------
+
+    async def _shutdown(self, system) -> None:
+        if system is None or not self._offboard_active:
+            return
+        from mavsdk.asyncio.plugins.action import ActionAsync
+
+        try:
+            await asyncio.wait_for(ActionAsync(system).hold(), timeout=3.0)
+            log.info("vehicle commanded to Hold")
+        except Exception as e:  # noqa: BLE001
+            log.warning("could not command Hold: %s", e)
+
+    def _summary(self) -> None:
+        s = np.array(self.solve_ms) if self.solve_ms else np.zeros(1)
+        rejected = {k: v for k, v in self.tracks.counters().items() if k.startswith("rejected_")}
+        print(json.dumps({"ticks": self.ticks, "solve_ms_p50": float(np.percentile(s, 50)),
+                          "solve_ms_p99": float(np.percentile(s, 99)), "fallbacks": self.controller.fallbacks,
+                          "overruns": self.overruns, "stale_ticks": self.stale_ticks,
+                          "traffic_accepted": self.tracks.accepted, "traffic_rejected": rejected,
+                          "goals_rejected": self.goal_rejected}), flush=True)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--instance", type=int, default=0, metavar="I", help="vehicle instance (default 0)")
+    p.add_argument("--config", metavar="FILE", help="controller TOML (default configs/cmpc.toml)")
+    p.add_argument("--controller", choices=CONTROLLERS, default="cmpc", help="cmpc (default), mpc or none")
+    p.add_argument("--contingency", choices=sorted(PREDICTORS), default="constant-velocity",
+                   help="what the contingency horizon assumes of intruders (default constant-velocity)")
+    p.add_argument("--goal", metavar="N,E,D", help="goal, metres NED about the field origin (default: where it is)")
+    p.add_argument("--mavlink", metavar="URL", help="MAVSDK connection (default udpin://0.0.0.0:14540+I)")
+    p.add_argument("--id", metavar="ID", help="our aircraft id on Zenoh (default ownship-I)")
+    p.add_argument("--log", metavar="FILE", help="per-tick JSONL log (time, state, intruders, u0, status, timings)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop (and Hold) after S seconds")
+    p.add_argument("--connect-timeout", type=float, default=CONNECT_TIMEOUT_S, metavar="S",
+                   help=f"give up if no vehicle answers within S seconds (default {CONNECT_TIMEOUT_S:g})")
+    add_zenoh_arguments(p)
+    add_origin_argument(p)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.instance < 0 or args.instance > 200:
+        raise ConfigError(f"--instance must be within [0, 200], got {args.instance}")
+    for name in ("duration", "connect_timeout"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"--{name.replace('_', '-')} must be a positive number of seconds, got {value}")
+    goal = parse_ned(args.goal, "--goal") if args.goal else None
+    try:
+        aircraft_id = wire.check_id(args.id) if args.id else None
+        opts = FcOptions(args.instance, args.config, args.controller, args.contingency, goal, args.mavlink,
+                         aircraft_id, wire.check_ns(args.ns), args.zenoh_connect, args.zenoh_listen, args.zenoh_config,
+                         origin_from_args(args), fleet_key_from_args(args), args.log, args.duration,
+                         args.connect_timeout)
+        fcp = FlightController(opts)
+    except ValueError as e:
+        raise OptionError(str(e)) from None
+
+    async def run() -> int:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, fcp.stop_event.set)
+        return await fcp.run()
+
+    try:
+        return asyncio.run(run())
+    except OSError as e:
+        log.error("%s", e)
+        return 1

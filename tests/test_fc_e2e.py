@@ -1,0 +1,138 @@
+"""`cmpc fc` flying `cmpc sitl` end to end: real processes, MAVSDK, Zenoh through `cmpc router`."""
+
+import json
+import signal
+import subprocess
+import time
+
+import numpy as np
+
+from fc import wire
+from fc.bus import ZenohBus
+from tests.gcs import GroundStation
+from tests.sitl_process import sitl_process
+from tests.zenoh_procs import CMPC, process, router, unique_ns, wait_for
+
+OFFBOARD = 6 << 16
+HOLD = (4 << 16) | (3 << 24)
+GOAL = np.array([2.0, 2.0, -10.0])
+
+
+def fc_process(sitl, endpoint, ns, log, *extra):
+    return subprocess.Popen([*CMPC, "fc", "--mavlink", f"udpin://127.0.0.1:{sitl.offboard}", "--goal", "2,2,-10",
+                             "--zenoh-connect", endpoint, "--ns", ns, "--log", str(log), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def stop(proc, sig=signal.SIGTERM, timeout=10):
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    out, err = proc.communicate(timeout=timeout)
+    return out, err
+
+
+def ticks(log):
+    return [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+
+
+def test_flies_to_the_goal_and_holds_it_seen_from_the_gcs(tmp_path):
+    ns, log = unique_ns(), tmp_path / "fc.jsonl"
+    with router() as (ep, _), sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
+        gcs.wait_heartbeat()
+        fc = fc_process(sitl, ep, ns, log)
+        try:
+            gcs.wait_mode(6, 0, timeout_s=30)  # OFFBOARD
+            at_goal = gcs.wait_type("LOCAL_POSITION_NED", 20,
+                                    lambda m: np.linalg.norm([m.x - 2, m.y - 2, m.z + 10]) < 0.1)
+            t0 = at_goal.received_at
+            time.sleep(3.0)
+            held = [m for m in gcs.received if m.get_type() == "LOCAL_POSITION_NED" and m.received_at > t0]
+            assert max(np.linalg.norm([m.x - 2, m.y - 2, m.z + 10]) for m in held) < 0.1
+            assert gcs.wait_type("HEARTBEAT", 3.0, since=time.monotonic()).custom_mode == OFFBOARD
+        finally:
+            out, err = stop(fc)
+        assert fc.returncode == 0, err[-2000:]
+        gcs.wait_mode(4, 3, timeout_s=5)  # SIGTERM: the controller put it in Hold
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["ticks"] > 50 and summary["fallbacks"] == 0 and summary["traffic_accepted"] == 0
+    rows = ticks(log)
+    assert rows[-1]["mode"] == "OFFBOARD" and rows[-1]["status"] == "optimal"
+    assert {"read", "tracks", "solve", "send", "publish"} <= set(rows[-1]["stages_ms"])
+
+
+def test_avoids_a_head_on_intruder_and_still_reaches_the_goal(tmp_path):
+    ns, log = unique_ns(), tmp_path / "fc.jsonl"
+    with router() as (ep, _), sitl_process() as sitl:
+        fc = fc_process(sitl, ep, ns, log)
+        try:
+            wait_for(lambda: log.exists() and len(ticks(log)) > 0, 30, "the controller to fly")
+            with process("traffic", "--id", "intruder-1", "--behavior", "line", "--from", "6,6,-10", "--to",
+                         "-4,-4,-10", "--speed", "1", "--rate", "20", "--zenoh-connect", ep, "--ns", ns,
+                         "--duration", "12"):
+                time.sleep(12.5)
+            time.sleep(3.0)
+        finally:
+            stop(fc)
+    rows = ticks(log)
+    seps = [np.linalg.norm(np.array(r["pos_ned_m"]) - np.array(r["intruders"][0]["pos_ned_m"]))
+            for r in rows if r["intruders"]]
+    assert len(seps) > 50, "the intruder was never tracked"
+    assert min(seps) > 0.6, f"min separation {min(seps):.3f} m <= ownship + intruder radii"
+    assert np.linalg.norm(np.array(rows[-1]["pos_ned_m"]) - GOAL) < 0.1
+
+
+def test_killing_the_controller_puts_the_vehicle_in_hold(tmp_path):
+    ns, log = unique_ns(), tmp_path / "fc.jsonl"
+    with router() as (ep, _), sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
+        fc = fc_process(sitl, ep, ns, log)
+        try:
+            gcs.wait_mode(6, 0, timeout_s=30)
+            time.sleep(1.0)
+            killed = time.monotonic()
+            fc.kill()  # no goodbye: the vehicle's offboard-loss failsafe must act
+            hb = gcs.wait_mode(4, 3, timeout_s=5, since=killed)
+            assert hb.received_at - killed < 1.0 + 0.5
+            assert any("offboard control lost" in t for t in gcs.statustexts)
+        finally:
+            stop(fc)
+
+
+def test_the_contingency_disappears_when_the_traffic_stops(tmp_path):
+    ns, log = unique_ns(), tmp_path / "fc.jsonl"
+    plans = []
+    with router() as (ep, _), sitl_process() as sitl:
+        bus = ZenohBus(ns, connect=[ep]).open()
+        bus.subscribe(wire.plan_selector(ns), lambda k, p: plans.append((time.monotonic(), wire.decode_plan(p))))
+        fc = fc_process(sitl, ep, ns, log)
+        try:
+            wait_for(lambda: plans, 30, "a published plan")
+            with process("traffic", "--id", "far-1", "--behavior", "hold", "--at", "8,8,-10", "--rate", "10",
+                         "--zenoh-connect", ep, "--ns", ns) as traffic:
+                wait_for(lambda: plans[-1][1].nearest_intruder_m is not None, 15, "the intruder in the plan")
+                stopped = time.monotonic()
+                traffic.send_signal(signal.SIGTERM)
+                traffic.wait(5)
+            wait_for(lambda: plans[-1][1].nearest_intruder_m is None, 10, "the contingency to disappear")
+            gone = next(t for t, p in plans if t > stopped and p.nearest_intruder_m is None)
+            assert 1.0 < gone - stopped < 1.5 + 0.5  # the track table's staleness timeout
+            assert all(isinstance(p, wire.PlanMessage) for _, p in plans)
+        finally:
+            stop(fc)
+            bus.close()
+
+
+def test_bad_options_fail_clearly():
+    r = subprocess.run([*CMPC, "fc", "--goal", "1,2"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--goal" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([*CMPC, "fc", "--id", "not ok"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "aircraft id" in r.stderr
+
+
+def test_no_vehicle_is_a_clear_error():
+    from ground.ports import free_udp_ports
+
+    (port,) = free_udp_ports(1)
+    with router() as (ep, _):
+        r = subprocess.run([*CMPC, "fc", "--mavlink", f"udpin://127.0.0.1:{port}", "--zenoh-connect", ep,
+                            "--ns", unique_ns(), "--connect-timeout", "3"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "no vehicle" in r.stderr and "Traceback" not in r.stderr
