@@ -136,3 +136,26 @@ def test_no_vehicle_is_a_clear_error():
         r = subprocess.run([*CMPC, "fc", "--mavlink", f"udpin://127.0.0.1:{port}", "--zenoh-connect", ep,
                             "--ns", unique_ns(), "--connect-timeout", "3"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "no vehicle" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_takes_off_when_landed_and_takes_new_goals_over_zenoh(tmp_path):
+    ns, log = unique_ns(), tmp_path / "fc.jsonl"
+    with router() as (ep, _), sitl_process(airborne=False, spawn="0,0,0") as sitl, \
+            GroundStation(sitl.gcs) as gcs:
+        bus = ZenohBus(ns, connect=[ep]).open()
+        fc = subprocess.Popen([*CMPC, "fc", "--mavlink", f"udpin://127.0.0.1:{sitl.offboard}", "--goal", "0,0,-3",
+                               "--zenoh-connect", ep, "--ns", ns, "--log", str(log)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            gcs.wait_mode(6, 0, timeout_s=45)  # armed, took off, then OFFBOARD
+            gcs.wait_type("LOCAL_POSITION_NED", 20, lambda m: np.linalg.norm([m.x, m.y, m.z + 3]) < 0.1)
+            key = wire.goal_key(ns, "ownship-0")
+            bus.put(key, b'{"v": 1, "id": "ownship-0", "t_us": 1, "goal_ned_m": [1.0, NaN, -3.0]}')  # refused
+            bus.put(key, wire.GoalMessage("ownship-0", 2, (1.0, -1.0, -4.0)).encode())
+            gcs.wait_type("LOCAL_POSITION_NED", 20, lambda m: np.linalg.norm([m.x - 1, m.y + 1, m.z + 4]) < 0.1)
+        finally:
+            out, err = stop(fc)
+            bus.close()
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["goals_rejected"] == 1 and fc.returncode == 0
+    assert ticks(log)[-1]["goal_ned_m"] == [1.0, -1.0, -4.0]
