@@ -2,7 +2,8 @@
 
 Start-up follows MAVSDK's offboard examples: connect -> wait for the autopilot and a local
 position -> read the hover thrust -> take off if landed (or take over if airborne) -> send a first
-setpoint -> start offboard. Then :meth:`FlightController.tick` runs at 10 Hz, one visible order:
+setpoint -> start offboard. Then :meth:`FlightController.tick` runs at 10 Hz of the vehicle's own
+clock (ODOMETRY.time_usec; wall time if the vehicle sends none), one visible order:
 
     read telemetry -> track table -> CMPC (predict, fill QP, solve) -> plan or fallback
     -> attitude setpoint -> broadcast our state -> publish the plan -> log the tick
@@ -90,6 +91,7 @@ class Telemetry:
     t_position: float = -math.inf
     in_air: bool = False
     flight_mode: str = "?"
+    vehicle_time_us: int | None = None  # the vehicle's clock (ODOMETRY.time_usec), if it sends one
 
     def age_s(self, now: float) -> float:
         return now - self.t_position
@@ -118,6 +120,9 @@ class FlightController:
         self._system = None
         self._offboard_active = False
         self._u_applied = self.controller.model.u_hover.copy()
+        self._next_tick_us: int | None = None  # next tick on the vehicle's clock
+        self._tick_due = asyncio.Event()
+        self._time_rate = 1.0                  # vehicle seconds per wall second (a --speed'ed SITL)
 
     # --- the process --------------------------------------------------------------------------
 
@@ -183,7 +188,13 @@ class FlightController:
             async for m in tel.subscribe_flight_mode():
                 t.flight_mode = getattr(m, "name", str(m))
 
-        return [asyncio.create_task(f()) for f in (position, attitude, in_air, mode)]
+        async def clock():
+            async for o in tel.subscribe_odometry():
+                t.vehicle_time_us = int(o.time_usec)
+                if self._next_tick_us is not None and t.vehicle_time_us >= self._next_tick_us:
+                    self._tick_due.set()
+
+        return [asyncio.create_task(f()) for f in (position, attitude, in_air, mode, clock)]
 
     async def _take_control(self, system) -> bool:
         from mavsdk.asyncio.plugins.action import ActionAsync
@@ -237,24 +248,39 @@ class FlightController:
         return True
 
     async def _loop(self, system) -> None:
+        """Tick every PERIOD_S of the vehicle's time (ODOMETRY.time_usec), or of wall time when the
+        vehicle sends no clock; a slot that was missed is skipped, not made up in a burst."""
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
 
         off = OffboardAsync(system)
         t0 = time.monotonic()
+        period_us = int(PERIOD_S * 1e6)
         n = 0
+        last_clock = None  # (vehicle us, wall s) at the last tick, for the time rate
         while not self.stop_event.is_set():
             if self.opts.duration_s is not None and time.monotonic() - t0 >= self.opts.duration_s:
                 break
             await self.tick(off, system)
-            n += 1
-            delay = t0 + n * PERIOD_S - time.monotonic()
-            if delay < 0:
-                n = int((time.monotonic() - t0) / PERIOD_S) + 1  # skip missed slots instead of bursting
-                delay = t0 + n * PERIOD_S - time.monotonic()
-            try:
-                await asyncio.wait_for(self.stop_event.wait(), timeout=max(0.0, delay))
-            except TimeoutError:
-                pass
+            vt = self.telemetry.vehicle_time_us
+            if vt is not None:
+                now = time.monotonic()
+                if last_clock is not None and now > last_clock[1]:
+                    rate = (vt - last_clock[0]) * 1e-6 / (now - last_clock[1])
+                    self._time_rate = float(np.clip(0.8 * self._time_rate + 0.2 * rate, 0.05, 200.0))
+                last_clock = (vt, now)
+                self._next_tick_us = (vt // period_us + 1) * period_us
+                self._tick_due.clear()
+                waiter = self._tick_due.wait()
+                timeout = 2 * PERIOD_S / max(self._time_rate, 0.05)
+            else:
+                n = max(n + 1, int((time.monotonic() - t0) / PERIOD_S))
+                waiter = self.stop_event.wait()
+                timeout = max(0.0, t0 + n * PERIOD_S - time.monotonic())
+            done, pending = await asyncio.wait([asyncio.ensure_future(waiter),
+                                                asyncio.ensure_future(self.stop_event.wait())],
+                                               timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+            for task in pending:
+                task.cancel()
 
     # --- one tick ---------------------------------------------------------------------------
 
@@ -279,7 +305,7 @@ class FlightController:
         measured = np.concatenate([tel.pos_ned_m, tel.vel_ned_m_s, tel.euler_rad[:2]])
         # Plan from where the vehicle will be when this tick's command lands: the measurement's age
         # plus the time a solve takes, under the command now in force.
-        delay_s = min(age_s + np.median(self.solve_ms[-20:] or [0.0]) * 1e-3, MAX_PREDICTION_S)
+        delay_s = min((age_s + np.median(self.solve_ms[-20:] or [0.0]) * 1e-3) * self._time_rate, MAX_PREDICTION_S)
         x0 = predict(self.cfg, measured, self._u_applied, delay_s)
         t_read = time.perf_counter()
         # 2. track table
@@ -334,7 +360,8 @@ class FlightController:
     def _log_tick(self, now_us, x0, intruders, decision, stages, age_s, nearest) -> None:
         if self._log_file is None:
             return
-        line = {"t_us": now_us, "tick": self.ticks, "mode": self.telemetry.flight_mode,
+        line = {"t_us": now_us, "vehicle_time_us": self.telemetry.vehicle_time_us, "tick": self.ticks,
+                "mode": self.telemetry.flight_mode,
                 "pos_ned_m": self.telemetry.pos_ned_m.tolist(), "planned_from_ned_m": x0[:3].tolist(),
                 "vel_ned_m_s": self.telemetry.vel_ned_m_s.tolist(), "roll_rad": float(x0[6]),
                 "pitch_rad": float(x0[7]), "goal_ned_m": self.goal.tolist(),

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from fc.frames import Origin, ned_to_geodetic
 
 log = logging.getLogger(__name__)
 DEFAULT_ZENOH_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "zenoh.json5"
+CONNECT_WAIT_S = 3.0
 ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/[^\s/]+:\d{1,5}$")
 
 
@@ -52,16 +54,26 @@ class ZenohBus:
     def __init__(self, ns: str, mode: str = "peer", connect: list[str] | None = None,
                  listen: list[str] | None = None, config_path: str | Path | None = None):
         self.ns = wire.check_ns(ns)
+        self.mode = mode
         self._config = zenoh_config(mode, connect, listen, config_path)
         self._session: zenoh.Session | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list = []
 
-    def open(self) -> ZenohBus:
+    def open(self, connect_wait_s: float = CONNECT_WAIT_S) -> ZenohBus:
+        """Open the session; a peer then waits (at most ``connect_wait_s``) until it is connected to
+        a router or peer, so that what it publishes first is not lost for certain."""
         try:
             self._session = zenoh.open(self._config)
         except Exception as e:  # noqa: BLE001
             raise OSError(f"cannot open the Zenoh session: {e}") from None
+        if self.mode == "peer":
+            deadline = time.monotonic() + connect_wait_s
+            info = self._session.info
+            while not (list(info.routers_zid()) or list(info.peers_zid())) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if not (list(info.routers_zid()) or list(info.peers_zid())):
+                log.warning("Zenoh: not connected to any router or peer yet (publishing anyway)")
         return self
 
     def close(self) -> None:

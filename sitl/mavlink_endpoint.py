@@ -19,6 +19,7 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
+from sitl import quat
 from sitl.autopilot import FORCE_MAGIC, Autopilot, Event, Mode, Result, Severity
 from sitl.config import FieldOrigin
 from sitl.mavlink_link import Link
@@ -53,9 +54,11 @@ BAD_SETPOINT_WARN_US = 5_000_000     # at most one STATUSTEXT per this about rej
 STREAMS = (M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_GPS_RAW_INT, M.MAVLINK_MSG_ID_BATTERY_STATUS,
-           M.MAVLINK_MSG_ID_HOME_POSITION, M.MAVLINK_MSG_ID_ATTITUDE_TARGET, M.MAVLINK_MSG_ID_VFR_HUD)
-OFFBOARD_RATES_HZ = dict(zip(STREAMS, (1, 5, 5, 50, 50, 50, 50, 5, 1, 0.5, 10, 5), strict=True))
-GCS_RATES_HZ = dict(zip(STREAMS, (1, 1, 1, 30, 20, 10, 10, 1, 0.5, 0.5, 2, 4), strict=True))
+           M.MAVLINK_MSG_ID_HOME_POSITION, M.MAVLINK_MSG_ID_ATTITUDE_TARGET, M.MAVLINK_MSG_ID_VFR_HUD,
+           M.MAVLINK_MSG_ID_ODOMETRY)
+OFFBOARD_RATES_HZ = dict(zip(STREAMS, (1, 5, 5, 50, 50, 50, 50, 5, 1, 0.5, 10, 5, 50), strict=True))
+GCS_RATES_HZ = dict(zip(STREAMS, (1, 1, 1, 30, 20, 10, 10, 1, 0.5, 0.5, 2, 4, 0), strict=True))
+UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20
 
 # A simple 4S battery: full at 16.8 V, empty at 14.0 V, drained by flight time.
 BATTERY_CELLS, CELL_FULL_V, CELL_EMPTY_V = 4, 4.2, 3.5
@@ -379,6 +382,14 @@ class MavlinkEndpoint:
         elif msg_id == M.MAVLINK_MSG_ID_ATTITUDE_TARGET:
             _, q_sp, thrust = ap.vehicle.command
             mav.attitude_target_send(boot_ms, ATTITUDE_RATES_IGNORE, q_sp, 0.0, 0.0, 0.0, thrust)
+        elif msg_id == M.MAVLINK_MSG_ID_ODOMETRY:
+            # As PX4: pose in local NED, velocity in body FRD; time_usec is the vehicle's clock, which
+            # lets an offboard computer pace itself on simulated time.
+            p, q, w = s.pos_ned_m, s.q_wxyz, s.rate_body_rad_s
+            v_body = quat.to_dcm(q).T @ s.vel_ned_m_s
+            mav.odometry_send(t_us, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, p[0], p[1], p[2], q.tolist(),
+                              v_body[0], v_body[1], v_body[2], w[0], w[1], w[2], UNKNOWN_COVARIANCE,
+                              UNKNOWN_COVARIANCE, estimator_type=M.MAV_ESTIMATOR_TYPE_NAIVE)
         elif msg_id == M.MAVLINK_MSG_ID_VFR_HUD:
             v = s.vel_ned_m_s
             _, _, alt = self._geodetic(s.pos_ned_m)

@@ -6,6 +6,7 @@ import subprocess
 import time
 
 import numpy as np
+import pytest
 
 from fc import wire
 from fc.bus import ZenohBus
@@ -159,3 +160,17 @@ def test_takes_off_when_landed_and_takes_new_goals_over_zenoh(tmp_path):
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["goals_rejected"] == 1 and fc.returncode == 0
     assert ticks(log)[-1]["goal_ned_m"] == [1.0, -1.0, -4.0]
+
+
+def test_ticks_on_the_vehicles_clock(tmp_path):
+    ns, log = unique_ns(), tmp_path / "fc.jsonl"
+    with router() as (ep, _), sitl_process("--speed", "2") as sitl:
+        fc = fc_process(sitl, ep, ns, log, "--duration", "6")
+        out, err = fc.communicate(timeout=60)
+    assert fc.returncode == 0, err[-2000:]
+    rows = ticks(log)[10:]
+    vehicle_dt = np.diff([r["vehicle_time_us"] for r in rows]) / 1e3
+    wall_dt = np.diff([r["t_us"] for r in rows]) / 1e3
+    assert np.median(vehicle_dt) == pytest.approx(100.0, abs=5.0)  # 10 Hz of the vehicle's time...
+    assert np.median(wall_dt) == pytest.approx(50.0, abs=10.0)     # ...which runs twice as fast here
+    assert np.linalg.norm(np.array(rows[-1]["pos_ned_m"]) - GOAL) < 0.2

@@ -44,7 +44,7 @@ class CmpcConfig:
     ownship_radius_m: float = 0.3
     gamma: float = 1.1
     gamma_time: str = "seconds"
-    safety_margin_m: float = 0.1
+    safety_margin_m: float = 0.15
     clearance: str = "euclidean"
     reachability_margin: bool = False
     max_intruders: int = 8
