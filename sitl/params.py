@@ -67,6 +67,5 @@ PARAMS: dict[str, ParamSpec] = {
     "COM_DISARM_PRFLT": ParamSpec("s", -1.0, 20.0, "Auto-disarm if not taking off after arming (-1: never)"),
 }
 
-# COM_OBL_RC_ACT values (PX4's enum) that this vehicle implements; the others fall back to Hold.
+# COM_OBL_RC_ACT value (PX4's enum) for Land; every other value means Hold (PX4's 5) here.
 OBL_ACT_LAND = 4
-OBL_ACT_HOLD = 5

@@ -174,3 +174,22 @@ def test_ticks_on_the_vehicles_clock(tmp_path):
     assert np.median(vehicle_dt) == pytest.approx(100.0, abs=5.0)  # 10 Hz of the vehicle's time...
     assert np.median(wall_dt) == pytest.approx(50.0, abs=10.0)     # ...which runs twice as fast here
     assert np.linalg.norm(np.array(rows[-1]["pos_ned_m"]) - GOAL) < 0.2
+
+
+def test_takes_control_again_after_a_telemetry_outage(tmp_path):
+    ns, log = unique_ns(), tmp_path / "fc.jsonl"
+    with router() as (ep, _), sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
+        fc = fc_process(sitl, ep, ns, log)
+        try:
+            gcs.wait_mode(6, 0, timeout_s=30)
+            time.sleep(1.0)
+            sitl.proc.send_signal(signal.SIGSTOP)  # the link goes silent (the vehicle's clock stops too)
+            time.sleep(2.5)
+            resumed = time.monotonic()
+            sitl.proc.send_signal(signal.SIGCONT)
+            gcs.wait_mode(6, 0, timeout_s=15, since=resumed + 0.5)  # offboard again, restarted by fc
+        finally:
+            out, err = stop(fc)
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["stale_ticks"] >= 2, summary  # stale after 0.5 s, then every 0.2 s while it lasts
+    assert "telemetry stale" in err and "restarting offboard" in err
