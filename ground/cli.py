@@ -97,14 +97,13 @@ def _add_model(sub) -> None:
 
 def _model(args) -> int:
     from fc.cmpc.config import load_cmpc_config
-    from fc.cmpc.controller import horizons_for
     from fc.cmpc.instance import model_json
-    from fc.cmpc.solver import CmpcSolver
+    from fc.cmpc.model import build_model
+    from fc.cmpc.solver import reachability_margin
 
     cfg = load_cmpc_config(args.config)
-    solver = CmpcSolver(cfg, horizons_for("none", (), cfg))
-    margin = CmpcSolver(cfg.replace({"reachability_margin": True}), horizons_for("none", (), cfg)).reach_margin_m
-    print(json.dumps(model_json(cfg, solver.model, margin if cfg.reachability_margin else 0.0), indent=1))
+    model = build_model(cfg)
+    print(json.dumps(model_json(cfg, model, reachability_margin(model) if cfg.reachability_margin else 0.0), indent=1))
     return 0
 
 

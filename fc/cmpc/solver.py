@@ -34,6 +34,14 @@ FEASIBILITY_TOL_M = 1e-3  # an obstacle row counts as met within this (OSQP's ac
 ACTIVE_TOL_M = 1e-3       # ...and as active (binding) within this
 
 
+def reachability_margin(model: LinearModel) -> float:
+    """Width, along the worst facet normal, of the positions one step of any input can reach: the
+    paper's III-C check keeps that whole set outside the avoidance region (added to the margin)."""
+    bp = model.B[POS]
+    span = model.u_max - model.u_min
+    return float(max(np.abs(a @ bp) @ span for a in FACETS))
+
+
 @dataclass(frozen=True)
 class HorizonSpec:
     """One horizon: its name, cost weight and the intruder hypothesis (None: no intruders)."""
@@ -144,7 +152,7 @@ class CmpcSolver:
         self._exact: dict[int, QpSolver] = {}
         self._polish: dict[int, QpSolver] = {}
         self._layouts: dict[int, QpLayout] = {}
-        self.reach_margin_m = self._reachability_margin() if cfg.reachability_margin else 0.0
+        self.reach_margin_m = reachability_margin(self.model) if cfg.reachability_margin else 0.0
 
     # --- set-up, once per intruder count ----------------------------------------------------
 
@@ -175,13 +183,6 @@ class CmpcSolver:
             else:
                 cache[key] = QpSolver(lay, 1e-8, 1e-8, 50000, True, *rho)
         return cache[key]
-
-    def _reachability_margin(self) -> float:
-        """Width, along the worst facet normal, of the positions one step of any input can reach:
-        the paper's III-C check keeps that whole set outside the avoidance region."""
-        bp = self.model.B[POS]
-        span = self.model.u_max - self.model.u_min
-        return float(max(np.abs(a @ bp) @ span for a in FACETS))
 
     # --- per-solve data ---------------------------------------------------------------------
 
