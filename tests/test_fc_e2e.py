@@ -1,5 +1,6 @@
 """`cmpc fc` flying `cmpc sitl` end to end: real processes, MAVSDK, Zenoh through `cmpc router`."""
 
+import contextlib
 import json
 import signal
 import subprocess
@@ -19,10 +20,24 @@ HOLD = (4 << 16) | (3 << 24)
 GOAL = np.array([2.0, 2.0, -10.0])
 
 
-def fc_process(sitl, endpoint, ns, log, *extra):
-    return subprocess.Popen([*CMPC, "fc", "--mavlink", f"udpin://127.0.0.1:{sitl.offboard}", "--goal", "2,2,-10",
+def fc_process(sitl, endpoint, ns, log, *extra, goal="2,2,-10"):
+    return subprocess.Popen([*CMPC, "fc", "--mavlink", f"udpin://127.0.0.1:{sitl.offboard}", "--goal", goal,
                              "--zenoh-connect", endpoint, "--ns", ns, "--log", str(log), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@contextlib.contextmanager
+def flying_offboard(tmp_path):
+    """Router, an airborne vehicle, a GCS and `cmpc fc` flying it in OFFBOARD for a second."""
+    ns, log = unique_ns(), tmp_path / "fc.jsonl"
+    with router() as (ep, _), sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
+        fc = fc_process(sitl, ep, ns, log)
+        try:
+            gcs.wait_mode(6, 0, timeout_s=30)
+            time.sleep(1.0)
+            yield sitl, gcs, fc
+        finally:
+            fc.result = stop(fc)
 
 
 def stop(proc, sig=signal.SIGTERM, timeout=10):
@@ -83,19 +98,12 @@ def test_avoids_a_head_on_intruder_and_still_reaches_the_goal(tmp_path):
 
 
 def test_killing_the_controller_puts_the_vehicle_in_hold(tmp_path):
-    ns, log = unique_ns(), tmp_path / "fc.jsonl"
-    with router() as (ep, _), sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
-        fc = fc_process(sitl, ep, ns, log)
-        try:
-            gcs.wait_mode(6, 0, timeout_s=30)
-            time.sleep(1.0)
-            killed = time.monotonic()
-            fc.kill()  # no goodbye: the vehicle's offboard-loss failsafe must act
-            hb = gcs.wait_mode(4, 3, timeout_s=5, since=killed)
-            assert hb.received_at - killed < 1.0 + 0.5
-            assert any("offboard control lost" in t for t in gcs.statustexts)
-        finally:
-            stop(fc)
+    with flying_offboard(tmp_path) as (_, gcs, fc):
+        killed = time.monotonic()
+        fc.kill()  # no goodbye: the vehicle's offboard-loss failsafe must act
+        hb = gcs.wait_mode(4, 3, timeout_s=5, since=killed)
+        assert hb.received_at - killed < 1.0 + 0.5
+        assert any("offboard control lost" in t for t in gcs.statustexts)
 
 
 def test_the_contingency_disappears_when_the_traffic_stops(tmp_path):
@@ -144,9 +152,7 @@ def test_takes_off_when_landed_and_takes_new_goals_over_zenoh(tmp_path):
     with router() as (ep, _), sitl_process(airborne=False, spawn="0,0,0") as sitl, \
             GroundStation(sitl.gcs) as gcs:
         bus = ZenohBus(ns, connect=[ep]).open()
-        fc = subprocess.Popen([*CMPC, "fc", "--mavlink", f"udpin://127.0.0.1:{sitl.offboard}", "--goal", "0,0,-3",
-                               "--zenoh-connect", ep, "--ns", ns, "--log", str(log)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        fc = fc_process(sitl, ep, ns, log, goal="0,0,-3")
         try:
             gcs.wait_mode(6, 0, timeout_s=45)  # armed, took off, then OFFBOARD
             gcs.wait_type("LOCAL_POSITION_NED", 20, lambda m: np.linalg.norm([m.x, m.y, m.z + 3]) < 0.1)
@@ -177,19 +183,13 @@ def test_ticks_on_the_vehicles_clock(tmp_path):
 
 
 def test_takes_control_again_after_a_telemetry_outage(tmp_path):
-    ns, log = unique_ns(), tmp_path / "fc.jsonl"
-    with router() as (ep, _), sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
-        fc = fc_process(sitl, ep, ns, log)
-        try:
-            gcs.wait_mode(6, 0, timeout_s=30)
-            time.sleep(1.0)
-            sitl.proc.send_signal(signal.SIGSTOP)  # the link goes silent (the vehicle's clock stops too)
-            time.sleep(2.5)
-            resumed = time.monotonic()
-            sitl.proc.send_signal(signal.SIGCONT)
-            gcs.wait_mode(6, 0, timeout_s=15, since=resumed + 0.5)  # offboard again, restarted by fc
-        finally:
-            out, err = stop(fc)
+    with flying_offboard(tmp_path) as (sitl, gcs, fc):
+        sitl.proc.send_signal(signal.SIGSTOP)  # the link goes silent (the vehicle's clock stops too)
+        time.sleep(2.5)
+        resumed = time.monotonic()
+        sitl.proc.send_signal(signal.SIGCONT)
+        gcs.wait_mode(6, 0, timeout_s=15, since=resumed + 0.5)  # offboard again, restarted by fc
+    out, err = fc.result
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["stale_ticks"] >= 2, summary  # stale after 0.5 s, then every 0.2 s while it lasts
     assert "telemetry stale" in err and "restarting offboard" in err
