@@ -30,9 +30,9 @@ import numpy as np
 from fc import wire
 from fc.bus import OwnshipBroadcaster, ZenohBus
 from fc.cmpc.config import ConfigError, load_cmpc_config
-from fc.cmpc.controller import CONTROLLERS, Controller
-from fc.cmpc.model import predict
-from fc.cmpc.predictors import PREDICTORS, Intruder
+from fc.cmpc.controller import CONTROLLERS
+from fc.cmpc.predictors import PREDICTORS
+from fc.core import ControlCore, attitude_command
 from fc.frames import Origin
 from fc.options import (
     OptionError,
@@ -47,9 +47,7 @@ from fc.traffic import TrackTable
 log = logging.getLogger("cmpc.fc")
 
 PERIOD_S = 0.1
-DEADLINE_MS = 90.0          # a solve later than this is not flown: the previous plan's next input is
 TELEMETRY_STALE_S = 0.5
-MAX_PREDICTION_S = 0.1      # never extrapolate the measured state further than one control step
 CONNECT_TIMEOUT_S = 30.0
 
 
@@ -101,7 +99,8 @@ class FlightController:
     def __init__(self, opts: FcOptions):
         self.opts = opts
         self.cfg = load_cmpc_config(opts.config_file)
-        self.controller = Controller(self.cfg, opts.controller, (opts.contingency,))
+        self.core = ControlCore(self.cfg, opts.controller, (opts.contingency,))
+        self.controller = self.core.controller
         self.origin = opts.origin or Origin.load()
         self.tracks = TrackTable(self.origin, own_id=opts.id, fleet_key=opts.fleet_key)
         self.bus = ZenohBus(opts.ns, "peer", opts.zenoh_connect, opts.zenoh_listen, opts.zenoh_config)
@@ -112,14 +111,10 @@ class FlightController:
         self.goal_rejected = 0
         self.stop_event = asyncio.Event()
         self.hover_thrust_vehicle = self.cfg.hover_thrust
-        self.ticks = 0
-        self.overruns = 0
         self.stale_ticks = 0
-        self.solve_ms: list[float] = []
         self._log_file = None
         self._system = None
         self._offboard_active = False
-        self._u_applied = self.controller.model.u_hover.copy()
         self._next_tick_us: int | None = None  # next tick on the vehicle's clock
         self._tick_due = asyncio.Event()
         self._time_rate = 1.0                  # vehicle seconds per wall second (a --speed'ed SITL)
@@ -303,44 +298,29 @@ class FlightController:
         self._apply_pending_goal()
         age_s = tel.age_s(now)  # now: at read time; later stream updates must not make it negative
         measured = np.concatenate([tel.pos_ned_m, tel.vel_ned_m_s, tel.euler_rad[:2]])
-        # Plan from where the vehicle will be when this tick's command lands: the measurement's age
-        # plus the time a solve takes, under the command now in force.
-        delay_s = min((age_s + np.median(self.solve_ms[-20:] or [0.0]) * 1e-3) * self._time_rate, MAX_PREDICTION_S)
-        x0 = predict(self.cfg, measured, self._u_applied, delay_s)
+        # 2.-4. track table, CMPC, plan or fallback (planned from where the vehicle will be when
+        # this tick's command lands)
         t_read = time.perf_counter()
-        # 2. track table
         tracks = self.tracks.snapshot(now_us)
-        intruders = tuple(Intruder(t.id, t.pos_ned_m, t.vel_ned_m_s, t.radius_m, self.cfg.ballistic_max_speed_m_s)
-                          for t in tracks)
         t_tracks = time.perf_counter()
-        # 3.-4. CMPC and the choice of plan or fallback
-        decision = self.controller.step(x0, self.goal, intruders)
-        solve_ms = (time.perf_counter() - t_tracks) * 1e3
-        if solve_ms > DEADLINE_MS:
-            self.overruns += 1
-            decision = self.controller.fallback()
-        self.solve_ms.append(decision.plan.solve_ms)
+        result = self.core.tick(measured, self.goal, tracks, self.core.delay_s(age_s, self._time_rate))
         t_solve = time.perf_counter()
         # 5. setpoint
-        await off.set_attitude(self._attitude(decision.u))
-        self._u_applied = decision.u
+        await off.set_attitude(self._attitude(result.u))
         t_send = time.perf_counter()
         # 6.-7. broadcast and plan
+        x0 = result.x0
         self.broadcaster.maybe_publish(now_us, x0[:3], x0[3:6])
-        nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)
-        self._publish_plan(now_us, decision, nearest)
+        self._publish_plan(now_us, result.decision, result.nearest_m)
         t_pub = time.perf_counter()
-        self.ticks += 1
-        self._log_tick(now_us, x0, intruders, decision, {
+        self._log_tick(now_us, result, {
             "read": (t_read - t_start) * 1e3, "tracks": (t_tracks - t_read) * 1e3, "solve": (t_solve - t_tracks) * 1e3,
-            "send": (t_send - t_solve) * 1e3, "publish": (t_pub - t_send) * 1e3}, age_s, nearest)
+            "send": (t_send - t_solve) * 1e3, "publish": (t_pub - t_send) * 1e3}, age_s)
 
     def _attitude(self, u):
         from mavsdk.plugins.offboard import Attitude
 
-        # The model's normalized thrust is 1 = max thrust; the vehicle's is scaled by its hover thrust.
-        thrust = float(np.clip(u[2] * self.hover_thrust_vehicle / self.cfg.hover_thrust, 0.0, 1.0))
-        return Attitude(math.degrees(float(u[0])), math.degrees(float(u[1])), 0.0, thrust)
+        return Attitude(*attitude_command(u, self.cfg.hover_thrust, self.hover_thrust_vehicle))
 
     async def _stop_stream(self, off) -> None:
         self._offboard_active = False
@@ -357,19 +337,19 @@ class FlightController:
                                horizons)
         self.bus.put(wire.plan_key(self.opts.ns, self.opts.id), msg.encode(self.opts.fleet_key))
 
-    def _log_tick(self, now_us, x0, intruders, decision, stages, age_s, nearest) -> None:
+    def _log_tick(self, now_us: int, result, stages: dict, age_s: float) -> None:
         if self._log_file is None:
             return
-        line = {"t_us": now_us, "vehicle_time_us": self.telemetry.vehicle_time_us, "tick": self.ticks,
-                "mode": self.telemetry.flight_mode,
-                "pos_ned_m": self.telemetry.pos_ned_m.tolist(), "planned_from_ned_m": x0[:3].tolist(),
-                "vel_ned_m_s": self.telemetry.vel_ned_m_s.tolist(), "roll_rad": float(x0[6]),
-                "pitch_rad": float(x0[7]), "goal_ned_m": self.goal.tolist(),
+        tel, x0, decision = self.telemetry, result.x0, result.decision
+        line = {"t_us": now_us, "vehicle_time_us": tel.vehicle_time_us, "tick": self.core.ticks,
+                "mode": tel.flight_mode, "pos_ned_m": tel.pos_ned_m.tolist(), "planned_from_ned_m": x0[:3].tolist(),
+                "vel_ned_m_s": tel.vel_ned_m_s.tolist(), "roll_rad": float(x0[6]), "pitch_rad": float(x0[7]),
+                "goal_ned_m": self.goal.tolist(),
                 "intruders": [{"id": i.id, "pos_ned_m": i.pos_ned_m.tolist(), "vel_ned_m_s": i.vel_ned_m_s.tolist(),
-                               "radius_m": i.radius_m} for i in intruders],
+                               "radius_m": i.radius_m} for i in result.intruders],
                 "u0": decision.u.tolist(), "status": decision.plan.status, "fallback": decision.fallback,
-                "solve_ms": decision.plan.solve_ms, "stages_ms": stages, "telemetry_age_ms": age_s * 1e3,
-                "nearest_intruder_m": nearest}
+                "solve_ms": decision.plan.solve_ms, "overrun": result.overrun, "stages_ms": stages,
+                "telemetry_age_ms": age_s * 1e3, "nearest_intruder_m": result.nearest_m}
         self._log_file.write(json.dumps(line) + "\n")
 
     # --- Zenoh callbacks (Zenoh's threads: hand over only) -------------------------------------
@@ -406,11 +386,11 @@ class FlightController:
             log.warning("could not command Hold: %s", e)
 
     def _summary(self) -> None:
-        s = np.array(self.solve_ms) if self.solve_ms else np.zeros(1)
+        s = np.array(self.core.solve_ms) if self.core.solve_ms else np.zeros(1)
         rejected = {k: v for k, v in self.tracks.counters().items() if k.startswith("rejected_")}
-        print(json.dumps({"ticks": self.ticks, "solve_ms_p50": float(np.percentile(s, 50)),
+        print(json.dumps({"ticks": self.core.ticks, "solve_ms_p50": float(np.percentile(s, 50)),
                           "solve_ms_p99": float(np.percentile(s, 99)), "fallbacks": self.controller.fallbacks,
-                          "overruns": self.overruns, "stale_ticks": self.stale_ticks,
+                          "overruns": self.core.overruns, "stale_ticks": self.stale_ticks,
                           "traffic_accepted": self.tracks.accepted, "traffic_rejected": rejected,
                           "goals_rejected": self.goal_rejected}), flush=True)
 

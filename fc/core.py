@@ -1,0 +1,95 @@
+"""One tick of the flight controller, without I/O.
+
+`cmpc fc` runs :meth:`ControlCore.tick` every 0.1 s on telemetry from MAVSDK; the lockstep scenario
+runner runs the same tick on the simulated vehicle's state, so both fly the same controller:
+
+    measured state -> latency compensation -> intruders from the track table -> CMPC
+    -> deadline check (late: the previous plan's next input) -> attitude command
+
+Pure apart from timing its own solve (wall time, for the deadline); time is passed in.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from fc.cmpc.config import CmpcConfig
+from fc.cmpc.controller import Controller, Decision
+from fc.cmpc.model import predict
+from fc.cmpc.predictors import Intruder
+
+DEADLINE_MS = 90.0       # a solve later than this is not flown: the previous plan's next input is
+MAX_PREDICTION_S = 0.1   # never extrapolate the measured state further than one control step
+
+
+@dataclass(frozen=True)
+class Tick:
+    x0: np.ndarray                   # the state planned from (measured, predicted over the delay)
+    intruders: tuple[Intruder, ...]  # as the controller saw them
+    decision: Decision
+    step_ms: float                   # wall time of the controller's step (solve and fallback choice)
+    overrun: bool                    # the step missed the deadline: decision is the fallback
+    nearest_m: float | None          # centre distance to the nearest intruder
+
+    @property
+    def u(self) -> np.ndarray:
+        return self.decision.u
+
+
+class ControlCore:
+    """The controller and what it needs between ticks (the input in force, solve times, counters).
+
+    Args:
+        cfg: controller configuration.
+        controller: ``none``, ``mpc`` or ``cmpc``.
+        contingencies: predictor names of the contingency horizons.
+        deadline_ms: a step slower than this is replaced by the fallback; ``None`` never does
+            (lockstep runs, which must not depend on the machine's load).
+    """
+
+    def __init__(self, cfg: CmpcConfig, controller: str, contingencies: tuple[str, ...],
+                 deadline_ms: float | None = DEADLINE_MS):
+        self.cfg = cfg
+        self.controller = Controller(cfg, controller, contingencies)
+        self.model = self.controller.model
+        self.deadline_ms = deadline_ms
+        self.u_applied = self.model.u_hover.copy()
+        self.solve_ms: list[float] = []
+        self.overruns = 0
+        self.ticks = 0
+
+    def delay_s(self, telemetry_age_s: float, time_rate: float = 1.0) -> float:
+        """How far ahead of the measurement this tick's command lands, in vehicle seconds: the
+        measurement's age plus a typical solve time."""
+        typical_solve_s = float(np.median(self.solve_ms[-20:])) * 1e-3 if self.solve_ms else 0.0
+        return min((telemetry_age_s + typical_solve_s) * time_rate, MAX_PREDICTION_S)
+
+    def tick(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0) -> Tick:
+        """Plan from ``measured`` (pos NED, vel NED, roll, pitch) as it will be ``delay_s`` later
+        under the input in force, avoiding ``tracks`` (:class:`fc.traffic.Track`)."""
+        x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s)
+        intruders = tuple(Intruder(t.id, t.pos_ned_m, t.vel_ned_m_s, t.radius_m, self.cfg.ballistic_max_speed_m_s)
+                          for t in tracks)
+        t0 = time.perf_counter()
+        decision = self.controller.step(x0, goal_ned_m, intruders)
+        step_ms = (time.perf_counter() - t0) * 1e3
+        overrun = self.deadline_ms is not None and step_ms > self.deadline_ms
+        if overrun:
+            self.overruns += 1
+            decision = self.controller.fallback()
+        self.solve_ms.append(decision.plan.solve_ms)
+        self.u_applied = decision.u
+        self.ticks += 1
+        nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)
+        return Tick(x0, intruders, decision, step_ms, overrun, nearest)
+
+
+def attitude_command(u: np.ndarray, model_hover_thrust: float, vehicle_hover_thrust: float):
+    """(roll_deg, pitch_deg, yaw_deg, thrust 0..1) for the vehicle: the model's normalized thrust
+    (1 = max thrust) rescaled so that the model's hover is the vehicle's ``MPC_THR_HOVER``."""
+    thrust = float(np.clip(u[2] * vehicle_hover_thrust / model_hover_thrust, 0.0, 1.0))
+    return math.degrees(float(u[0])), math.degrees(float(u[1])), 0.0, thrust
