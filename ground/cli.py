@@ -165,6 +165,28 @@ def _add_traffic(sub) -> None:
     p.set_defaults(func=traffic.main)
 
 
+def _add_scenario(sub) -> None:
+    from ground import scenario_cli
+
+    p = sub.add_parser(
+        "scenario", help="the paper's experiments: list, run one, or run them all into a report",
+        description="Scripted encounters from configs/scenarios/ (the paper's section IV), flown in lockstep "
+                    "faster than real time (--mode fast) or over the real processes (--mode sitl).")
+    scenario_cli.add_arguments(p)
+    p.set_defaults(func=_scenario)
+
+
+def _scenario(args) -> int:
+    from ground import scenario_cli
+    from ground.stack import StackError
+
+    try:
+        return scenario_cli.main(args)
+    except StackError as e:
+        print(f"cmpc scenario: {e}", file=sys.stderr)
+        return 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cmpc",
@@ -172,7 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_sitl, _add_fc, _add_router, _add_traffic, _add_model, _add_solve, _add_identify, _add_bench):
+    for add in (_add_sitl, _add_fc, _add_router, _add_traffic, _add_scenario, _add_model, _add_solve, _add_identify,
+                _add_bench):
         add(sub)
     return parser
 

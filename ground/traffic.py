@@ -84,14 +84,16 @@ def _num(spec: dict, key: str, default, lo: float, hi: float, where: str) -> flo
     return float(value)
 
 
-def intruder_from_spec(spec: dict, where: str, base_dir: Path | None = None, names=None) -> Aircraft:
+def intruder_from_spec(spec: dict, where: str, base_dir: Path | None = None, names=None,
+                       offset_ned_m=(0.0, 0.0, 0.0)) -> Aircraft:
     """One aircraft from a flat table (scenario entry or command-line options).
 
     ``names`` maps a key to how the user wrote it (``--speed`` for ``speed_m_s`` on the command
-    line); by default errors say ``<where>.<key>``.
+    line); by default errors say ``<where>.<key>``. Every position of the spec (and of its
+    waypoint or replay file) is taken relative to ``offset_ned_m``.
     """
     try:
-        return _from_spec(spec, where, base_dir)
+        return _from_spec(spec, where, base_dir, np.asarray(offset_ned_m, float))
     except _Field as e:
         label = names.get(e.key, e.key) if names else f"{where}.{e.key}"
         raise TrafficError(f"{label}: {e.message}") from None
@@ -102,7 +104,7 @@ class _Field(Exception):  # noqa: N818 - internal: carries the key, becomes a Tr
         self.key, self.message = key, message
 
 
-def _from_spec(spec: dict, where: str, base_dir: Path | None) -> Aircraft:
+def _from_spec(spec: dict, where: str, base_dir: Path | None, offset: np.ndarray) -> Aircraft:
     behavior = spec.get("behavior")
     if behavior not in BEHAVIORS:
         raise _Field("behavior", f"expected one of {', '.join(BEHAVIORS)}, got {behavior!r}")
@@ -120,13 +122,17 @@ def _from_spec(spec: dict, where: str, base_dir: Path | None) -> Aircraft:
     max_speed = _num(spec, "max_speed_m_s", 2.0, 0.01, 100.0, where)
     speed = _num(spec, "speed_m_s", max_speed, 0.01, 100.0, where) if "speed_m_s" in spec else max_speed
     max_speed = max(max_speed, speed)
+
+    def pos(key: str) -> np.ndarray:
+        return _ned(spec[key], key) + offset
+
     if behavior == "line":
-        b = Line(_ned(spec["from"], "from"), _ned(spec["to"], "to"), speed,
+        b = Line(pos("from"), pos("to"), speed,
                  _num(spec, "start_delay_s", 0.0, 0.0, 3600.0, where))
         start = b.start
     elif behavior == "divert":
-        b = Divert(_ned(spec["from"], "from"), _ned(spec["to"], "to"), speed,
-                   _num(spec, "divert_at_s", 0.0, 0.0, 3600.0, where), _ned(spec["divert_to"], "divert_to"),
+        b = Divert(pos("from"), pos("to"), speed,
+                   _num(spec, "divert_at_s", 0.0, 0.0, 3600.0, where), pos("divert_to"),
                    _num(spec, "start_delay_s", 0.0, 0.0, 3600.0, where))
         start = b.start
     elif behavior == "pursuit":
@@ -134,16 +140,16 @@ def _from_spec(spec: dict, where: str, base_dir: Path | None) -> Aircraft:
             target = wire.check_id(spec["target"])
         except ValueError as e:
             raise _Field("target", str(e)) from None
-        b = Pursuit(target, _ned(spec["from"], "from"), max_speed)
+        b = Pursuit(target, pos("from"), max_speed)
         start = b.start
     elif behavior == "hold":
-        b = Hold(_ned(spec["at"], "at"), max_speed)
+        b = Hold(pos("at"), max_speed)
         start = b.at
     elif behavior == "waypoints":
-        b = Waypoints(_read_waypoints(_path(spec["file"], base_dir), speed))
+        b = Waypoints([(p + offset, v) for p, v in _read_waypoints(_path(spec["file"], base_dir), speed)])
         start = b.points[0][0]
     else:
-        b = Replay(_read_replay(_path(spec["file"], base_dir)))
+        b = Replay([(t, p + offset, v) for t, p, v in _read_replay(_path(spec["file"], base_dir))])
         start = b.pos[0]
     shaping = Shaping(_num(spec, "pos_noise_m", 0.0, 0.0, 100.0, where),
                       _num(spec, "vel_noise_m_s", 0.0, 0.0, 100.0, where),
@@ -190,20 +196,71 @@ def _read_replay(path: Path) -> list:
     return rows
 
 
-def aircraft_from_scenario(path: str | Path) -> list[Aircraft]:
+def aircraft_from_scenario(path: str | Path, doc: dict | None = None) -> list[Aircraft]:
+    """The ``[[intruders]]`` of a scenario file; positions are relative to ``[scenario] base_ned_m``
+    when the file has one (a scenario of `cmpc scenario`), else to the field origin."""
     path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise TrafficError(f"{path}: {e}") from None
+    if doc is None:
+        try:
+            doc = tomllib.loads(path.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise TrafficError(f"{path}: {e}") from None
     entries = doc.get("intruders")
     if not isinstance(entries, list) or not entries:
         raise TrafficError(f"{path}: expected one or more [[intruders]] tables")
-    out = [intruder_from_spec(e, f"{path}: intruders[{i}]", path.parent) for i, e in enumerate(entries)]
+    base = doc.get("scenario", {}).get("base_ned_m", (0.0, 0.0, 0.0)) if isinstance(doc.get("scenario"), dict) \
+        else (0.0, 0.0, 0.0)
+    try:
+        offset = _ned(base, "base_ned_m")
+    except _Field as e:
+        raise TrafficError(f"{path}: scenario.base_ned_m: {e.message}") from None
+    out = [intruder_from_spec(e, f"{path}: intruders[{i}]", path.parent, offset_ned_m=offset)
+           for i, e in enumerate(entries)]
     ids = [a.intruder.id for a in out]
     if len(set(ids)) != len(ids):
         raise TrafficError(f"{path}: intruder ids must be unique, got {ids}")
     return out
+
+
+class TrafficSim:
+    """The aircraft flown on a fixed STEP_S step, each broadcasting at its own rate. Pure (time
+    passed in), so `cmpc traffic` and the lockstep scenario runner fly the same traffic."""
+
+    def __init__(self, aircraft: list[Aircraft]):
+        self.aircraft = aircraft
+
+    @property
+    def target_ids(self) -> set[str]:
+        """Aircraft that some intruder pursues (their broadcasts must be fed to :meth:`step`)."""
+        return {a.intruder.behavior.target_id for a in self.aircraft if isinstance(a.intruder.behavior, Pursuit)}
+
+    def step(self, t_s: float, targets: dict[str, np.ndarray]) -> list[tuple[Aircraft, np.ndarray, np.ndarray]]:
+        """The reports due at ``t_s`` (aircraft, pos, vel), then every aircraft advanced by STEP_S;
+        ``targets`` holds the latest broadcast position of each pursued aircraft."""
+        reports = []
+        for a in self.aircraft:
+            if t_s + 1e-9 >= a.reports / a.rate_hz:
+                a.broadcast.offer(t_s, a.intruder.pos, a.intruder.vel)
+                a.reports += 1
+            reports.extend((a, pos, vel) for _, pos, vel in a.broadcast.due(t_s))
+            a.intruder.step(t_s, STEP_S, targets.get(getattr(a.intruder.behavior, "target_id", None)))
+        return reports
+
+    def totals(self) -> tuple[int, int]:
+        return sum(a.broadcast.sent for a in self.aircraft), sum(a.broadcast.dropped for a in self.aircraft)
+
+
+def encode_report(a: Aircraft, pos, vel, t_us: int, origin: Origin, ns: str,
+                  fleet_key: bytes | None = None) -> tuple[str, bytes]:
+    """(key, payload) of one broadcast at ``t_us`` (kept strictly increasing per sender)."""
+    t_us = max(int(t_us), a.last_t_us + 1)
+    lat, lon, alt = ned_to_geodetic(pos, origin)
+    s = a.broadcast.shaping
+    state = wire.TrafficState(a.intruder.id, t_us, lat, lon, alt, tuple(float(v) for v in vel),
+                              a.intruder.radius_m, s.pos_noise_m, s.pos_noise_m, s.vel_noise_m_s, a.seq)
+    a.seq += 1
+    a.last_t_us = t_us
+    return wire.traffic_key(ns, a.intruder.id), state.encode(fleet_key)
 
 
 class TrafficProcess:
@@ -211,10 +268,15 @@ class TrafficProcess:
 
     def __init__(self, aircraft: list[Aircraft], bus: ZenohBus, origin: Origin, duration_s: float | None,
                  fleet_key: bytes | None = None):
-        self.aircraft, self.bus, self.origin = aircraft, bus, origin
+        self.sim = TrafficSim(aircraft)
+        self.bus, self.origin = bus, origin
         self.duration_s, self.fleet_key = duration_s, fleet_key
         self._targets: dict[str, np.ndarray] = {}
         self._stop = threading.Event()
+
+    @property
+    def aircraft(self) -> list[Aircraft]:
+        return self.sim.aircraft
 
     def stop(self, *_args) -> None:
         self._stop.set()
@@ -225,8 +287,7 @@ class TrafficProcess:
             self._targets[state.id] = geodetic_to_ned(state.lat_deg, state.lon_deg, state.alt_m, self.origin)
 
     def run(self) -> tuple[int, int]:
-        targets = {a.intruder.behavior.target_id for a in self.aircraft if isinstance(a.intruder.behavior, Pursuit)}
-        for target in targets:
+        for target in self.sim.target_ids:
             self.bus.subscribe(wire.traffic_key(self.bus.ns, target), self._on_target)
         t0 = time.monotonic()
         next_progress = PROGRESS_S
@@ -235,34 +296,16 @@ class TrafficProcess:
             t_s = step * STEP_S
             if self.duration_s is not None and t_s >= self.duration_s:
                 break
-            for a in self.aircraft:
-                if t_s + 1e-9 >= a.reports / a.rate_hz:
-                    a.broadcast.offer(t_s, a.intruder.pos, a.intruder.vel)
-                    a.reports += 1
-                for _, pos, vel in a.broadcast.due(t_s):
-                    self._publish(a, pos, vel)
-                target = self._targets.get(getattr(a.intruder.behavior, "target_id", None))
-                a.intruder.step(t_s, STEP_S, target)
+            for a, pos, vel in self.sim.step(t_s, dict(self._targets)):
+                self.bus.put(*encode_report(a, pos, vel, int(time.time() * 1e6), self.origin, self.bus.ns,
+                                            self.fleet_key))
             if t_s >= next_progress:
-                sent, dropped = self.totals()
+                sent, dropped = self.sim.totals()
                 log.info("t=%.0f s: %d aircraft, sent %d, dropped %d", t_s, len(self.aircraft), sent, dropped)
                 next_progress += PROGRESS_S
             step += 1
             self._stop.wait(max(0.0, t0 + step * STEP_S - time.monotonic()))
-        return self.totals()
-
-    def totals(self) -> tuple[int, int]:
-        return sum(a.broadcast.sent for a in self.aircraft), sum(a.broadcast.dropped for a in self.aircraft)
-
-    def _publish(self, a: Aircraft, pos, vel) -> None:
-        t_us = max(int(time.time() * 1e6), a.last_t_us + 1)
-        lat, lon, alt = ned_to_geodetic(pos, self.origin)
-        s = a.broadcast.shaping
-        state = wire.TrafficState(a.intruder.id, t_us, lat, lon, alt, tuple(float(v) for v in vel),
-                                  a.intruder.radius_m, s.pos_noise_m, s.pos_noise_m, s.vel_noise_m_s, a.seq)
-        self.bus.put(wire.traffic_key(self.bus.ns, a.intruder.id), state.encode(self.fleet_key))
-        a.seq += 1
-        a.last_t_us = t_us
+        return self.sim.totals()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

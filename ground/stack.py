@@ -1,0 +1,288 @@
+"""`cmpc scenario run --mode sitl`: the real stack as processes, supervised.
+
+    cmpc router  <-  cmpc sitl --airborne  <-MAVLink->  cmpc fc  <-Zenoh->  cmpc traffic
+                                   | GCS link                      | traffic/*/state
+                                   v                               v
+                      this process: .tlog recorder        traffic recorder, goal sender
+
+Start-up: the vehicle spawns in Hold at the ownship's start; `cmpc fc` takes it over and holds
+there; then `cmpc traffic` starts, and its first report is t = 0 of the encounter, when the goal is
+sent over Zenoh (as a ground station re-tasks a vehicle). Shut-down: SIGTERM in reverse order,
+each process waited for (killed after a timeout and reported); ports are released with them.
+The trajectory comes from the controller's per-tick log and the recorded broadcasts.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fc import wire
+from fc.bus import ZenohBus
+from fc.frames import Origin, geodetic_to_ned
+from ground.metrics import Trajectory, goal_held_since
+from ground.ports import free_udp_ports
+from ground.scenario import Scenario, Variant
+
+log = logging.getLogger("cmpc.scenario")
+OWN_ID = "ownship-0"
+START_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 10.0
+
+
+class StackError(RuntimeError):
+    """A part of the stack failed; the message says which and where its log is."""
+
+
+@dataclass
+class SitlRun:
+    trajectory: Trajectory
+    tlog: Path
+    exit_codes: dict[str, int | None] = field(default_factory=dict)
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Processes:
+    """Started processes, stopped in reverse order however the run ends."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.procs: list[tuple[str, subprocess.Popen, object]] = []
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        out = open(self.log_dir / f"{name}.log", "w")
+        proc = subprocess.Popen([sys.executable, "-m", "ground.cli", *args], stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+        self.procs.append((name, proc, out))
+        return proc
+
+    def check_alive(self) -> None:
+        for name, proc, _ in self.procs:
+            if proc.poll() is not None:
+                raise StackError(f"cmpc {name} exited early with code {proc.returncode}; "
+                                 f"see {self.log_dir / (name + '.log')}")
+
+    def stop_all(self) -> dict[str, int | None]:
+        codes = {}
+        for name, proc, out in reversed(self.procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                codes[name] = proc.wait(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                codes[name] = None  # did not stop on SIGTERM: a failure
+                log.error("cmpc %s did not stop within %.0f s of SIGTERM: killed", name, STOP_TIMEOUT_S)
+            out.close()
+        self.procs.clear()
+        return codes
+
+
+class _GcsRecorder(threading.Thread):
+    """A pymavlink ground link on the vehicle's GCS port, writing every message to a .tlog."""
+
+    def __init__(self, port: int, path: Path):
+        super().__init__(daemon=True)
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+        self.conn.setup_logfile(str(path))
+        self.messages = 0
+        self._stop = threading.Event()
+
+    def run(self) -> None:
+        while not self._stop.is_set():
+            if self.conn.recv_match(blocking=True, timeout=0.1) is not None:
+                self.messages += 1
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.join(timeout=2.0)
+        self.conn.close()
+
+
+class _TrafficRecorder:
+    """Every intruder broadcast (decoded, in local NED) and the time of the first."""
+
+    def __init__(self, bus: ZenohBus, origin: Origin, ids: set[str], path: Path):
+        self.origin, self.ids = origin, ids
+        self.rows: list[tuple[int, str, np.ndarray, np.ndarray]] = []
+        self.rejected = 0
+        self._lock = threading.Lock()
+        self._file = open(path, "w", buffering=1)
+        self.first = threading.Event()
+        bus.subscribe(wire.traffic_selector(bus.ns), self._on)
+
+    def _on(self, key: str, payload: bytes) -> None:
+        state = wire.decode_traffic(payload, wire.id_from_key(key))
+        if not state:
+            self.rejected += 1
+            return
+        if state.id not in self.ids:
+            return  # the ownship's own broadcast
+        pos = geodetic_to_ned(state.lat_deg, state.lon_deg, state.alt_m, self.origin)
+        vel = np.array(state.vel_ned_m_s, float)
+        with self._lock:
+            self.rows.append((state.t_us, state.id, pos, vel))
+            self._file.write(json.dumps({"t_us": state.t_us, "id": state.id, "pos_ned_m": pos.tolist(),
+                                         "vel_ned_m_s": vel.tolist(), "radius_m": state.radius_m}) + "\n")
+        self.first.set()
+
+    def snapshot(self) -> list:
+        with self._lock:
+            return list(self.rows)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin | None = None,
+             progress=None) -> SitlRun:
+    """Fly ``scn`` over the real process stack; raises :class:`StackError` if any part fails."""
+    origin = origin or Origin.load()
+    logs = out_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    fc_log, tlog = out_dir / "fc.jsonl", out_dir / "flight.tlog"
+    aircraft = scn.aircraft()
+    ids = {a.intruder.id for a in aircraft}
+    radii = {a.intruder.id: a.intruder.radius_m for a in aircraft}
+    ns = f"scn-{uuid.uuid4().hex[:10]}"
+    zport = _free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    off_to, off_bind, gcs_to, gcs_bind = free_udp_ports(4)
+    origin_arg = f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
+    start = ",".join(repr(float(v)) for v in scn.start_ned_m)
+    procs = _Processes(logs)
+    bus = gcs = recorder = None
+    codes: dict[str, int | None] = {}
+    try:
+        procs.start("router", "router", "--listen", endpoint)
+        _wait(lambda: _listening(zport), 15.0, "cmpc router to listen", procs)
+        gcs = _GcsRecorder(gcs_to, tlog)
+        gcs.start()
+        procs.start("sitl", "sitl", "--airborne", "--spawn", start, "--origin", origin_arg,
+                    "--offboard-port", str(off_to), "--offboard-bind-port", str(off_bind),
+                    "--gcs-port", str(gcs_to), "--gcs-bind-port", str(gcs_bind))
+        bus = ZenohBus(ns, "peer", [endpoint], ["tcp/127.0.0.1:0"])
+        bus.open()
+        recorder = _TrafficRecorder(bus, origin, ids, out_dir / "traffic.jsonl")
+        procs.start("fc", "fc", "--mavlink", f"udpin://127.0.0.1:{off_to}", "--goal", start,
+                    "--controller", variant.controller, "--contingency", variant.contingency, "--id", OWN_ID,
+                    "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg, "--log", str(fc_log))
+        _wait(lambda: any(r["mode"] == "OFFBOARD" for r in _read_ticks(fc_log)), START_TIMEOUT_S,
+              "cmpc fc to fly the vehicle in OFFBOARD", procs)
+        procs.start("traffic", "traffic", "--scenario", str(scn.path), "--ns", ns, "--zenoh-connect", endpoint,
+                    "--origin", origin_arg, "--duration", f"{scn.duration_s + 5.0:g}")
+        _wait(recorder.first.is_set, START_TIMEOUT_S, "the first intruder broadcast", procs)
+        t0_us = min(r[0] for r in recorder.snapshot())
+        goal = wire.GoalMessage(OWN_ID, int(time.time() * 1e6), tuple(float(v) for v in scn.goal_ned_m))
+        bus.put(wire.goal_key(ns, OWN_ID), goal.encode())
+        t_end = time.monotonic() + scn.duration_s
+        while time.monotonic() < t_end:
+            procs.check_alive()
+            time.sleep(0.2)
+            elapsed = scn.duration_s - (t_end - time.monotonic())
+            if progress is not None:
+                progress(min(elapsed / scn.duration_s, 1.0))
+            if scn.stop_when_goal_held_s is not None:
+                traj = _trajectory(_read_ticks(fc_log), recorder.snapshot(), t0_us, radii, sorted(ids))
+                held = goal_held_since(traj) if len(traj) else None
+                if held is not None and traj.t_s[-1] - held >= scn.stop_when_goal_held_s:
+                    break
+    finally:
+        codes = procs.stop_all()
+        if gcs is not None:
+            gcs.stop()
+        if bus is not None:
+            bus.close()
+        if recorder is not None:
+            recorder.close()
+    failed = {n: c for n, c in codes.items() if c != 0}
+    if failed:
+        raise StackError("processes failed: " + ", ".join(f"cmpc {n} exit {c}" for n, c in failed.items())
+                         + f"; logs in {logs}")
+    traj = _trajectory(_read_ticks(fc_log), recorder.snapshot(), t0_us, radii, sorted(ids))
+    end = scn.duration_s + 1e-9
+    if scn.stop_when_goal_held_s is not None:
+        held = goal_held_since(traj)
+        if held is not None:
+            end = min(end, held + scn.stop_when_goal_held_s + 1e-9)
+    return SitlRun(_cut(traj, end), tlog, codes)
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _wait(predicate, timeout_s: float, what: str, procs: _Processes) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        procs.check_alive()
+        if time.monotonic() > deadline:
+            raise StackError(f"timed out after {timeout_s:.0f} s waiting for {what}; logs in {procs.log_dir}")
+        time.sleep(0.05)
+
+
+def _read_ticks(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            break  # a line being written
+    return rows
+
+
+def _trajectory(ticks: list[dict], reports: list, t0_us: int, radii: dict[str, float],
+                ids: list[str]) -> Trajectory:
+    """One sample per controller tick from t0 on; intruders interpolated from their broadcasts."""
+    ticks = [r for r in ticks if r["t_us"] >= t0_us]
+    t_us = np.array([r["t_us"] for r in ticks], float)
+    n, m = len(ticks), len(ids)
+    ipos, ivel = np.full((n, m, 3), math.nan), np.full((n, m, 3), math.nan)
+    for j, i in enumerate(ids):
+        rep = sorted((r for r in reports if r[1] == i), key=lambda r: r[0])
+        if not rep:
+            continue
+        rt = np.array([r[0] for r in rep], float)
+        for d in range(3):
+            ipos[:, j, d] = np.interp(t_us, rt, [r[2][d] for r in rep], left=math.nan)
+            ivel[:, j, d] = np.interp(t_us, rt, [r[3][d] for r in rep], left=math.nan)
+
+    def arr(key):
+        return np.array([r[key] for r in ticks], float).reshape(n, -1)
+
+    return Trajectory((t_us - t0_us) * 1e-6, arr("pos_ned_m"), arr("vel_ned_m_s"), arr("goal_ned_m"), list(ids),
+                      np.array([radii[i] for i in ids]), ipos, ivel, np.ones(n, bool), arr("u0"),
+                      np.array([r["solve_ms"] for r in ticks], float), [r["status"] for r in ticks],
+                      [r["fallback"] or "" for r in ticks], [r["mode"] for r in ticks])
+
+
+def _cut(traj: Trajectory, end_s: float) -> Trajectory:
+    k = traj.t_s <= end_s
+    idx = np.flatnonzero(k)
+    return Trajectory(traj.t_s[k], traj.own_pos[k], traj.own_vel[k], traj.goal[k], traj.intruder_ids,
+                      traj.intruder_radius_m, traj.intruder_pos[k], traj.intruder_vel[k], traj.tick[k], traj.u[k],
+                      traj.solve_ms[k], [traj.status[i] for i in idx], [traj.fallback[i] for i in idx],
+                      [traj.mode[i] for i in idx])
