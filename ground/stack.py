@@ -106,15 +106,15 @@ class _GcsRecorder(threading.Thread):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
         self.conn.setup_logfile(str(path))
         self.messages = 0
-        self._stop = threading.Event()
+        self._halt = threading.Event()
 
     def run(self) -> None:
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             if self.conn.recv_match(blocking=True, timeout=0.1) is not None:
                 self.messages += 1
 
     def stop(self) -> None:
-        self._stop.set()
+        self._halt.set()
         self.join(timeout=2.0)
         self.conn.close()
 
@@ -161,6 +161,8 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     logs = out_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     fc_log, tlog = out_dir / "fc.jsonl", out_dir / "flight.tlog"
+    for stale in (fc_log, tlog, out_dir / "traffic.jsonl"):  # a previous run's files must not be read as ours
+        stale.unlink(missing_ok=True)
     aircraft = scn.aircraft()
     ids = {a.intruder.id for a in aircraft}
     radii = {a.intruder.id: a.intruder.radius_m for a in aircraft}
@@ -203,7 +205,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
             if progress is not None:
                 progress(min(elapsed / scn.duration_s, 1.0))
             if scn.stop_when_goal_held_s is not None:
-                traj = _trajectory(_read_ticks(fc_log), recorder.snapshot(), t0_us, radii, sorted(ids))
+                traj = _trajectory(_read_ticks(fc_log), recorder.snapshot(), t0_us, radii, sorted(ids), scn.goal_ned_m)
                 held = goal_held_since(traj) if len(traj) else None
                 if held is not None and traj.t_s[-1] - held >= scn.stop_when_goal_held_s:
                     break
@@ -219,7 +221,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     if failed:
         raise StackError("processes failed: " + ", ".join(f"cmpc {n} exit {c}" for n, c in failed.items())
                          + f"; logs in {logs}")
-    traj = _trajectory(_read_ticks(fc_log), recorder.snapshot(), t0_us, radii, sorted(ids))
+    traj = _trajectory(_read_ticks(fc_log), recorder.snapshot(), t0_us, radii, sorted(ids), scn.goal_ned_m)
     end = scn.duration_s + 1e-9
     if scn.stop_when_goal_held_s is not None:
         held = goal_held_since(traj)
@@ -254,9 +256,10 @@ def _read_ticks(path: Path) -> list[dict]:
     return rows
 
 
-def _trajectory(ticks: list[dict], reports: list, t0_us: int, radii: dict[str, float],
-                ids: list[str]) -> Trajectory:
-    """One sample per controller tick from t0 on; intruders interpolated from their broadcasts."""
+def _trajectory(ticks: list[dict], reports: list, t0_us: int, radii: dict[str, float], ids: list[str],
+                goal_ned_m: np.ndarray) -> Trajectory:
+    """One sample per controller tick from t0 on; intruders interpolated from their broadcasts. The
+    goal is the scenario's from t0 on (the controller's log shows it a tick later)."""
     ticks = [r for r in ticks if r["t_us"] >= t0_us]
     t_us = np.array([r["t_us"] for r in ticks], float)
     n, m = len(ticks), len(ids)
@@ -271,10 +274,10 @@ def _trajectory(ticks: list[dict], reports: list, t0_us: int, radii: dict[str, f
             ivel[:, j, d] = np.interp(t_us, rt, [r[3][d] for r in rep], left=math.nan)
 
     def arr(key):
-        return np.array([r[key] for r in ticks], float).reshape(n, -1)
+        return np.array([r[key] for r in ticks], float).reshape(n, 3)
 
-    return Trajectory((t_us - t0_us) * 1e-6, arr("pos_ned_m"), arr("vel_ned_m_s"), arr("goal_ned_m"), list(ids),
-                      np.array([radii[i] for i in ids]), ipos, ivel, np.ones(n, bool), arr("u0"),
+    return Trajectory((t_us - t0_us) * 1e-6, arr("pos_ned_m"), arr("vel_ned_m_s"), np.tile(goal_ned_m, (n, 1)),
+                      list(ids), np.array([radii[i] for i in ids]), ipos, ivel, np.ones(n, bool), arr("u0"),
                       np.array([r["solve_ms"] for r in ticks], float), [r["status"] for r in ticks],
                       [r["fallback"] or "" for r in ticks], [r["mode"] for r in ticks])
 

@@ -32,6 +32,7 @@ from fc.cmpc.qp import FACETS, N_FACETS, QpLayout, QpResult, QpSolver, facet_of
 EXACT_NODE_EPS = 1e-5     # OSQP tolerance of branch-and-bound nodes (the winner is re-solved, polished)
 FEASIBILITY_TOL_M = 1e-3  # an obstacle row counts as met within this (OSQP's accuracy, in metres)
 ACTIVE_TOL_M = 1e-3       # ...and as active (binding) within this
+TIE_TOLERANCE = 0.01      # fast: plans within 1 % of the best cost tie; the higher one wins (see _better)
 
 
 def reachability_margin(model: LinearModel) -> float:
@@ -215,6 +216,22 @@ class CmpcSolver:
         rhs = np.einsum("kjtd,fd->kjtf", preds[:, :, 1:], FACETS) + radii[None, :, 1:, None]
         return _Prepared(lay, q, const, lo, hi, preds, radii, rhs, r0, np.asarray(margin, float), x_ref, u_ref)
 
+    def first_step_slack(self, problem: Problem) -> np.ndarray:
+        """(K_obs, n) metres: for each obstacle horizon and intruder, how far beyond its radius the
+        best facet can be reached at t = 1 with any input (the measured state fixes most of the first
+        step). Negative: no plan exists, whatever the facets -- known without a QP."""
+        prep = self.prepare(problem)
+        n = prep.layout.n_intruders
+        if not n:
+            return np.zeros((len(self.obstacle_horizons), 0))
+        m = self.model
+        drift = (m.A @ problem.x0 + m.c)[POS]                     # p_1 with u0 = 0
+        bp = m.B[POS]
+        mid, half = (m.u_max + m.u_min) / 2, (m.u_max - m.u_min) / 2
+        best = FACETS @ (drift + bp @ mid) + np.abs(FACETS @ bp) @ half   # (8,) max of a_f . p_1
+        # rhs[k, j, 0, f] = a_f . o_{k,j,1} + R_{j,1}
+        return (best[None, None, :] - prep.rhs[:, :, 0, :]).max(axis=2)
+
     # --- fast -------------------------------------------------------------------------------
 
     def solve_fast(self, problem: Problem, previous: Plan | None = None, explore: str | int = "all") -> Plan:
@@ -285,13 +302,29 @@ class CmpcSolver:
             if margins.size and margins.min() < -FEASIBILITY_TOL_M:
                 return
             cost = res.obj + prep.const
-            if search.best is None or cost < search.best[0]:
+            if self._better(prep, cost, res.x, search.best):
                 search.best = (cost, facets, res)
             pos = self._positions(prep.layout, res.x)
             settled = facet_of(pos[:, None, :, :] - prep.predictions[:, :, 1:])
             if np.array_equal(settled, facets):
                 return
             facets = settled
+
+    def _better(self, prep: _Prepared, cost: float, z: np.ndarray, best) -> bool:
+        """Lower cost wins; near-equal costs (a symmetric encounter: over or under, left or right
+        cost the same in the linear model) go to the plan that climbs more, so that the choice is
+        a fixed convention, not numerical noise -- and the same in every run of an encounter."""
+        if best is None:
+            return True
+        tol = TIE_TOLERANCE * max(abs(best[0]), 1e-9)
+        if abs(cost - best[0]) > tol:
+            return cost < best[0]
+        lay = prep.layout
+
+        def height(zz):  # mean altitude (-down) of the obstacle horizons' paths
+            return -float(self._positions(lay, zz)[..., 2].mean())
+
+        return height(z) > height(best[2].x) + 1e-3
 
     def _alternatives(self, problem: Problem, prep: _Prepared, base_z):
         """Facet assignments from a path (each step on the side the path is on: the best plan so
