@@ -19,6 +19,7 @@ import logging
 import math
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -104,18 +105,26 @@ class _GcsRecorder(threading.Thread):
         from pymavlink import mavutil
 
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
-        self.conn.setup_logfile(str(path))
+        self.file = open(path, "wb")
         self.messages = 0
         self._halt = threading.Event()
 
     def run(self) -> None:
+        next_flush = time.monotonic() + 1.0
         while not self._halt.is_set():
-            if self.conn.recv_match(blocking=True, timeout=0.1) is not None:
+            msg = self.conn.recv_match(blocking=True, timeout=0.1)
+            if msg is not None and msg.get_type() != "BAD_DATA":
+                # .tlog: each message as received, after its UNIX time in microseconds (big-endian)
+                self.file.write(struct.pack(">Q", int(time.time() * 1e6)) + msg.get_msgbuf())
                 self.messages += 1
+            if time.monotonic() >= next_flush:  # a killed run loses at most the last second
+                self.file.flush()
+                next_flush += 1.0
 
     def stop(self) -> None:
         self._halt.set()
         self.join(timeout=2.0)
+        self.file.close()
         self.conn.close()
 
 

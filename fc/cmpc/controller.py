@@ -95,14 +95,10 @@ class Controller:
         else:
             explore = "none"
         self._ticks += 1
-        slack = self.solver.first_step_slack(problem)
-        if slack.size and slack.min() < 0.0:  # infeasible at t = 1 whatever the facets: no QP can help
-            plan = None
-        else:
-            plan = self.solver.solve_fast(problem, prev if self._since_previous == 0 else None, explore)
-            if plan.found and self._valid(plan.u0):
-                self._previous, self._since_previous = plan, 0
-                return Decision(self._clip(plan.u0), plan, None)
+        plan = self.solver.solve_fast(problem, prev if self._since_previous == 0 else None, explore)
+        if plan.found and self._valid(plan.u0):
+            self._previous, self._since_previous = plan, 0
+            return Decision(self._clip(plan.u0), plan, None)
         recovery = self._recover(problem)
         if recovery is not None:
             return recovery
@@ -116,11 +112,7 @@ class Controller:
         own = problem.x0[:3]
         d0 = [float(np.abs(own - i.pos_ned_m).sum()) for i in problem.intruders]
         for fraction in RECOVERY_FRACTIONS:  # give up as little distance as the vehicle can
-            capped = replace(problem, radius_caps=tuple(fraction * d for d in d0))
-            slack = self.solver.first_step_slack(capped)
-            if slack.size and slack.min() < 0.0:
-                continue  # this share of the distance cannot be kept even for one step
-            plan = self.solver.solve_fast(capped, None, "all")
+            plan = self.solver.solve_fast(replace(problem, radius_caps=tuple(fraction * d for d in d0)), None, "all")
             if plan.found and self._valid(plan.u0):
                 break
         else:

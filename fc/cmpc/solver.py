@@ -216,22 +216,6 @@ class CmpcSolver:
         rhs = np.einsum("kjtd,fd->kjtf", preds[:, :, 1:], FACETS) + radii[None, :, 1:, None]
         return _Prepared(lay, q, const, lo, hi, preds, radii, rhs, r0, np.asarray(margin, float), x_ref, u_ref)
 
-    def first_step_slack(self, problem: Problem) -> np.ndarray:
-        """(K_obs, n) metres: for each obstacle horizon and intruder, how far beyond its radius the
-        best facet can be reached at t = 1 with any input (the measured state fixes most of the first
-        step). Negative: no plan exists, whatever the facets -- known without a QP."""
-        prep = self.prepare(problem)
-        n = prep.layout.n_intruders
-        if not n:
-            return np.zeros((len(self.obstacle_horizons), 0))
-        m = self.model
-        drift = (m.A @ problem.x0 + m.c)[POS]                     # p_1 with u0 = 0
-        bp = m.B[POS]
-        mid, half = (m.u_max + m.u_min) / 2, (m.u_max - m.u_min) / 2
-        best = FACETS @ (drift + bp @ mid) + np.abs(FACETS @ bp) @ half   # (8,) max of a_f . p_1
-        # rhs[k, j, 0, f] = a_f . o_{k,j,1} + R_{j,1}
-        return (best[None, None, :] - prep.rhs[:, :, 0, :]).max(axis=2)
-
     # --- fast -------------------------------------------------------------------------------
 
     def solve_fast(self, problem: Problem, previous: Plan | None = None, explore: str | int = "all") -> Plan:

@@ -1,0 +1,141 @@
+"""`cmpc scenario`: scenario files, metrics, the lockstep fast mode, and one run over the real stack."""
+
+import json
+import math
+import subprocess
+
+import numpy as np
+import pytest
+
+from fc.cmpc.config import load_cmpc_config
+from ground import metrics, scenario
+from ground.lockstep import run_fast
+from ground.metrics import Trajectory
+from ground.scenario import ScenarioError
+from tests.zenoh_procs import CMPC
+
+PAPER = ("headon", "headon-divert", "hold-pass", "hold-ballistic", "hold-line")
+OWN_RADIUS = load_cmpc_config().ownship_radius_m
+
+
+def test_every_paper_scenario_is_there_and_valid():
+    names = {p.stem for p in scenario.available()}
+    assert set(PAPER) <= names
+    for name in PAPER:
+        s = scenario.load(name)
+        assert len(s.variants) == 2 and s.aircraft()
+    headon = scenario.load("headon")  # paper (x, y, z) -> N, E, D offsets from the airborne base point
+    assert headon.start_ned_m.tolist() == [0.0, 0.0, -10.0] and headon.goal_ned_m.tolist() == [2.0, 2.0, -10.0]
+    assert headon.aircraft()[0].intruder.pos.tolist() == [2.0, 2.0, -10.0]
+    divert = scenario.load("headon-divert").aircraft()[0].intruder.behavior
+    assert divert.divert_at_s == 1.0 and divert.divert_to.tolist() == [0.0, 0.0, -11.0]
+
+
+@pytest.mark.parametrize("name", PAPER)
+def test_the_cmpc_never_collides_in_fast_mode(name):
+    s = scenario.load(name)
+    for v in s.variants:
+        if v.controller != "cmpc":
+            continue
+        run = run_fast(s, v)
+        m = metrics.compute(run.trajectory, OWN_RADIUS, scenario=name, controller=v.slug, mode="fast")
+        assert not m["collided"], (v.slug, m)
+        assert m["min_separation_m"] > 0.6
+        assert m["duration_s"] <= s.duration_s + 1e-9
+        if s.stop_when_goal_held_s is not None:  # head-on: reaches and holds its goal
+            assert m["time_to_goal_s"] is not None and m["time_to_goal_s"] < s.duration_s
+
+
+def test_fast_mode_is_deterministic():
+    s = scenario.load("headon-divert")
+    a, b = (run_fast(s, s.variant("cmpc")).trajectory for _ in range(2))
+    assert len(a) == len(b)
+    np.testing.assert_array_equal(a.own_pos, b.own_pos)
+    np.testing.assert_array_equal(a.u, b.u)
+
+
+def _hand_made() -> Trajectory:
+    # Ownship: (0,0,0) -> (3,0,0) -> (3,4,0) at t = 0, 1, 2; goal (3,4,0); intruder still at (3,1,0), r 0.3.
+    own = np.array([[0.0, 0, 0], [3, 0, 0], [3, 4, 0]])
+    intr = np.array([[[3.0, 1, 0]]] * 3)
+    return Trajectory(np.array([0.0, 1, 2]), own, np.zeros((3, 3)), np.tile([3.0, 4, 0], (3, 1)), ["x"],
+                      np.array([0.3]), intr, np.zeros((3, 1, 3)), np.array([True, False, True]),
+                      np.zeros((3, 3)), np.array([2.0, math.nan, 4.0]), ["optimal", "", "fallback"],
+                      ["", "", "hover"], ["OFFBOARD"] * 3)
+
+
+def test_metrics_on_a_hand_made_trajectory():
+    m = metrics.compute(_hand_made(), 0.3, scenario="s", controller="c", mode="fast")
+    assert m["collided"] is False                      # nearest: 1 m at t = 1 (> 0.6)
+    assert m["min_separation_m"] == pytest.approx(1.0)
+    assert m["min_clearance_m"] == pytest.approx(0.4)
+    assert m["time_to_goal_s"] == 2.0
+    assert m["mean_goal_deviation_m"] == pytest.approx((5.0 + 4.0 + 0.0) / 3)
+    assert m["max_goal_deviation_m"] == pytest.approx(5.0)
+    assert m["path_length_m"] == pytest.approx(7.0)
+    assert m["solve_ms_p50"] == pytest.approx(3.0) and m["fallbacks"] == 1 and m["ticks"] == 2
+    assert m["duration_s"] == 2.0
+    close = _hand_made()
+    close.own_pos[1] = [3.0, 0.5, 0.0]                 # 0.5 m from the intruder: a collision
+    assert metrics.compute(close, 0.3, scenario="s", controller="c", mode="fast")["collided"] is True
+
+
+def test_trajectory_csv_round_trip(tmp_path):
+    t = _hand_made()
+    t.write_csv(tmp_path / "t.csv")
+    back = Trajectory.read_csv(tmp_path / "t.csv", {"x": 0.3})
+    np.testing.assert_allclose(back.own_pos, t.own_pos)
+    np.testing.assert_allclose(back.intruder_pos, t.intruder_pos)
+    assert back.fallback == t.fallback and back.tick.tolist() == t.tick.tolist()
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d.replace('duration_s = 10.0', 'duration_s = "ten"'), "scenario.duration_s"),
+    (lambda d: d.replace('[ownship]', '[ownship]\nspeed = 3'), "ownship.speed: unknown key"),
+    (lambda d: d.replace('goal = [2.0, 2.0, 0.0]', 'goal = [2.0, 2.0]'), "ownship.goal"),
+    (lambda d: d.replace('controller = "mpc"', 'controller = "pid"'), "controllers[0].controller"),
+    (lambda d: d.replace('speed_m_s = 1.0 ', 'speed_m_s = -1.0 '), "intruders[0].speed_m_s"),
+    (lambda d: d.replace('claim = "less-perturbed"', 'claim = "better"'), "scenario.claim"),
+])
+def test_bad_scenario_files_are_refused_naming_the_key(tmp_path, edit, message):
+    text = edit(scenario.resolve("headon").read_text())
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        scenario.load(str(path))
+
+
+def test_cli_run_writes_the_outputs_and_rejects_unknown_names(tmp_path):
+    out = tmp_path / "run"
+    r = subprocess.run([*CMPC, "scenario", "run", "hold-pass", "--out", str(out)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    keys = {"scenario", "controller", "mode", "collided", "min_separation_m", "time_to_goal_s",
+            "mean_goal_deviation_m", "max_goal_deviation_m", "path_length_m", "solve_ms_p50", "solve_ms_p99",
+            "fallbacks", "duration_s"}
+    assert keys <= set(m) and m["scenario"] == "hold-pass" and m["controller"] == "cmpc-ballistic"
+    assert (out / "trajectory.png").stat().st_size > 10_000
+    assert (out / "trajectory.csv").read_text().count("\n") == 1002  # header + t = 0 + 20 s at 50 Hz
+    bad = subprocess.run([*CMPC, "scenario", "run", "nowhere"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no scenario named 'nowhere'" in bad.stderr
+
+
+def test_headon_over_the_real_stack(tmp_path):
+    """`--mode sitl`: router, sitl, fc and traffic as processes; a clean run and its outputs."""
+    out = tmp_path / "sitl"
+    r = subprocess.run([*CMPC, "scenario", "run", "headon", "--mode", "sitl", "--out", str(out)],
+                       capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mode"] == "sitl" and m["time_to_goal_s"] is not None
+    assert not m["collided"], m
+    from pymavlink import mavutil
+
+    tlog = mavutil.mavlink_connection(str(out / "flight.tlog"))
+    types = set()
+    while (msg := tlog.recv_match()) is not None:
+        types.add(msg.get_type())
+    assert {"HEARTBEAT", "LOCAL_POSITION_NED"} <= types
+    for name in ("router", "sitl", "fc", "traffic"):
+        assert (out / "logs" / f"{name}.log").exists()
