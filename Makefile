@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: test bench lint clean
+.PHONY: demo test bench lint clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -14,6 +14,10 @@ $(PY):
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
+
+# The head-on encounter over the real processes (router, sitl, fc, traffic), CMPC, end to end.
+demo: $(STAMP)
+	$(VENV)/bin/cmpc scenario run headon --mode sitl --out runs/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -29,6 +29,13 @@ TABLE_KEYS = (("collided", "collided"), ("min_separation_m", "min sep. m"), ("ti
               ("path_length_m", "path m"), ("solve_ms_p50", "solve p50 ms"), ("solve_ms_p99", "solve p99 ms"),
               ("fallbacks", "fallbacks"))
 SETTLED_SPEED_M_S = 0.05  # "stationary": mean speed over the second half of the run below this
+LOOPING_SPEED_M_S = 0.1   # "loops": faster than this over the second half, and twice the other's
+
+
+CLAIM_TEXT = {"less-perturbed": "the CMPC is less perturbed and earlier to the goal than the MPC",
+              "smaller-goal-deviation": "the CMPC keeps a smaller mean deviation from its hold point than the MPC",
+              "loops": "with a ballistic contingency the vehicle keeps looping; with a constant-velocity one it "
+                       "comes to rest"}
 
 
 class Progress:
@@ -79,6 +86,8 @@ def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0
     figures.trajectory_png(out / "trajectory.png", traj, scn.base_ned_m, f"{scn.title}: {variant.label} ({mode})",
                            scn.figure_window_s)
     (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n")
+    (out / "report.md").write_text(f"# {scn.title} ({scn.paper}): {variant.label}, mode `{mode}`\n\n"
+                                   + table([m]) + "\n\n![trajectory](trajectory.png)\n")
     return m
 
 
@@ -101,27 +110,30 @@ def _cell(v) -> str:
     return str(v)
 
 
-def verdict(scn: Scenario, first: dict, second: dict) -> tuple[bool, str]:
-    """Whether the pair of runs supports the paper's claim for ``scn`` (second = the paper's better one)."""
+def verdict(scn: Scenario, first: dict, second: dict) -> tuple[str, str]:
+    """("supported" | "partly supported" | "not supported", why) for the paper's claim on ``scn``;
+    ``second`` is the run the paper says does better."""
     a, b = first, second
     if scn.claim == "less-perturbed":
         ta, tb = a["time_to_goal_s"], b["time_to_goal_s"]
-        earlier = tb is not None and (ta is None or tb < ta)
-        shorter = b["path_length_m"] < a["path_length_m"]
-        why = (f"time to goal {_cell(tb)} s vs {_cell(ta)} s ({'earlier' if earlier else 'not earlier'}); "
+        parts = (tb is not None and (ta is None or tb < ta), b["path_length_m"] < a["path_length_m"])
+        why = (f"time to goal {_cell(tb)} s vs {_cell(ta)} s ({'earlier' if parts[0] else 'not earlier'}); "
                f"path {b['path_length_m']:.2f} m vs {a['path_length_m']:.2f} m "
-               f"({'less' if shorter else 'not less'} perturbed)")
-        return earlier and shorter and not b["collided"], why
-    if scn.claim == "smaller-goal-deviation":
-        smaller = b["mean_goal_deviation_m"] < a["mean_goal_deviation_m"]
+               f"({'less' if parts[1] else 'not less'} perturbed)")
+    elif scn.claim == "smaller-goal-deviation":
+        parts = (b["mean_goal_deviation_m"] < a["mean_goal_deviation_m"],)
         why = (f"mean goal deviation {b['mean_goal_deviation_m']:.3f} m vs {a['mean_goal_deviation_m']:.3f} m; "
                f"returns to within 0.1 m of the goal {b['goal_crossings']} vs {a['goal_crossings']} times")
-        return smaller and not b["collided"], why
-    va, vb = a["mean_speed_second_half_m_s"], b["mean_speed_second_half_m_s"]
-    loops = vb > SETTLED_SPEED_M_S and va <= SETTLED_SPEED_M_S
-    why = (f"mean speed over the second half {vb:.3f} m/s (ballistic) vs {va:.3f} m/s (constant velocity); "
-           f"settled means below {SETTLED_SPEED_M_S} m/s")
-    return loops, why
+    else:
+        va, vb = a["mean_speed_second_half_m_s"], b["mean_speed_second_half_m_s"]
+        parts = (vb > LOOPING_SPEED_M_S and vb > 2 * va, va <= SETTLED_SPEED_M_S)
+        why = (f"mean speed over the second half: ballistic contingency {vb:.3f} m/s "
+               f"({'keeps moving' if parts[0] else 'does not keep moving'}), constant-velocity contingency "
+               f"{va:.3f} m/s ({'comes to rest' if parts[1] else 'does not come to rest'}; rest means below "
+               f"{SETTLED_SPEED_M_S} m/s)")
+    if b["collided"]:
+        return "not supported", why + "; and it collided"
+    return ("supported" if all(parts) else "partly supported" if any(parts) else "not supported"), why
 
 
 def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None) -> tuple[Path, list[dict]]:
@@ -146,9 +158,9 @@ def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None) -
             d = out / scn.name / v.slug
             trajs.append((v.label, metrics.Trajectory.read_csv(d / "trajectory.csv", radii)))
         figures.pair_png(out / f"{scn.name}.png", trajs, scn.base_ned_m, scn.figure_window_s)
-        ok, why = verdict(scn, pair[0], pair[-1])
+        status, why = verdict(scn, pair[0], pair[-1])
         sections.append(f"### {scn.title} ({scn.paper}: `{scn.name}`)\n\n"
-                        f"Claim ({scn.claim}): **{'supported' if ok else 'not supported'}** by this run: {why}.\n\n"
+                        f"Claim ({CLAIM_TEXT[scn.claim]}): **{status}** by this run: {why}.\n\n"
                         f"![{scn.name}]({scn.name}.png)\n\n"
                         f"Top: {scn.variants[0].label}; bottom: {scn.variants[-1].label}. "
                         f"The figure shows the first {scn.figure_window_s:g} s; a dot every 0.1 s.\n")
@@ -208,7 +220,8 @@ def main(args: argparse.Namespace) -> int:
         m = run_one(scn, variant, args.mode, out, args.seed, bar)
         bar.done()
         print(table([m]))
-        print(f"outputs in {out}/")
+        print(f"report: {out / 'report.md'} (metrics.json, trajectory.csv, trajectory.png"
+              + (", flight.tlog, logs/" if args.mode == "sitl" else "") + ")")
         return 0
     out = Path(args.out or f"runs/paper-{args.mode}")
     report, rows = paper(out, args.mode, args.seed, args.only)
