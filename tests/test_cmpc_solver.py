@@ -156,13 +156,17 @@ def test_infeasible_instance_falls_back_safely():
     s = solver("cmpc")
     assert s.solve_fast(inside).status == "infeasible"
     assert s.solve_exact(inside).status == "infeasible"
-    # Inside the avoidance region the controller plans not to get any closer, and says so.
+    # Inside the avoidance region the controller flies the least intrusion: out, never closer, and says so.
     ctl = Controller(BASE, "cmpc")
     d = ctl.step(inside.x0, inside.goal_ned_m, inside.intruders)
     assert d.fallback == "recovery" and d.plan.status == "fallback" and ctl.fallbacks == 1
+    assert d.plan.intrusion_m > 0.5
     o = d.plan.horizons[1].obstacles[0]
     l1 = np.abs(d.plan.horizons[1].x[1:, :3] - o.predicted_ned_m[1:]).sum(axis=1)
     assert l1.min() >= 0.1 - 2e-3  # never closer than the 0.1 m it is at now
+    out = np.flatnonzero(l1 >= o.radii_m[1:] - 2e-3)
+    assert out.size and out[0] < 10 and np.all(np.diff(l1[:out[0] + 1]) > 0)  # straight out, within 1 s
+    assert np.all(l1[out[0]:] >= o.radii_m[1 + out[0]:] - 2e-3)                 # and stays out
     assert np.all(np.isfinite(d.u)) and np.all(d.u >= ctl.model.u_min) and np.all(d.u <= ctl.model.u_max)
     # A late solve with no plan to fall back on: level hover.
     late = Controller(BASE, "cmpc")
@@ -174,6 +178,14 @@ def test_infeasible_instance_falls_back_safely():
     d = late.fallback()
     assert d.fallback == "previous-contingency" and late.fallbacks == 1
     assert d.u == pytest.approx(good.plan.horizons[1].u[1], abs=1e-5)  # clipped to the bounds
+
+
+def test_recovery_of_a_feasible_problem_intrudes_nowhere():
+    s = solver("cmpc")
+    soft = s.solve_recovery(HEADON)  # a penalty, not a constraint: a few mm of slack at most
+    assert soft.intrusion_m < 5e-3
+    check_plan(s, soft, tol=5e-3)
+    assert soft.cost >= s.solve_exact(HEADON).cost * (1 - 1e-3)
 
 
 def test_reachability_margin_is_the_one_step_reach_of_the_inputs():

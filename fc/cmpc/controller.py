@@ -8,9 +8,10 @@
   conclusion proposes).
 
 :class:`Controller` runs the fast solve each tick and never hands out an unchecked input: when a
-solve is infeasible it first tries a recovery plan (do not get closer than now, then open the
-distance); failing that (or when the caller says the solve was late) it flies the previous plan's
-next contingency input, then a level hover command, and says which. Pure: no clock, no I/O.
+solve is infeasible it flies a recovery plan (the least intrusion into the avoidance regions over
+the horizon: out as fast as it can); failing that (or when the caller says the solve was late) it
+flies the previous plan's next contingency input, then a level hover command, and says which.
+Pure: no clock, no I/O.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ from fc.cmpc.predictors import PREDICTORS, Intruder
 from fc.cmpc.solver import CmpcSolver, HorizonSpec, Plan, Problem
 
 CONTROLLERS = ("none", "mpc", "cmpc")
-RECOVERY_FRACTIONS = (1.0, 0.95, 0.85, 0.7)  # shares of the current L1 distance a recovery plan keeps
 
 
 def horizons_for(controller: str, contingencies: tuple[str, ...], cfg: CmpcConfig) -> list[HorizonSpec]:
@@ -105,17 +105,11 @@ class Controller:
         return self.fallback(plan)
 
     def _recover(self, problem: Problem) -> Decision | None:
-        """Inside an avoidance region (tracking error, a late report), the problem is infeasible at
-        t = 1 whatever the facets. Rather than fly old inputs toward the intruder, plan not to get
-        closer: cap each radius at today's L1 distance (growing by gamma as usual), or the largest
-        share of it in RECOVERY_FRACTIONS that the vehicle can keep, and open the distance from there."""
-        own = problem.x0[:3]
-        d0 = [float(np.abs(own - i.pos_ned_m).sum()) for i in problem.intruders]
-        for fraction in RECOVERY_FRACTIONS:  # give up as little distance as the vehicle can
-            plan = self.solver.solve_fast(replace(problem, radius_caps=tuple(fraction * d for d in d0)), None, "all")
-            if plan.found and self._valid(plan.u0):
-                break
-        else:
+        """Inside an avoidance region (tracking error, a late report) the problem can be infeasible
+        whatever the facets. Rather than fly old inputs toward the intruder, fly the plan that
+        intrudes least over the horizon (so it gets out as fast as it can) and costs least after."""
+        plan = self.solver.solve_recovery(problem, self._previous)
+        if not (plan.found and self._valid(plan.u0)):
             return None
         self.fallbacks += 1
         self._previous, self._since_previous = plan, 0

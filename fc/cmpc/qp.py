@@ -297,3 +297,43 @@ class QpSolver:
         elapsed = time.perf_counter() - t0
         return QpResult(status, res.x.copy() if ok else None, res.y.copy() if ok else None,
                         float(res.info.obj_val) if ok else float("inf"), int(res.info.iter), elapsed)
+
+
+class SoftQpLayout(QpLayout):
+    """The same QP with every obstacle step softened, for recovery from inside an avoidance region:
+    ``a_f . p_{h,t} + s_{k,j,t} >= a_f . o + R`` with ``s >= 0`` costing ``penalty s + quadratic s^2``.
+    Nearly an exact penalty: (almost) no slack where the hard rows can be met, otherwise the least
+    intrusion over the horizon -- always feasible, so OSQP converges instead of proving infeasibility.
+
+    Variables: the hard layout's, then one slack per (obstacle horizon, intruder slot, step); rows:
+    the hard layout's (obstacle rows gain their step's slack), then ``s >= 0``.
+    """
+
+    def __init__(self, *args, penalty: float, quadratic: float):
+        super().__init__(*args)
+        self.penalty = penalty
+        self.hard_n_var, self.hard_n_con = self.n_var, self.n_con
+        self.n_slack = len(self.obstacle_horizons) * self.n_intruders * self.N
+        self.slack0, self.row_slack = self.n_var, self.n_con
+        self.n_var += self.n_slack
+        self.n_con += self.n_slack
+        ns = self.n_slack
+        # a little curvature on the slacks: ADMM converges far faster than on a purely linear penalty
+        self.P = sp.block_diag([self.P, 2.0 * quadratic * sp.identity(ns)]).tocsc()
+        steps = np.repeat(np.arange(ns), N_FACETS)  # obstacle row -> its step's slack
+        couple = sp.csc_matrix((np.ones(ns * N_FACETS), (np.arange(self.n_obs_rows), steps)),
+                               shape=(self.n_obs_rows, ns))
+        top = sp.hstack([self.A, sp.vstack([sp.csc_matrix((self.row_obs, ns)), couple])])
+        bottom = sp.hstack([sp.csc_matrix((ns, self.hard_n_var)), sp.identity(ns)])
+        self.A = sp.vstack([top, bottom]).tocsc()
+        self.l0 = np.concatenate([self.l0, np.zeros(ns)])
+        self.u0 = np.concatenate([self.u0, np.full(ns, np.inf)])
+
+    def linear_cost(self, x_ref: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, float]:
+        q, const = super().linear_cost(x_ref, u_ref)
+        q[self.slack0:] = self.penalty
+        return q, const
+
+    def slacks(self, z: np.ndarray) -> np.ndarray:
+        """(K_obs, n, N) metres of intrusion per step."""
+        return z[self.slack0:].reshape(len(self.obstacle_horizons), self.n_intruders, self.N)

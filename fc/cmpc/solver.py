@@ -20,18 +20,20 @@ from __future__ import annotations
 import heapq
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from fc.cmpc.config import CmpcConfig
 from fc.cmpc.model import NX, POS, LinearModel, build_model
 from fc.cmpc.predictors import Intruder, Predictor
-from fc.cmpc.qp import FACETS, N_FACETS, QpLayout, QpResult, QpSolver, facet_of
+from fc.cmpc.qp import FACETS, N_FACETS, QpLayout, QpResult, QpSolver, SoftQpLayout, facet_of
 
 EXACT_NODE_EPS = 1e-5     # OSQP tolerance of branch-and-bound nodes (the winner is re-solved, polished)
 FEASIBILITY_TOL_M = 1e-3  # an obstacle row counts as met within this (OSQP's accuracy, in metres)
 ACTIVE_TOL_M = 1e-3       # ...and as active (binding) within this
+RECOVERY_PENALTY = (1e3, 1e2)  # recovery QP: cost per metre and per metre^2 of intrusion into a region
+RECOVERY_MAX_QPS = 4
 TIE_TOLERANCE = 0.01      # fast: plans within 1 % of the best cost tie; the higher one wins (see _better)
 
 
@@ -59,9 +61,6 @@ class Problem:
     x0: np.ndarray
     goal_ned_m: np.ndarray
     intruders: tuple[Intruder, ...] = ()
-    # Recovery: per intruder, a cap on r0 + s (None: no cap), so that an ownship already inside an
-    # avoidance region is asked not to get closer rather than to be outside at once.
-    radius_caps: tuple[float | None, ...] | None = None
 
 
 @dataclass
@@ -100,6 +99,7 @@ class Plan:
     facets: np.ndarray | None = None  # (K_obs, n, N) facet indices chosen
     intruder_ids: tuple[str, ...] = ()
     qp_solution: tuple[np.ndarray, np.ndarray] | None = None  # (z, y) of the QP, for the next warm start
+    intrusion_m: float = 0.0     # recovery plans: the deepest planned intrusion into an avoidance region
 
     @property
     def found(self) -> bool:
@@ -152,6 +152,7 @@ class CmpcSolver:
         self._fast: dict[int, QpSolver] = {}
         self._exact: dict[int, QpSolver] = {}
         self._polish: dict[int, QpSolver] = {}
+        self._soft: dict[int, tuple[SoftQpLayout, QpSolver]] = {}
         self._layouts: dict[int, QpLayout] = {}
         self.reach_margin_m = reachability_margin(self.model) if cfg.reachability_margin else 0.0
 
@@ -161,6 +162,8 @@ class CmpcSolver:
         """Build every workspace for 0..max_intruders now, not in the first ticks that need them."""
         for n in range(max_intruders + 1 if self.obstacle_horizons else 1):
             self._solver("fast", n)
+            if n:
+                self._soft_solver(n)
 
     def layout(self, n_intruders: int) -> QpLayout:
         n = n_intruders if self.obstacle_horizons else 0
@@ -208,10 +211,6 @@ class CmpcSolver:
             (math.sqrt(3.0) - 1.0) * r0 if c.clearance == "euclidean" else np.zeros(n))
         t = np.arange(N + 1) * (c.dt_s if c.gamma_time == "seconds" else 1.0)
         radii = r0[:, None] * c.gamma ** t[None, :] + np.asarray(margin)[:, None]
-        if problem.radius_caps is not None:
-            for j, cap in enumerate(problem.radius_caps[:n]):
-                if cap is not None:
-                    radii[j] = np.minimum(radii[j], cap * c.gamma ** t)
         # rhs[k, j, t-1, f] = a_f . o_{k,j,t} + R_{j,t}
         rhs = np.einsum("kjtd,fd->kjtf", preds[:, :, 1:], FACETS) + radii[None, :, 1:, None]
         return _Prepared(lay, q, const, lo, hi, preds, radii, rhs, r0, np.asarray(margin, float), x_ref, u_ref)
@@ -293,6 +292,58 @@ class CmpcSolver:
             if np.array_equal(settled, facets):
                 return
             facets = settled
+
+    def solve_recovery(self, problem: Problem, previous: Plan | None = None) -> Plan:
+        """The plan that intrudes least into the avoidance regions (summed over the horizon), then
+        costs least: for when no plan keeps out of them (the vehicle is already inside, or cannot
+        get out in one step). Facets as in :meth:`solve_fast`; every candidate QP is feasible."""
+        t0 = time.perf_counter()
+        prep = self.prepare(problem)
+        n = prep.layout.n_intruders
+        if not n:
+            return self.solve_fast(problem, previous, "all")
+        lay, solver = self._soft_solver(n)
+        q = np.concatenate([prep.q, np.full(lay.n_slack, lay.penalty)])
+        lo0 = np.concatenate([prep.lo, np.zeros(lay.n_slack)])
+        hi = np.concatenate([prep.hi, np.full(lay.n_slack, np.inf)])
+        candidates = []
+        if previous is not None and previous.facets is not None and previous.facets.shape[1] == n \
+                and previous.intruder_ids == tuple(i.id for i in problem.intruders[:n]):
+            candidates.append(np.concatenate([previous.facets[:, :, 1:], previous.facets[:, :, -1:]], axis=2))
+        candidates.extend(self._alternatives(problem, prep, None))
+        best, tried = None, 0
+        for facets in candidates:
+            for _ in range(min(2, self.cfg.fast_refine_rounds)):
+                if tried >= RECOVERY_MAX_QPS:
+                    break
+                lo = lo0.copy()
+                lay.obstacle_bounds(lo, facets, prep.rhs)
+                res = solver.solve(q, lo, hi)
+                tried += 1
+                if not res.solved:
+                    break
+                cost = res.obj + prep.const
+                if best is None or cost < best[0]:
+                    best = (cost, facets, res)
+                settled = facet_of(self._positions(prep.layout, res.x)[:, None, :, :] - prep.predictions[:, :, 1:])
+                if np.array_equal(settled, facets):
+                    break
+                facets = settled
+        if best is None:
+            return self._infeasible(problem, prep, "fast", _ms(t0), tried)
+        _, facets, res = best
+        plan = self._plan(problem, prep, res.x[:lay.hard_n_var], facets, "feasible", "fast", _ms(t0), tried, None)
+        return replace(plan, intrusion_m=float(lay.slacks(res.x).max()))
+
+    def _soft_solver(self, n: int) -> tuple[SoftQpLayout, QpSolver]:
+        if n not in self._soft:
+            c = self.cfg
+            lay = SoftQpLayout(self.model, len(self.horizons), c.horizon_steps, self.obstacle_horizons, n,
+                               tuple(h.weight for h in self.horizons), c.state_weights, c.input_weights,
+                               penalty=RECOVERY_PENALTY[0], quadratic=RECOVERY_PENALTY[1])
+            self._soft[n] = (lay, QpSolver(lay, c.eps_abs, c.eps_rel, c.max_iter, False, c.osqp_rho,
+                                           c.osqp_rho_tolerance))
+        return self._soft[n]
 
     def _better(self, prep: _Prepared, cost: float, z: np.ndarray, best) -> bool:
         """Lower cost wins; near-equal costs (a symmetric encounter: over or under, left or right
