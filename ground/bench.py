@@ -468,6 +468,78 @@ def bench_fc(cfg: VehicleConfig, quick: bool) -> Section:
     return s
 
 
+def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
+    """`cmpc scenario`: the lockstep fast mode's real-time factor next to the physics alone, and
+    the head-on encounter in fast mode next to the real process stack."""
+    import tempfile
+    from pathlib import Path
+
+    from fc.cmpc.config import load_cmpc_config
+    from ground import metrics, scenario
+    from ground.lockstep import run_fast
+    from ground.stack import run_sitl
+    from ground.traffic import STEP_S
+    from sitl.autopilot import Autopilot, Mode
+
+    s = Section("scenario: lockstep fast mode (real-time factor = simulated s / wall s) and fast vs sitl")
+    v = Vehicle(cfg, spawn_ned_m=(0.0, 0.0, -10.0), airborne=True)
+    v.warm_up()
+    ap = Autopilot(v)
+    ap.offboard_attitude(0, [1.0, 0.0, 0.0, 0.0], cfg.hover_thrust)  # as in lockstep: OFFBOARD, attitude
+    ap.set_mode(0, *Mode.OFFBOARD.value)
+    chunk, sim_s = round(cfg.simulation.physics_rate_hz * STEP_S), 20.0
+    t0 = time.perf_counter()
+    for k in range(int(sim_s / STEP_S)):  # the lockstep loop's vehicle part: physics, commander
+        if k % 5 == 0:
+            ap.offboard_attitude(v.clock.t_us, [1.0, 0.0, 0.0, 0.0], cfg.hover_thrust)
+        v.step(chunk)
+        ap.update(v.clock.t_us)
+    physics = sim_s / (time.perf_counter() - t0)
+    s.add("physics_rtf", "physics only (vehicle + autopilot, 400 Hz): real-time factor", physics, "{:.0f}x")
+    ccfg = load_cmpc_config()
+    names = ("headon", "hold-line") if quick else ("headon", "headon-divert", "hold-pass", "hold-ballistic",
+                                                   "hold-line")
+    worst = np.inf
+    for name in names:
+        scn = scenario.load(name)
+        for variant in (scenario.Variant("none", "none", "constant-velocity"), *scn.variants):
+            run = run_fast(scn, variant, cmpc_cfg=ccfg)
+            key = f"{name}_{variant.slug}_rtf"
+            s.add(key, f"{name}, {variant.slug}: real-time factor", run.real_time_factor, "{:.1f}x")
+            if variant.controller == "cmpc":
+                worst = min(worst, run.real_time_factor)
+    s.add("cmpc_rtf_worst", "worst with the CMPC in the loop (target >= 20x) / physics only", worst / physics,
+          "{:.3f}")
+    s.rows[-1] = (s.rows[-1][0], f"{worst:.1f}x / {physics:.0f}x ({'met' if worst >= 20 else 'NOT met'})")
+    scn = scenario.load("headon")
+    variant = scn.variant("cmpc")
+    fast = metrics.compute(run_fast(scn, variant, cmpc_cfg=ccfg).trajectory, ccfg.ownship_radius_m,
+                           scenario="headon", controller=variant.slug, mode="fast")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(1 if quick else 3):
+            traj = run_sitl(scn, variant, Path(tmp) / str(k)).trajectory
+            rows.append(metrics.compute(traj, ccfg.ownship_radius_m, scenario="headon", controller=variant.slug,
+                                        mode="sitl"))
+    s.add("headon_fast_min_sep_m", "headon CMPC fast: min separation m, time to goal s",
+          fast["min_separation_m"], "{:.3f}")
+    s.rows[-1] = (s.rows[-1][0], f"{fast['min_separation_m']:.3f}, {_s(fast['time_to_goal_s'])}")
+    for k, m in enumerate(rows):
+        dsep = abs(m["min_separation_m"] - fast["min_separation_m"])
+        dttg = abs(m["time_to_goal_s"] - fast["time_to_goal_s"]) if None not in (
+            m["time_to_goal_s"], fast["time_to_goal_s"]) else float("inf")
+        s.add(f"headon_sitl{k}_dsep_m", f"headon CMPC sitl run {k + 1}: min sep, to goal (diff to fast; "
+              "must be <= 0.15 m, <= 0.5 s)", dsep, "{:.3f}")
+        s.rows[-1] = (s.rows[-1][0], f"{m['min_separation_m']:.3f}, {_s(m['time_to_goal_s'])} "
+                      f"({dsep:.3f} m, {dttg:.2f} s: {'agree' if dsep <= 0.15 and dttg <= 0.5 else 'DISAGREE'})")
+        s.values[f"headon_sitl{k}_dttg_s"] = dttg
+    return s
+
+
+def _s(v) -> str:
+    return "never" if v is None else f"{v:.2f}"
+
+
 def _exact_instances() -> list:
     from fc.cmpc.predictors import Intruder
     from fc.cmpc.solver import Problem
@@ -486,6 +558,7 @@ SECTIONS: dict[str, Callable[[VehicleConfig, bool], Section]] = {
     "gamma": bench_gamma,
     "traffic": bench_traffic,
     "fc": bench_fc,
+    "scenario": bench_scenario,
 }
 
 

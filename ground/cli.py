@@ -24,7 +24,7 @@ def _add_bench(sub) -> None:
     p.add_argument("--quick", action="store_true", help="shorter runs (for a smoke check)")
     p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
     p.add_argument("--only", metavar="SECTION", action="append",
-                   help="run only this section (repeatable): physics, sitl, cmpc, gamma, traffic, fc")
+                   help="run only this section (repeatable): physics, sitl, cmpc, gamma, traffic, fc, scenario")
     p.set_defaults(func=_bench)
 
 
