@@ -87,7 +87,7 @@ class Telemetry:
     vel_ned_m_s: np.ndarray | None = None
     euler_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))
     t_position: float = -math.inf
-    in_air: bool = False
+    in_air: bool | None = None  # None until the vehicle has said (EXTENDED_SYS_STATE)
     flight_mode: str = "?"
     vehicle_time_us: int | None = None  # the vehicle's clock (ODOMETRY.time_usec), if it sends one
 
@@ -197,9 +197,12 @@ class FlightController:
 
         action = ActionAsync(system)
         deadline = time.monotonic() + CONNECT_TIMEOUT_S
-        while self.telemetry.pos_ned_m is None or self.telemetry.age_s(time.monotonic()) > TELEMETRY_STALE_S:
+        tel = self.telemetry
+        # Decide take-off or take-over only once the vehicle has said whether it is flying.
+        while tel.pos_ned_m is None or tel.age_s(time.monotonic()) > TELEMETRY_STALE_S or tel.in_air is None:
             if time.monotonic() > deadline:
-                log.error("no local position from the vehicle")
+                log.error("no local position from the vehicle" if tel.pos_ned_m is None or tel.in_air is not None
+                          else "the vehicle does not say whether it is in the air")
                 return False
             await asyncio.sleep(0.05)
         try:
