@@ -11,11 +11,12 @@
 solve is infeasible it flies a recovery plan (the least intrusion into the avoidance regions over
 the horizon: out as fast as it can); failing that (or when the caller says the solve was late) it
 flies the previous plan's next contingency input, then a level hover command, and says which.
-Pure: no clock, no I/O.
+No I/O; one clock: the step's wall-time budget (``fast_time_budget_ms``), after which no new QP starts.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -95,20 +96,22 @@ class Controller:
         else:
             explore = "none"
         self._ticks += 1
-        plan = self.solver.solve_fast(problem, prev if self._since_previous == 0 else None, explore)
+        # One time budget for the whole step (plan, then recovery): late inputs are worth little.
+        deadline = time.perf_counter() + self.cfg.fast_time_budget_ms * 1e-3
+        plan = self.solver.solve_fast(problem, prev if self._since_previous == 0 else None, explore, deadline)
         if plan.found and self._valid(plan.u0):
             self._previous, self._since_previous = plan, 0
             return Decision(self._clip(plan.u0), plan, None)
-        recovery = self._recover(problem)
+        recovery = self._recover(problem, deadline)
         if recovery is not None:
             return recovery
         return self.fallback(plan)
 
-    def _recover(self, problem: Problem) -> Decision | None:
+    def _recover(self, problem: Problem, deadline: float | None = None) -> Decision | None:
         """Inside an avoidance region (tracking error, a late report) the problem can be infeasible
         whatever the facets. Rather than fly old inputs toward the intruder, fly the plan that
         intrudes least over the horizon (so it gets out as fast as it can) and costs least after."""
-        plan = self.solver.solve_recovery(problem, self._previous)
+        plan = self.solver.solve_recovery(problem, self._previous, deadline)
         if not (plan.found and self._valid(plan.u0)):
             return None
         self.fallbacks += 1

@@ -112,6 +112,10 @@ class _Search:
 
     best: tuple[float, np.ndarray, QpResult] | None = None
     tried: int = 0
+    budget_end: float = math.inf  # perf_counter time after which no new QP starts (once one was tried)
+
+    def out_of_budget(self, max_qps: int) -> bool:
+        return self.tried >= max_qps or (self.tried > 0 and time.perf_counter() > self.budget_end)
 
 
 def _ms(t0: float) -> float:
@@ -217,7 +221,8 @@ class CmpcSolver:
 
     # --- fast -------------------------------------------------------------------------------
 
-    def solve_fast(self, problem: Problem, previous: Plan | None = None, explore: str | int = "all") -> Plan:
+    def solve_fast(self, problem: Problem, previous: Plan | None = None, explore: str | int = "all",
+                   deadline: float | None = None) -> Plan:
         """Best plan over a few facet assignments, each refined by re-deriving every step's facet
         from the solved path (which never increases the cost).
 
@@ -231,7 +236,9 @@ class CmpcSolver:
         prep = self.prepare(problem)
         solver = self._solver("fast", prep.layout.n_intruders)
         budget_end = time.perf_counter() + self.cfg.fast_time_budget_ms * 1e-3  # after any set-up
-        search = _Search()
+        if deadline is not None:
+            budget_end = min(budget_end, deadline)
+        search = _Search(budget_end=budget_end)
         warm = self._shifted_warm_start(previous, prep.layout)
         k_obs, n = len(self.obstacle_horizons), prep.layout.n_intruders
         free = np.full((k_obs, n, self.cfg.horizon_steps), -1, int)
@@ -259,7 +266,7 @@ class CmpcSolver:
             alternatives = list(self._alternatives(problem, prep, base_z))
             chosen = alternatives if explore == "all" else [alternatives[int(explore) % len(alternatives)]]
             for facets in chosen:
-                if search.tried >= self.cfg.fast_max_qps or time.perf_counter() > budget_end:
+                if search.out_of_budget(self.cfg.fast_max_qps):
                     break
                 self._refine(solver, prep, facets, None, search, max_rounds=min(2, self.cfg.fast_refine_rounds))
         if search.best is None:
@@ -274,7 +281,7 @@ class CmpcSolver:
                 max_rounds: int | None = None) -> None:
         """Solve with ``facets``, then with the facets the solution lies in, until they settle."""
         for _ in range(self.cfg.fast_refine_rounds if max_rounds is None else max_rounds):
-            if search.tried >= self.cfg.fast_max_qps:
+            if search.out_of_budget(self.cfg.fast_max_qps):
                 return
             res = self._solve_with(solver, prep, facets, warm)
             search.tried += 1
@@ -293,10 +300,11 @@ class CmpcSolver:
                 return
             facets = settled
 
-    def solve_recovery(self, problem: Problem, previous: Plan | None = None) -> Plan:
+    def solve_recovery(self, problem: Problem, previous: Plan | None = None, deadline: float | None = None) -> Plan:
         """The plan that intrudes least into the avoidance regions (summed over the horizon), then
         costs least: for when no plan keeps out of them (the vehicle is already inside, or cannot
-        get out in one step). Facets as in :meth:`solve_fast`; every candidate QP is feasible."""
+        get out in one step). Facets as in :meth:`solve_fast`; every candidate QP is feasible. After
+        ``deadline`` (perf_counter) no new QP starts once one has been solved."""
         t0 = time.perf_counter()
         prep = self.prepare(problem)
         n = prep.layout.n_intruders
@@ -314,7 +322,7 @@ class CmpcSolver:
         best, tried = None, 0
         for facets in candidates:
             for _ in range(min(2, self.cfg.fast_refine_rounds)):
-                if tried >= RECOVERY_MAX_QPS:
+                if tried >= RECOVERY_MAX_QPS or (tried and deadline is not None and time.perf_counter() > deadline):
                     break
                 lo = lo0.copy()
                 lay.obstacle_bounds(lo, facets, prep.rhs)
