@@ -1,8 +1,7 @@
 """`cmpc fc` flying `cmpc sitl` end to end: real processes, MAVSDK, Zenoh through `cmpc router`.
 
-Head-on avoidance over the real process stack is measured by `cmpc bench --only fc` instead of
-tested here: its minimum separation is 0.55-0.70 m run to run (collision below 0.6 m), so a test of
-it would fail some of the time -- an open problem, not a timing artefact.
+Head-on avoidance over the real process stack is tested through the scenario runner
+(tests/test_scenarios.py::test_headon_over_the_real_stack), which starts the same processes.
 """
 
 import contextlib
