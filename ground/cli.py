@@ -185,6 +185,9 @@ def _scenario(args) -> int:
     except StackError as e:
         print(f"cmpc scenario: {e}", file=sys.stderr)
         return 1
+    except OSError as e:  # e.g. an --out that cannot be written
+        print(f"cmpc scenario: {e.filename or ''}: {e.strerror}", file=sys.stderr)
+        return 1
 
 
 def build_parser() -> argparse.ArgumentParser:

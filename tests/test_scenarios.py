@@ -121,6 +121,37 @@ def test_cli_run_writes_the_outputs_and_rejects_unknown_names(tmp_path):
     assert bad.returncode == 2 and "no scenario named 'nowhere'" in bad.stderr
 
 
+def test_paper_report_states_each_claim(tmp_path):
+    out = tmp_path / "paper"
+    r = subprocess.run([*CMPC, "scenario", "paper", "--only", "hold-pass", "--out", str(out)], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    report = (out / "report.md").read_text()
+    assert "| hold-pass | MPC (ballistic) |" in report and "| hold-pass | CMPC {no intruder, ballistic} |" in report
+    assert "smaller mean deviation from its hold point" in report
+    assert any(f"**{v}** by this run" in report for v in ("supported", "partly supported", "not supported"))
+    assert (out / "hold-pass.png").stat().st_size > 10_000 and "![hold-pass](hold-pass.png)" in report
+    assert r.stderr.count("done") == 2  # one progress line per run
+
+
+def test_verdicts_follow_the_numbers():
+    from ground.scenario_cli import verdict
+
+    scn = scenario.load("headon")
+    mpc = {"time_to_goal_s": 4.6, "path_length_m": 3.4, "collided": False}
+    assert verdict(scn, mpc, {"time_to_goal_s": 4.0, "path_length_m": 3.0, "collided": False})[0] == "supported"
+    assert verdict(scn, mpc, {"time_to_goal_s": 4.0, "path_length_m": 3.9, "collided": False})[0] == \
+        "partly supported"
+    assert verdict(scn, mpc, {"time_to_goal_s": None, "path_length_m": 3.9, "collided": False})[0] == "not supported"
+    assert verdict(scn, mpc, {"time_to_goal_s": 4.0, "path_length_m": 3.0, "collided": True})[0] == "not supported"
+
+
+def test_unwritable_output_is_a_clear_error():
+    r = subprocess.run([*CMPC, "scenario", "run", "hold-pass", "--out", "/proc/no-such-dir"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 1 and "cmpc scenario: /proc/no-such-dir" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_headon_over_the_real_stack(tmp_path):
     """`--mode sitl`: router, sitl, fc and traffic as processes; a clean run and its outputs."""
     out = tmp_path / "sitl"
