@@ -4,7 +4,7 @@
 runner runs the same tick on the simulated vehicle's state, so both fly the same controller:
 
     measured state -> latency compensation -> intruders from the track table -> CMPC
-    -> deadline check (late: the previous plan's next input) -> attitude command
+    -> deadline check (late: the plan's next input instead of its first) -> attitude command
 
 Pure apart from timing its own solve (wall time, for the deadline); time is passed in.
 """
@@ -22,7 +22,7 @@ from fc.cmpc.controller import Controller, Decision
 from fc.cmpc.model import predict
 from fc.cmpc.predictors import Intruder
 
-DEADLINE_MS = 90.0       # a solve later than this is not flown: the previous plan's next input is
+DEADLINE_MS = 90.0       # a solve later than this is not flown as is: its plan's next input is
 MAX_PREDICTION_S = 0.1   # never extrapolate the measured state further than one control step
 
 
@@ -78,9 +78,9 @@ class ControlCore:
         decision = self.controller.step(x0, goal_ned_m, intruders)
         step_ms = (time.perf_counter() - t0) * 1e3
         overrun = self.deadline_ms is not None and step_ms > self.deadline_ms
-        if overrun:
+        if overrun:  # fly the next input of the last plan (made this tick, but late), counted once
             self.overruns += 1
-            decision = self.controller.fallback()
+            decision = self.controller.fallback(count=decision.fallback is None)
         self.solve_ms.append(decision.plan.solve_ms)
         self.u_applied = decision.u
         self.ticks += 1

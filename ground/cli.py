@@ -186,7 +186,8 @@ def _scenario(args) -> int:
         print(f"cmpc scenario: {e}", file=sys.stderr)
         return 1
     except OSError as e:  # e.g. an --out that cannot be written
-        print(f"cmpc scenario: {e.filename or ''}: {e.strerror}", file=sys.stderr)
+        print(f"cmpc scenario: {e.filename}: {e.strerror}" if e.filename else f"cmpc scenario: {e}",
+              file=sys.stderr)
         return 1
 
 

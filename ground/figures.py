@@ -41,7 +41,6 @@ def draw(ax, traj: Trajectory, base_ned_m: np.ndarray, title: str, window_s: flo
     ax.set_xlabel("x = north (m)")
     ax.set_ylabel("y = east (m)")
     ax.set_zlabel("z = down (m)")
-    ax.invert_zaxis()  # up is up on the page
     _equal_box(ax, np.vstack([own, goal[None, :]] + [traj.intruder_pos[idx, m] - base_ned_m
                                                      for m in range(len(traj.intruder_ids))]))
     ax.set_title(title, fontsize=9)
@@ -54,7 +53,7 @@ def _equal_box(ax, points: np.ndarray) -> None:
     half = max(float((points.max(0) - points.min(0)).max()) / 2, 0.5)
     ax.set_xlim(centre[0] - half, centre[0] + half)
     ax.set_ylim(centre[1] - half, centre[1] + half)
-    ax.set_zlim(centre[2] + half, centre[2] - half)
+    ax.set_zlim(centre[2] + half, centre[2] - half)  # reversed: up is up on the page
 
 
 def trajectory_png(path: Path, traj: Trajectory, base_ned_m, title: str, window_s: float) -> None:

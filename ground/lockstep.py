@@ -25,13 +25,12 @@ from fc.core import ControlCore, attitude_command
 from fc.frames import Origin, euler_to_quat
 from fc.traffic import TrackTable
 from ground.metrics import Trajectory, goal_held_since
-from ground.scenario import Scenario, Variant
+from ground.scenario import OWN_ID, Scenario, ScenarioError, Variant
 from ground.traffic import STEP_S, TrafficSim, encode_report
 from sitl.autopilot import Autopilot, Mode
 from sitl.config import VehicleConfig, load_vehicle_config
 from sitl.vehicle import Vehicle
 
-OWN_ID = "ownship-0"
 NS = "lockstep"
 CONTROL_PERIOD_S = 0.1
 MAX_BUDGET_MS = 10_000.0
@@ -42,7 +41,6 @@ class FastRun:
     trajectory: Trajectory
     wall_s: float             # wall time of the flight loop
     sim_s: float
-    overruns: int
 
     @property
     def real_time_factor(self) -> float:
@@ -65,7 +63,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     core.controller.warm_up()
     tracks = TrackTable(origin, own_id=OWN_ID)
     aircraft = scn.aircraft()
-    for a in aircraft:  # the seed moves every intruder's noise and drops together
+    for a in aircraft if seed else ():  # a seed moves every intruder's noise and drops together
         a.broadcast.rng = np.random.default_rng(a.broadcast.rng.integers(2**32) + seed)
     traffic = TrafficSim(aircraft)
     hover_thrust = vehicle.params["MPC_THR_HOVER"]
@@ -81,6 +79,9 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     main, sub = Mode.OFFBOARD.value
     autopilot.set_mode(0, main, sub)
     physics_per_step = round(vcfg.simulation.physics_rate_hz * STEP_S)
+    if abs(physics_per_step - vcfg.simulation.physics_rate_hz * STEP_S) > 1e-9:
+        raise ScenarioError(f"lockstep needs a physics rate that is a multiple of {1 / STEP_S:g} Hz, "
+                            f"got {vcfg.simulation.physics_rate_hz}")
     steps_per_tick = round(CONTROL_PERIOD_S / STEP_S)
     n_steps = int(round(scn.duration_s / STEP_S))
     rec = _Recorder([a.intruder.id for a in aircraft], [a.intruder.radius_m for a in aircraft], n_steps + 1)
@@ -111,7 +112,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
             progress(k / n_steps)
     wall = time.perf_counter() - wall0
     traj = rec.trajectory()
-    return FastRun(traj, wall, float(traj.t_s[-1]), core.overruns)
+    return FastRun(traj, wall, float(traj.t_s[-1]))
 
 
 class _Recorder:

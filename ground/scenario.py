@@ -11,6 +11,7 @@ Every key is checked (unknown, missing, wrong type, out of range) and an error n
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,10 +22,14 @@ from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS
 from fc.options import OptionError
 from ground.traffic import Aircraft, TrafficError, aircraft_from_scenario
+from sitl.config import load_vehicle_config
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "configs" / "scenarios"
 CLAIMS = ("less-perturbed", "smaller-goal-deviation", "loops")  # what the paper says of each experiment
 GOAL_TOLERANCE_M = 0.1                                             # "at the goal"
+OWN_ID = "ownship-0"                                               # the ownship's broadcast id in scenarios
+RESERVED_IDS = {OWN_ID, "own", "goal"}                             # trajectory.csv prefixes these
+NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 class ScenarioError(OptionError):
@@ -109,6 +114,8 @@ def load(name_or_file: str) -> Scenario:
                                  "stop_when_goal_held_s", "figure_window_s"},
           {"name", "title", "paper", "claim", "base_ned_m", "duration_s", "figure_window_s"})
     name = _str(s, "name", path, "scenario.")
+    if not NAME_RE.fullmatch(name):  # it names output directories
+        raise ScenarioError(f"{path}: scenario.name: expected letters, digits, '_' or '-', got {name!r}")
     claim = _str(s, "claim", path, "scenario.")
     if claim not in CLAIMS:
         raise ScenarioError(f"{path}: scenario.claim: expected one of {', '.join(CLAIMS)}, got {claim!r}")
@@ -136,10 +143,21 @@ def load(name_or_file: str) -> Scenario:
         variants.append(v)
     if len({v.slug for v in variants}) != len(variants):
         raise ScenarioError(f"{path}: controllers: two entries with the same controller and contingency")
+    if claim == "loops" and [v.contingency for v in variants] != ["constant-velocity", "ballistic"]:
+        raise ScenarioError(f"{path}: controllers: claim 'loops' compares a constant-velocity contingency "
+                            "(first) with a ballistic one (second)")
     scn = Scenario(path, name, _str(s, "title", path, "scenario."), _str(s, "paper", path, "scenario."), claim,
                    base, base + _vec(own, "start", path, "ownship."), base + _vec(own, "goal", path, "ownship."),
                    duration, held, _number(s, "figure_window_s", path, "scenario.", 0.1, 3600.0), tuple(variants), doc)
-    scn.aircraft()  # validates the intruders now, with their file and key
+    ground = load_vehicle_config().simulation.ground_down_m
+    for key, point in (("start", scn.start_ned_m), ("goal", scn.goal_ned_m)):
+        if point[2] >= ground:
+            raise ScenarioError(f"{path}: ownship.{key}: must be in the air (base_ned_m + {key} has down "
+                                f"{point[2]:g} m; the ground is at {ground:g} m)")
+    for a in scn.aircraft():  # validates the intruders now, with their file and key
+        if a.intruder.id in RESERVED_IDS:
+            raise ScenarioError(f"{path}: intruder id {a.intruder.id!r} is reserved (the ownship, or a "
+                                "trajectory.csv column prefix)")
     return scn
 
 

@@ -158,7 +158,7 @@ def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None) -
             d = out / scn.name / v.slug
             trajs.append((v.label, metrics.Trajectory.read_csv(d / "trajectory.csv", radii)))
         figures.pair_png(out / f"{scn.name}.png", trajs, scn.base_ned_m, scn.figure_window_s)
-        status, why = verdict(scn, pair[0], pair[-1])
+        status, why = verdict(scn, pair[0], pair[-1]) if len(pair) > 1 else ("not checked", "one controller only")
         sections.append(f"### {scn.title} ({scn.paper}: `{scn.name}`)\n\n"
                         f"Claim ({CLAIM_TEXT[scn.claim]}): **{status}** by this run: {why}.\n\n"
                         f"![{scn.name}]({scn.name}.png)\n\n"
@@ -169,7 +169,7 @@ def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None) -
         f"# The paper's experiments, mode `{mode}`\n\n"
         f"Every scenario of `configs/scenarios/` with each of the controllers it compares "
         f"(seed {seed}, {time.monotonic() - t0:.0f} s). Minimum separation is the centre distance; a "
-        f"collision is a centre distance below the two radii (0.6 m here). Time to goal: the first time "
+        f"collision is a centre distance below the sum of the two radii. Time to goal: the first time "
         f"within 0.1 m of it.\n\n" + table(rows) + "\n\n## The paper's claims\n\n" + "\n".join(sections))
     (out / "metrics.json").write_text(json.dumps(rows, indent=2) + "\n")
     return report, rows
@@ -203,8 +203,8 @@ def _common(p: argparse.ArgumentParser, default_out: str) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    if getattr(args, "seed", 0) < 0:
-        raise ScenarioError(f"--seed must be a non-negative integer, got {args.seed}")
+    if not 0 <= getattr(args, "seed", 0) < 2**31:
+        raise ScenarioError(f"--seed must be an integer within [0, 2^31), got {args.seed}")
     if args.action == "list":
         for path in scenarios.available():
             scn = scenarios.load(path.stem)

@@ -35,10 +35,9 @@ from fc.bus import ZenohBus
 from fc.frames import Origin, geodetic_to_ned
 from ground.metrics import Trajectory, goal_held_since
 from ground.ports import free_udp_ports
-from ground.scenario import Scenario, Variant
+from ground.scenario import OWN_ID, Scenario, Variant
 
 log = logging.getLogger("cmpc.scenario")
-OWN_ID = "ownship-0"
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 10.0
 

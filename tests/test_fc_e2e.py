@@ -74,7 +74,9 @@ def test_flies_to_the_goal_and_holds_it_seen_from_the_gcs(tmp_path):
         assert fc.returncode == 0, err[-2000:]
         gcs.wait_mode(4, 3, timeout_s=5)  # SIGTERM: the controller put it in Hold
     summary = json.loads(out.strip().splitlines()[-1])
-    assert summary["ticks"] > 50 and summary["fallbacks"] == 0 and summary["traffic_accepted"] == 0
+    assert summary["ticks"] > 50 and summary["traffic_accepted"] == 0
+    # No traffic: never infeasible. A tick late on a busy machine is a fallback too, and is counted apart.
+    assert summary["fallbacks"] == summary["overruns"]
     rows = ticks(log)
     assert rows[-1]["mode"] == "OFFBOARD" and rows[-1]["status"] == "optimal"
     assert {"read", "tracks", "solve", "send", "publish"} <= set(rows[-1]["stages_ms"])

@@ -97,14 +97,15 @@ class Controller:
             explore = "none"
         self._ticks += 1
         # One time budget for the whole step (plan, then recovery): late inputs are worth little.
-        deadline = time.perf_counter() + self.cfg.fast_time_budget_ms * 1e-3
+        t0 = time.perf_counter()
+        deadline = t0 + self.cfg.fast_time_budget_ms * 1e-3
         plan = self.solver.solve_fast(problem, prev if self._since_previous == 0 else None, explore, deadline)
         if plan.found and self._valid(plan.u0):
             self._previous, self._since_previous = plan, 0
             return Decision(self._clip(plan.u0), plan, None)
         recovery = self._recover(problem, deadline)
-        if recovery is not None:
-            return recovery
+        if recovery is not None:  # its solve time: the failed plan's and its own
+            return replace(recovery, plan=replace(recovery.plan, solve_ms=(time.perf_counter() - t0) * 1e3))
         return self.fallback(plan)
 
     def _recover(self, problem: Problem, deadline: float | None = None) -> Decision | None:
@@ -118,9 +119,10 @@ class Controller:
         self._previous, self._since_previous = plan, 0
         return Decision(self._clip(plan.u0), replace(plan, status="fallback", fallback="recovery"), "recovery")
 
-    def fallback(self, plan: Plan | None = None) -> Decision:
-        """The safe input when there is no new plan (infeasible, or late: then pass ``plan=None``)."""
-        self.fallbacks += 1
+    def fallback(self, plan: Plan | None = None, count: bool = True) -> Decision:
+        """The safe input when there is no new plan (infeasible, or late: then pass ``plan=None``);
+        ``count=False`` when this tick's fallback was already counted."""
+        self.fallbacks += count
         self._since_previous += 1
         prev = self._previous
         k = self._since_previous

@@ -312,9 +312,9 @@ class SoftQpLayout(QpLayout):
     def __init__(self, *args, penalty: float, quadratic: float):
         super().__init__(*args)
         self.penalty = penalty
-        self.hard_n_var, self.hard_n_con = self.n_var, self.n_con
+        self.hard_n_var = self.n_var
         self.n_slack = len(self.obstacle_horizons) * self.n_intruders * self.N
-        self.slack0, self.row_slack = self.n_var, self.n_con
+        self.slack0 = self.n_var
         self.n_var += self.n_slack
         self.n_con += self.n_slack
         ns = self.n_slack
@@ -328,11 +328,6 @@ class SoftQpLayout(QpLayout):
         self.A = sp.vstack([top, bottom]).tocsc()
         self.l0 = np.concatenate([self.l0, np.zeros(ns)])
         self.u0 = np.concatenate([self.u0, np.full(ns, np.inf)])
-
-    def linear_cost(self, x_ref: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, float]:
-        q, const = super().linear_cost(x_ref, u_ref)
-        q[self.slack0:] = self.penalty
-        return q, const
 
     def slacks(self, z: np.ndarray) -> np.ndarray:
         """(K_obs, n, N) metres of intrusion per step."""

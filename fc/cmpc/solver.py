@@ -113,6 +113,7 @@ class _Search:
     best: tuple[float, np.ndarray, QpResult] | None = None
     tried: int = 0
     budget_end: float = math.inf  # perf_counter time after which no new QP starts (once one was tried)
+    min_cost: float = math.inf    # the cheapest plan seen (ties are judged against it, so they cannot drift)
 
     def out_of_budget(self, max_qps: int) -> bool:
         return self.tried >= max_qps or (self.tried > 0 and time.perf_counter() > self.budget_end)
@@ -292,8 +293,9 @@ class CmpcSolver:
             if margins.size and margins.min() < -FEASIBILITY_TOL_M:
                 return
             cost = res.obj + prep.const
-            if self._better(prep, cost, res.x, search.best):
+            if self._better(prep, cost, res.x, search):
                 search.best = (cost, facets, res)
+            search.min_cost = min(search.min_cost, cost)
             pos = self._positions(prep.layout, res.x)
             settled = facet_of(pos[:, None, :, :] - prep.predictions[:, :, 1:])
             if np.array_equal(settled, facets):
@@ -353,15 +355,16 @@ class CmpcSolver:
                                            c.osqp_rho_tolerance))
         return self._soft[n]
 
-    def _better(self, prep: _Prepared, cost: float, z: np.ndarray, best) -> bool:
+    def _better(self, prep: _Prepared, cost: float, z: np.ndarray, search: _Search) -> bool:
         """Lower cost wins; near-equal costs (a symmetric encounter: over or under, left or right
         cost the same in the linear model) go to the plan that climbs more, so that the choice is
         a fixed convention, not numerical noise -- and the same in every run of an encounter."""
+        best = search.best
         if best is None:
             return True
-        tol = TIE_TOLERANCE * max(abs(best[0]), 1e-9)
-        if abs(cost - best[0]) > tol:
-            return cost < best[0]
+        tol = TIE_TOLERANCE * max(abs(search.min_cost), 1e-9)
+        if cost > search.min_cost + tol or abs(cost - best[0]) > tol:
+            return cost < best[0] and cost <= search.min_cost + tol
         lay = prep.layout
 
         def height(zz):  # mean altitude (-down) of the obstacle horizons' paths
