@@ -3,6 +3,7 @@
 import json
 import math
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -174,3 +175,31 @@ def test_headon_over_the_real_stack(tmp_path):
     assert {"HEARTBEAT", "LOCAL_POSITION_NED"} <= types
     for name in ("router", "sitl", "fc", "traffic"):
         assert (out / "logs" / f"{name}.log").exists()
+    assert not _processes_mentioning(str(out)), "processes left behind"
+
+
+def _processes_mentioning(text: str) -> list[str]:
+    found = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            args = cmdline.read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue  # gone meanwhile
+        if text in args and "pytest" not in args:
+            found.append(args)
+    return found
+
+
+def test_a_part_that_fails_stops_the_run_and_names_its_log(tmp_path):
+    import time
+
+    from ground.stack import StackError, _Processes
+
+    procs = _Processes(tmp_path)
+    procs.start("traffic", "traffic", "--behavior", "line")  # no --id: exits 2 at once
+    with pytest.raises(StackError, match=r"cmpc traffic exited early with code 2; see .*traffic\.log"):
+        for _ in range(400):
+            procs.check_alive()
+            time.sleep(0.05)
+    assert procs.stop_all() == {"traffic": 2}
+    assert "give --id and --behavior" in (tmp_path / "traffic.log").read_text()
