@@ -88,8 +88,30 @@ class ControlCore:
         return Tick(x0, intruders, decision, step_ms, overrun, nearest)
 
 
+MAX_VEHICLE_TILT_RAD = math.radians(45.0)  # force matching never tilts the vehicle further than this
+
+
 def attitude_command(u: np.ndarray, model_hover_thrust: float, vehicle_hover_thrust: float):
-    """(roll_deg, pitch_deg, yaw_deg, thrust 0..1) for the vehicle: the model's normalized thrust
-    (1 = max thrust) rescaled so that the model's hover is the vehicle's ``MPC_THR_HOVER``."""
-    thrust = float(np.clip(u[2] * vehicle_hover_thrust / model_hover_thrust, 0.0, 1.0))
-    return math.degrees(float(u[0])), math.degrees(float(u[1])), 0.0, thrust
+    """(roll_deg, pitch_deg, yaw_deg, thrust 0..1) for the vehicle that produce the specific force
+    the linear model assumes for ``u``.
+
+    The model is linearized about hover: roll_cmd and pitch_cmd tilt a hover-sized thrust (lateral
+    force g * angle) and the thrust only acts vertically. The vehicle's force scales with its thrust
+    and turns with its tilt, so flying the model's angles at 4x hover thrust would push four times
+    harder sideways than planned. Instead, the model's force vector (per unit mass, NED)
+    ``f = (-g pitch_cmd, g roll_cmd, -g thrust / hover)`` is flown as a thrust ``|f|`` along a tilt
+    that points it along ``f`` (as PX4 turns a thrust vector into an attitude), the tilt capped at
+    MAX_VEHICLE_TILT_RAD. About hover this is the identity to first order. Thrust is normalized to
+    the vehicle's ``MPC_THR_HOVER``.
+    """
+    fn, fe, fd = -float(u[1]), float(u[0]), -float(u[2]) / model_hover_thrust  # in units of g
+    up = max(-fd, 1e-3)                                  # the vertical part must lift
+    horizontal = math.hypot(fn, fe)
+    max_horizontal = up * math.tan(MAX_VEHICLE_TILT_RAD)
+    if horizontal > max_horizontal:                      # keep the direction, cap the tilt
+        fn, fe = fn * max_horizontal / horizontal, fe * max_horizontal / horizontal
+    total = math.sqrt(fn * fn + fe * fe + up * up)
+    roll = math.asin(fe / total)
+    pitch = math.asin(max(-1.0, min(1.0, -fn / (total * math.cos(roll)))))
+    thrust = float(np.clip(total * vehicle_hover_thrust, 0.0, 1.0))
+    return math.degrees(roll), math.degrees(pitch), 0.0, thrust

@@ -6,8 +6,9 @@
                       this process: .tlog recorder        traffic recorder, goal sender
 
 Start-up: the vehicle spawns in Hold at the ownship's start; `cmpc fc` takes it over and holds
-there; then `cmpc traffic` starts, and its first report is t = 0 of the encounter, when the goal is
-sent over Zenoh (as a ground station re-tasks a vehicle). Shut-down: SIGTERM in reverse order,
+there; `cmpc traffic` starts, told to begin at a controller tick a few seconds ahead (t = 0 of the
+encounter), and the goal is sent over Zenoh (as a ground station re-tasks a vehicle) just before
+that tick, so the ownship and the intruders start together, as in lockstep. Shut-down: SIGTERM in reverse order,
 each process waited for (killed after a timeout and reported); ports are released with them.
 The trajectory comes from the controller's per-tick log and the recorded broadcasts.
 """
@@ -39,6 +40,9 @@ from ground.scenario import OWN_ID, Scenario, Variant
 
 log = logging.getLogger("cmpc.scenario")
 START_TIMEOUT_S = 60.0
+START_LEAD_S = 3.0        # the encounter starts this long after the controller flies (traffic start-up)
+GOAL_LEAD_S = 0.05        # the goal is sent this long before the tick that starts the encounter
+TICK_JITTER_US = 20_000   # that tick may come this much early
 STOP_TIMEOUT_S = 10.0
 
 
@@ -199,12 +203,18 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
                     "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg, "--log", str(fc_log))
         _wait(lambda: any(r["mode"] == "OFFBOARD" for r in _read_ticks(fc_log)), START_TIMEOUT_S,
               "cmpc fc to fly the vehicle in OFFBOARD", procs)
+        # t = 0: a tick of the controller a few seconds ahead (its ticks are 0.1 s apart); the
+        # traffic starts then, and the goal arrives just before, so that tick flies it.
+        t0_us = _tick_ahead(_read_ticks(fc_log), time.time() + START_LEAD_S)
         procs.start("traffic", "traffic", "--scenario", str(scn.path), "--ns", ns, "--zenoh-connect", endpoint,
-                    "--origin", origin_arg, "--duration", f"{scn.duration_s + 5.0:g}")
-        _wait(recorder.first.is_set, START_TIMEOUT_S, "the first intruder broadcast", procs)
-        t0_us = min(r[0] for r in recorder.snapshot())
+                    "--origin", origin_arg, "--duration", f"{scn.duration_s + 5.0:g}", "--start-at",
+                    f"{t0_us * 1e-6:.6f}")
+        while (left := t0_us * 1e-6 - GOAL_LEAD_S - time.time()) > 0:
+            procs.check_alive()
+            time.sleep(min(left, 0.05))
         goal = wire.GoalMessage(OWN_ID, int(time.time() * 1e6), tuple(float(v) for v in scn.goal_ned_m))
         bus.put(wire.goal_key(ns, OWN_ID), goal.encode())
+        _wait(recorder.first.is_set, START_TIMEOUT_S, "the first intruder broadcast", procs)
         t_end = time.monotonic() + scn.duration_s
         while time.monotonic() < t_end:
             procs.check_alive()
@@ -238,6 +248,14 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     return SitlRun(_cut(traj, end), tlog, codes)
 
 
+def _tick_ahead(ticks: list[dict], not_before_s: float) -> int:
+    """The controller's first tick time (UNIX us) at or after ``not_before_s``, from its log."""
+    last = ticks[-1]["t_us"]
+    period = round(np.median(np.diff([r["t_us"] for r in ticks[-11:]]))) if len(ticks) > 2 else 100_000
+    n = max(0, math.ceil((not_before_s * 1e6 - last) / period))
+    return int(last + n * period)
+
+
 def _listening(port: int) -> bool:
     with socket.socket() as s:
         return s.connect_ex(("127.0.0.1", port)) == 0
@@ -268,7 +286,7 @@ def _trajectory(ticks: list[dict], reports: list, t0_us: int, radii: dict[str, f
                 goal_ned_m: np.ndarray) -> Trajectory:
     """One sample per controller tick from t0 on; intruders interpolated from their broadcasts. The
     goal is the scenario's from t0 on (the controller's log shows it a tick later)."""
-    ticks = [r for r in ticks if r["t_us"] >= t0_us]
+    ticks = [r for r in ticks if r["t_us"] >= t0_us - TICK_JITTER_US]
     t_us = np.array([r["t_us"] for r in ticks], float)
     n, m = len(ticks), len(ids)
     ipos, ivel = np.full((n, m, 3), math.nan), np.full((n, m, 3), math.nan)

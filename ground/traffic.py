@@ -267,8 +267,9 @@ class TrafficProcess:
     """Flies the aircraft in real time and publishes their broadcasts until stopped."""
 
     def __init__(self, aircraft: list[Aircraft], bus: ZenohBus, origin: Origin, duration_s: float | None,
-                 fleet_key: bytes | None = None):
+                 fleet_key: bytes | None = None, start_at_s: float | None = None):
         self.sim = TrafficSim(aircraft)
+        self.start_at_s = start_at_s  # UNIX time of t = 0 (None: now)
         self.bus, self.origin = bus, origin
         self.duration_s, self.fleet_key = duration_s, fleet_key
         self._targets: dict[str, np.ndarray] = {}
@@ -289,6 +290,8 @@ class TrafficProcess:
     def run(self) -> tuple[int, int]:
         for target in self.sim.target_ids:
             self.bus.subscribe(wire.traffic_key(self.bus.ns, target), self._on_target)
+        if self.start_at_s is not None:  # several processes starting one encounter together
+            self._stop.wait(max(0.0, self.start_at_s - time.time()))
         t0 = time.monotonic()
         next_progress = PROGRESS_S
         step = 0
@@ -326,6 +329,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, metavar="HZ", help="broadcast rate, Hz (default 10)")
     p.add_argument("--radius", type=float, metavar="M", help="the aircraft's radius, m (default 0.3)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until stopped)")
+    p.add_argument("--start-at", type=float, metavar="UNIX_S",
+                   help="begin (t = 0 of every behaviour) at this UNIX time, silent until then (default: now)")
     p.add_argument("--pos-noise", type=float, metavar="M", help="broadcast position noise, 1-sigma m (default 0)")
     p.add_argument("--vel-noise", type=float, metavar="M/S", help="broadcast velocity noise, 1-sigma m/s (default 0)")
     p.add_argument("--latency", type=float, metavar="S", help="broadcast latency, s (default 0)")
@@ -345,6 +350,8 @@ _FLAG_KEYS = {"id": "id", "behavior": "behavior", "from_": "from", "to": "to", "
 def main(args: argparse.Namespace) -> int:
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise TrafficError(f"--duration must be a positive number of seconds, got {args.duration}")
+    if args.start_at is not None and not (math.isfinite(args.start_at) and abs(args.start_at - time.time()) < 3600):
+        raise TrafficError(f"--start-at must be a UNIX time within an hour of now, got {args.start_at}")
     if args.scenario:
         given = [f for f in _FLAG_KEYS if f not in ("seed",) and getattr(args, f) is not None]
         if given:
@@ -364,7 +371,7 @@ def main(args: argparse.Namespace) -> int:
     except OSError as e:
         log.error("%s", e)
         return 1
-    proc = TrafficProcess(aircraft, bus, origin, args.duration, fleet_key)
+    proc = TrafficProcess(aircraft, bus, origin, args.duration, fleet_key, args.start_at)
     signal.signal(signal.SIGINT, proc.stop)
     signal.signal(signal.SIGTERM, proc.stop)
     log.info("flying %s on %s/traffic/*/state", ", ".join(f"{a.intruder.id} ({a.intruder.behavior.name})"

@@ -166,6 +166,12 @@ def test_headon_over_the_real_stack(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["mode"] == "sitl" and m["time_to_goal_s"] is not None
     assert not m["collided"], m
+    # the same encounter in lockstep agrees with the real stack
+    s = scenario.load("headon")
+    fast = metrics.compute(run_fast(s, s.variant("cmpc")).trajectory, OWN_RADIUS, scenario="headon",
+                           controller="cmpc", mode="fast")
+    assert abs(m["min_separation_m"] - fast["min_separation_m"]) <= 0.15, (m, fast)
+    assert abs(m["time_to_goal_s"] - fast["time_to_goal_s"]) <= 0.5, (m, fast)
     from pymavlink import mavutil
 
     tlog = mavutil.mavlink_connection(str(out / "flight.tlog"))

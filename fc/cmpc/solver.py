@@ -34,6 +34,7 @@ FEASIBILITY_TOL_M = 1e-3  # an obstacle row counts as met within this (OSQP's ac
 ACTIVE_TOL_M = 1e-3       # ...and as active (binding) within this
 RECOVERY_PENALTY = (1e3, 1e2)  # recovery QP: cost per metre and per metre^2 of intrusion into a region
 RECOVERY_MAX_QPS = 4
+RECOVERY_ITER_FACTOR = 4
 TIE_TOLERANCE = 0.01      # fast: plans within 1 % of the best cost tie; the higher one wins (see _better)
 
 
@@ -351,8 +352,10 @@ class CmpcSolver:
             lay = SoftQpLayout(self.model, len(self.horizons), c.horizon_steps, self.obstacle_horizons, n,
                                tuple(h.weight for h in self.horizons), c.state_weights, c.input_weights,
                                penalty=RECOVERY_PENALTY[0], quadratic=RECOVERY_PENALTY[1])
-            self._soft[n] = (lay, QpSolver(lay, c.eps_abs, c.eps_rel, c.max_iter, False, c.osqp_rho,
-                                           c.osqp_rho_tolerance))
+            # The recovery must not fail where the plan did: it is always feasible, so give it the
+            # iterations to converge (it runs only on ticks that need it).
+            self._soft[n] = (lay, QpSolver(lay, c.eps_abs, c.eps_rel, RECOVERY_ITER_FACTOR * c.max_iter, False,
+                                           c.osqp_rho, c.osqp_rho_tolerance))
         return self._soft[n]
 
     def _better(self, prep: _Prepared, cost: float, z: np.ndarray, search: _Search) -> bool:
