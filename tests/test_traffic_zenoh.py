@@ -182,6 +182,9 @@ def test_bad_options_are_clear_errors():
     with process("traffic", "--id", "x", "--behavior", "hold", "--at", "0,0,0", "--zenoh-connect", "nowhere") as p:
         p.wait(20)
     assert p.returncode == 2 and "endpoint" in p.stderr_text and "Traceback" not in p.stderr_text
+    with process("traffic", "--id", "x", "--behavior", "hold", "--at", "0,0,0", "--start-at", "12") as p:
+        p.wait(20)
+    assert p.returncode == 2 and "--start-at must be a UNIX time within an hour of now" in p.stderr_text
     import socket
 
     with socket.socket() as holder:  # the port is taken: the router must say so and exit
