@@ -79,7 +79,7 @@ def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0
 
         run = run_sitl(scn, variant, out, progress=progress)
         traj = run.trajectory
-        extra = {"tlog": run.tlog.name}
+        extra = {"tlog": run.tlog.name, "start_skew_s": run.start_skew_s}
     m = metrics.compute(traj, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode=mode)
     m.update(label=variant.label, **extra)
     traj.write_csv(out / "trajectory.csv")

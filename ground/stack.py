@@ -40,7 +40,7 @@ from ground.scenario import OWN_ID, Scenario, Variant
 
 log = logging.getLogger("cmpc.scenario")
 START_TIMEOUT_S = 60.0
-START_LEAD_S = 3.0        # the encounter starts this long after the controller flies (traffic start-up)
+START_LEAD_S = 4.0        # the encounter starts this long after the controller flies (traffic start-up)
 GOAL_LEAD_S = 0.05        # the goal is sent this long before the tick that starts the encounter
 TICK_JITTER_US = 20_000   # that tick may come this much early
 STOP_TIMEOUT_S = 10.0
@@ -55,6 +55,7 @@ class SitlRun:
     trajectory: Trajectory
     tlog: Path
     exit_codes: dict[str, int | None] = field(default_factory=dict)
+    start_skew_s: float = 0.0  # the intruders' first broadcast after t = 0 (late traffic start-up if large)
 
 
 def _free_tcp_port() -> int:
@@ -239,13 +240,17 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     if failed:
         raise StackError("processes failed: " + ", ".join(f"cmpc {n} exit {c}" for n, c in failed.items())
                          + f"; logs in {logs}")
-    traj = _trajectory(_read_ticks(fc_log), recorder.snapshot(), t0_us, radii, sorted(ids), scn.goal_ned_m)
+    reports = recorder.snapshot()
+    skew_s = (min(r[0] for r in reports) - t0_us) * 1e-6
+    if skew_s > 0.1:
+        log.warning("the traffic began %.2f s after t = 0 (slow start-up): the encounter is out of phase", skew_s)
+    traj = _trajectory(_read_ticks(fc_log), reports, t0_us, radii, sorted(ids), scn.goal_ned_m)
     end = scn.duration_s + 1e-9
     if scn.stop_when_goal_held_s is not None:
         held = goal_held_since(traj)
         if held is not None:
             end = min(end, held + scn.stop_when_goal_held_s + 1e-9)
-    return SitlRun(_cut(traj, end), tlog, codes)
+    return SitlRun(_cut(traj, end), tlog, codes, skew_s)
 
 
 def _tick_ahead(ticks: list[dict], not_before_s: float) -> int:

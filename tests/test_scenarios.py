@@ -166,6 +166,7 @@ def test_headon_over_the_real_stack(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["mode"] == "sitl" and m["time_to_goal_s"] is not None
     assert not m["collided"], m
+    assert m["start_skew_s"] < 0.1  # the intruder began at t = 0, with the ownship
     # the same encounter in lockstep agrees with the real stack
     s = scenario.load("headon")
     fast = metrics.compute(run_fast(s, s.variant("cmpc")).trajectory, OWN_RADIUS, scenario="headon",
