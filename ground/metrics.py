@@ -87,9 +87,17 @@ def _fmt(v, digits: int = 4) -> list[str]:
 
 
 def time_to_goal(traj: Trajectory, tolerance_m: float = GOAL_TOLERANCE_M) -> float | None:
-    """The first time the ownship is within ``tolerance_m`` of its goal, or None."""
-    near = np.flatnonzero(np.linalg.norm(traj.own_pos - traj.goal, axis=1) <= tolerance_m)
-    return float(traj.t_s[near[0]]) if near.size else None
+    """The first time the ownship is within ``tolerance_m`` of its goal (interpolated between
+    samples, so that 10 Hz and 50 Hz trajectories give the same answer), or None."""
+    dist = np.linalg.norm(traj.own_pos - traj.goal, axis=1)
+    near = np.flatnonzero(dist <= tolerance_m)
+    if not near.size:
+        return None
+    k = int(near[0])
+    if k == 0 or dist[k - 1] <= dist[k]:
+        return float(traj.t_s[k])
+    share = (dist[k - 1] - tolerance_m) / (dist[k - 1] - dist[k])
+    return float(traj.t_s[k - 1] + share * (traj.t_s[k] - traj.t_s[k - 1]))
 
 
 def goal_held_since(traj: Trajectory, tolerance_m: float = GOAL_TOLERANCE_M) -> float | None:

@@ -292,7 +292,8 @@ def _trajectory(ticks: list[dict], reports: list, t0_us: int, radii: dict[str, f
     """One sample per controller tick from t0 on; intruders interpolated from their broadcasts. The
     goal is the scenario's from t0 on (the controller's log shows it a tick later)."""
     ticks = [r for r in ticks if r["t_us"] >= t0_us - TICK_JITTER_US]
-    t_us = np.array([r["t_us"] for r in ticks], float)
+    # each row at the time of its position sample: the tick's time less the telemetry's age
+    t_us = np.array([r["t_us"] - r["telemetry_age_ms"] * 1e3 for r in ticks], float)
     n, m = len(ticks), len(ids)
     ipos, ivel = np.full((n, m, 3), math.nan), np.full((n, m, 3), math.nan)
     for j, i in enumerate(ids):

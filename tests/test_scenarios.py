@@ -70,7 +70,7 @@ def test_metrics_on_a_hand_made_trajectory():
     assert m["collided"] is False                      # nearest: 1 m at t = 1 (> 0.6)
     assert m["min_separation_m"] == pytest.approx(1.0)
     assert m["min_clearance_m"] == pytest.approx(0.4)
-    assert m["time_to_goal_s"] == 2.0
+    assert m["time_to_goal_s"] == pytest.approx(1.0 + (4.0 - 0.1) / 4.0)  # 0.1 m crossed between t = 1 and 2
     assert m["mean_goal_deviation_m"] == pytest.approx((5.0 + 4.0 + 0.0) / 3)
     assert m["max_goal_deviation_m"] == pytest.approx(5.0)
     assert m["path_length_m"] == pytest.approx(7.0)
