@@ -170,7 +170,8 @@ def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None) -
         f"Every scenario of `configs/scenarios/` with each of the controllers it compares "
         f"(seed {seed}, {time.monotonic() - t0:.0f} s). Minimum separation is the centre distance; a "
         f"collision is a centre distance below the sum of the two radii. Time to goal: the first time "
-        f"within 0.1 m of it.\n\n" + table(rows) + "\n\n## The paper's claims\n\n" + "\n".join(sections))
+        f"within 0.1 m of it, interpolated between samples.\n\n" + table(rows)
+        + "\n\n## The paper's claims\n\n" + "\n".join(sections))
     (out / "metrics.json").write_text(json.dumps(rows, indent=2) + "\n")
     return report, rows
 
