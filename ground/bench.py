@@ -297,6 +297,7 @@ def _fly_headon(vcfg: VehicleConfig, ccfg, ticks: int = 50) -> tuple[int, float,
     under the CMPC at 10 Hz: (fallback ticks, minimum centre distance m, infeasible solves)."""
     from fc.cmpc.controller import Controller
     from fc.cmpc.predictors import Intruder
+    from fc.core import attitude_command
     from sitl import quat
 
     base = np.array([0.0, 0.0, -10.0])
@@ -310,7 +311,8 @@ def _fly_headon(vcfg: VehicleConfig, ccfg, ticks: int = 50) -> tuple[int, float,
         x0 = np.concatenate([v.position, v.velocity, v.euler[:2]])
         d = ctl.step(x0, base + [2.0, 2.0, 0.0], (Intruder("i", pos.copy(), vel, 0.3, 2.0),))
         infeasible += d.plan.status == "infeasible" or (d.fallback is not None and d.plan.status == "fallback")
-        v.set_attitude_target(quat.from_euler(d.u[0], d.u[1], 0.0), float(d.u[2]))
+        roll, pitch, yaw, thrust = attitude_command(d.u, ccfg.hover_thrust, vcfg.hover_thrust)  # as cmpc fc sends it
+        v.set_attitude_target(quat.from_euler(*np.radians([roll, pitch, yaw])), thrust)
         for _ in range(steps):
             v.step(1)
             pos = pos + vel / vcfg.simulation.physics_rate_hz
