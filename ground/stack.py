@@ -35,7 +35,7 @@ from fc import wire
 from fc.bus import ZenohBus
 from fc.frames import Origin, geodetic_to_ned
 from ground.metrics import Trajectory, goal_held_since
-from ground.ports import free_udp_ports
+from ground.ports import free_tcp_port, free_udp_ports
 from ground.scenario import OWN_ID, Scenario, Variant
 
 log = logging.getLogger("cmpc.scenario")
@@ -56,12 +56,6 @@ class SitlRun:
     tlog: Path
     exit_codes: dict[str, int | None] = field(default_factory=dict)
     start_skew_s: float = 0.0  # the intruders' first broadcast after t = 0 (late traffic start-up if large)
-
-
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class _Processes:
@@ -180,7 +174,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     ids = {a.intruder.id for a in aircraft}
     radii = {a.intruder.id: a.intruder.radius_m for a in aircraft}
     ns = f"scn-{uuid.uuid4().hex[:10]}"
-    zport = _free_tcp_port()
+    zport = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     off_to, off_bind, gcs_to, gcs_bind = free_udp_ports(4)
     origin_arg = f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"

@@ -10,13 +10,9 @@ import sys
 import time
 import uuid
 
+from ground.ports import free_tcp_port
+
 CMPC = [sys.executable, "-m", "ground.cli"]
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def unique_ns() -> str:
