@@ -165,6 +165,19 @@ def _add_traffic(sub) -> None:
     p.set_defaults(func=traffic.main)
 
 
+def _add_monitor(sub) -> None:
+    from ground import monitor
+
+    p = sub.add_parser(
+        "monitor", help="the ground station: live web dashboard, operator actions, flight recording",
+        description="Listens like QGroundControl (MAVLink on UDP 14550, several vehicles by system id, GCS "
+                    "heartbeat) and on Zenoh (traffic and the controllers' plans), serves a live dashboard "
+                    "(loopback by default) with separation alerts and Hold / Land / new-goal actions, and "
+                    "records the flight (.tlog and JSONL). --once prints what it sees and exits.")
+    monitor.add_arguments(p)
+    p.set_defaults(func=monitor.main)
+
+
 def _add_scenario(sub) -> None:
     from ground import scenario_cli
 
@@ -198,8 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_sitl, _add_fc, _add_router, _add_traffic, _add_scenario, _add_model, _add_solve, _add_identify,
-                _add_bench):
+    for add in (_add_sitl, _add_fc, _add_router, _add_traffic, _add_monitor, _add_scenario, _add_model, _add_solve,
+                _add_identify, _add_bench):
         add(sub)
     return parser
 

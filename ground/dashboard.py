@@ -1,0 +1,151 @@
+"""The monitor's web dashboard: a small aiohttp server, every asset served from ``ground/web/``.
+
+* ``GET /``: the page; ``GET /static/NAME``: its script and style (nothing from a CDN).
+* ``GET /ws``: a WebSocket on which the server pushes one snapshot (JSON) ``push_hz`` times a second.
+  The snapshot is built and serialized once per push, whatever the number of pages open.
+* ``GET /api/snapshot``: the same JSON, once (for scripts).
+* ``POST /api/action``: ``{"action": "hold"|"land", "system_id": 1}`` or
+  ``{"action": "goal", "id": "ownship-0", "goal_ned_m": [N, E, D]}``; the page asks for confirmation.
+  Bad requests are answered 400 with the reason, and counted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ipaddress
+import json
+import logging
+import threading
+from pathlib import Path
+
+from aiohttp import WSMsgType, web
+
+log = logging.getLogger(__name__)
+WEB_DIR = Path(__file__).resolve().parent / "web"
+ASSETS = {"app.js": "text/javascript", "style.css": "text/css"}
+MAX_REQUEST_BYTES = 4096
+
+
+def is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def make_app(monitor) -> web.Application:
+    clients: set[web.WebSocketResponse] = set()
+    stats = {"bad_requests": 0, "pushes": 0}
+
+    async def index(_request):
+        return web.FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-store"})
+
+    async def static(request):
+        name = request.match_info["name"]
+        if name not in ASSETS:
+            raise web.HTTPNotFound()
+        return web.FileResponse(WEB_DIR / name, headers={"Content-Type": ASSETS[name], "Cache-Control": "no-store"})
+
+    def snapshot_json() -> str:
+        snap = monitor.snapshot()
+        snap["counters"]["http"] = {"bad_requests": stats["bad_requests"], "clients": len(clients)}
+        return json.dumps(snap, separators=(",", ":"))
+
+    async def favicon(_request):
+        return web.Response(status=204)
+
+    async def snapshot(_request):
+        return web.Response(text=snapshot_json(), content_type="application/json")
+
+    async def websocket(request):
+        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_REQUEST_BYTES)
+        await ws.prepare(request)
+        clients.add(ws)
+        try:
+            async for msg in ws:  # the page only listens; anything it sends is ignored
+                if msg.type == WSMsgType.ERROR:
+                    break
+        finally:
+            clients.discard(ws)
+        return ws
+
+    async def action(request):
+        try:
+            if request.content_length is not None and request.content_length > MAX_REQUEST_BYTES:
+                raise ValueError("request too large")
+            body = json.loads(await request.text())
+            if not isinstance(body, dict):
+                raise ValueError("the request must be a JSON object")
+            unknown = set(body) - {"action", "system_id", "id", "goal_ned_m"}
+            if unknown:
+                raise ValueError(f"unknown fields {sorted(unknown)}")
+            result = await asyncio.to_thread(monitor.act, body.get("action"), body.get("system_id"),
+                                             body.get("id"), body.get("goal_ned_m"))
+        except (ValueError, TypeError) as e:  # json.JSONDecodeError is a ValueError
+            stats["bad_requests"] += 1
+            return web.json_response({"ok": False, "error": str(e)}, status=400)
+        return web.json_response(result)
+
+    async def push_loop(_app):
+        period = 1.0 / monitor.cfg.push_hz
+        loop = asyncio.get_running_loop()
+        next_t = loop.time()
+        while True:
+            next_t += period
+            if clients:
+                text = snapshot_json()
+                stats["pushes"] += 1
+                for ws in list(clients):
+                    if not ws.closed:
+                        try:
+                            await ws.send_str(text)
+                        except (ConnectionError, RuntimeError):
+                            clients.discard(ws)
+            await asyncio.sleep(max(0.0, next_t - loop.time()))
+            if loop.time() - next_t > period:  # fell behind (a slow machine): skip, don't burst
+                next_t = loop.time()
+
+    async def start_push(app):
+        app["push"] = asyncio.create_task(push_loop(app))
+
+    async def stop_push(app):
+        app["push"].cancel()
+        for ws in list(clients):
+            await ws.close()
+
+    app = web.Application(client_max_size=MAX_REQUEST_BYTES)
+    app.add_routes([web.get("/", index), web.get("/static/{name}", static), web.get("/favicon.ico", favicon),
+                    web.get("/ws", websocket), web.get("/api/snapshot", snapshot), web.post("/api/action", action)])
+    app.on_startup.append(start_push)
+    app.on_shutdown.append(stop_push)
+    return app
+
+
+def serve(monitor, host: str, port: int, stop: threading.Event) -> int:
+    """Serve until ``stop`` is set; 0 on a clean stop, 1 if the address cannot be bound."""
+
+    async def run() -> int:
+        runner = web.AppRunner(make_app(monitor), handle_signals=False, access_log=None)
+        await runner.setup()
+        try:
+            site = web.TCPSite(runner, host, port)
+            await site.start()
+        except OSError as e:
+            log.error("cannot serve the dashboard on %s:%d: %s", host, port, e.strerror)
+            await runner.cleanup()
+            return 1
+        bound = runner.addresses[0][1] if runner.addresses else port
+        where = "this machine only" if is_loopback(host) else "REACHABLE FROM THE NETWORK, operator actions included"
+        log.info("dashboard on http://%s:%d/ (%s)", host, bound, where)
+        try:
+            ticks = 0
+            while not stop.is_set():
+                await asyncio.sleep(0.1)
+                ticks += 1
+                if ticks % 10 == 0:  # the recording, even when nothing new arrives: lose at most a second
+                    monitor.flush()
+        finally:
+            await runner.cleanup()
+        return 0
+
+    return asyncio.run(run())

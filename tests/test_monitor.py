@@ -1,0 +1,357 @@
+"""`cmpc monitor`: airspace geometry, the GCS link over real UDP, Zenoh input, recording, --once.
+(The dashboard in a real browser: tests/test_dashboard.py.)"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from fc import wire
+from fc.bus import ZenohBus
+from fc.frames import Origin, ned_to_geodetic
+from ground.airspace import MonitorConfig, MonitorConfigError, encounter, load_monitor_config, px4_mode_name
+from ground.gcs_link import GcsLink, TlogWriter, parse_url
+from ground.monitor import Monitor, status_table
+from ground.ports import free_tcp_port, free_udp_ports
+from tests.sitl_process import sitl_process
+from tests.zenoh_procs import CMPC, router, unique_ns, wait_for
+
+CFG = MonitorConfig()
+
+
+# --- pure -----------------------------------------------------------------------------------------
+
+def test_encounter_head_on_and_diverging():
+    # 10 m apart, closing at 2 m/s along north: CPA 0 m in 5 s
+    enc = encounter([0, 0, 0], [1, 0, 0], [10, 0, 0], [-1, 0, 0], CFG)
+    assert enc.distance_m == pytest.approx(10.0) and enc.closing_m_s == pytest.approx(2.0)
+    assert enc.cpa_t_s == pytest.approx(5.0) and enc.cpa_m == pytest.approx(0.0, abs=1e-9)
+    assert enc.level == "warning"  # the closest approach (0 m) comes within the 5 s look-ahead
+    # passing 3 m to the side: CPA 3 m -> clear; 1.5 m -> caution
+    assert encounter([0, 0, 0], [0, 0, 0], [10, 3, 0], [-2, 0, 0], CFG).level == "clear"
+    enc = encounter([0, 0, 0], [0, 0, 0], [4, 1.5, 0], [-2, 0, 0], CFG)
+    assert enc.cpa_t_s == pytest.approx(2.0) and enc.cpa_m == pytest.approx(1.5) and enc.level == "caution"
+    # diverging: the closest approach is now
+    enc = encounter([0, 0, 0], [0, 0, 0], [3, 0, 0], [1, 0, 0], CFG)
+    assert enc.cpa_t_s == 0.0 and enc.cpa_m == pytest.approx(3.0) and enc.closing_m_s == pytest.approx(-1.0)
+    # a head-on beyond the look-ahead is judged where it will be at the look-ahead (18 m away)
+    assert encounter([0, 0, 0], [0, 0, 0], [20, 0, 0], [-0.4, 0, 0], CFG).level == "clear"
+
+
+def test_px4_mode_names():
+    assert px4_mode_name((4 << 16) | (3 << 24)) == "Hold"
+    assert px4_mode_name((4 << 16) | (6 << 24)) == "Land"
+    assert px4_mode_name(6 << 16) == "Offboard"
+    assert px4_mode_name(3 << 16) == "Position"
+    assert px4_mode_name(9 << 16) == "Mode 9.0"
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda s: s.replace("caution_m = 2.0", "caution_m = 2.0\nbogus = 1"), "unknown ['bogus']"),
+    (lambda s: s.replace("warning_m = 1.0", "warning_m = 3.0"), "must not exceed"),
+    (lambda s: s.replace("push_hz = 20.0", 'push_hz = "fast"'), "push_hz must be a number"),
+    (lambda s: s.replace("push_hz = 20.0", "push_hz = 2.0"), "push_hz = 2.0 outside"),
+    (lambda s: s.replace("statustext_keep = 50", "statustext_keep = 5.5"), "must be an integer"),
+    (lambda s: s.replace("[display]", "[displya]"), "sections must be"),
+    (lambda s: s + "\n[[", "not valid TOML"),
+])
+def test_monitor_config_rejects_bad_files(tmp_path, edit, words):
+    from ground.airspace import DEFAULT_MONITOR_CONFIG
+
+    path = tmp_path / "monitor.toml"
+    path.write_text(edit(DEFAULT_MONITOR_CONFIG.read_text()))
+    with pytest.raises(MonitorConfigError) as e:
+        load_monitor_config(path)
+    assert words in str(e.value) and str(path) in str(e.value)
+    assert load_monitor_config() == MonitorConfig()  # the shipped file is the documented defaults
+
+
+def test_parse_url():
+    assert parse_url("udpin:0.0.0.0:14550") == ("0.0.0.0", 14550)
+    assert parse_url("udpin://127.0.0.1:14551") == ("127.0.0.1", 14551)
+    for bad in ("udpout:127.0.0.1:14550", "udpin:127.0.0.1", "tcp:1.2.3.4:5", "udpin:127.0.0.1:99999", ""):
+        with pytest.raises(ValueError, match="udpin:HOST:PORT"):
+            parse_url(bad)
+
+
+# --- the GCS link over real UDP -------------------------------------------------------------------
+
+class FakeVehicle:
+    """A MAVLink sender on its own loopback port, as a PX4 vehicle's GCS link."""
+
+    def __init__(self, system_id: int, link_port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.dest = ("127.0.0.1", link_port)
+        outer = self
+
+        class Out:
+            def write(self, buf):
+                outer.sock.sendto(buf, outer.dest)
+
+        self.mav = mavlink.MAVLink(Out(), srcSystem=system_id, srcComponent=1)
+        self.parser = mavlink.MAVLink(None)
+        self.parser.robust_parsing = True
+
+    def heartbeat(self, custom_mode=(4 << 16) | (3 << 24), armed=True, status=mavlink.MAV_STATE_ACTIVE):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        self.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, custom_mode, status)
+
+    def receive(self, timeout_s: float = 2.0) -> list:
+        out, deadline = [], time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except (TimeoutError, OSError):
+                if out:
+                    break
+                continue
+            out += [m for m in self.parser.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
+        return out
+
+    def close(self):
+        self.sock.close()
+
+
+@pytest.fixture
+def link(tmp_path):
+    (port,) = free_udp_ports(1)
+    tlog = TlogWriter(tmp_path / "flight.tlog")
+    gl = GcsLink(f"udpin:127.0.0.1:{port}", tlog).start()
+    yield gl
+    gl.stop()
+    tlog.close()
+
+
+def test_link_tells_vehicles_apart_counts_garbage_and_sends_gcs_heartbeats(link, tmp_path):
+    a, b = FakeVehicle(1, link.port), FakeVehicle(2, link.port)
+    try:
+        a.heartbeat()
+        b.heartbeat(custom_mode=6 << 16, armed=False)
+        a.mav.local_position_ned_send(1000, 1.0, 2.0, -3.0, 0.3, 0.4, 0.0)
+        b.mav.local_position_ned_send(1000, -1.0, 0.0, -5.0, 0.0, 0.0, 0.0)
+        a.mav.statustext_send(mavlink.MAV_SEVERITY_WARNING, b"Failsafe enabled: no offboard")
+        a.mav.sys_status_send(0, 0, 0, 0, 15800, 0, 73, 0, 0, 0, 0, 0, 0)
+        a.sock.sendto(b"\xfd\x09garbage-that-is-no-frame" * 3, a.dest)      # malformed
+        frame = bytearray(a.mav.heartbeat_encode(2, 12, 0, 0, 0).pack(a.mav))
+        frame[-1] ^= 0xFF                                                    # bad checksum
+        a.sock.sendto(bytes(frame), a.dest)
+        a.heartbeat()  # the link still works after garbage
+
+        def both():
+            vs = {v["system_id"]: v for v in link.snapshot()[0]}
+            return vs if len(vs) == 2 and vs[1]["pos_ned_m"] and vs[2]["pos_ned_m"] and vs[1]["statustexts"] else None
+
+        vs = wait_for(both, 3.0, "two vehicles")
+        assert vs[1]["mode"] == "Hold" and vs[1]["armed"] and vs[1]["pos_ned_m"] == pytest.approx([1, 2, -3])
+        assert vs[1]["speed_m_s"] == pytest.approx(0.5) and vs[1]["battery_pct"] == 73
+        assert vs[1]["voltage_v"] == pytest.approx(15.8)
+        assert vs[1]["statustexts"][-1]["text"] == "Failsafe enabled: no offboard"
+        assert vs[1]["statustexts"][-1]["severity"] == "warning"
+        assert vs[2]["mode"] == "Offboard" and not vs[2]["armed"] and vs[2]["pos_ned_m"] == pytest.approx([-1, 0, -5])
+        counters = wait_for(lambda: link.snapshot()[1] if link.snapshot()[1].get("bad_data", 0) >= 2 else None,
+                            2.0, "bad data counted")
+        assert counters["bad_data"] >= 2
+        # a GCS heartbeat reaches each vehicle at the address it sends from
+        for v in (a, b):
+            hb = [m for m in v.receive(2.5) if m.get_type() == "HEARTBEAT"]
+            assert hb and hb[0].type == mavlink.MAV_TYPE_GCS and hb[0].get_srcSystem() == 255
+    finally:
+        a.close()
+        b.close()
+
+
+def test_link_command_waits_for_its_ack(link):
+    v = FakeVehicle(1, link.port)
+    try:
+        v.heartbeat()
+        wait_for(lambda: link.snapshot()[0], 2.0, "vehicle")
+        import threading
+
+        results = {}
+        t = threading.Thread(target=lambda: results.update(r=link.hold(1)))
+        t.start()
+        cmd = next(m for m in v.receive(2.0) if m.get_type() == "COMMAND_LONG")
+        assert cmd.command == mavlink.MAV_CMD_DO_SET_MODE and (cmd.param2, cmd.param3) == (4, 3)
+        v.mav.command_ack_send(cmd.command, mavlink.MAV_RESULT_DENIED)
+        t.join(5.0)
+        assert results["r"] == "DENIED"
+        with pytest.raises(KeyError):
+            link.hold(7)  # no such vehicle
+    finally:
+        v.close()
+    assert link.land(1) == "TIMEOUT"  # nobody answers any more
+
+
+def test_port_in_use_is_a_clear_error(link):
+    with pytest.raises(OSError, match=f"cannot listen for MAVLink on udp 127.0.0.1:{link.port}"):
+        GcsLink(f"udpin:127.0.0.1:{link.port}")
+
+
+# --- Zenoh input and recording --------------------------------------------------------------------
+
+def _traffic(aircraft_id, ned, vel, t_us, origin):
+    lat, lon, alt = ned_to_geodetic(ned, origin)
+    return wire.TrafficState(aircraft_id, t_us, lat, lon, alt, tuple(vel), 0.3, seq=1)
+
+
+def test_zenoh_traffic_plans_and_bad_payloads(tmp_path):
+    origin, ns = Origin.load(), unique_ns()
+    with router() as (endpoint, _):
+        (port,) = free_udp_ports(1)
+        tlog = TlogWriter(tmp_path / "flight.tlog")
+        mon = Monitor(CFG, origin, GcsLink(f"udpin:127.0.0.1:{port}", tlog),
+                      ZenohBus(ns, connect=[endpoint]), record_dir=tmp_path).open()
+        pub = ZenohBus(ns, connect=[endpoint]).open()
+        v = FakeVehicle(1, port)
+        try:
+            v.heartbeat()
+            v.mav.local_position_ned_send(0, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0)
+            t_us = int(time.time() * 1e6)
+            pub.put(wire.traffic_key(ns, "intr-1"), _traffic("intr-1", [4, 0, -10], [-1, 0, 0], t_us, origin).encode())
+            pub.put(wire.traffic_key(ns, "intr-2"), b"\xff not json")
+            pub.put(wire.traffic_key(ns, "intr-3"), json.dumps({"v": 1, "id": "intr-3"}).encode())
+            pub.put(wire.traffic_key(ns, "intr-4"),
+                    _traffic("intr-5", [1, 1, -10], [0, 0, 0], t_us, origin).encode())  # id not the key's
+            pub.put(wire.plan_key(ns, "ownship-0"), b'{"v": 1, "id": "ownship-0", "status": "optimal"}')
+            plan = wire.PlanMessage("ownship-0", t_us, "optimal", None, 3.5, (0, 0, 0.25), (2, 2, -10), 4.0,
+                                    (("nominal", ((0, 0, -10), (0.1, 0.1, -10))),
+                                     ("constant-velocity", ((0, 0, -10), (0.1, 0, -10.1)))))
+            pub.put(wire.plan_key(ns, "ownship-0"), plan.encode())
+
+            def ready():
+                s = mon.snapshot()
+                return s if s["traffic"] and s["plans"] and sum(s["counters"]["zenoh_rejected"].values()) >= 4 else None
+
+            snap = wait_for(ready, 5.0, "traffic, plan and rejections")
+        finally:
+            v.close()
+            pub.close()
+            mon.close()
+    (intr,) = snap["traffic"]
+    assert intr["id"] == "intr-1" and not intr["own"] and intr["nearest_own"] == "ownship-0"
+    assert intr["distance_m"] == pytest.approx(4.0, abs=0.01) and intr["closing_m_s"] == pytest.approx(1.0, abs=0.01)
+    assert intr["cpa_t_s"] == pytest.approx(4.0, abs=0.05) and intr["level"] == "warning"
+    assert snap["level"] == "warning" and snap["alerts"][0]["intruder"] == "intr-1"
+    (p,) = snap["plans"]
+    assert p["status"] == "optimal" and [h["name"] for h in p["horizons"]] == ["nominal", "constant-velocity"]
+    rejected = snap["counters"]["zenoh_rejected"]
+    assert rejected == {"traffic:not-json": 1, "traffic:missing-field": 1, "traffic:id-mismatch": 1,
+                        "plan:missing-field": 1}
+    assert "(own)" not in status_table(snap) and "warning" in status_table(snap)
+    # recorded: traffic and plans as JSONL, MAVLink as a tlog pymavlink reads
+    lines = [json.loads(x) for x in (tmp_path / "traffic.jsonl").read_text().splitlines()]
+    assert [x["msg"]["id"] for x in lines] == ["intr-1"]
+    assert lines[0]["pos_ned_m"] == pytest.approx([4, 0, -10], abs=0.01)
+    assert json.loads((tmp_path / "plans.jsonl").read_text())["msg"]["solve_ms"] == 3.5
+
+
+def test_goal_action_reaches_the_controllers_key(tmp_path):
+    ns = unique_ns()
+    with router() as (endpoint, _):
+        (port,) = free_udp_ports(1)
+        mon = Monitor(CFG, Origin.load(), GcsLink(f"udpin:127.0.0.1:{port}"), ZenohBus(ns, connect=[endpoint])).open()
+        sub = ZenohBus(ns, connect=[endpoint]).open()
+        got = []
+        sub.subscribe(wire.goal_key(ns, "ownship-0"), lambda k, p: got.append(wire.decode_goal(p, "ownship-0")))
+        try:
+            time.sleep(0.3)
+            assert mon.act("goal", aircraft_id="ownship-0", goal_ned_m=[1, 2, -11])["result"] == "SENT"
+            wait_for(lambda: got, 3.0, "the goal")
+            for bad in ({"aircraft_id": "own ship", "goal_ned_m": [0, 0, 0]},
+                        {"aircraft_id": "ownship-0", "goal_ned_m": [0, 0]},
+                        {"aircraft_id": "ownship-0", "goal_ned_m": [float("nan"), 0, 0]},
+                        {"aircraft_id": "ownship-0", "goal_ned_m": [1e6, 0, 0]}):
+                with pytest.raises(ValueError):
+                    mon.act("goal", **bad)
+            with pytest.raises(ValueError, match="unknown action"):
+                mon.act("reboot", system_id=1)
+            with pytest.raises(ValueError, match="no vehicle"):
+                mon.act("hold", system_id=3)
+        finally:
+            sub.close()
+            mon.close()
+    assert got[0].goal_ned_m == (1.0, 2.0, -11.0)
+
+
+# --- the process: --once, recording a real vehicle, a killed monitor ---------------------------------
+
+def listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _monitor_cmd(port: int, *extra: str) -> list[str]:
+    return [*CMPC, "monitor", "--mavlink", f"udpin:127.0.0.1:{port}", "--no-zenoh", *extra]
+
+
+def test_once_reports_a_real_vehicle_and_fails_without_one(tmp_path):
+    with sitl_process() as sitl:
+        r = subprocess.run(_monitor_cmd(sitl.gcs, "--once", "--timeout", "8"), capture_output=True, text=True,
+                           timeout=30)
+    assert r.returncode == 0, r.stderr
+    assert "Hold" in r.stdout and "-10.00" in r.stdout and "(no traffic heard)" in r.stdout
+    (port,) = free_udp_ports(1)
+    r = subprocess.run(_monitor_cmd(port, "--once", "--timeout", "1"), capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1 and "(no vehicle heard)" in r.stdout
+    r = subprocess.run(_monitor_cmd(port, "--once", "--mavlink", "tcp:1.2.3.4:5"), capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 2 and "udpin:HOST:PORT" in r.stderr
+
+
+def test_recorded_tlog_is_read_back_and_a_killed_monitor_loses_at_most_a_second(tmp_path):
+    http = free_tcp_port()
+    with sitl_process() as sitl:
+        proc = subprocess.Popen(_monitor_cmd(sitl.gcs, "--record", str(tmp_path), "--http", f"127.0.0.1:{http}"),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            tlog = tmp_path / "flight.tlog"
+            wait_for(lambda: tlog.exists() and tlog.stat().st_size > 20_000, 20.0, "the tlog filling")
+            time.sleep(0.5)
+            killed_at = time.time()
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(5)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.communicate()
+    log = mavutil.mavlink_connection(str(tlog))
+    types, last_us = {}, 0
+    while (m := log.recv_match()) is not None:
+        types[m.get_type()] = types.get(m.get_type(), 0) + 1
+        if m.get_type() == "LOCAL_POSITION_NED":
+            assert m.z == pytest.approx(-10.0, abs=0.5)
+        last_us = max(last_us, int(m._timestamp * 1e6))
+    assert types.get("HEARTBEAT", 0) >= 2 and types.get("LOCAL_POSITION_NED", 0) >= 50, types
+    assert killed_at - last_us / 1e6 < 1.5, f"lost {killed_at - last_us / 1e6:.2f} s of flight"
+    # the standard tool reads it too
+    dump = Path(sys.executable).with_name("mavlogdump.py")
+    r = subprocess.run([sys.executable, str(dump), "--types", "HEARTBEAT", str(tlog)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and r.stdout.count("HEARTBEAT") >= 2, r.stderr
+
+
+def test_monitor_stops_cleanly_on_sigterm(tmp_path):
+    (port,), http = free_udp_ports(1), free_tcp_port()
+    proc = subprocess.Popen(_monitor_cmd(port, "--http", f"127.0.0.1:{http}"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: listening(http), 15.0, "the dashboard")
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=5)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "this machine only" in err and "Traceback" not in err
+
