@@ -3,7 +3,7 @@
     cmpc router  <-  cmpc sitl --airborne  <-MAVLink->  cmpc fc  <-Zenoh->  cmpc traffic
                                    | GCS link                      | traffic/*/state
                                    v                               v
-                      this process: .tlog recorder        traffic recorder, goal sender
+                      this process: GCS link + .tlog      traffic recorder, goal sender
 
 Start-up: the vehicle spawns in Hold at the ownship's start; `cmpc fc` takes it over and holds
 there; `cmpc traffic` starts, told to begin at a controller tick a few seconds ahead (t = 0 of the
@@ -20,7 +20,6 @@ import logging
 import math
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -34,6 +33,7 @@ import numpy as np
 from fc import wire
 from fc.bus import ZenohBus
 from fc.frames import Origin, geodetic_to_ned
+from ground.gcs_link import GcsLink, TlogWriter
 from ground.metrics import Trajectory, goal_held_since
 from ground.ports import free_tcp_port, free_udp_ports
 from ground.scenario import OWN_ID, Scenario, Variant
@@ -95,37 +95,6 @@ class _Processes:
         return codes
 
 
-class _GcsRecorder(threading.Thread):
-    """A pymavlink ground link on the vehicle's GCS port, writing every message to a .tlog."""
-
-    def __init__(self, port: int, path: Path):
-        super().__init__(daemon=True)
-        from pymavlink import mavutil
-
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
-        self.file = open(path, "wb")
-        self.messages = 0
-        self._halt = threading.Event()
-
-    def run(self) -> None:
-        next_flush = time.monotonic() + 1.0
-        while not self._halt.is_set():
-            msg = self.conn.recv_match(blocking=True, timeout=0.1)
-            if msg is not None and msg.get_type() != "BAD_DATA":
-                # .tlog: each message as received, after its UNIX time in microseconds (big-endian)
-                self.file.write(struct.pack(">Q", int(time.time() * 1e6)) + msg.get_msgbuf())
-                self.messages += 1
-            if time.monotonic() >= next_flush:  # a killed run loses at most the last second
-                self.file.flush()
-                next_flush += 1.0
-
-    def stop(self) -> None:
-        self._halt.set()
-        self.join(timeout=2.0)
-        self.file.close()
-        self.conn.close()
-
-
 class _TrafficRecorder:
     """Every intruder broadcast (decoded, in local NED) and the time of the first."""
 
@@ -185,8 +154,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     try:
         procs.start("router", "router", "--listen", endpoint)
         _wait(lambda: _listening(zport), 15.0, "cmpc router to listen", procs)
-        gcs = _GcsRecorder(gcs_to, tlog)
-        gcs.start()
+        gcs = GcsLink(f"udpin:127.0.0.1:{gcs_to}", TlogWriter(tlog)).start()  # the monitor's link
         procs.start("sitl", "sitl", "--airborne", "--spawn", start, "--origin", origin_arg,
                     "--offboard-port", str(off_to), "--offboard-bind-port", str(off_bind),
                     "--gcs-port", str(gcs_to), "--gcs-bind-port", str(gcs_bind))
@@ -226,6 +194,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         codes = procs.stop_all()
         if gcs is not None:
             gcs.stop()
+            gcs.tlog.close()
         if bus is not None:
             bus.close()
         if recorder is not None:
