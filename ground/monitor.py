@@ -91,10 +91,13 @@ class Monitor:
             self._traffic_log = JsonlWriter(record_dir / "traffic.jsonl")
             self._plan_log = JsonlWriter(record_dir / "plans.jsonl")
 
-    def open(self) -> Monitor:
-        self.link.start()
+    def open(self, start_links: bool = True) -> Monitor:
+        """Start the GCS link and open the Zenoh session (unless the caller runs them), then subscribe."""
+        if start_links:
+            self.link.start()
         if self.bus is not None:
-            self.bus.open()
+            if start_links:
+                self.bus.open()
             self.bus.subscribe(wire.traffic_selector(self.bus.ns), self._on_traffic)
             self.bus.subscribe(wire.plan_selector(self.bus.ns), self._on_plan)
         return self
@@ -262,10 +265,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_origin_argument(p)
 
 
-def parse_http(text: str) -> tuple[str, int]:
+def parse_http(text: str, option: str = "--http") -> tuple[str, int]:
     host, sep, port = (text or "").rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
-        raise OptionError(f"--http: expected HOST:PORT (e.g. {DEFAULT_HTTP}), got {text!r}")
+        raise OptionError(f"{option}: expected HOST:PORT (e.g. {DEFAULT_HTTP}), got {text!r}")
     return host, int(port)
 
 

@@ -63,7 +63,8 @@ class Progress:
         self.stream.flush()
 
 
-def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0, progress=None) -> dict:
+def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0, progress=None,
+            monitor_http: tuple[str, int] | None = None) -> dict:
     """Fly one run and write its outputs; returns the metrics."""
     out.mkdir(parents=True, exist_ok=True)
     cfg = load_cmpc_config()
@@ -77,7 +78,7 @@ def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0
     else:
         from ground.stack import run_sitl
 
-        run = run_sitl(scn, variant, out, progress=progress)
+        run = run_sitl(scn, variant, out, progress=progress, monitor_http=monitor_http)
         traj = run.trajectory
         extra = {"tlog": run.tlog.name, "start_skew_s": run.start_skew_s}
     m = metrics.compute(traj, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode=mode)
@@ -188,6 +189,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--contingency", choices=sorted(PREDICTORS),
                    help="its hypothesis (default: as the scenario compares it)")
     _common(r, "runs/<scenario>-<controller>-<contingency>-<mode>")
+    r.add_argument("--monitor", metavar="HOST:PORT",
+                   help="sitl mode: watch the run live on the monitor's dashboard at http://HOST:PORT/ "
+                        "(e.g. 127.0.0.1:8080)")
     q = sub.add_parser("paper", help="run every scenario with both of its controllers and write report.md",
                        description="Every scenario, each compared controller, then report.md with the metrics "
                                    "table, figure pairs (one controller above the other) and the paper's claims "
@@ -217,8 +221,16 @@ def main(args: argparse.Namespace) -> int:
         scn = scenarios.load(args.scenario)
         variant = scn.variant(args.controller, args.contingency)
         out = Path(args.out or f"runs/{scn.name}-{variant.slug}-{args.mode}")
+        http = None
+        if args.monitor:
+            from ground.monitor import parse_http
+
+            if args.mode != "sitl":
+                raise ScenarioError("--monitor needs --mode sitl (fast mode runs faster than anyone can watch)")
+            http = parse_http(args.monitor, "--monitor")
+            print(f"dashboard: http://{http[0]}:{http[1]}/ (from when the vehicle is up)")
         bar = Progress(f"{scn.name} {variant.slug} ({args.mode})")
-        m = run_one(scn, variant, args.mode, out, args.seed, bar)
+        m = run_one(scn, variant, args.mode, out, args.seed, bar, http)
         bar.done()
         print(table([m]))
         print(f"report: {out / 'report.md'} (metrics.json, trajectory.csv, trajectory.png"

@@ -95,6 +95,20 @@ class _Processes:
         return codes
 
 
+def _dashboard(link: GcsLink, bus: ZenohBus, origin: Origin, http: tuple[str, int]) -> threading.Thread:
+    """`cmpc monitor`'s dashboard on this run's own GCS link and Zenoh session, in a thread."""
+    from ground.airspace import load_monitor_config
+    from ground.dashboard import serve
+    from ground.monitor import Monitor
+
+    monitor = Monitor(load_monitor_config(), origin, link, bus).open(start_links=False)
+    stop = threading.Event()
+    thread = threading.Thread(target=serve, args=(monitor, *http, stop), name="dashboard", daemon=True)
+    thread.stop = stop
+    thread.start()
+    return thread
+
+
 class _TrafficRecorder:
     """Every intruder broadcast (decoded, in local NED) and the time of the first."""
 
@@ -131,8 +145,9 @@ class _TrafficRecorder:
 
 
 def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin | None = None,
-             progress=None) -> SitlRun:
-    """Fly ``scn`` over the real process stack; raises :class:`StackError` if any part fails."""
+             progress=None, monitor_http: tuple[str, int] | None = None) -> SitlRun:
+    """Fly ``scn`` over the real process stack; raises :class:`StackError` if any part fails.
+    ``monitor_http``: also serve the monitor's live dashboard there while it flies."""
     origin = origin or Origin.load()
     logs = out_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -149,7 +164,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     origin_arg = f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
     start = ",".join(repr(float(v)) for v in scn.start_ned_m)
     procs = _Processes(logs)
-    bus = gcs = recorder = None
+    bus = gcs = recorder = dashboard = None
     codes: dict[str, int | None] = {}
     try:
         procs.start("router", "router", "--listen", endpoint)
@@ -161,6 +176,8 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         bus = ZenohBus(ns, "peer", [endpoint], ["tcp/127.0.0.1:0"])
         bus.open()
         recorder = _TrafficRecorder(bus, origin, ids, out_dir / "traffic.jsonl")
+        if monitor_http is not None:
+            dashboard = _dashboard(gcs, bus, origin, monitor_http)
         procs.start("fc", "fc", "--mavlink", f"udpin://127.0.0.1:{off_to}", "--goal", start,
                     "--controller", variant.controller, "--contingency", variant.contingency, "--id", OWN_ID,
                     "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg, "--log", str(fc_log))
@@ -191,6 +208,9 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
                 if held is not None and traj.t_s[-1] - held >= scn.stop_when_goal_held_s:
                     break
     finally:
+        if dashboard is not None:
+            dashboard.stop.set()
+            dashboard.join(timeout=5.0)
         codes = procs.stop_all()
         if gcs is not None:
             gcs.stop()

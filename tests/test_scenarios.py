@@ -3,6 +3,8 @@
 import json
 import math
 import subprocess
+import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +14,7 @@ from fc.cmpc.config import load_cmpc_config
 from ground import metrics, scenario
 from ground.lockstep import run_fast
 from ground.metrics import Trajectory
+from ground.ports import free_tcp_port
 from ground.scenario import ScenarioError
 from tests.zenoh_procs import CMPC
 
@@ -124,6 +127,10 @@ def test_cli_run_writes_the_outputs_and_rejects_unknown_names(tmp_path):
     assert (out / "trajectory.csv").read_text().count("\n") == 1002  # header + t = 0 + 20 s at 50 Hz
     bad = subprocess.run([*CMPC, "scenario", "run", "nowhere"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "no scenario named 'nowhere'" in bad.stderr
+    for args, words in ((["--monitor", "127.0.0.1:8080"], "--monitor needs --mode sitl"),
+                        (["--mode", "sitl", "--monitor", "8080"], "--monitor: expected HOST:PORT")):
+        bad = subprocess.run([*CMPC, "scenario", "run", "headon", *args], capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and words in bad.stderr, bad.stderr
 
 
 def test_paper_report_states_each_claim(tmp_path):
@@ -158,11 +165,36 @@ def test_unwritable_output_is_a_clear_error():
 
 
 def test_headon_over_the_real_stack(tmp_path):
-    """`--mode sitl`: router, sitl, fc and traffic as processes; a clean run and its outputs."""
-    out = tmp_path / "sitl"
-    r = subprocess.run([*CMPC, "scenario", "run", "headon", "--mode", "sitl", "--out", str(out)],
-                       capture_output=True, text=True, timeout=240)
-    assert r.returncode == 0, r.stderr[-3000:]
+    """`--mode sitl`: router, sitl, fc and traffic as processes; a clean run and its outputs; the
+    monitor's dashboard (--monitor) shows the vehicle, the intruder and the CMPC's plans meanwhile."""
+    out, http = tmp_path / "sitl", free_tcp_port()
+    proc = subprocess.Popen([*CMPC, "scenario", "run", "headon", "--mode", "sitl", "--out", str(out),
+                             "--monitor", f"127.0.0.1:{http}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    seen = {}
+    try:
+        deadline = time.monotonic() + 120
+        while proc.poll() is None and time.monotonic() < deadline and len(seen) < 3:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/snapshot", timeout=2) as resp:
+                    snap = json.loads(resp.read())
+            except OSError:
+                snap = None
+            if snap:
+                if any(v["mode"] == "Offboard" for v in snap["vehicles"]):
+                    seen["vehicle"] = True
+                if any(t["id"] == "intruder-1" and t["distance_m"] is not None for t in snap["traffic"]):
+                    seen["intruder"] = True
+                if any(len(p["horizons"]) == 2 for p in snap["plans"]):  # nominal + one contingency
+                    seen["plan"] = True
+            time.sleep(0.2)
+        _, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err[-3000:]
+    assert seen == {"vehicle": True, "intruder": True, "plan": True}, seen
     m = json.loads((out / "metrics.json").read_text())
     assert m["mode"] == "sitl" and m["time_to_goal_s"] is not None
     assert not m["collided"], m

@@ -205,8 +205,10 @@ function drawView(canvas, snap, project) {
       ctx.beginPath(); ctx.moveTo(v.px(x) - 6, v.py(y) - 6); ctx.lineTo(v.px(x) + 6, v.py(y) + 6);
       ctx.moveTo(v.px(x) - 6, v.py(y) + 6); ctx.lineTo(v.px(x) + 6, v.py(y) - 6); ctx.stroke();
     } else {
-      const [x, y] = pts[0];
+      const [x, y] = pts[0];  // the body to scale, see-through so that the plans stay visible
+      ctx.globalAlpha = 0.35;
       ctx.beginPath(); ctx.arc(v.px(x), v.py(y), Math.max(3, it.r * v.s), 0, 2 * Math.PI); ctx.fill();
+      ctx.globalAlpha = 1; ctx.lineWidth = 1.5; ctx.stroke();
       if (it.kind === "own") {  // the alert thresholds around the ownship
         ctx.lineWidth = 1; ctx.setLineDash([3, 3]);
         for (const [r, c] of [[snap.config.caution_m, COLORS.caution], [snap.config.warning_m, COLORS.warning]]) {
