@@ -49,7 +49,7 @@ def make_app(monitor) -> web.Application:
     def snapshot_json() -> str:
         snap = monitor.snapshot()
         snap["counters"]["http"] = {"bad_requests": stats["bad_requests"], "clients": len(clients)}
-        return json.dumps(snap, separators=(",", ":"))
+        return json.dumps(snap, separators=(",", ":"), allow_nan=False)  # the page's JSON.parse has no NaN
 
     async def favicon(_request):
         return web.Response(status=204)

@@ -94,7 +94,7 @@ class VehicleView:
         return self.system_status in (M.MAV_STATE_CRITICAL, M.MAV_STATE_EMERGENCY)
 
     def to_dict(self, now: float) -> dict:
-        speed = math.sqrt(sum(v * v for v in self.vel_ned_m_s)) if self.vel_ned_m_s else None
+        speed = math.hypot(*self.vel_ned_m_s) if self.vel_ned_m_s else None
         return {"system_id": self.system_id, "id": f"ownship-{self.system_id - 1}", "mode": self.mode,
                 "armed": self.armed, "failsafe": self.failsafe, "landed": self.landed,
                 "battery_pct": self.battery_pct, "voltage_v": self.voltage_v,

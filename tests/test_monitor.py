@@ -4,14 +4,19 @@
 from __future__ import annotations
 
 import json
+import math
 import signal
 import socket
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -341,12 +346,36 @@ def test_recorded_tlog_is_read_back_and_a_killed_monitor_loses_at_most_a_second(
     assert r.returncode == 0 and r.stdout.count("HEARTBEAT") >= 2, r.stderr
 
 
-def test_monitor_stops_cleanly_on_sigterm(tmp_path):
+def _http(url: str, body: bytes | None = None) -> tuple[int, str]:
+    req = urllib.request.Request(url, data=body, headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=5) as r:
+            return r.status, r.read().decode()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read().decode()
+
+
+def test_http_rejects_bad_requests_and_stops_cleanly_on_sigterm(tmp_path):
     (port,), http = free_udp_ports(1), free_tcp_port()
+    base = f"http://127.0.0.1:{http}"
     proc = subprocess.Popen(_monitor_cmd(port, "--http", f"127.0.0.1:{http}"), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         wait_for(lambda: listening(http), 15.0, "the dashboard")
+        assert _http(base + "/")[0] == 200 and "cmpc monitor" in _http(base + "/")[1]
+        assert _http(base + "/static/app.js")[0] == 200
+        assert _http(base + "/static/..%2Fmonitor.py")[0] == 404 and _http(base + "/static/index.html")[0] == 404
+        for body, words in ((b"not json", "Expecting value"), (b"[1, 2]", "JSON object"),
+                            (b'{"action": "hold", "system_id": "1"}', "system_id must be an integer"),
+                            (b'{"action": "hold", "system_id": 1}', "no vehicle with system id 1"),
+                            (b'{"action": "goal", "id": "ownship-0", "goal_ned_m": [0, 0, -5]}', "no Zenoh session"),
+                            (b'{"action": "selfdestruct"}', "unknown action"),
+                            (b'{"action": "hold", "extra": 1}', "unknown fields"),
+                            (b"{" + b" " * 5000 + b"}", "too large")):
+            code, text = _http(base + "/api/action", body)
+            assert code in (400, 413) and (code == 413 or words in json.loads(text)["error"]), (body[:40], code, text)
+        snap = json.loads(_http(base + "/api/snapshot")[1])
+        assert snap["counters"]["http"]["bad_requests"] >= 7 and snap["vehicles"] == []
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=5)
     finally:
@@ -355,3 +384,77 @@ def test_monitor_stops_cleanly_on_sigterm(tmp_path):
     assert proc.returncode == 0, err
     assert "this machine only" in err and "Traceback" not in err
 
+
+
+# --- hostile input --------------------------------------------------------------------------------
+
+floats = st.one_of(st.floats(width=32), st.sampled_from([math.nan, math.inf, -math.inf, 1e38, -1e38]))
+
+
+@st.composite
+def hostile_frame(draw, mav):
+    """A valid frame of a message the monitor interprets, with absurd fields, maybe mutated or cut."""
+    kind = draw(st.sampled_from(["heartbeat", "position", "sys_status", "battery", "statustext", "ext", "ack"]))
+    if kind == "heartbeat":
+        msg = mavlink.MAVLink_heartbeat_message(draw(st.integers(0, 255)), draw(st.integers(0, 255)),
+                                                draw(st.integers(0, 255)), draw(st.integers(0, 2**32 - 1)),
+                                                draw(st.integers(0, 255)), 3)
+    elif kind == "position":
+        msg = mavlink.MAVLink_local_position_ned_message(0, *draw(st.lists(floats, min_size=6, max_size=6)))
+    elif kind == "sys_status":
+        msg = mavlink.MAVLink_sys_status_message(0, 0, 0, 0, draw(st.integers(0, 65535)), -1,
+                                                 draw(st.integers(-128, 127)), 0, 0, 0, 0, 0, 0)
+    elif kind == "battery":
+        msg = mavlink.MAVLink_battery_status_message(0, 0, 0, 0, [65535] * 10, -1, -1, -1,
+                                                     draw(st.integers(-128, 127)))
+    elif kind == "statustext":
+        msg = mavlink.MAVLink_statustext_message(draw(st.integers(0, 255)), draw(st.binary(max_size=50)))
+    elif kind == "ext":
+        msg = mavlink.MAVLink_extended_sys_state_message(draw(st.integers(0, 255)), draw(st.integers(0, 255)))
+    else:
+        msg = mavlink.MAVLink_command_ack_message(draw(st.integers(0, 65535)), draw(st.integers(0, 255)))
+    frame = bytearray(msg.pack(mav))
+    for _ in range(draw(st.integers(0, 3))):  # flip some bytes, then maybe cut it short
+        frame[draw(st.integers(0, len(frame) - 1))] = draw(st.integers(0, 255))
+    return bytes(frame[:draw(st.integers(1, len(frame)))] if draw(st.booleans()) else frame)
+
+
+def test_hostile_mavlink_and_zenoh_input_never_crash_or_poison_the_picture(link):
+    """MAVLink frames with absurd fields, mutated, cut or random; Zenoh payloads of random bytes and
+    JSON: the link keeps serving, every snapshot stays valid JSON (no NaN/inf for the page)."""
+    v = FakeVehicle(1, link.port)
+    mon = Monitor(CFG, Origin.load(), link)
+    v.mav.robust_parsing = True
+    sent = {"n": 0}
+
+    @settings(max_examples=400, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+    @given(frames=st.lists(hostile_frame(v.mav) | st.binary(min_size=1, max_size=300), min_size=1, max_size=5),
+           payload=st.binary(max_size=200) | st.dictionaries(st.sampled_from(
+               ["v", "id", "t_us", "lat_deg", "lon_deg", "alt_m", "vel_ned_m_s", "radius_m", "status", "horizons"]),
+               st.none() | st.integers() | floats | st.text(max_size=8) | st.lists(floats, max_size=4))
+           .map(lambda d: json.dumps(d).encode()))
+    def throw(frames, payload):
+        for f in frames:
+            v.sock.sendto(f, v.dest)
+            sent["n"] += 1
+        mon._on_traffic("ns/traffic/intr-1/state", payload)
+        mon._on_plan("ns/fc/ownship-0/plan", payload)
+        json.dumps(mon.snapshot(), allow_nan=False)
+
+    try:
+        throw()
+        time.sleep(0.3)
+        json.dumps(mon.snapshot(), allow_nan=False)
+        # still a working link: a clean heartbeat and position are taken as they come
+        fresh = FakeVehicle(42, link.port)
+        fresh.heartbeat()
+        fresh.mav.local_position_ned_send(0, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0)
+        vs = wait_for(lambda: [x for x in link.snapshot()[0] if x["system_id"] == 42 and x["pos_ned_m"]], 3.0,
+                      "a clean vehicle after the garbage")
+        assert vs[0]["pos_ned_m"] == pytest.approx([1, 2, -3])
+        fresh.close()
+    finally:
+        v.close()
+    counters = link.snapshot()[1]
+    assert counters.get("bad_data", 0) > 0 and sent["n"] > 400
+    assert sum(mon.rejected.values()) > 0 and not mon.tracks and not mon.plans

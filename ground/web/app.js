@@ -219,6 +219,9 @@ function drawView(canvas, snap, project) {
       ctx.fillStyle = "#dde3ea"; ctx.fillText(it.label, v.px(x) + 6, v.py(y) - 6);
     }
   }
+  if (snap.level !== "clear") {  // the whole view takes the alert's colour
+    ctx.strokeStyle = COLORS[snap.level]; ctx.lineWidth = 6; ctx.strokeRect(3, 3, canvas.width - 6, canvas.height - 6);
+  }
 }
 
 const drawMap = (snap) => drawView($("map"), snap, (p) => [p[1], p[0]]);       // x = east, y = north
