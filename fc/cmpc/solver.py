@@ -115,6 +115,7 @@ class _Search:
     tried: int = 0
     budget_end: float = math.inf  # perf_counter time after which no new QP starts (once one was tried)
     min_cost: float = math.inf    # the cheapest plan seen (ties are judged against it, so they cannot drift)
+    solved: dict = field(default_factory=dict)  # facets.tobytes() -> QpResult: one QP, solved once per tick
 
     def out_of_budget(self, max_qps: int) -> bool:
         return self.tried >= max_qps or (self.tried > 0 and time.perf_counter() > self.budget_end)
@@ -285,7 +286,12 @@ class CmpcSolver:
         for _ in range(self.cfg.fast_refine_rounds if max_rounds is None else max_rounds):
             if search.out_of_budget(self.cfg.fast_max_qps):
                 return
-            res = self._solve_with(solver, prep, facets, warm)
+            # Alternatives and refinements often repeat a facet set: reuse its result, but count it
+            # as tried so the search (and its QP cap) goes as if it had been solved again.
+            key = facets.tobytes()
+            res = search.solved.get(key)
+            if res is None:
+                res = search.solved[key] = self._solve_with(solver, prep, facets, warm)
             search.tried += 1
             warm = None
             if not res.solved:
@@ -322,14 +328,17 @@ class CmpcSolver:
                 and previous.intruder_ids == tuple(i.id for i in problem.intruders[:n]):
             candidates.append(np.concatenate([previous.facets[:, :, 1:], previous.facets[:, :, -1:]], axis=2))
         candidates.extend(self._alternatives(problem, prep, None))
-        best, tried = None, 0
+        best, tried, solved = None, 0, {}
         for facets in candidates:
             for _ in range(min(2, self.cfg.fast_refine_rounds)):
                 if tried >= RECOVERY_MAX_QPS or (tried and deadline is not None and time.perf_counter() > deadline):
                     break
-                lo = lo0.copy()
-                lay.obstacle_bounds(lo, facets, prep.rhs)
-                res = solver.solve(q, lo, hi)
+                key = facets.tobytes()  # repeated facet sets: solved once (see _refine)
+                if key not in solved:
+                    lo = lo0.copy()
+                    lay.obstacle_bounds(lo, facets, prep.rhs)
+                    solved[key] = solver.solve(q, lo, hi)
+                res = solved[key]
                 tried += 1
                 if not res.solved:
                     break
