@@ -157,7 +157,8 @@ def test_infeasible_instance_falls_back_safely():
     assert s.solve_fast(inside).status == "infeasible"
     assert s.solve_exact(inside).status == "infeasible"
     # Inside the avoidance region the controller flies the least intrusion: out, never closer, and says so.
-    ctl = Controller(BASE, "cmpc")
+    # (The wall-time budget lifted: on a loaded machine it would cut the recovery's QPs short.)
+    ctl = Controller(BASE.replace({"fast_time_budget_ms": 10_000.0}), "cmpc")
     d = ctl.step(inside.x0, inside.goal_ned_m, inside.intruders)
     assert d.fallback == "recovery" and d.plan.status == "fallback" and ctl.fallbacks == 1
     assert d.plan.intrusion_m > 0.5

@@ -92,8 +92,11 @@ def test_dashboard_shows_vehicle_intruder_alert_and_commands_the_vehicle(tmp_pat
         # malformed input is counted and shown; the page and the server go on
         pub = ZenohBus(ns, connect=[endpoint]).open()
         try:
-            pub.put(wire.traffic_key(ns, "intr-9"), b'{"v": 1, "id": "intr-9", "t_us": "soon"}')
-            wait_for(lambda: "traffic:missing-field 1" in page.text_content("#counters"), 5.0, "the rejection shown")
+            def rejected_shown():  # put again until the new peer's route has reached the monitor
+                pub.put(wire.traffic_key(ns, "intr-9"), b'{"v": 1, "id": "intr-9", "t_us": "soon"}')
+                return "traffic:missing-field" in page.text_content("#counters")
+
+            wait_for(rejected_shown, 10.0, "the rejection shown", period_s=0.3)
         finally:
             pub.close()
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

@@ -223,16 +223,21 @@ def test_zenoh_traffic_plans_and_bad_payloads(tmp_path):
             v.heartbeat()
             v.mav.local_position_ned_send(0, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0)
             t_us = int(time.time() * 1e6)
+            plan = wire.PlanMessage("ownship-0", t_us, "optimal", None, 3.5, (0, 0, 0.25), (2, 2, -10), 4.0,
+                                    (("nominal", ((0, 0, -10), (0.1, 0.1, -10))),
+                                     ("constant-velocity", ((0, 0, -10), (0.1, 0, -10.1)))))
+
+            def plan_arrived():  # until the new peer's routes have reached the monitor (a put may be lost)
+                pub.put(wire.plan_key(ns, "ownship-0"), plan.encode())
+                return mon.plans
+
+            wait_for(plan_arrived, 5.0, "the first plan", period_s=0.2)
             pub.put(wire.traffic_key(ns, "intr-1"), _traffic("intr-1", [4, 0, -10], [-1, 0, 0], t_us, origin).encode())
             pub.put(wire.traffic_key(ns, "intr-2"), b"\xff not json")
             pub.put(wire.traffic_key(ns, "intr-3"), json.dumps({"v": 1, "id": "intr-3"}).encode())
             pub.put(wire.traffic_key(ns, "intr-4"),
                     _traffic("intr-5", [1, 1, -10], [0, 0, 0], t_us, origin).encode())  # id not the key's
             pub.put(wire.plan_key(ns, "ownship-0"), b'{"v": 1, "id": "ownship-0", "status": "optimal"}')
-            plan = wire.PlanMessage("ownship-0", t_us, "optimal", None, 3.5, (0, 0, 0.25), (2, 2, -10), 4.0,
-                                    (("nominal", ((0, 0, -10), (0.1, 0.1, -10))),
-                                     ("constant-velocity", ((0, 0, -10), (0.1, 0, -10.1)))))
-            pub.put(wire.plan_key(ns, "ownship-0"), plan.encode())
 
             def ready():
                 s = mon.snapshot()
@@ -258,7 +263,7 @@ def test_zenoh_traffic_plans_and_bad_payloads(tmp_path):
     lines = [json.loads(x) for x in (tmp_path / "traffic.jsonl").read_text().splitlines()]
     assert [x["msg"]["id"] for x in lines] == ["intr-1"]
     assert lines[0]["pos_ned_m"] == pytest.approx([4, 0, -10], abs=0.01)
-    assert json.loads((tmp_path / "plans.jsonl").read_text())["msg"]["solve_ms"] == 3.5
+    assert json.loads((tmp_path / "plans.jsonl").read_text().splitlines()[0])["msg"]["solve_ms"] == 3.5
 
 
 def test_goal_action_reaches_the_controllers_key(tmp_path):
@@ -270,9 +275,11 @@ def test_goal_action_reaches_the_controllers_key(tmp_path):
         got = []
         sub.subscribe(wire.goal_key(ns, "ownship-0"), lambda k, p: got.append(wire.decode_goal(p, "ownship-0")))
         try:
-            time.sleep(0.3)
-            assert mon.act("goal", aircraft_id="ownship-0", goal_ned_m=[1, 2, -11])["result"] == "SENT"
-            wait_for(lambda: got, 3.0, "the goal")
+            def sent():  # again until the subscriber's route has reached the monitor (a put may be lost)
+                assert mon.act("goal", aircraft_id="ownship-0", goal_ned_m=[1, 2, -11])["result"] == "SENT"
+                return got
+
+            wait_for(sent, 5.0, "the goal", period_s=0.2)
             for bad in ({"aircraft_id": "own ship", "goal_ned_m": [0, 0, 0]},
                         {"aircraft_id": "ownship-0", "goal_ned_m": [0, 0]},
                         {"aircraft_id": "ownship-0", "goal_ned_m": [float("nan"), 0, 0]},
