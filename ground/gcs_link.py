@@ -218,7 +218,7 @@ class GcsLink:
                     return
                 v = self.vehicles[sysid] = VehicleView(sysid, addr, now)
                 v.statustexts = collections.deque(maxlen=self.statustext_keep)
-                log.info("vehicle %d at %s:%d", sysid, *addr)
+                log.debug("vehicle %d at %s:%d", sysid, *addr)
             v.addr, v.last_rx = addr, now
             v.messages += 1
             if kind == "HEARTBEAT" and compid == M.MAV_COMP_ID_AUTOPILOT1:
@@ -244,7 +244,7 @@ class GcsLink:
                 text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
                 sev = SEVERITY[msg.severity] if 0 <= msg.severity < len(SEVERITY) else str(msg.severity)
                 v.statustexts.append({"t": now, "severity": sev, "text": text.rstrip("\x00")})
-                log.info("vehicle %d: [%s] %s", sysid, sev, text)
+                log.debug("vehicle %d: [%s] %s", sysid, sev, text)
 
     # --- sending --------------------------------------------------------------------------------
 
