@@ -273,7 +273,8 @@ class GcsLink:
                     self._sender.addr = addr
                     self._out.command_long_send(system_id, M.MAV_COMP_ID_AUTOPILOT1, command, attempt, *p)
                 if event.wait(timeout_s):
-                    result = self._ack_results.pop(key)
+                    with self._lock:
+                        result = self._ack_results.pop(key)
                     return M.enums["MAV_RESULT"][result].name.removeprefix("MAV_RESULT_") \
                         if result in M.enums["MAV_RESULT"] else str(result)
             return "TIMEOUT"

@@ -39,6 +39,8 @@ from ground.gcs_link import GcsLink, TlogWriter, parse_url
 log = logging.getLogger(__name__)
 DEFAULT_HTTP = "127.0.0.1:8080"
 DEFAULT_MAVLINK = "udpin:0.0.0.0:14550"
+MAX_AIRCRAFT = 256   # tracks and plans kept: a flood of made-up ids must not grow memory without end
+FORGET_S = 60.0      # a track or plan not heard of for this long is dropped from the picture
 
 
 class JsonlWriter:
@@ -129,6 +131,9 @@ class Monitor:
             if previous is not None and state.t_us <= previous.state.t_us:
                 self.rejected["traffic:stale"] += 1
                 return
+            if previous is None and len(self.tracks) >= MAX_AIRCRAFT:
+                self.rejected["traffic:too-many"] += 1
+                return
             self.tracks[state.id] = _Track(state, pos, np.array(state.vel_ned_m_s, float), now)
         if self._traffic_log is not None:
             self._traffic_log.write({"rx_us": int(now * 1e6), "key": key, "msg": state.to_dict(),
@@ -141,6 +146,9 @@ class Monitor:
             self._reject("plan", plan)
             return
         with self._lock:
+            if plan.id not in self.plans and len(self.plans) >= MAX_AIRCRAFT:
+                self.rejected["plan:too-many"] += 1
+                return
             self.plans[plan.id] = (plan, now)
         if self._plan_log is not None:
             self._plan_log.write({"rx_us": int(now * 1e6), "key": key, "msg": plan.to_dict()})
@@ -191,6 +199,9 @@ class Monitor:
         cfg = self.cfg
         vehicles, link_counters = self.link.snapshot(now)
         with self._lock:
+            for table, rx_of in ((self.tracks, lambda t: t.rx), (self.plans, lambda p: p[1])):
+                for key in [k for k, v in table.items() if now - rx_of(v) > FORGET_S]:
+                    del table[key]
             tracks = dict(self.tracks)
             plans = dict(self.plans)
             rejected = dict(self.rejected)

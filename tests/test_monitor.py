@@ -465,3 +465,18 @@ def test_hostile_mavlink_and_zenoh_input_never_crash_or_poison_the_picture(link)
     counters = link.snapshot()[1]
     assert counters.get("bad_data", 0) > 0 and sent["n"] > 400
     assert sum(mon.rejected.values()) > 0 and not mon.tracks and not mon.plans
+
+
+def test_tracks_are_bounded_and_forgotten():
+    from ground import monitor as monitor_module
+
+    (port,) = free_udp_ports(1)
+    mon = Monitor(CFG, Origin.load(), GcsLink(f"udpin:127.0.0.1:{port}"))
+    try:
+        t_us, origin = int(time.time() * 1e6), Origin.load()
+        for k in range(monitor_module.MAX_AIRCRAFT + 5):
+            mon._on_traffic(f"ns/traffic/i{k}/state", _traffic(f"i{k}", [k, 0, -10], [0, 0, 0], t_us, origin).encode())
+        assert len(mon.tracks) == monitor_module.MAX_AIRCRAFT and mon.rejected["traffic:too-many"] == 5
+        assert len(mon.snapshot(time.time() + monitor_module.FORGET_S + 1)["traffic"]) == 0 and not mon.tracks
+    finally:
+        mon.link.sock.close()
