@@ -33,6 +33,12 @@ def ensure_chromium() -> Path:
     pytest.skip(f"the dashboard tests need Debian's chromium: {why}")
 
 
-def launch(playwright):
-    return playwright.chromium.launch(executable_path=str(ensure_chromium()),
+@pytest.fixture(scope="session")
+def chromium() -> Path:
+    """Ask for this before starting what the page will show: an install takes a while."""
+    return ensure_chromium()
+
+
+def launch(playwright, executable: Path):
+    return playwright.chromium.launch(executable_path=str(executable),
                                       args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"])

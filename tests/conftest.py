@@ -1,6 +1,7 @@
 import pytest
 
 from sitl.config import load_vehicle_config
+from tests.browser import chromium  # noqa: F401 - a fixture: Debian's chromium, installed when missing
 
 
 @pytest.fixture(scope="session")

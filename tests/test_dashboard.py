@@ -52,7 +52,7 @@ def _cell(page, table: str, key: str, value, column: str) -> str:
     return loc.text_content(timeout=1000) if loc.count() else ""
 
 
-def test_dashboard_shows_vehicle_intruder_alert_and_commands_the_vehicle(tmp_path):
+def test_dashboard_shows_vehicle_intruder_alert_and_commands_the_vehicle(tmp_path, chromium):
     ns = unique_ns()
     with router() as (endpoint, _), sitl_process() as sitl, \
             process("traffic", "--id", "intr-1", "--behavior", "line", "--from", "15,0.8,-10", "--to", "-15,0.8,-10",
@@ -60,7 +60,7 @@ def test_dashboard_shows_vehicle_intruder_alert_and_commands_the_vehicle(tmp_pat
             monitor_process("--mavlink", f"udpin:127.0.0.1:{sitl.gcs}", "--ns", ns, "--zenoh-connect", endpoint,
                             "--record", str(tmp_path)) as (url, _mon), \
             sync_playwright() as pw:
-        browser = launch(pw)
+        browser = launch(pw, chromium)
         page = browser.new_page(viewport={"width": 1500, "height": 950})
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
