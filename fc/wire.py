@@ -236,7 +236,7 @@ def _f(d: dict, key: str, lo: float, hi: float) -> float:
     value = d[key]
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _BadPayloadError("type", f"{key} must be a number")
-    if not math.isfinite(value):
+    if isinstance(value, float) and not math.isfinite(value):  # (an int is finite; isfinite(10**400) overflows)
         raise _BadPayloadError("nonfinite", key)
     if not lo <= value <= hi:
         raise _BadPayloadError("range", f"{key} = {value} outside [{lo}, {hi}]")

@@ -65,7 +65,7 @@ def load_monitor_config(path: str | Path | None = None) -> MonitorConfig:
             if isinstance(value, bool) or not ok_type:
                 what = "an integer" if kind is int else "a number"
                 raise MonitorConfigError(f"{path}: [{section}] {key} must be {what}")
-            if not (math.isfinite(value) and lo <= value <= hi):
+            if not (lo <= value <= hi and math.isfinite(value)):  # range first: isfinite(10**400) overflows
                 raise MonitorConfigError(f"{path}: [{section}] {key} = {value} outside [{lo}, {hi}]")
             values[key] = kind(value)
     cfg = MonitorConfig(**values)
@@ -78,13 +78,20 @@ def load_monitor_config(path: str | Path | None = None) -> MonitorConfig:
 @dataclass(frozen=True)
 class Encounter:
     """One intruder seen from one ownship: separation now, closing speed and the closest approach
-    if both keep their velocity (``cpa_t_s`` 0 when they are already diverging)."""
+    if both keep their velocity (``cpa_t_s`` 0 when they are already diverging); ``worst_m``: the
+    least separation from now to the end of the look-ahead, which sets the level."""
 
     distance_m: float
     closing_m_s: float
     cpa_t_s: float
     cpa_m: float
+    worst_m: float
     level: str
+
+    @property
+    def threat(self) -> tuple[int, float]:
+        """Orders encounters: the higher level first, then the smaller separation."""
+        return -LEVELS.index(self.level), self.worst_m
 
 
 def encounter(own_pos, own_vel, pos, vel, cfg: MonitorConfig) -> Encounter:
@@ -99,7 +106,7 @@ def encounter(own_pos, own_vel, pos, vel, cfg: MonitorConfig) -> Encounter:
     ahead = cpa if t_cpa <= cfg.lookahead_s else float(np.linalg.norm(rel + rel_v * cfg.lookahead_s))
     worst = min(distance, ahead)
     level = "warning" if worst < cfg.warning_m else "caution" if worst < cfg.caution_m else "clear"
-    return Encounter(distance, closing, t_cpa, cpa, level)
+    return Encounter(distance, closing, t_cpa, cpa, worst, level)
 
 
 # PX4's custom modes (HEARTBEAT.custom_mode = main << 16 | sub << 24), as QGroundControl names them

@@ -470,6 +470,18 @@ def bench_fc(cfg: VehicleConfig, quick: bool) -> Section:
     return s
 
 
+def _stop_all(procs: list[subprocess.Popen]) -> None:
+    """SIGTERM to each, then wait; whatever does not stop within 10 s is killed."""
+    for p in procs:
+        p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
 def _cpu_s(pid: int) -> float:
     """User + system CPU seconds of a process so far (/proc, no extra dependency)."""
     import os
@@ -529,7 +541,8 @@ def bench_monitor(cfg: VehicleConfig, quick: bool) -> Section:
 
             idle = cpu_share(window)
             with sync_playwright() as pw:
-                browser = pw.chromium.launch(executable_path="/usr/bin/chromium", args=["--no-sandbox"])
+                browser = pw.chromium.launch(executable_path="/usr/bin/chromium",
+                                             args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"])
                 page = browser.new_page(viewport={"width": 1500, "height": 950})
                 page.goto(f"http://127.0.0.1:{http}/")
                 page.wait_for_function("window.cmpcStats && window.cmpcStats.updates > 20", timeout=20_000)
@@ -540,10 +553,7 @@ def bench_monitor(cfg: VehicleConfig, quick: bool) -> Section:
                                       "window.cmpcStats.snapshot.traffic.length]")
                 browser.close()
         finally:
-            for p in procs:
-                p.send_signal(signal.SIGTERM)
-            for p in procs:
-                p.wait(10)
+            _stop_all(procs)
     lat_ms = np.array(stats[0]) * 1e3
     s.add("cpu_share_idle", "monitor CPU share, no page open (1 = one core)", idle, "{:.3f}")
     s.add("cpu_share_page", "monitor CPU share, one dashboard page open", watched, "{:.3f}")

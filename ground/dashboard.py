@@ -7,6 +7,11 @@
 * ``POST /api/action``: ``{"action": "hold"|"land", "system_id": 1}`` or
   ``{"action": "goal", "id": "ownship-0", "goal_ned_m": [N, E, D]}``; the page asks for confirmation.
   Bad requests are answered 400 with the reason, and counted.
+
+Other web pages open in the operator's browser must not act or read: actions need
+``Content-Type: application/json`` (a cross-site form cannot send it without a preflight, which is
+never answered), a browser's ``Origin`` must be this server, and the ``Host`` must be a name this
+server answers to (against DNS rebinding).
 """
 
 from __future__ import annotations
@@ -33,9 +38,32 @@ def is_loopback(host: str) -> bool:
         return host == "localhost"
 
 
-def make_app(monitor) -> web.Application:
+def allowed_hosts(host: str) -> set[str] | None:
+    """The Host names to accept: loopback names for a loopback server; None (any) for one bound to
+    a network address, which the log warns about."""
+    if host in ("0.0.0.0", "::", ""):
+        return None
+    return {host, "127.0.0.1", "localhost", "::1"}
+
+
+def make_app(monitor, hosts: set[str] | None = None) -> web.Application:
     clients: set[web.WebSocketResponse] = set()
-    stats = {"bad_requests": 0, "pushes": 0}
+    stats = {"bad_requests": 0, "refused": 0}
+
+    def foreign(request) -> str | None:
+        """Why a request comes from somewhere it must not, or None."""
+        name = (request.host or "").rsplit(":", 1)[0].strip("[]") if request.host else ""
+        if hosts is not None and name not in hosts:
+            return f"Host {request.host!r} is not this server"
+        origin = request.headers.get("Origin")
+        if origin is not None and origin != f"{request.scheme}://{request.host}":
+            return f"Origin {origin!r} is not this server"
+        return None
+
+    def refuse(why: str):
+        stats["refused"] += 1
+        log.warning("refused a request: %s", why)
+        return web.json_response({"ok": False, "error": why}, status=403)
 
     async def index(_request):
         return web.FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-store"})
@@ -48,16 +76,21 @@ def make_app(monitor) -> web.Application:
 
     def snapshot_json() -> str:
         snap = monitor.snapshot()
-        snap["counters"]["http"] = {"bad_requests": stats["bad_requests"], "clients": len(clients)}
+        snap["counters"]["http"] = {"bad_requests": stats["bad_requests"], "refused": stats["refused"],
+                                    "clients": len(clients)}
         return json.dumps(snap, separators=(",", ":"), allow_nan=False)  # the page's JSON.parse has no NaN
 
     async def favicon(_request):
         return web.Response(status=204)
 
-    async def snapshot(_request):
-        return web.Response(text=snapshot_json(), content_type="application/json")
+    async def snapshot(request):
+        if why := foreign(request):
+            return refuse(why)
+        return web.Response(text=await asyncio.to_thread(snapshot_json), content_type="application/json")
 
     async def websocket(request):
+        if why := foreign(request):
+            return refuse(why)
         ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_REQUEST_BYTES)
         await ws.prepare(request)
         clients.add(ws)
@@ -70,6 +103,10 @@ def make_app(monitor) -> web.Application:
         return ws
 
     async def action(request):
+        if why := foreign(request):
+            return refuse(why)
+        if request.content_type != "application/json":
+            return refuse("actions need Content-Type: application/json")
         try:
             if request.content_length is not None and request.content_length > MAX_REQUEST_BYTES:
                 raise ValueError("request too large")
@@ -86,6 +123,13 @@ def make_app(monitor) -> web.Application:
             return web.json_response({"ok": False, "error": str(e)}, status=400)
         return web.json_response(result)
 
+    async def send(ws, text: str, timeout_s: float) -> None:
+        try:
+            await asyncio.wait_for(ws.send_str(text), timeout_s)
+        except (TimeoutError, ConnectionError, RuntimeError):  # a stalled or gone page: dropped
+            clients.discard(ws)
+            asyncio.ensure_future(ws.close())  # not awaited: a stalled page must not stall the others
+
     async def push_loop(_app):
         period = 1.0 / monitor.cfg.push_hz
         loop = asyncio.get_running_loop()
@@ -93,14 +137,11 @@ def make_app(monitor) -> web.Application:
         while True:
             next_t += period
             if clients:
-                text = snapshot_json()
-                stats["pushes"] += 1
-                for ws in list(clients):
-                    if not ws.closed:
-                        try:
-                            await ws.send_str(text)
-                        except (ConnectionError, RuntimeError):
-                            clients.discard(ws)
+                try:  # built off the event loop: many aircraft must not stall the server
+                    text = await asyncio.to_thread(snapshot_json)
+                    await asyncio.gather(*(send(ws, text, 1.0) for ws in list(clients) if not ws.closed))
+                except Exception:  # noqa: BLE001 - one bad push must not end the pushing
+                    log.exception("dashboard push failed")
             await asyncio.sleep(max(0.0, next_t - loop.time()))
             if loop.time() - next_t > period:  # fell behind (a slow machine): skip, don't burst
                 next_t = loop.time()
@@ -125,7 +166,7 @@ def serve(monitor, host: str, port: int, stop: threading.Event) -> int:
     """Serve until ``stop`` is set; 0 on a clean stop, 1 if the address cannot be bound."""
 
     async def run() -> int:
-        runner = web.AppRunner(make_app(monitor), handle_signals=False, access_log=None)
+        runner = web.AppRunner(make_app(monitor, allowed_hosts(host)), handle_signals=False, access_log=None)
         await runner.setup()
         try:
             site = web.TCPSite(runner, host, port)

@@ -5,6 +5,10 @@ sends from (each source address gets its own parser, so interleaved streams neve
 other). A GCS heartbeat goes to every vehicle once a second. Bytes that do not parse are counted,
 never raised. Every message in and out can be written to a ``.tlog`` (UNIX microseconds, big-endian,
 then the raw frame: what ``mavlogdump.py`` and QGroundControl read).
+
+A vehicle is identified by its autopilot (component 1): only the autopilot's messages move its
+address and state, so a companion computer or camera with the same system id cannot redirect the
+ground station's commands.
 """
 
 from __future__ import annotations
@@ -14,15 +18,14 @@ import logging
 import math
 import re
 import socket
-import struct
 import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from ground.airspace import px4_mode_name
+from ground.recording import TlogWriter
 
 log = logging.getLogger(__name__)
 M = mavlink
@@ -31,6 +34,12 @@ GCS_COMPONENT_ID = M.MAV_COMP_ID_MISSIONPLANNER  # 190, as QGroundControl
 URL = re.compile(r"^udpin:(?://)?(?P<host>[0-9.]+|localhost):(?P<port>\d{1,5})$")
 SEVERITY = ("emergency", "alert", "critical", "error", "warning", "notice", "info", "debug")
 PX4_HOLD = (4, 3)  # AUTO.LOITER
+MAX_SOURCES = 256  # source addresses with a parser; the idlest is forgotten past this
+
+
+def aircraft_id(system_id: int) -> str:
+    """The Zenoh id of vehicle ``system_id``, as `cmpc fc --instance I` names it (system id 1 + I)."""
+    return f"ownship-{system_id - 1}"
 
 
 def parse_url(url: str) -> tuple[str, int]:
@@ -41,43 +50,15 @@ def parse_url(url: str) -> tuple[str, int]:
     return m["host"], int(m["port"])
 
 
-class TlogWriter:
-    """A .tlog, flushed at least once a second so a killed monitor loses at most the last second."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self._file = open(path, "wb")
-        self._lock = threading.Lock()
-        self._next_flush = time.monotonic() + 1.0
-        self.messages = 0
-
-    def write(self, frame: bytes, t_unix_s: float) -> None:
-        with self._lock:
-            self._file.write(struct.pack(">Q", int(t_unix_s * 1e6)) + frame)
-            self.messages += 1
-            if time.monotonic() >= self._next_flush:
-                self._file.flush()
-                self._next_flush = time.monotonic() + 1.0
-
-    def flush(self) -> None:
-        with self._lock:
-            self._file.flush()
-
-    def close(self) -> None:
-        with self._lock:
-            self._file.close()
-
-
 @dataclass
 class VehicleView:
     """What the ground station knows of one vehicle."""
 
     system_id: int
     addr: tuple[str, int]
-    first_rx: float
+    statustexts: collections.deque
     last_rx: float = 0.0
     mode: str = "?"
-    custom_mode: int = 0
     armed: bool = False
     system_status: int = 0
     battery_pct: int | None = None
@@ -86,7 +67,6 @@ class VehicleView:
     vel_ned_m_s: tuple[float, float, float] | None = None
     position_rx: float = 0.0          # UNIX time the latest LOCAL_POSITION_NED arrived
     landed: str = "?"
-    statustexts: collections.deque = field(default_factory=lambda: collections.deque(maxlen=50))
     messages: int = 0
 
     @property
@@ -95,12 +75,12 @@ class VehicleView:
 
     def to_dict(self, now: float) -> dict:
         speed = math.hypot(*self.vel_ned_m_s) if self.vel_ned_m_s else None
-        return {"system_id": self.system_id, "id": f"ownship-{self.system_id - 1}", "mode": self.mode,
+        return {"system_id": self.system_id, "id": aircraft_id(self.system_id), "mode": self.mode,
                 "armed": self.armed, "failsafe": self.failsafe, "landed": self.landed,
                 "battery_pct": self.battery_pct, "voltage_v": self.voltage_v,
                 "link_age_s": round(now - self.last_rx, 3), "pos_ned_m": self.pos_ned_m,
                 "vel_ned_m_s": self.vel_ned_m_s, "speed_m_s": speed, "position_rx": self.position_rx,
-                "messages": self.messages, "statustexts": list(self.statustexts)[-10:]}
+                "messages": self.messages, "statustexts": list(self.statustexts)}
 
 
 class _Sender:
@@ -110,10 +90,16 @@ class _Sender:
         self.link, self.addr = link, None
 
     def write(self, buf: bytes) -> None:
-        if self.addr is not None:
+        if self.addr is None:
+            return
+        try:
             self.link.sock.sendto(buf, self.addr)
-            if self.link.tlog is not None:
-                self.link.tlog.write(bytes(buf), time.time())
+        except OSError as e:  # no route, a firewall: counted, and the link goes on
+            self.link.count("send_error")
+            log.debug("MAVLink send to %s:%d failed: %s", *self.addr, e)
+            return
+        if self.link.tlog is not None:
+            self.link.tlog.write(bytes(buf), time.time())
 
 
 _LANDED = {0: "?", 1: "on ground", 2: "in air", 3: "taking off", 4: "landing"}
@@ -143,8 +129,13 @@ class GcsLink:
         self._send_lock = threading.Lock()   # the one outgoing MAVLink instance (its sequence number)
         self._acks: dict[tuple[int, int], threading.Event] = {}
         self._ack_results: dict[tuple[int, int], int] = {}
+        self._command_locks: dict[tuple[int, int], threading.Lock] = {}  # one of each command in flight
         self._halt = threading.Event()
         self._thread = threading.Thread(target=self._run, name="gcs-link", daemon=True)
+
+    def count(self, what: str) -> None:
+        with self._lock:
+            self.counters[what] += 1
 
     def start(self) -> GcsLink:
         self._thread.start()
@@ -152,7 +143,8 @@ class GcsLink:
 
     def stop(self) -> None:
         self._halt.set()
-        self._thread.join(timeout=2.0)
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
         self.sock.close()
 
     # --- receiving ------------------------------------------------------------------------------
@@ -164,8 +156,13 @@ class GcsLink:
                 data, addr = self.sock.recvfrom(65535)
             except TimeoutError:
                 data = None
-            except OSError:
-                break
+            except OSError as e:  # e.g. ICMP errors surfacing on the socket: count, keep listening
+                if self._halt.is_set():
+                    break
+                self.count("receive_error")
+                log.debug("MAVLink receive failed: %s", e)
+                time.sleep(0.01)
+                continue
             if data:
                 self._receive(data, addr)
             if time.monotonic() >= next_heartbeat:
@@ -174,56 +171,59 @@ class GcsLink:
 
     def _receive(self, data: bytes, addr) -> None:
         now = time.time()
-        parser = self._parsers.get(addr)
+        parser = self._parsers.pop(addr, None)  # re-inserted last: the dict is ordered by last use
         if parser is None:
-            if len(self._parsers) >= 256:  # a flood of source addresses must not grow memory forever
-                self.counters["unknown_sender"] += 1
-                return
-            parser = self._parsers[addr] = mavlink.MAVLink(None)
+            if len(self._parsers) >= MAX_SOURCES:  # a flood of addresses must not grow memory forever
+                self._parsers.pop(next(iter(self._parsers)))
+                self.count("sources_forgotten")
+            parser = mavlink.MAVLink(None)
             parser.robust_parsing = True
+        self._parsers[addr] = parser
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 - pymavlink raises many types on garbage; count, never crash
-            with self._lock:
-                self.counters["bad_data"] += 1
+            self.count("bad_data")
             return
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
-                with self._lock:
-                    self.counters["bad_data"] += 1
+                self.count("bad_data")
                 continue
             if self.tlog is not None:
                 self.tlog.write(bytes(msg.get_msgbuf()), now)
             try:
                 self._handle(msg, addr, now)
             except (ValueError, TypeError, UnicodeError, OverflowError):
-                with self._lock:
-                    self.counters["bad_field"] += 1
+                self.count("bad_field")
 
     def _handle(self, msg, addr, now: float) -> None:
         sysid, compid, kind = msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type()
         with self._lock:
             self.counters["messages"] += 1
+            if compid != M.MAV_COMP_ID_AUTOPILOT1 or sysid == 0:
+                self.counters["ignored"] += 1  # other components, broadcast ids: not a vehicle's state
+                return
             if kind == "COMMAND_ACK":
                 key = (sysid, msg.command)
-                if key in self._acks:
+                # ours: addressed to this ground station (or to no one, as some autopilots do)
+                if key in self._acks and getattr(msg, "target_system", 0) in (0, GCS_SYSTEM_ID):
                     self._ack_results[key] = msg.result
                     self._acks[key].set()
                 return
             v = self.vehicles.get(sysid)
             if v is None:
                 # a vehicle is what sends an autopilot heartbeat; other ground stations are ignored
-                if kind != "HEARTBEAT" or msg.type == M.MAV_TYPE_GCS or compid != M.MAV_COMP_ID_AUTOPILOT1:
+                if kind != "HEARTBEAT" or msg.type == M.MAV_TYPE_GCS:
                     self.counters["ignored"] += 1
                     return
-                v = self.vehicles[sysid] = VehicleView(sysid, addr, now)
-                v.statustexts = collections.deque(maxlen=self.statustext_keep)
+                v = self.vehicles[sysid] = VehicleView(sysid, addr, collections.deque(maxlen=self.statustext_keep))
                 log.debug("vehicle %d at %s:%d", sysid, *addr)
+            if v.addr != addr:
+                self.counters["address_changes"] += 1
             v.addr, v.last_rx = addr, now
             v.messages += 1
-            if kind == "HEARTBEAT" and compid == M.MAV_COMP_ID_AUTOPILOT1:
-                v.custom_mode = int(msg.custom_mode)
-                v.mode = px4_mode_name(v.custom_mode) if msg.autopilot == M.MAV_AUTOPILOT_PX4 else f"{msg.custom_mode}"
+            if kind == "HEARTBEAT":
+                custom = int(msg.custom_mode)
+                v.mode = px4_mode_name(custom) if msg.autopilot == M.MAV_AUTOPILOT_PX4 else str(custom)
                 v.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
                 v.system_status = int(msg.system_status)
             elif kind == "LOCAL_POSITION_NED":
@@ -259,28 +259,34 @@ class GcsLink:
     def command(self, system_id: int, command: int, params: tuple = (), timeout_s: float = 1.5,
                 retries: int = 1) -> str:
         """Send COMMAND_LONG and wait for its ACK: the MAV_RESULT name (ACCEPTED, DENIED, ...) or
-        TIMEOUT; retransmitted like QGroundControl does when no ACK comes."""
+        TIMEOUT; retransmitted like QGroundControl does when no ACK comes, and waited for longer while
+        the vehicle says IN_PROGRESS. The same command to the same vehicle goes one at a time (an
+        ACK does not say which of two it answers)."""
+        key = (system_id, command)
         with self._lock:
-            v = self.vehicles.get(system_id)
-            if v is None:
+            if system_id not in self.vehicles:
                 raise KeyError(f"no vehicle with system id {system_id}")
-            addr, key = v.addr, (system_id, command)
-            event = self._acks[key] = threading.Event()
+            in_flight = self._command_locks.setdefault(key, threading.Lock())
         p = (list(params) + [0.0] * 7)[:7]
-        try:
-            for attempt in range(retries + 1):
-                with self._send_lock:
-                    self._sender.addr = addr
-                    self._out.command_long_send(system_id, M.MAV_COMP_ID_AUTOPILOT1, command, attempt, *p)
-                if event.wait(timeout_s):
-                    with self._lock:
-                        result = self._ack_results.pop(key)
-                    return M.enums["MAV_RESULT"][result].name.removeprefix("MAV_RESULT_") \
-                        if result in M.enums["MAV_RESULT"] else str(result)
-            return "TIMEOUT"
-        finally:
+        with in_flight:
             with self._lock:
-                self._acks.pop(key, None)
+                addr = self.vehicles[system_id].addr
+                event = self._acks[key] = threading.Event()
+            try:
+                for attempt in range(retries + 1):
+                    with self._send_lock:
+                        self._sender.addr = addr
+                        self._out.command_long_send(system_id, M.MAV_COMP_ID_AUTOPILOT1, command, attempt, *p)
+                    while event.wait(timeout_s):
+                        with self._lock:
+                            result = self._ack_results.pop(key)
+                            event.clear()
+                        if result != M.MAV_RESULT_IN_PROGRESS:
+                            return _result_name(result)
+                return "TIMEOUT"
+            finally:
+                with self._lock:
+                    self._acks.pop(key, None)
 
     def hold(self, system_id: int) -> str:
         main, sub = PX4_HOLD
@@ -295,6 +301,11 @@ class GcsLink:
         with self._lock:
             return [v.to_dict(now) for v in sorted(self.vehicles.values(), key=lambda v: v.system_id)], \
                 dict(self.counters)
+
+
+def _result_name(result: int) -> str:
+    names = M.enums["MAV_RESULT"]
+    return names[result].name.removeprefix("MAV_RESULT_") if result in names else str(result)
 
 
 def _finite3(a, b, c) -> tuple[float, float, float] | None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import logging
 import signal
 import sys
@@ -31,42 +30,17 @@ from fc.options import (
     bus_from_args,
     fleet_key_from_args,
     origin_from_args,
-    parse_ned,
 )
 from ground.airspace import LEVELS, MonitorConfig, MonitorConfigError, encounter, load_monitor_config
-from ground.gcs_link import GcsLink, TlogWriter, parse_url
+from ground.gcs_link import GcsLink, parse_url
+from ground.recording import JsonlWriter, TlogWriter
 
 log = logging.getLogger(__name__)
 DEFAULT_HTTP = "127.0.0.1:8080"
 DEFAULT_MAVLINK = "udpin:0.0.0.0:14550"
 MAX_AIRCRAFT = 256   # tracks and plans kept: a flood of made-up ids must not grow memory without end
 FORGET_S = 60.0      # a track or plan not heard of for this long is dropped from the picture
-
-
-class JsonlWriter:
-    """One JSON object a line, flushed at least once a second (a killed monitor loses at most that)."""
-
-    def __init__(self, path: Path):
-        self._file = open(path, "w")
-        self._lock = threading.Lock()
-        self._next_flush = time.monotonic() + 1.0
-        self.lines = 0
-
-    def write(self, obj: dict) -> None:
-        with self._lock:
-            self._file.write(json.dumps(obj, separators=(",", ":")) + "\n")
-            self.lines += 1
-            if time.monotonic() >= self._next_flush:
-                self._file.flush()
-                self._next_flush = time.monotonic() + 1.0
-
-    def flush(self) -> None:
-        with self._lock:
-            self._file.flush()
-
-    def close(self) -> None:
-        with self._lock:
-            self._file.close()
+MAX_PLAN_POINTS = 100  # per horizon on the page (the controller's has 31)
 
 
 @dataclass
@@ -81,17 +55,16 @@ class Monitor:
     """The ground station's state. :meth:`open` starts the links; :meth:`close` stops and flushes."""
 
     def __init__(self, cfg: MonitorConfig, origin: Origin, link: GcsLink, bus=None,
-                 fleet_key: bytes | None = None, record_dir: Path | None = None):
+                 fleet_key: bytes | None = None, recording: tuple[JsonlWriter, JsonlWriter] | None = None):
+        """``recording``: where traffic and plans go (see :func:`open_recording`); the MAVLink
+        recording is the link's ``tlog``."""
         self.cfg, self.origin, self.link, self.bus, self.fleet_key = cfg, origin, link, bus, fleet_key
         self.tracks: dict[str, _Track] = {}
         self.plans: dict[str, tuple[wire.PlanMessage, float]] = {}
         self.rejected = collections.Counter()   # Zenoh payloads refused, by reason
         self.actions: collections.deque = collections.deque(maxlen=20)
         self._lock = threading.Lock()
-        self._traffic_log = self._plan_log = None
-        if record_dir is not None:
-            self._traffic_log = JsonlWriter(record_dir / "traffic.jsonl")
-            self._plan_log = JsonlWriter(record_dir / "plans.jsonl")
+        self._traffic_log, self._plan_log = recording or (None, None)
 
     def open(self, start_links: bool = True) -> Monitor:
         """Start the GCS link and open the Zenoh session (unless the caller runs them), then subscribe."""
@@ -108,14 +81,15 @@ class Monitor:
         self.link.stop()
         if self.bus is not None:
             self.bus.close()
-        for writer in (self._traffic_log, self._plan_log, self.link.tlog):
-            if writer is not None:
-                writer.close()
+        for writer in self._writers():
+            writer.close()
 
     def flush(self) -> None:
-        for writer in (self._traffic_log, self._plan_log, self.link.tlog):
-            if writer is not None:
-                writer.flush()
+        for writer in self._writers():
+            writer.flush()
+
+    def _writers(self) -> list:
+        return [w for w in (self._traffic_log, self._plan_log, self.link.tlog) if w is not None]
 
     # --- Zenoh (its threads: decode, store, record) ---------------------------------------------
 
@@ -128,10 +102,12 @@ class Monitor:
         pos = geodetic_to_ned(state.lat_deg, state.lon_deg, state.alt_m, self.origin)
         with self._lock:
             previous = self.tracks.get(state.id)
-            if previous is not None and state.t_us <= previous.state.t_us:
-                self.rejected["traffic:stale"] += 1
+            # out of order, unless the last one is stale: a sender that restarted (or a forged
+            # far-future time) freezes a track for at most stale_s
+            if previous is not None and state.t_us <= previous.state.t_us and now - previous.rx <= self.cfg.stale_s:
+                self.rejected["traffic:out-of-order"] += 1
                 return
-            if previous is None and len(self.tracks) >= MAX_AIRCRAFT:
+            if previous is None and not _room(self.tracks, lambda t: t.rx, now):
                 self.rejected["traffic:too-many"] += 1
                 return
             self.tracks[state.id] = _Track(state, pos, np.array(state.vel_ned_m_s, float), now)
@@ -146,7 +122,7 @@ class Monitor:
             self._reject("plan", plan)
             return
         with self._lock:
-            if plan.id not in self.plans and len(self.plans) >= MAX_AIRCRAFT:
+            if plan.id not in self.plans and not _room(self.plans, lambda p: p[1], now):
                 self.rejected["plan:too-many"] += 1
                 return
             self.plans[plan.id] = (plan, now)
@@ -176,11 +152,12 @@ class Monitor:
             if self.bus is None:
                 raise ValueError("no Zenoh session: goals cannot be sent")
             aircraft_id = wire.check_id(aircraft_id)
-            if not isinstance(goal_ned_m, (list, tuple)) or len(goal_ned_m) != 3:
-                raise ValueError("goal_ned_m must be [N, E, D]")
-            goal = parse_ned(",".join(str(float(v)) for v in goal_ned_m), "goal_ned_m")
-            if max(abs(v) for v in goal) > 1e4:
+            if not isinstance(goal_ned_m, (list, tuple)) or len(goal_ned_m) != 3 or \
+                    not all(isinstance(v, int | float) and not isinstance(v, bool) for v in goal_ned_m):
+                raise ValueError("goal_ned_m must be [N, E, D], three numbers")
+            if not all(abs(v) <= 1e4 for v in goal_ned_m):  # (also false for NaN)
                 raise ValueError("goal_ned_m must be within 10 km of the origin")
+            goal = tuple(float(v) for v in goal_ned_m)
             msg = wire.GoalMessage(aircraft_id, int(time.time() * 1e6), goal)
             self.bus.put(wire.goal_key(self.bus.ns, aircraft_id), msg.encode(self.fleet_key))
             result, target = "SENT", aircraft_id
@@ -199,20 +176,20 @@ class Monitor:
         cfg = self.cfg
         vehicles, link_counters = self.link.snapshot(now)
         with self._lock:
-            for table, rx_of in ((self.tracks, lambda t: t.rx), (self.plans, lambda p: p[1])):
-                for key in [k for k, v in table.items() if now - rx_of(v) > FORGET_S]:
-                    del table[key]
+            _forget(self.tracks, lambda t: t.rx, now)
+            _forget(self.plans, lambda p: p[1], now)
             tracks = dict(self.tracks)
             plans = dict(self.plans)
             rejected = dict(self.rejected)
             actions = list(self.actions)
-        # ownships: the MAVLink vehicles (ownship-<sysid-1>) and whatever publishes a plan
+        # ownships: the MAVLink vehicles (ownship-<sysid-1>) and whatever publishes a plan, each
+        # only while its position is fresh (a frozen position must not judge separations)
         owns: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for v in vehicles:
-            if v["pos_ned_m"] is not None and v["link_age_s"] <= cfg.stale_s:
+            if v["pos_ned_m"] is not None and now - v["position_rx"] <= cfg.stale_s:
                 owns[v["id"]] = (np.array(v["pos_ned_m"]), np.array(v["vel_ned_m_s"] or (0.0, 0.0, 0.0)))
         for pid in plans:
-            if pid not in owns and pid in tracks:
+            if pid not in owns and pid in tracks and now - tracks[pid].rx <= cfg.stale_s:
                 owns[pid] = (tracks[pid].pos, tracks[pid].vel)
         traffic, alerts = [], []
         for tid, tr in sorted(tracks.items()):
@@ -222,10 +199,10 @@ class Monitor:
                    "distance_m": None, "closing_m_s": None, "cpa_t_s": None, "cpa_m": None, "level": "clear",
                    "nearest_own": None}
             if not row["own"]:
-                best = None
+                best = None  # the most threatened ownship: highest level, then least separation
                 for oid, (op, ov) in owns.items():
                     enc = encounter(op, ov, tr.pos, tr.vel, cfg)
-                    if best is None or enc.distance_m < best[1].distance_m:
+                    if best is None or enc.threat < best[1].threat:
                         best = (oid, enc)
                 if best is not None:
                     oid, enc = best
@@ -241,12 +218,13 @@ class Monitor:
         plan_rows = [{"id": pid, "age_s": round(now - rx, 3), "status": p.status, "fallback": p.fallback,
                       "solve_ms": round(p.solve_ms, 2), "goal_ned_m": list(p.goal_ned_m),
                       "nearest_intruder_m": p.nearest_intruder_m,
-                      "horizons": [{"name": n, "pos_ned_m": [_r(x) for x in pts]} for n, pts in p.horizons]}
+                      "horizons": [{"name": n, "pos_ned_m": [_r(x) for x in _thin(pts)]} for n, pts in p.horizons]}
                      for pid, (p, rx) in sorted(plans.items())]
         level = alerts[0]["level"] if alerts else "clear"
         return {"t": now, "level": level, "alerts": alerts, "vehicles": vehicles, "traffic": traffic,
                 "plans": plan_rows, "actions": actions[-5:],
-                "counters": {"mavlink": link_counters, "zenoh_rejected": rejected},
+                "counters": {"mavlink": link_counters, "zenoh_rejected": rejected,
+                             "recording_errors": [w.error for w in self._writers() if w.error]},
                 "config": {"caution_m": cfg.caution_m, "warning_m": cfg.warning_m, "lookahead_s": cfg.lookahead_s,
                            "stale_s": cfg.stale_s, "trail_s": cfg.trail_s, "push_hz": cfg.push_hz,
                            "ns": getattr(self.bus, "ns", None)}}
@@ -254,6 +232,40 @@ class Monitor:
 
 def _r(v) -> list[float]:
     return [round(float(x), 3) for x in v]
+
+
+def _thin(points: tuple) -> tuple:
+    step = -(-len(points) // MAX_PLAN_POINTS)
+    return points if step <= 1 else points[::step] + points[-1:]
+
+
+def _forget(table: dict, rx_of, now: float) -> None:
+    for key in [k for k, v in table.items() if now - rx_of(v) > FORGET_S]:
+        del table[key]
+
+
+def _room(table: dict, rx_of, now: float) -> bool:
+    """Whether ``table`` may take one more aircraft (forgetting the long unheard first)."""
+    if len(table) >= MAX_AIRCRAFT:
+        _forget(table, rx_of, now)
+    return len(table) < MAX_AIRCRAFT
+
+
+def open_recording(directory: Path) -> tuple[TlogWriter, JsonlWriter, JsonlWriter]:
+    """``flight.tlog``, ``traffic.jsonl``, ``plans.jsonl`` in ``directory`` (created); raises
+    OptionError rather than overwrite an earlier recording."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        tlog = TlogWriter(directory / "flight.tlog")
+        try:
+            return tlog, JsonlWriter(directory / "traffic.jsonl"), JsonlWriter(directory / "plans.jsonl")
+        except OSError:
+            tlog.close()
+            raise
+    except FileExistsError as e:
+        raise OptionError(f"--record: {e}") from None
+    except OSError as e:
+        raise OptionError(f"--record: cannot record into {directory}: {e.strerror or e}") from None
 
 
 # --- command line -------------------------------------------------------------------------------
@@ -294,19 +306,18 @@ def build(args) -> Monitor:
         raise OptionError(f"--timeout: must be in (0, 3600] s, got {args.timeout}")
     origin, fleet_key = origin_from_args(args), fleet_key_from_args(args)
     bus = None if args.no_zenoh else bus_from_args(args)
-    record = None
-    if args.record:
-        record = Path(args.record)
-        try:
-            record.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise OptionError(f"--record: cannot create {record}: {e.strerror}") from None
-    tlog = TlogWriter(record / "flight.tlog") if record else None
     try:
-        link = GcsLink(args.mavlink, tlog, cfg.statustext_keep)
+        link = GcsLink(args.mavlink, None, cfg.statustext_keep)
     except OSError as e:
         raise OptionError(str(e)) from None
-    return Monitor(cfg, origin, link, bus, fleet_key, record)
+    recording = None
+    if args.record:  # only once the port is ours: a failed start must not leave empty files
+        try:
+            link.tlog, *recording = open_recording(Path(args.record))
+        except OptionError:
+            link.sock.close()
+            raise
+    return Monitor(cfg, origin, link, bus, fleet_key, recording)
 
 
 def main(args) -> int:
@@ -314,8 +325,8 @@ def main(args) -> int:
     monitor = build(args)
     try:
         monitor.open()
-    except OSError as e:
-        monitor.link.stop()
+    except OSError as e:  # e.g. the Zenoh session cannot open
+        monitor.close()
         print(f"cmpc monitor: {e}", file=sys.stderr)
         return 1
     stop = threading.Event()

@@ -33,9 +33,10 @@ import numpy as np
 from fc import wire
 from fc.bus import ZenohBus
 from fc.frames import Origin, geodetic_to_ned
-from ground.gcs_link import GcsLink, TlogWriter
+from ground.gcs_link import GcsLink
 from ground.metrics import Trajectory, goal_held_since
 from ground.ports import free_tcp_port, free_udp_ports
+from ground.recording import TlogWriter
 from ground.scenario import OWN_ID, Scenario, Variant
 
 log = logging.getLogger("cmpc.scenario")

@@ -108,7 +108,8 @@ def test_dashboard_shows_vehicle_intruder_alert_and_commands_the_vehicle(tmp_pat
         assert page.is_visible("#confirm") and "Land vehicle 1" in page.text_content("#confirm-text")
         page.click("#confirm-no")
         assert not page.is_visible("#confirm") and page.text_content("#action-result") == "cancelled"
-        time.sleep(1.5)
+        time.sleep(1.0)  # the monitor heard of no action, and the vehicle holds on
+        assert page.evaluate("window.cmpcStats.snapshot.actions.length") == 0
         assert _cell(page, "veh-table", "data-sysid", 1, "mode") == "Hold"
         page.click("#btn-land")
         page.click("#confirm-yes")

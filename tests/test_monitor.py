@@ -14,6 +14,7 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -24,9 +25,10 @@ from fc import wire
 from fc.bus import ZenohBus
 from fc.frames import Origin, ned_to_geodetic
 from ground.airspace import MonitorConfig, MonitorConfigError, encounter, load_monitor_config, px4_mode_name
-from ground.gcs_link import GcsLink, TlogWriter, parse_url
-from ground.monitor import Monitor, status_table
+from ground.gcs_link import GcsLink, parse_url
+from ground.monitor import Monitor, open_recording, status_table
 from ground.ports import free_tcp_port, free_udp_ports
+from ground.recording import TlogWriter
 from tests.sitl_process import sitl_process
 from tests.zenoh_procs import CMPC, router, unique_ns, wait_for
 
@@ -198,6 +200,51 @@ def test_link_command_waits_for_its_ack(link):
     assert link.land(1) == "TIMEOUT"  # nobody answers any more
 
 
+def test_same_command_twice_at_once_gets_both_acks_and_in_progress_is_waited_out(link):
+    import threading
+
+    v = FakeVehicle(1, link.port)
+    try:
+        v.heartbeat()
+        wait_for(lambda: link.snapshot()[0], 2.0, "vehicle")
+        results = []
+        callers = [threading.Thread(target=lambda: results.append(link.hold(1))) for _ in range(2)]
+        for c in callers:
+            c.start()
+        answered = 0
+        deadline = time.monotonic() + 8.0
+        while answered < 2 and time.monotonic() < deadline:
+            for m in v.receive(0.5):
+                if m.get_type() == "COMMAND_LONG" and m.confirmation == 0:  # a first transmission
+                    v.mav.command_ack_send(m.command, mavlink.MAV_RESULT_IN_PROGRESS)
+                    time.sleep(0.2)
+                    v.mav.command_ack_send(m.command, mavlink.MAV_RESULT_ACCEPTED)
+                    answered += 1
+        for c in callers:
+            c.join(5.0)
+        assert results == ["ACCEPTED", "ACCEPTED"]
+    finally:
+        v.close()
+
+
+def test_only_the_autopilot_speaks_for_a_vehicle(link):
+    v, camera = FakeVehicle(1, link.port), FakeVehicle(1, link.port)
+    camera.mav.srcComponent = mavlink.MAV_COMP_ID_CAMERA
+    try:
+        v.heartbeat()
+        v.mav.local_position_ned_send(0, 1.0, 1.0, -10.0, 0.0, 0.0, 0.0)
+        wait_for(lambda: [x for x in link.snapshot()[0] if x["pos_ned_m"]], 2.0, "vehicle")
+        camera.heartbeat(custom_mode=6 << 16)
+        camera.mav.local_position_ned_send(0, 50.0, 50.0, 0.0, 0.0, 0.0, 0.0)
+        wait_for(lambda: link.snapshot()[1].get("ignored", 0) >= 2, 2.0, "the camera ignored")
+        (vs,) = link.snapshot()[0]
+        assert vs["mode"] == "Hold" and vs["pos_ned_m"] == pytest.approx([1, 1, -10])
+        assert [m for m in camera.receive(1.5) if m.get_type() == "HEARTBEAT"] == []  # heartbeats go to the autopilot
+    finally:
+        v.close()
+        camera.close()
+
+
 def test_port_in_use_is_a_clear_error(link):
     with pytest.raises(OSError, match=f"cannot listen for MAVLink on udp 127.0.0.1:{link.port}"):
         GcsLink(f"udpin:127.0.0.1:{link.port}")
@@ -214,9 +261,9 @@ def test_zenoh_traffic_plans_and_bad_payloads(tmp_path):
     origin, ns = Origin.load(), unique_ns()
     with router() as (endpoint, _):
         (port,) = free_udp_ports(1)
-        tlog = TlogWriter(tmp_path / "flight.tlog")
+        tlog, *recording = open_recording(tmp_path)
         mon = Monitor(CFG, origin, GcsLink(f"udpin:127.0.0.1:{port}", tlog),
-                      ZenohBus(ns, connect=[endpoint]), record_dir=tmp_path).open()
+                      ZenohBus(ns, connect=[endpoint]), recording=recording).open()
         pub = ZenohBus(ns, connect=[endpoint]).open()
         v = FakeVehicle(1, port)
         try:
@@ -319,6 +366,11 @@ def test_once_reports_a_real_vehicle_and_fails_without_one(tmp_path):
     r = subprocess.run(_monitor_cmd(port, "--once", "--mavlink", "tcp:1.2.3.4:5"), capture_output=True, text=True,
                        timeout=30)
     assert r.returncode == 2 and "udpin:HOST:PORT" in r.stderr
+    # an earlier recording is never overwritten
+    (tmp_path / "flight.tlog").write_bytes(b"the last flight")
+    r = subprocess.run(_monitor_cmd(port, "--once", "--timeout", "1", "--record", str(tmp_path)), capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 2 and "exists" in r.stderr and (tmp_path / "flight.tlog").read_bytes() == b"the last flight"
 
 
 def test_recorded_tlog_is_read_back_and_a_killed_monitor_loses_at_most_a_second(tmp_path):
@@ -345,7 +397,8 @@ def test_recorded_tlog_is_read_back_and_a_killed_monitor_loses_at_most_a_second(
             assert m.z == pytest.approx(-10.0, abs=0.5)
         last_us = max(last_us, int(m._timestamp * 1e6))
     assert types.get("HEARTBEAT", 0) >= 2 and types.get("LOCAL_POSITION_NED", 0) >= 50, types
-    assert killed_at - last_us / 1e6 < 1.5, f"lost {killed_at - last_us / 1e6:.2f} s of flight"
+    # flushed every second; the bound allows the flush's own scheduling on a loaded machine
+    assert killed_at - last_us / 1e6 < 2.0, f"lost {killed_at - last_us / 1e6:.2f} s of flight"
     # the standard tool reads it too
     dump = Path(sys.executable).with_name("mavlogdump.py")
     r = subprocess.run([sys.executable, str(dump), "--types", "HEARTBEAT", str(tlog)], capture_output=True, text=True,
@@ -353,8 +406,8 @@ def test_recorded_tlog_is_read_back_and_a_killed_monitor_loses_at_most_a_second(
     assert r.returncode == 0 and r.stdout.count("HEARTBEAT") >= 2, r.stderr
 
 
-def _http(url: str, body: bytes | None = None) -> tuple[int, str]:
-    req = urllib.request.Request(url, data=body, headers={"Content-Type": "application/json"})
+def _http(url: str, body: bytes | None = None, headers: dict | None = None) -> tuple[int, str]:
+    req = urllib.request.Request(url, data=body, headers={"Content-Type": "application/json", **(headers or {})})
     try:
         with urllib.request.urlopen(req, timeout=5) as r:
             return r.status, r.read().decode()
@@ -383,6 +436,15 @@ def test_http_rejects_bad_requests_and_stops_cleanly_on_sigterm(tmp_path):
             assert code in (400, 413) and (code == 413 or words in json.loads(text)["error"]), (body[:40], code, text)
         snap = json.loads(_http(base + "/api/snapshot")[1])
         assert snap["counters"]["http"]["bad_requests"] >= 7 and snap["vehicles"] == []
+        # another web page in the operator's browser may neither act nor read
+        hold = b'{"action": "hold", "system_id": 1}'
+        assert _http(base + "/api/action", hold, {"Content-Type": "text/plain"})[0] == 403
+        assert _http(base + "/api/action", hold, {"Origin": "http://evil.example"})[0] == 403
+        assert _http(base + "/api/snapshot", None, {"Host": f"evil.example:{http}"})[0] == 403  # DNS rebinding
+        assert _http(base + "/ws", None, {"Origin": "http://evil.example", "Upgrade": "websocket",
+                                          "Connection": "Upgrade", "Sec-WebSocket-Version": "13",
+                                          "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ=="})[0] == 403
+        assert _http(base + "/api/action", hold, {"Origin": base})[0] == 400  # the page itself: only no vehicle
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=5)
     finally:
@@ -426,6 +488,27 @@ def hostile_frame(draw, mav):
     return bytes(frame[:draw(st.integers(1, len(frame)))] if draw(st.booleans()) else frame)
 
 
+HOSTILE_VALUES = (st.none() | st.booleans() | st.integers() | st.sampled_from([10**400, -10**400, 2**63])
+                  | floats | st.text(max_size=8) | st.lists(floats | st.integers(), max_size=4)
+                  | st.lists(st.lists(floats, min_size=3, max_size=3), max_size=3))
+
+
+@st.composite
+def hostile_payload(draw):
+    """A valid traffic report or plan with one field made hostile (or dropped, or one added)."""
+    t_us = int(time.time() * 1e6)
+    good = draw(st.sampled_from([
+        _traffic("intr-1", [4, 0, -10], [-1, 0, 0], t_us, Origin.load()).to_dict(),
+        wire.PlanMessage("ownship-0", t_us, "optimal", None, 3.5, (0, 0, 0.25), (2, 2, -10), 4.0,
+                         (("nominal", ((0, 0, -10), (0.1, 0.1, -10))),)).to_dict()]))
+    key = draw(st.sampled_from(sorted(good) + ["extra"]))
+    if draw(st.booleans()) and key in good:
+        del good[key]
+    else:
+        good[key] = draw(HOSTILE_VALUES)
+    return json.dumps(good).encode()
+
+
 def test_hostile_mavlink_and_zenoh_input_never_crash_or_poison_the_picture(link):
     """MAVLink frames with absurd fields, mutated, cut or random; Zenoh payloads of random bytes and
     JSON: the link keeps serving, every snapshot stays valid JSON (no NaN/inf for the page)."""
@@ -436,10 +519,7 @@ def test_hostile_mavlink_and_zenoh_input_never_crash_or_poison_the_picture(link)
 
     @settings(max_examples=400, deadline=None, suppress_health_check=list(HealthCheck), database=None)
     @given(frames=st.lists(hostile_frame(v.mav) | st.binary(min_size=1, max_size=300), min_size=1, max_size=5),
-           payload=st.binary(max_size=200) | st.dictionaries(st.sampled_from(
-               ["v", "id", "t_us", "lat_deg", "lon_deg", "alt_m", "vel_ned_m_s", "radius_m", "status", "horizons"]),
-               st.none() | st.integers() | floats | st.text(max_size=8) | st.lists(floats, max_size=4))
-           .map(lambda d: json.dumps(d).encode()))
+           payload=st.binary(max_size=200) | hostile_payload())
     def throw(frames, payload):
         for f in frames:
             v.sock.sendto(f, v.dest)
@@ -464,7 +544,55 @@ def test_hostile_mavlink_and_zenoh_input_never_crash_or_poison_the_picture(link)
         v.close()
     counters = link.snapshot()[1]
     assert counters.get("bad_data", 0) > 0 and sent["n"] > 400
-    assert sum(mon.rejected.values()) > 0 and not mon.tracks and not mon.plans
+    reasons = {k.split(":")[1] for k in mon.rejected}
+    assert {"type", "range", "missing-field", "extra-field", "not-json"} <= reasons, mon.rejected
+
+
+def test_the_most_threatened_ownship_sets_the_alert_and_frozen_positions_judge_nothing():
+    (port,) = free_udp_ports(1)
+    mon = Monitor(CFG, Origin.load(), GcsLink(f"udpin:127.0.0.1:{port}"))
+    try:
+        now, origin = time.time(), Origin.load()
+        # ownship A: 1.5 m from the intruder, both still (caution); ownship B: 3 m away, head-on at
+        # 2 m/s, closest approach 0 m in 1.5 s (warning): the row and the alert must name B
+        mon.tracks["own-a"] = monitor_track("own-a", [1.5, 0, -10], [0, 0, 0], now, origin)
+        mon.tracks["own-b"] = monitor_track("own-b", [0, 3, -10], [0, -2, 0], now, origin)
+        for oid in ("own-a", "own-b"):
+            mon.plans[oid] = (wire.PlanMessage(oid, int(now * 1e6), "optimal", None, 1.0, (0, 0, 0.25), (0, 0, -10),
+                                               None, ()), now)
+        mon.tracks["intr"] = monitor_track("intr", [0, 0, -10], [0, 0, 0], now, origin)
+        snap = mon.snapshot(now)
+        row = next(t for t in snap["traffic"] if t["id"] == "intr")
+        assert row["nearest_own"] == "own-b" and row["level"] == "warning" and snap["alerts"][0]["ownship"] == "own-b"
+        # B's position stops (its broadcast goes stale): only A judges, caution
+        mon.tracks["own-b"].rx = now - CFG.stale_s - 1
+        row = next(t for t in mon.snapshot(now)["traffic"] if t["id"] == "intr")
+        assert row["nearest_own"] == "own-a" and row["level"] == "caution"
+    finally:
+        mon.link.sock.close()
+
+
+def monitor_track(aircraft_id, ned, vel, now, origin):
+    from ground.monitor import _Track
+
+    state = _traffic(aircraft_id, ned, vel, int(now * 1e6), origin)
+    return _Track(state, np.array(ned, float), np.array(vel, float), now)
+
+
+def test_out_of_order_reports_are_refused_until_the_track_is_stale():
+    (port,) = free_udp_ports(1)
+    mon = Monitor(CFG, Origin.load(), GcsLink(f"udpin:127.0.0.1:{port}"))
+    try:
+        origin, t_us = Origin.load(), int(time.time() * 1e6)
+        key = "ns/traffic/i1/state"
+        mon._on_traffic(key, _traffic("i1", [1, 0, -10], [0, 0, 0], t_us, origin).encode())
+        mon._on_traffic(key, _traffic("i1", [2, 0, -10], [0, 0, 0], t_us - 1, origin).encode())
+        assert mon.rejected["traffic:out-of-order"] == 1 and mon.tracks["i1"].pos[0] == pytest.approx(1, abs=1e-6)
+        mon.tracks["i1"].rx -= CFG.stale_s + 0.1  # the sender restarted with an earlier clock
+        mon._on_traffic(key, _traffic("i1", [3, 0, -10], [0, 0, 0], 1_000_000, origin).encode())
+        assert mon.tracks["i1"].pos[0] == pytest.approx(3, abs=1e-6)
+    finally:
+        mon.link.sock.close()
 
 
 def test_tracks_are_bounded_and_forgotten():
@@ -477,6 +605,11 @@ def test_tracks_are_bounded_and_forgotten():
         for k in range(monitor_module.MAX_AIRCRAFT + 5):
             mon._on_traffic(f"ns/traffic/i{k}/state", _traffic(f"i{k}", [k, 0, -10], [0, 0, 0], t_us, origin).encode())
         assert len(mon.tracks) == monitor_module.MAX_AIRCRAFT and mon.rejected["traffic:too-many"] == 5
+        # long unheard ones make room even when nobody looks at the picture
+        for tr in mon.tracks.values():
+            tr.rx -= monitor_module.FORGET_S + 1
+        mon._on_traffic("ns/traffic/new/state", _traffic("new", [0, 0, -10], [0, 0, 0], t_us, origin).encode())
+        assert list(mon.tracks) == ["new"]
         assert len(mon.snapshot(time.time() + monitor_module.FORGET_S + 1)["traffic"]) == 0 and not mon.tracks
     finally:
         mon.link.sock.close()

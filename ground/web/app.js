@@ -10,11 +10,12 @@ const stats = { updates: 0, badMessages: 0, latencies: [], lastPositionRx: new M
 window.cmpcStats = stats;           // read by the tests and the benchmark
 let pending = null;                 // the confirmed action waiting for the operator
 let updateTimes = [];
+let lastUpdate = 0;
 
 const fmt = (v, digits = 2) => (v === null || v === undefined ? "-" : Number(v).toFixed(digits));
 
 function connect() {
-  const ws = new WebSocket(`ws://${location.host}/ws`);
+  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
   ws.onopen = () => { $("link-state").textContent = "live"; $("link-state").className = "good"; };
   ws.onclose = () => {
     $("link-state").textContent = "disconnected: retrying"; $("link-state").className = "bad";
@@ -30,10 +31,12 @@ function connect() {
 function update(snap) {
   stats.snapshot = snap;
   const cfg = snap.config;
-  for (const v of snap.vehicles) if (v.pos_ned_m) addTrail(v.id, snap.t, v.pos_ned_m, cfg.trail_s);
-  for (const t of snap.traffic) if (!t.own) addTrail(t.id, snap.t, t.pos_ned_m, cfg.trail_s);
+  const present = new Set();
+  for (const v of snap.vehicles) if (v.pos_ned_m) { addTrail(v.id, snap.t, v.pos_ned_m, cfg.trail_s); present.add(v.id); }
+  for (const t of snap.traffic) if (!t.own) { addTrail(t.id, snap.t, t.pos_ned_m, cfg.trail_s); present.add(t.id); }
+  for (const id of [...trails.keys()]) if (!present.has(id)) trails.delete(id);  // forgotten by the monitor
   const seps = snap.traffic.filter((t) => t.distance_m !== null && !t.stale).map((t) => t.distance_m);
-  const solve = snap.plans.length ? snap.plans[0].solve_ms : null;
+  const solve = snap.plans.length ? Math.max(...snap.plans.map((p) => p.solve_ms)) : null;
   strip.push({ t: snap.t, solve, sep: seps.length ? Math.min(...seps) : null });
   while (strip.length && strip[0].t < snap.t - STRIP_S) strip.shift();
 
@@ -56,6 +59,7 @@ function update(snap) {
     }
   }
   stats.updates++;
+  lastUpdate = now;
   updateTimes.push(now);
   while (updateTimes.length && updateTimes[0] < now - 2) updateTimes.shift();
 }
@@ -257,14 +261,19 @@ function ask(text, body) {
   $("confirm").hidden = false;
 }
 
+const ACTION_BUTTONS = ["btn-hold", "btn-land", "btn-goal", "confirm-yes"];
+
 async function send(body) {
   $("action-result").textContent = `${body.action}: sending…`;
+  ACTION_BUTTONS.forEach((id) => ($(id).disabled = true));  // one action at a time
   try {
     const r = await fetch("/api/action", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
     const j = await r.json();
     $("action-result").textContent = j.ok ? `${j.action} ${j.target}: ${j.result}` : `${body.action} failed: ${j.error || j.result}`;
   } catch (e) {
     $("action-result").textContent = `${body.action} failed: ${e}`;
+  } finally {
+    ACTION_BUTTONS.forEach((id) => ($(id).disabled = false));
   }
 }
 
@@ -274,15 +283,30 @@ function selectedVehicle() {
   return v;
 }
 
+function selectedAircraftId(sysid) {
+  const v = stats.snapshot && stats.snapshot.vehicles.find((x) => x.system_id === sysid);
+  return v ? v.id : null;
+}
+
 $("btn-hold").onclick = () => { const v = selectedVehicle(); if (v) ask(`Put vehicle ${v} in Hold?`, { action: "hold", system_id: v }); };
 $("btn-land").onclick = () => { const v = selectedVehicle(); if (v) ask(`Land vehicle ${v} now?`, { action: "land", system_id: v }); };
 $("btn-goal").onclick = () => {
   const v = selectedVehicle(); if (!v) return;
   const g = ["goal-n", "goal-e", "goal-d"].map((id) => Number($(id).value));
   if (!g.every(Number.isFinite)) { $("action-result").textContent = "goal: N, E, D must be numbers"; return; }
-  ask(`Send ownship-${v - 1} to N ${g[0]}, E ${g[1]}, D ${g[2]}?`, { action: "goal", id: `ownship-${v - 1}`, goal_ned_m: g });
+  const id = selectedAircraftId(v);
+  ask(`Send ${id} to N ${g[0]}, E ${g[1]}, D ${g[2]}?`, { action: "goal", id, goal_ned_m: g });
 };
 $("confirm-yes").onclick = () => { $("confirm").hidden = true; if (pending) send(pending); pending = null; };
 $("confirm-no").onclick = () => { $("confirm").hidden = true; pending = null; $("action-result").textContent = "cancelled"; };
+
+// a page that stops hearing says so, whether or not the socket noticed
+setInterval(() => {
+  if (lastUpdate && Date.now() / 1000 - lastUpdate > 1.0 && $("link-state").textContent === "live") {
+    $("link-state").textContent = "no updates"; $("link-state").className = "bad";
+  } else if (Date.now() / 1000 - lastUpdate <= 1.0 && $("link-state").textContent === "no updates") {
+    $("link-state").textContent = "live"; $("link-state").className = "good";
+  }
+}, 250);
 
 connect();
