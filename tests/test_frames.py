@@ -42,3 +42,16 @@ def test_euler_quaternion_round_trip():
         q = euler_to_quat(*angles)
         assert np.linalg.norm(q) == pytest.approx(1.0)
         assert quat_to_euler(q) == pytest.approx(angles)
+
+
+def test_matches_pymap3d():
+    import pymap3d  # the reference the float port must reproduce (to far below a millimetre)
+
+    rng = np.random.default_rng(1)
+    for origin in (ORIGIN, Origin(-33.9, 151.2, 10.0), Origin(0.0, 0.0, 0.0), Origin(89.5, -179.0, 0.0)):
+        for ned in rng.normal(0.0, 300.0, (50, 3)):
+            lat, lon, alt = ned_to_geodetic(ned, origin)
+            ref = pymap3d.ned2geodetic(*ned, origin.lat_deg, origin.lon_deg, origin.alt_m)
+            assert (lat, lon) == pytest.approx(ref[:2], abs=1e-12) and alt == pytest.approx(ref[2], abs=1e-8)
+            back = pymap3d.geodetic2ned(lat, lon, alt, origin.lat_deg, origin.lon_deg, origin.alt_m)
+            assert geodetic_to_ned(lat, lon, alt, origin) == pytest.approx(back, abs=1e-8)
