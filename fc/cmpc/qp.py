@@ -240,13 +240,12 @@ class QpLayout:
         q = np.zeros(self.n_var)
         qx, ru = self.Q @ x_ref, self.R @ u_ref
         q[0:NU] = -2.0 * self.weights.sum() * ru
-        for h, w in enumerate(self.weights):
-            for t in range(1, self.N + 1):
-                i = self.x_index(h, t)
-                q[i:i + NX] = -2.0 * w * qx
-            for t in range(1, self.N):
-                i = self.u_index(h, t)
-                q[i:i + NU] = -2.0 * w * ru
+        for h, w in enumerate(self.weights):  # x_{h,1..N} and u_{h,1..N-1} are contiguous blocks
+            i = self.x_index(h, 1)
+            q[i:i + self.N * NX] = np.tile(-2.0 * w * qx, self.N)
+            if self.N > 1:
+                i = self.u_index(h, 1)
+                q[i:i + (self.N - 1) * NU] = np.tile(-2.0 * w * ru, self.N - 1)
         const = self.weights.sum() * (self.N * x_ref @ qx + self.N * u_ref @ ru)
         return q, float(const)
 
