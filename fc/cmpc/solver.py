@@ -32,6 +32,9 @@ from fc.cmpc.qp import FACETS, N_FACETS, QpLayout, QpResult, QpSolver, SoftQpLay
 EXACT_NODE_EPS = 1e-5     # OSQP tolerance of branch-and-bound nodes (the winner is re-solved, polished)
 FEASIBILITY_TOL_M = 1e-3  # an obstacle row counts as met within this (OSQP's accuracy, in metres)
 ACTIVE_TOL_M = 1e-3       # ...and as active (binding) within this
+FAST_TIGHTEN_M = FEASIBILITY_TOL_M  # fast QPs ask for this much more clearance, so that OSQP's error
+                          # (~1 mm at these magnitudes) still passes the check: without it, plans along a
+                          # boundary missed it by 1.0-1.5 mm (all 291 misses of a hold-line run): recoveries
 RECOVERY_PENALTY = (1e3, 1e2)  # recovery QP: cost per metre and per metre^2 of intrusion into a region
 RECOVERY_MAX_QPS = 4
 RECOVERY_ITER_FACTOR = 4
@@ -291,7 +294,7 @@ class CmpcSolver:
             key = facets.tobytes()
             res = search.solved.get(key)
             if res is None:
-                res = search.solved[key] = self._solve_with(solver, prep, facets, warm)
+                res = search.solved[key] = self._solve_with(solver, prep, facets, warm, FAST_TIGHTEN_M)
             search.tried += 1
             warm = None
             if not res.solved:
@@ -410,10 +413,11 @@ class CmpcSolver:
             return None
         return lay.shift(z, y)
 
-    def _solve_with(self, solver: QpSolver, prep: _Prepared, facets: np.ndarray, warm=None) -> QpResult:
+    def _solve_with(self, solver: QpSolver, prep: _Prepared, facets: np.ndarray, warm=None,
+                    tighten_m: float = 0.0) -> QpResult:
         lo = prep.lo.copy()
         if prep.layout.n_obs_rows:
-            prep.layout.obstacle_bounds(lo, facets, prep.rhs)
+            prep.layout.obstacle_bounds(lo, facets, prep.rhs + tighten_m if tighten_m else prep.rhs)
         wx, wy = warm if warm is not None else (None, None)
         return solver.solve(prep.q, lo, prep.hi, warm_x=wx, warm_y=wy)
 
