@@ -35,6 +35,7 @@ class CmpcConfig:
     thrust_min: float = 0.0
     thrust_max: float = 1.0
     tilt_max_rad: float = 0.7
+    min_altitude_m: float = 0.5
     # [cost]
     state_weights: tuple[float, ...] = (1.0,) * 8
     input_weights: tuple[float, ...] = (1.0,) * 3
@@ -80,7 +81,7 @@ class CmpcConfig:
 SECTIONS: dict[str, tuple[str, ...]] = {
     "model": ("dt_s", "horizon_steps", "attitude_tau_s", "gravity_m_s2", "max_thrust_to_weight",
               "linear_drag_per_mass_1_s"),
-    "limits": ("tilt_cmd_max_rad", "thrust_min", "thrust_max", "tilt_max_rad"),
+    "limits": ("tilt_cmd_max_rad", "thrust_min", "thrust_max", "tilt_max_rad", "min_altitude_m"),
     "cost": ("state_weights", "input_weights", "nominal_weight", "contingency_weight"),
     "obstacles": ("ownship_radius_m", "gamma", "gamma_time", "safety_margin_m", "clearance",
                   "reachability_margin", "max_intruders"),
@@ -94,6 +95,7 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "dt_s": (0.01, 1.0), "horizon_steps": (1, 200), "attitude_tau_s": (0.01, 2.0), "gravity_m_s2": (1.0, 20.0),
     "max_thrust_to_weight": (1.01, 20.0), "linear_drag_per_mass_1_s": (0.0, 10.0),
     "tilt_cmd_max_rad": (0.01, 1.5), "thrust_min": (0.0, 1.0), "thrust_max": (0.0, 1.0), "tilt_max_rad": (0.01, 1.5),
+    "min_altitude_m": (-1e4, 1e5),
     "nominal_weight": (0.0, 1e6), "contingency_weight": (0.0, 1e6), "ownship_radius_m": (0.0, 100.0),
     "gamma": (1.0, 2.0), "safety_margin_m": (0.0, 100.0), "max_intruders": (1, 64),
     "fast_max_qps": (1, 256), "fast_refine_rounds": (1, 10), "fast_explore_every": (1, 1000),

@@ -100,7 +100,8 @@ def build_model(cfg: CmpcConfig) -> LinearModel:
     return LinearModel(
         A=a, B=b, c=c, dt=cfg.dt_s, tau=cfg.attitude_tau_s,
         u_hover=np.array([0.0, 0.0, cfg.hover_thrust]),
-        x_min=np.array([-inf] * 6 + [-tilt, -tilt]), x_max=np.array([inf] * 6 + [tilt, tilt]),
+        x_min=np.array([-inf] * 6 + [-tilt, -tilt]),
+        x_max=np.array([inf, inf, -cfg.min_altitude_m] + [inf] * 3 + [tilt, tilt]),  # D <= -altitude
         u_min=np.array([-tilt_cmd, -tilt_cmd, cfg.thrust_min]),
         u_max=np.array([tilt_cmd, tilt_cmd, cfg.thrust_max]),
     )

@@ -209,6 +209,12 @@ class QpLayout:
         hi[self.row_xb:self.row_obs] = np.tile(m.x_max[self._x_bounded], n_xb // nb)
         return lo, hi
 
+    def state_upper(self, hi: np.ndarray, i: int, value: float) -> None:
+        """Set the upper bound of bounded state component ``i`` at every step of every horizon."""
+        nb = len(self._x_bounded)
+        j = int(np.flatnonzero(self._x_bounded == i)[0])
+        hi[self.row_xb + j:self.row_obs:nb] = value
+
     def position_curvature(self) -> np.ndarray | None:
         """(K, N, 3, 3): the position blocks of M = Z (Z' P Z)^-1 Z', the inverse Hessian on the
         dynamics' null space. Adding one violated row a . p_{h,t} >= b (violated by d at a node's
