@@ -49,8 +49,8 @@ def _data(solver, problem) -> _Data:
         else:
             obstacles.append([])
     box = lambda v, s: np.where(np.isfinite(v), v, s * POS_BOX_M)  # noqa: E731
-    return _Data(cfg.horizon_steps, m.A, m.B, m.c, problem.x0, box(m.x_min, -1), box(m.x_max, 1), m.u_min, m.u_max,
-                 np.array(cfg.state_weights), np.array(cfg.input_weights), prep.x_ref, prep.u_ref,
+    return _Data(cfg.horizon_steps, m.A, m.B, m.c, problem.x0, box(m.x_min, -1), box(m.state_max(problem.x0), 1),
+                 m.u_min, m.u_max, np.array(cfg.state_weights), np.array(cfg.input_weights), prep.x_ref, prep.u_ref,
                  [h.weight for h in solver.horizons], obstacles)
 
 

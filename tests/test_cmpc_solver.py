@@ -198,3 +198,17 @@ def test_reachability_margin_is_the_one_step_reach_of_the_inputs():
     plan = s.solve_fast(HEADON)
     expected = (math.sqrt(3) - 1) * 0.6 + s.reach_margin_m + BASE.safety_margin_m
     assert plan.horizons[0].obstacles[0].safety_margin_m == pytest.approx(expected)
+
+
+def test_plans_keep_above_the_floor_and_climb_back_from_below_it():
+    floor_d = -BASE.min_altitude_m
+    # a goal under the floor: the plan goes down to the floor and no lower
+    low = Problem(np.array([0, 0, -3.0, 0, 0, 0, 0, 0]), np.array([0.0, 0.0, 2.0]), ())
+    for mode in ("fast", "exact"):
+        plan = getattr(solver("mpc"), f"solve_{mode}")(low)
+        assert plan.found and plan.horizons[0].x[1:, 2].max() <= floor_d + 1e-3, mode
+        assert plan.horizons[0].x[-1, 2] > floor_d - 0.3  # it does go down to it
+    # already below it (on the ground, say): feasible, never lower than now, climbing to the goal
+    under = Problem(np.array([0, 0, 0.0, 0, 0, 0, 0, 0]), np.array([0.0, 0.0, -2.0]), ())
+    plan = solver("mpc").solve_fast(under)
+    assert plan.found and plan.horizons[0].x[1:, 2].max() <= 1e-3 and plan.horizons[0].x[-1, 2] < -0.5

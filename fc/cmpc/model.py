@@ -55,6 +55,13 @@ class LinearModel:
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         return self.A @ x + self.B @ u + self.c
 
+    def state_max(self, x0) -> np.ndarray:
+        """``x_max`` for a plan from ``x0``: a vehicle already below the floor (D is the third
+        component) may climb back but not go lower than it is, so its plan stays feasible."""
+        x_max = self.x_max.copy()
+        x_max[2] = max(x_max[2], float(x0[2]))
+        return x_max
+
 
 def continuous(cfg: CmpcConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(Ac, Bc, cc) of the continuous-time affine model."""

@@ -209,7 +209,7 @@ class CmpcSolver:
         q, const = lay.linear_cost(x_ref, u_ref)
         lo, hi = lay.l0.copy(), lay.u0.copy()
         lay.dynamics_bounds(lo, hi, problem.x0)
-        if problem.x0[2] > m.x_max[2]:  # below the floor already: no lower than now (the plan climbs)
+        if problem.x0[2] > m.x_max[2]:  # below the floor already (see LinearModel.state_max)
             lay.state_upper(hi, 2, float(problem.x0[2]))
         N = c.horizon_steps
         own = problem.x0[POS]
