@@ -7,6 +7,7 @@ process, so the ratios mean something even when absolute times vary with load.
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import socket
@@ -470,6 +471,9 @@ def bench_fc(cfg: VehicleConfig, quick: bool) -> Section:
     return s
 
 
+CHROMIUM = "/usr/bin/chromium"  # Debian's; Playwright drives it (no browser download here)
+
+
 def _stop_all(procs: list[subprocess.Popen]) -> None:
     """SIGTERM to each, then wait; whatever does not stop within 10 s is killed."""
     for p in procs:
@@ -484,8 +488,6 @@ def _stop_all(procs: list[subprocess.Popen]) -> None:
 
 def _cpu_s(pid: int) -> float:
     """User + system CPU seconds of a process so far (/proc, no extra dependency)."""
-    import os
-
     fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
@@ -503,6 +505,9 @@ def bench_monitor(cfg: VehicleConfig, quick: bool) -> Section:
     n_intruders, rate_hz = 20, 10
     s = Section(f"monitor: cmpc monitor with 1 cmpc sitl vehicle and {n_intruders} intruders at {rate_hz} Hz "
                 "(real processes, Debian's chromium)")
+    if not os.path.exists(CHROMIUM):
+        s.rows.append(("skipped", f"no {CHROMIUM} (apt-get install chromium)"))
+        return s
     window = 10.0 if quick else 20.0
     with tempfile.TemporaryDirectory() as tmp:
         zport, http = free_tcp_port(), free_tcp_port()
@@ -541,7 +546,7 @@ def bench_monitor(cfg: VehicleConfig, quick: bool) -> Section:
 
             idle = cpu_share(window)
             with sync_playwright() as pw:
-                browser = pw.chromium.launch(executable_path="/usr/bin/chromium",
+                browser = pw.chromium.launch(executable_path=CHROMIUM,
                                              args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"])
                 page = browser.new_page(viewport={"width": 1500, "height": 950})
                 page.goto(f"http://127.0.0.1:{http}/")
