@@ -212,3 +212,33 @@ def test_plans_keep_above_the_floor_and_climb_back_from_below_it():
     under = Problem(np.array([0, 0, 0.0, 0, 0, 0, 0, 0]), np.array([0.0, 0.0, -2.0]), ())
     plan = solver("mpc").solve_fast(under)
     assert plan.found and plan.horizons[0].x[1:, 2].max() <= 1e-3 and plan.horizons[0].x[-1, 2] < -0.5
+
+
+def test_exploration_keeps_step_with_the_encounter_not_with_uptime():
+    """A controller that held for a while before an intruder appeared explores on the same ticks
+    after it appears as one started fresh (in `cmpc fc` it ticks for seconds before an encounter)."""
+    import fc.cmpc.solver as solver_module
+
+    calls = []
+    real = solver_module.CmpcSolver.solve_fast
+
+    def spy(self, problem, previous=None, explore="all", deadline=None):
+        calls.append(explore)
+        return real(self, problem, previous, explore, deadline)
+
+    solver_module.CmpcSolver.solve_fast = spy
+    try:
+        def explores(idle_ticks):
+            calls.clear()
+            ctl = Controller(BASE, "cmpc")
+            for _ in range(idle_ticks):
+                ctl.step(HEADON.x0, HEADON.goal_ned_m, ())
+            del calls[:]
+            for _ in range(12):
+                ctl.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders)
+            return list(calls)
+
+        fresh, held = explores(0), explores(7)
+    finally:
+        solver_module.CmpcSolver.solve_fast = real
+    assert fresh == held and fresh[0] == "all" and fresh[10] == 1

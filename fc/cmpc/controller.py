@@ -74,7 +74,8 @@ class Controller:
         self.fallbacks = 0
         self._previous: Plan | None = None  # the last plan that was found
         self._since_previous = 0            # ticks since that plan was made
-        self._ticks = 0
+        self._since_change = 0              # ticks since the intruders or the goal last changed
+        self._goal: np.ndarray | None = None
         contingency = self.solver.obstacle_horizons
         self._contingency = contingency[0] if contingency else 0
 
@@ -87,15 +88,22 @@ class Controller:
         intruders = self._nearest(x0, intruders)
         problem = Problem(np.asarray(x0, float), np.asarray(goal_ned_m, float), intruders)
         prev = self._previous
-        changed = prev is None or prev.intruder_ids != tuple(i.id for i in intruders)
+        goal_changed = self._goal is None or not np.array_equal(self._goal, problem.goal_ned_m)
+        changed = prev is None or prev.intruder_ids != tuple(i.id for i in intruders) or goal_changed
+        self._goal = problem.goal_ned_m
+        # Explore in step with the encounter, not with the process's uptime: every side at a change,
+        # then one alternative every few ticks counted from it (so a controller that held for a while
+        # before the encounter explores when one started fresh would).
+        if changed:
+            self._since_change = 0
         every = self.cfg.fast_explore_every
         if changed or self._since_previous > 0:
             explore: str | int = "all"
-        elif self._ticks % every == 0:
-            explore = self._ticks // every
+        elif self._since_change % every == 0:
+            explore = self._since_change // every
         else:
             explore = "none"
-        self._ticks += 1
+        self._since_change += 1
         # One time budget for the whole step (plan, then recovery): late inputs are worth little.
         t0 = time.perf_counter()
         deadline = t0 + self.cfg.fast_time_budget_ms * 1e-3
