@@ -214,9 +214,9 @@ def test_plans_keep_above_the_floor_and_climb_back_from_below_it():
     assert plan.found and plan.horizons[0].x[1:, 2].max() <= 1e-3 and plan.horizons[0].x[-1, 2] < -0.5
 
 
-def test_exploration_keeps_step_with_the_encounter_not_with_uptime():
-    """A controller that held for a while before an intruder appeared explores on the same ticks
-    after it appears as one started fresh (in `cmpc fc` it ticks for seconds before an encounter)."""
+def test_exploration_keeps_step_with_the_task_not_with_uptime():
+    """A controller that held somewhere for a while before it got its goal explores on the same
+    ticks after it as one started fresh (`cmpc fc` holds for seconds before a scenario's goal)."""
     import fc.cmpc.solver as solver_module
 
     calls = []
@@ -232,7 +232,7 @@ def test_exploration_keeps_step_with_the_encounter_not_with_uptime():
             calls.clear()
             ctl = Controller(BASE, "cmpc")
             for _ in range(idle_ticks):
-                ctl.step(HEADON.x0, HEADON.goal_ned_m, ())
+                ctl.step(HEADON.x0, HEADON.x0[:3], ())  # holding where it is
             del calls[:]
             for _ in range(12):
                 ctl.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders)

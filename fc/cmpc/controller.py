@@ -74,7 +74,7 @@ class Controller:
         self.fallbacks = 0
         self._previous: Plan | None = None  # the last plan that was found
         self._since_previous = 0            # ticks since that plan was made
-        self._since_change = 0              # ticks since the intruders or the goal last changed
+        self._since_goal = 0                # ticks since the goal last changed
         self._goal: np.ndarray | None = None
         contingency = self.solver.obstacle_horizons
         self._contingency = contingency[0] if contingency else 0
@@ -90,20 +90,19 @@ class Controller:
         prev = self._previous
         goal_changed = self._goal is None or not np.array_equal(self._goal, problem.goal_ned_m)
         changed = prev is None or prev.intruder_ids != tuple(i.id for i in intruders) or goal_changed
-        self._goal = problem.goal_ned_m
-        # Explore in step with the encounter, not with the process's uptime: every side at a change,
-        # then one alternative every few ticks counted from it (so a controller that held for a while
-        # before the encounter explores when one started fresh would).
-        if changed:
-            self._since_change = 0
+        # Every side when something changed; else one alternative every few ticks, counted from the
+        # last new goal, not from the process's start: `cmpc fc` holds for a while before it is sent
+        # on its way, and a task must be explored on the same ticks however long that was.
+        if goal_changed:
+            self._goal, self._since_goal = np.array(problem.goal_ned_m, float), 0
         every = self.cfg.fast_explore_every
         if changed or self._since_previous > 0:
             explore: str | int = "all"
-        elif self._since_change % every == 0:
-            explore = self._since_change // every
+        elif self._since_goal % every == 0:
+            explore = self._since_goal // every
         else:
             explore = "none"
-        self._since_change += 1
+        self._since_goal += 1
         # One time budget for the whole step (plan, then recovery): late inputs are worth little.
         t0 = time.perf_counter()
         deadline = t0 + self.cfg.fast_time_budget_ms * 1e-3
