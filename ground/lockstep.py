@@ -2,7 +2,8 @@
 
 The same code the processes run, only without the transport: the vehicle and its autopilot of
 `cmpc sitl` (physics at 400 Hz, commander at 50 Hz), the traffic of `cmpc traffic` (50 Hz, each
-report encoded and decoded as on Zenoh, into the track table of `cmpc fc`), and the control tick of
+report encoded and decoded as on Zenoh, into the track table of `cmpc fc`; reported at their start
+before t = 0, as `cmpc traffic --start-at` does), and the control tick of
 `cmpc fc` (:class:`fc.core.ControlCore`, 10 Hz) whose attitude command reaches the autopilot as
 MAVSDK would send it (3-2-1 Euler -> quaternion, thrust rescaled by MPC_THR_HOVER).
 
@@ -26,7 +27,7 @@ from fc.frames import Origin, euler_to_quat
 from fc.traffic import TrackTable
 from ground.metrics import Trajectory, goal_held_since
 from ground.scenario import OWN_ID, Scenario, ScenarioError, Variant
-from ground.traffic import STEP_S, TrafficSim, encode_report
+from ground.traffic import LEAD_IN_S, STEP_S, TrafficSim, encode_report
 from sitl.autopilot import Autopilot, Mode
 from sitl.config import VehicleConfig, load_vehicle_config
 from sitl.vehicle import Vehicle
@@ -87,6 +88,13 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     rec = _Recorder([a.intruder.id for a in aircraft], [a.intruder.radius_m for a in aircraft], n_steps + 1)
     targets: dict[str, np.ndarray] = {}
     wall0 = time.perf_counter()
+    # The lead-in of `cmpc traffic --start-at`: the intruders are reported at their start before
+    # t = 0. The track table's clock runs ahead by the lead-in, so that every time stamp is positive.
+    lead_in_us = round(LEAD_IN_S * 1e6)
+    for k in range(-round(LEAD_IN_S / STEP_S), 0):
+        t_us = lead_in_us + round(k * STEP_S * 1e6)
+        for a, pos, vel in traffic.step(k * STEP_S, targets):
+            tracks.offer(*encode_report(a, pos, vel, t_us, origin, NS), t_us)
     for k in range(n_steps + 1):
         t_s, t_us = k * STEP_S, vehicle.clock.t_us
         truth = [(a.intruder.pos.copy(), a.intruder.vel.copy()) for a in aircraft]
@@ -94,7 +102,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
         if k % steps_per_tick == 0:
             s = vehicle.measure()
             tick = core.tick(np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad[:2]]), goal,
-                             tracks.snapshot(t_us))
+                             tracks.snapshot(lead_in_us + t_us))
             command(t_us, tick.u)
             targets[OWN_ID] = tick.x0[:3].copy()  # our broadcast, for pursuers
         rec.add(t_s, vehicle.position, vehicle.velocity, goal, truth, tick, core.u_applied, autopilot.mode.name)
@@ -105,7 +113,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
         if k == n_steps:
             break
         for a, pos, vel in traffic.step(t_s, targets):  # reports at t, then intruders advance
-            tracks.offer(*encode_report(a, pos, vel, t_us, origin, NS), t_us)
+            tracks.offer(*encode_report(a, pos, vel, lead_in_us + t_us, origin, NS), lead_in_us + t_us)
         vehicle.step(physics_per_step)
         autopilot.update(vehicle.clock.t_us)
         if progress is not None and k % 50 == 0:

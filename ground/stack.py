@@ -7,8 +7,9 @@
 
 Start-up: the vehicle spawns in Hold at the ownship's start; `cmpc fc` takes it over and holds
 there; `cmpc traffic` starts, told to begin at a controller tick a few seconds ahead (t = 0 of the
-encounter), and the goal is sent over Zenoh (as a ground station re-tasks a vehicle) just before
-that tick, so the ownship and the intruders start together, as in lockstep. Shut-down: SIGTERM in reverse order,
+encounter; it reports the intruders waiting at their start from half a second before), and the
+goal is sent over Zenoh (as a ground station re-tasks a vehicle) just before that tick, so the
+ownship and the intruders start together, and the first tick knows both, as in lockstep. Shut-down: SIGTERM in reverse order,
 each process waited for (killed after a timeout and reported); ports are released with them.
 The trajectory comes from the controller's per-tick log and the recorded broadcasts.
 """
@@ -38,6 +39,7 @@ from ground.metrics import Trajectory, goal_held_since
 from ground.ports import free_tcp_port, free_udp_ports
 from ground.recording import TlogWriter
 from ground.scenario import OWN_ID, Scenario, Variant
+from ground.traffic import LEAD_IN_S
 
 log = logging.getLogger("cmpc.scenario")
 START_TIMEOUT_S = 60.0
@@ -56,7 +58,7 @@ class SitlRun:
     trajectory: Trajectory
     tlog: Path
     exit_codes: dict[str, int | None] = field(default_factory=dict)
-    start_skew_s: float = 0.0  # the intruders' first broadcast after t = 0 (late traffic start-up if large)
+    start_skew_s: float = 0.0  # how late the intruders' first broadcast was (a slow traffic start-up if large)
 
 
 class _Processes:
@@ -225,7 +227,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         raise StackError("processes failed: " + ", ".join(f"cmpc {n} exit {c}" for n, c in failed.items())
                          + f"; logs in {logs}")
     reports = recorder.snapshot()
-    skew_s = (min(r[0] for r in reports) - t0_us) * 1e-6
+    skew_s = (min(r[0] for r in reports) - t0_us) * 1e-6 + LEAD_IN_S  # the first is due a lead-in early
     if skew_s > 0.1:
         log.warning("the traffic began %.2f s after t = 0 (slow start-up): the encounter is out of phase", skew_s)
     traj = _trajectory(_read_ticks(fc_log), reports, t0_us, radii, sorted(ids), scn.goal_ned_m)

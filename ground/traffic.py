@@ -34,6 +34,10 @@ from ground.intruders import Broadcast, Divert, Hold, Intruder, Line, Pursuit, R
 
 log = logging.getLogger("cmpc.traffic")
 STEP_S = 0.02         # kinematics at 50 Hz
+LEAD_IN_S = 0.5       # with a start time, the aircraft are reported at their start this long before it,
+                      # so that every receiver knows them when the encounter begins: at t = 0 as at any
+                      # other time (a first report racing the controller's first tick decided the
+                      # path of a head-on run: over the intruder or past it)
 PROGRESS_S = 5.0
 
 
@@ -48,7 +52,7 @@ class Aircraft:
     rate_hz: float
     seq: int = 0
     last_t_us: int = 0
-    reports: int = 0          # reports offered so far; report k is due at k / rate_hz
+    next_report: int | None = None  # index k of the next report, due at k / rate_hz (k < 0 in a lead-in)
 
 
 COMMON = {"id", "behavior", "radius_m", "rate_hz", "max_speed_m_s", "max_accel_m_s2", "pos_noise_m",
@@ -236,14 +240,20 @@ class TrafficSim:
 
     def step(self, t_s: float, targets: dict[str, np.ndarray]) -> list[tuple[Aircraft, np.ndarray, np.ndarray]]:
         """The reports due at ``t_s`` (aircraft, pos, vel), then every aircraft advanced by STEP_S;
-        ``targets`` holds the latest broadcast position of each pursued aircraft."""
+        ``targets`` holds the latest broadcast position of each pursued aircraft. Before t = 0 (a
+        lead-in) nothing moves: each aircraft is reported flying straight into its start state at
+        its initial velocity (at rest there, for every behaviour but a replay)."""
         reports = []
         for a in self.aircraft:
-            if t_s + 1e-9 >= a.reports / a.rate_hz:
-                a.broadcast.offer(t_s, a.intruder.pos, a.intruder.vel)
-                a.reports += 1
+            if a.next_report is None:  # the first report at or after the first step
+                a.next_report = math.ceil(t_s * a.rate_hz - 1e-6)
+            if t_s * a.rate_hz + 1e-6 >= a.next_report:
+                pos, vel = a.intruder.pos, a.intruder.vel
+                a.broadcast.offer(t_s, pos + vel * min(t_s, 0.0), vel)
+                a.next_report += 1
             reports.extend((a, pos, vel) for _, pos, vel in a.broadcast.due(t_s))
-            a.intruder.step(t_s, STEP_S, targets.get(getattr(a.intruder.behavior, "target_id", None)))
+            if t_s >= -1e-9:
+                a.intruder.step(t_s, STEP_S, targets.get(getattr(a.intruder.behavior, "target_id", None)))
         return reports
 
     def totals(self) -> tuple[int, int]:
@@ -290,11 +300,13 @@ class TrafficProcess:
     def run(self) -> tuple[int, int]:
         for target in self.sim.target_ids:
             self.bus.subscribe(wire.traffic_key(self.bus.ns, target), self._on_target)
+        first = 0
         if self.start_at_s is not None:  # several processes starting one encounter together
-            self._stop.wait(max(0.0, self.start_at_s - time.time()))
-        t0 = time.monotonic()
+            first = -round(LEAD_IN_S / STEP_S)
+            self._stop.wait(max(0.0, self.start_at_s + first * STEP_S - time.time()))
+        t0 = time.monotonic() - first * STEP_S  # the monotonic time of t = 0
         next_progress = PROGRESS_S
-        step = 0
+        step = first
         while not self._stop.is_set():
             t_s = step * STEP_S
             if self.duration_s is not None and t_s >= self.duration_s:
@@ -330,7 +342,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--radius", type=float, metavar="M", help="the aircraft's radius, m (default 0.3)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until stopped)")
     p.add_argument("--start-at", type=float, metavar="UNIX_S",
-                   help="begin (t = 0 of every behaviour) at this UNIX time, silent until then (default: now)")
+                   help="begin (t = 0 of every behaviour) at this UNIX time (default: now); the aircraft are "
+                        f"reported waiting at their start from {LEAD_IN_S:g} s before it, silent until then")
     p.add_argument("--pos-noise", type=float, metavar="M", help="broadcast position noise, 1-sigma m (default 0)")
     p.add_argument("--vel-noise", type=float, metavar="M/S", help="broadcast velocity noise, 1-sigma m/s (default 0)")
     p.add_argument("--latency", type=float, metavar="S", help="broadcast latency, s (default 0)")

@@ -105,3 +105,34 @@ def test_specs_are_validated_with_the_field_named(tmp_path):
     scenario.write_text('[[intruders]]\nid = "a"\nbehavior = "hold"\nat = [1, 2, 3]\n' * 2)
     with pytest.raises(TrafficError, match="unique"):
         aircraft_from_scenario(scenario)
+
+
+def test_a_lead_in_reports_the_start_state_and_moves_nothing():
+    """Before t = 0 (`cmpc traffic --start-at`) every aircraft is reported where it starts, at its own
+    rate, and nothing moves; from t = 0 on the behaviours fly as without a lead-in."""
+    from ground.traffic import STEP_S, TrafficSim
+
+    def spec(rate):
+        return {"id": f"r{rate}", "behavior": "line", "from": [2, 2, 0], "to": [0, 0, 0], "speed_m_s": 1.0,
+                "rate_hz": rate}
+
+    led = TrafficSim([intruder_from_spec(spec(50), "x"), intruder_from_spec(spec(10), "x")])
+    plain = TrafficSim([intruder_from_spec(spec(50), "x"), intruder_from_spec(spec(10), "x")])
+    before = []
+    for k in range(-25, 0):  # 0.5 s
+        before += [(k, a.intruder.id, pos, vel) for a, pos, vel in led.step(k * STEP_S, {})]
+    assert [k for k, i, *_ in before if i == "r50"] == list(range(-25, 0))
+    assert [k for k, i, *_ in before if i == "r10"] == [-25, -20, -15, -10, -5]
+    for _, _, pos, vel in before:
+        assert pos == pytest.approx([2, 2, 0]) and vel == pytest.approx([0, 0, 0])
+    for k in range(0, 100):  # then the same flight, report for report
+        a = [(x.intruder.id, p.tolist(), v.tolist()) for x, p, v in led.step(k * STEP_S, {})]
+        b = [(x.intruder.id, p.tolist(), v.tolist()) for x, p, v in plain.step(k * STEP_S, {})]
+        assert a == b, k
+    assert led.aircraft[0].intruder.pos == pytest.approx(plain.aircraft[0].intruder.pos)
+    assert np.linalg.norm(led.aircraft[0].intruder.pos - [2, 2, 0]) > 1.0  # it did fly
+    # an aircraft already moving at t = 0 (a replay) is reported flying straight into its start
+    moving = TrafficSim([intruder_from_spec(spec(50), "x")])
+    moving.aircraft[0].intruder.vel = np.array([1.0, 0.0, 0.0])
+    ((_, pos, vel),) = moving.step(-0.2, {})
+    assert pos == pytest.approx([1.8, 2, 0]) and vel == pytest.approx([1, 0, 0])

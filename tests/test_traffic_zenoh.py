@@ -8,7 +8,7 @@ import pytest
 
 from fc import wire
 from fc.bus import OwnshipBroadcaster, ZenohBus
-from fc.frames import Origin
+from fc.frames import Origin, geodetic_to_ned
 from fc.traffic import TrackTable
 from tests.zenoh_procs import process, router, unique_ns, wait_for
 
@@ -157,6 +157,36 @@ def test_twenty_intruders_at_50_hz_lose_nothing(tmp_path):
         # its very first report or two can go unheard, as any broadcast would.
         assert got[0] <= 2, f"{aircraft_id}: first report heard was seq {got[0]}"
         assert got == list(range(got[0], 500)), f"{aircraft_id}: missing {sorted(set(range(got[0], 500)) - set(got))}"
+
+
+def test_with_a_start_time_the_intruder_waits_at_its_start_reported_from_half_a_second_before():
+    """`--start-at T`: silent until T - 0.5 s, then reported at rest where it starts; it flies from T
+    (so that a controller's tick at T knows it, however the first report races that tick)."""
+    from ground.traffic import LEAD_IN_S
+
+    ns = unique_ns()
+    raw = []
+    with router() as (ep, _):
+        bus = listen(ep, ns, raw=raw)
+        try:
+            start = time.time() + 4.0
+            with process("traffic", "--id", "i1", "--behavior", "line", "--from", "0,0,-10", "--to", "5,0,-10",
+                         "--speed", "1", "--rate", "20", "--zenoh-connect", ep, "--ns", ns, "--start-at",
+                         f"{start:.6f}", "--duration", "1") as proc:
+                proc.wait(20)
+        finally:
+            bus.close()
+    assert proc.returncode == 0, proc.stderr_text
+    states = [wire.decode_traffic(payload, wire.id_from_key(key)) for _, key, payload in raw]
+    t_s = np.array([s.t_us * 1e-6 - start for s in states])
+    north = np.array([geodetic_to_ned(s.lat_deg, s.lon_deg, s.alt_m, ORIGIN)[0] for s in states])
+    speed = np.array([np.linalg.norm(s.vel_ned_m_s) for s in states])
+    assert -LEAD_IN_S - 0.01 <= t_s[0] < -LEAD_IN_S + 0.15, t_s[0]  # heard from the lead-in's start
+    before = t_s < -0.005
+    assert before.sum() >= 7
+    assert np.all(np.abs(north[before]) < 0.01) and np.all(speed[before] == 0.0)
+    assert np.median(np.diff(t_s[before])) == pytest.approx(0.05, abs=0.01), t_s  # at its rate (20 Hz)
+    assert speed[-1] > 0.9 and north[-1] > 0.5  # and it flew from T on
 
 
 def test_router_and_traffic_stop_cleanly_on_sigint():
