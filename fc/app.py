@@ -306,7 +306,9 @@ class FlightController:
         t_read = time.perf_counter()
         tracks = self.tracks.snapshot(now_us)
         t_tracks = time.perf_counter()
-        result = self.core.tick(measured, self.goal, tracks, self.core.delay_s(age_s, self._time_rate))
+        delay_s = self.core.delay_s(age_s, self._time_rate)
+        plan_at_us = now_us + round((delay_s / self._time_rate - age_s) * 1e6)  # when the command lands
+        result = self.core.tick(measured, self.goal, tracks, delay_s, plan_at_us)
         t_solve = time.perf_counter()
         # 5. setpoint
         await off.set_attitude(self._attitude(result.u))

@@ -24,6 +24,7 @@ from fc.cmpc.predictors import Intruder
 
 DEADLINE_MS = 90.0       # a solve later than this is not flown as is: its plan's next input is
 MAX_PREDICTION_S = 0.1   # never extrapolate the measured state further than one control step
+MAX_TRACK_PREDICTION_S = 0.5  # ...nor a track further than a few of its reports (10 Hz senders)
 
 
 @dataclass(frozen=True)
@@ -68,12 +69,15 @@ class ControlCore:
         typical_solve_s = float(np.median(self.solve_ms[-20:])) * 1e-3 if self.solve_ms else 0.0
         return min((telemetry_age_s + typical_solve_s) * time_rate, MAX_PREDICTION_S)
 
-    def tick(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0) -> Tick:
+    def tick(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0, at_us: int | None = None) -> Tick:
         """Plan from ``measured`` (pos NED, vel NED, roll, pitch) as it will be ``delay_s`` later
-        under the input in force, avoiding ``tracks`` (:class:`fc.traffic.Track`)."""
+        under the input in force, avoiding ``tracks`` (:class:`fc.traffic.Track`) as they will be
+        then: each moved at its reported velocity from its reception to ``at_us`` (the same
+        instant, on the tracks' clock; None: as reported). A report's age is thus worth nothing:
+        a tick that just missed a 50 Hz report sees the same intruder as one that just got it."""
         x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s)
-        intruders = tuple(Intruder(t.id, t.pos_ned_m, t.vel_ned_m_s, t.radius_m, self.cfg.ballistic_max_speed_m_s)
-                          for t in tracks)
+        intruders = tuple(Intruder(t.id, _predicted(t, at_us), t.vel_ned_m_s, t.radius_m,
+                                   self.cfg.ballistic_max_speed_m_s) for t in tracks)
         t0 = time.perf_counter()
         decision = self.controller.step(x0, goal_ned_m, intruders)
         step_ms = (time.perf_counter() - t0) * 1e3
@@ -86,6 +90,13 @@ class ControlCore:
         self.ticks += 1
         nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)
         return Tick(x0, intruders, decision, step_ms, overrun, nearest)
+
+
+def _predicted(track, at_us: int | None) -> np.ndarray:
+    if at_us is None:
+        return track.pos_ned_m
+    lead_s = min(max((at_us - track.received_us) * 1e-6, 0.0), MAX_TRACK_PREDICTION_S)
+    return track.pos_ned_m + track.vel_ned_m_s * lead_s
 
 
 MAX_VEHICLE_TILT_RAD = math.radians(45.0)  # force matching never tilts the vehicle further than this

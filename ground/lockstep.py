@@ -61,14 +61,13 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     vehicle.warm_up()
     autopilot = Autopilot(vehicle)
     core = ControlCore(cfg, variant.controller, (variant.contingency,), deadline_ms=None)
-    core.controller.warm_up()
     tracks = TrackTable(origin, own_id=OWN_ID)
     aircraft = scn.aircraft()
+    core.controller.warm_up(len(aircraft))  # the workspaces this encounter can use
     for a in aircraft if seed else ():  # a seed moves every intruder's noise and drops together
         a.broadcast.rng = np.random.default_rng(a.broadcast.rng.integers(2**32) + seed)
     traffic = TrafficSim(aircraft)
     hover_thrust = vehicle.params["MPC_THR_HOVER"]
-    goal = scn.goal_ned_m.copy()
 
     def command(t_us: int, u: np.ndarray) -> None:
         roll_deg, pitch_deg, yaw_deg, thrust = attitude_command(u, cfg.hover_thrust, hover_thrust)
@@ -88,35 +87,34 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     rec = _Recorder([a.intruder.id for a in aircraft], [a.intruder.radius_m for a in aircraft], n_steps + 1)
     targets: dict[str, np.ndarray] = {}
     wall0 = time.perf_counter()
-    # The lead-in of `cmpc traffic --start-at`: the intruders are reported at their start before
-    # t = 0. The track table's clock runs ahead by the lead-in, so that every time stamp is positive.
-    lead_in_us = round(LEAD_IN_S * 1e6)
-    for k in range(-round(LEAD_IN_S / STEP_S), 0):
-        t_us = lead_in_us + round(k * STEP_S * 1e6)
-        for a, pos, vel in traffic.step(k * STEP_S, targets):
-            tracks.offer(*encode_report(a, pos, vel, t_us, origin, NS), t_us)
-    for k in range(n_steps + 1):
+    # As over the processes, the ownship holds its start under the controller while the intruders
+    # are reported waiting at theirs (the lead-in of `cmpc traffic --start-at`), then both go at
+    # t = 0. Times: the vehicle's clock (from the lead-in's start) stamps the tracks; t_s is t.
+    lead_in = round(LEAD_IN_S / STEP_S)
+    for k in range(-lead_in, n_steps + 1):
         t_s, t_us = k * STEP_S, vehicle.clock.t_us
+        goal = scn.goal_ned_m if k >= 0 else scn.start_ned_m
         truth = [(a.intruder.pos.copy(), a.intruder.vel.copy()) for a in aircraft]
         tick = None
         if k % steps_per_tick == 0:
             s = vehicle.measure()
             tick = core.tick(np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad[:2]]), goal,
-                             tracks.snapshot(lead_in_us + t_us))
+                             tracks.snapshot(t_us), at_us=t_us)
             command(t_us, tick.u)
             targets[OWN_ID] = tick.x0[:3].copy()  # our broadcast, for pursuers
-        rec.add(t_s, vehicle.position, vehicle.velocity, goal, truth, tick, core.u_applied, autopilot.mode.name)
-        if scn.stop_when_goal_held_s is not None and k % steps_per_tick == 0:
+        if k >= 0:
+            rec.add(t_s, vehicle.position, vehicle.velocity, goal, truth, tick, core.u_applied, autopilot.mode.name)
+        if k >= 0 and scn.stop_when_goal_held_s is not None and k % steps_per_tick == 0:
             held = goal_held_since(rec.trajectory())
             if held is not None and t_s - held >= scn.stop_when_goal_held_s:
                 break
         if k == n_steps:
             break
         for a, pos, vel in traffic.step(t_s, targets):  # reports at t, then intruders advance
-            tracks.offer(*encode_report(a, pos, vel, lead_in_us + t_us, origin, NS), lead_in_us + t_us)
+            tracks.offer(*encode_report(a, pos, vel, t_us, origin, NS), t_us)
         vehicle.step(physics_per_step)
         autopilot.update(vehicle.clock.t_us)
-        if progress is not None and k % 50 == 0:
+        if progress is not None and k % 50 == 0 and k >= 0:
             progress(k / n_steps)
     wall = time.perf_counter() - wall0
     traj = rec.trajectory()

@@ -54,6 +54,7 @@ class CmpcConfig:
     fast_refine_rounds: int = 4
     fast_explore_every: int = 10
     fast_time_budget_ms: float = 50.0
+    fast_max_iters: int = 1200
     exact_time_limit_s: float = 30.0
     exact_gap: float = 1e-4
     eps_abs: float = 1e-4
@@ -85,7 +86,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "cost": ("state_weights", "input_weights", "nominal_weight", "contingency_weight"),
     "obstacles": ("ownship_radius_m", "gamma", "gamma_time", "safety_margin_m", "clearance",
                   "reachability_margin", "max_intruders"),
-    "solver": ("fast_max_qps", "fast_refine_rounds", "fast_explore_every", "fast_time_budget_ms",
+    "solver": ("fast_max_qps", "fast_refine_rounds", "fast_explore_every", "fast_time_budget_ms", "fast_max_iters",
                "exact_time_limit_s", "exact_gap", "eps_abs", "eps_rel", "max_iter", "osqp_rho",
                "osqp_rho_tolerance", "ballistic_max_speed_m_s"),
 }
@@ -99,7 +100,7 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "nominal_weight": (0.0, 1e6), "contingency_weight": (0.0, 1e6), "ownship_radius_m": (0.0, 100.0),
     "gamma": (1.0, 2.0), "safety_margin_m": (0.0, 100.0), "max_intruders": (1, 64),
     "fast_max_qps": (1, 256), "fast_refine_rounds": (1, 10), "fast_explore_every": (1, 1000),
-    "fast_time_budget_ms": (0.1, 10_000.0),
+    "fast_time_budget_ms": (0.1, 10_000.0), "fast_max_iters": (10, 1_000_000_000),
     "exact_time_limit_s": (0.01, 3600.0), "exact_gap": (0.0, 1.0), "eps_abs": (1e-10, 1.0), "eps_rel": (1e-10, 1.0),
     "max_iter": (10, 1_000_000), "osqp_rho": (1e-6, 1e6), "osqp_rho_tolerance": (1.0, 1e6),
     "ballistic_max_speed_m_s": (0.0, 100.0),

@@ -79,8 +79,10 @@ class Controller:
         contingency = self.solver.obstacle_horizons
         self._contingency = contingency[0] if contingency else 0
 
-    def warm_up(self) -> None:
-        self.solver.warm_up(self.cfg.max_intruders)
+    def warm_up(self, max_intruders: int | None = None) -> None:
+        """Build the QP workspaces for up to ``max_intruders`` (default: the configured maximum)."""
+        self.solver.warm_up(self.cfg.max_intruders if max_intruders is None else min(max_intruders,
+                                                                                     self.cfg.max_intruders))
 
     def step(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = ()) -> Decision:
         """Plan from the measured state and decide the input. Intruders beyond ``max_intruders``

@@ -282,13 +282,19 @@ class QpSolver:
     def __init__(self, layout: QpLayout, eps_abs: float, eps_rel: float, max_iter: int, polish: bool,
                  rho: float = 0.1, rho_tolerance: float = 5.0):
         self.layout = layout
+        self.max_iter = self._max_iter_set = max_iter
         self._osqp = osqp.OSQP()
         self._osqp.setup(layout.P, np.zeros(layout.n_var), layout.A, layout.l0.copy(), layout.u0.copy(),
                          eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter, polishing=polish, verbose=False,
                          warm_starting=True, rho=rho, adaptive_rho_tolerance=rho_tolerance)
 
-    def solve(self, q, lo, hi, warm_x=None, warm_y=None) -> QpResult:
+    def solve(self, q, lo, hi, warm_x=None, warm_y=None, max_iter: int | None = None) -> QpResult:
+        """One solve; ``max_iter`` lowers the workspace's iteration cap for this solve only."""
         t0 = time.perf_counter()
+        cap = self.max_iter if max_iter is None else max(1, min(int(max_iter), self.max_iter))
+        if cap != self._max_iter_set:
+            self._osqp.update_settings(max_iter=cap)
+            self._max_iter_set = cap
         self._osqp.update(q=q, l=lo, u=hi)
         if warm_x is not None:
             self._osqp.warm_start(x=warm_x, y=warm_y)

@@ -120,8 +120,15 @@ class _Search:
     min_cost: float = math.inf    # the cheapest plan seen (ties are judged against it, so they cannot drift)
     solved: dict = field(default_factory=dict)  # facets.tobytes() -> QpResult: one QP, solved once per tick
 
+    iters_left: int = 1 << 62     # OSQP iterations: each QP may take at most these (deterministic)
+
     def out_of_budget(self, max_qps: int) -> bool:
-        return self.tried >= max_qps or (self.tried > 0 and time.perf_counter() > self.budget_end)
+        return self.tried >= max_qps or self.iters_left <= 0 or (
+            self.tried > 0 and time.perf_counter() > self.budget_end)
+
+    def spend(self, res: QpResult) -> QpResult:
+        self.iters_left -= res.iters
+        return res
 
 
 def _ms(t0: float) -> float:
@@ -246,14 +253,14 @@ class CmpcSolver:
         budget_end = time.perf_counter() + self.cfg.fast_time_budget_ms * 1e-3  # after any set-up
         if deadline is not None:
             budget_end = min(budget_end, deadline)
-        search = _Search(budget_end=budget_end)
+        search = _Search(budget_end=budget_end, iters_left=self.cfg.fast_max_iters)
         warm = self._shifted_warm_start(previous, prep.layout)
         k_obs, n = len(self.obstacle_horizons), prep.layout.n_intruders
         free = np.full((k_obs, n, self.cfg.horizon_steps), -1, int)
         base_z = None
         if k_obs == 0 or n == 0 or previous is None or previous.status == "optimal":
             # Last time no obstacle bound: perhaps none binds now either (then this is the optimum).
-            relaxed = self._solve_with(solver, prep, free, warm)
+            relaxed = search.spend(self._solve_with(solver, prep, free, warm, max_iter=search.iters_left))
             search.tried += 1
             warm = None
             if relaxed.solved and self._violations(prep, relaxed.x, free) is None:
@@ -296,7 +303,8 @@ class CmpcSolver:
             key = facets.tobytes()
             res = search.solved.get(key)
             if res is None:
-                res = search.solved[key] = self._solve_with(solver, prep, facets, warm, FAST_TIGHTEN_M)
+                res = search.solved[key] = search.spend(self._solve_with(solver, prep, facets, warm, FAST_TIGHTEN_M,
+                                                                         search.iters_left))
             search.tried += 1
             warm = None
             if not res.solved:
@@ -335,6 +343,8 @@ class CmpcSolver:
         candidates.extend(self._alternatives(problem, prep, None))
         best, tried, solved = None, 0, {}
         for facets in candidates:
+            if facets.tobytes() in solved:  # the same start as an earlier candidate: nothing new
+                continue
             for _ in range(min(2, self.cfg.fast_refine_rounds)):
                 if tried >= RECOVERY_MAX_QPS or (tried and deadline is not None and time.perf_counter() > deadline):
                     break
@@ -397,10 +407,13 @@ class CmpcSolver:
             path = self._positions(lay, base_z)[:, None, :, :]
         else:
             path = np.broadcast_to(problem.x0[POS], (len(self.obstacle_horizons), 1, lay.N, 3))
-        signs = np.where(path - prep.predictions[:, :, 1:] < 0, -1.0, 1.0)  # (K_obs, n, N, 3)
+        offset = path - prep.predictions[:, :, 1:]
+        signs = np.where(offset < 0, -1.0, 1.0)  # (K_obs, n, N, 3)
         yield facet_of(signs)
         for j in range(lay.n_intruders):
-            for axis in range(3):
+            # the axes it is passed closest along first: the nearest sides, and the ones a short
+            # search (out of iterations) must not miss -- over or under a level head-on intruder
+            for axis in np.argsort(np.abs(offset[:, j]).mean(axis=(0, 1)), kind="stable"):
                 for side in (1.0, -1.0):
                     alt = signs.copy()
                     alt[:, j, :, axis] = side
@@ -416,12 +429,12 @@ class CmpcSolver:
         return lay.shift(z, y)
 
     def _solve_with(self, solver: QpSolver, prep: _Prepared, facets: np.ndarray, warm=None,
-                    tighten_m: float = 0.0) -> QpResult:
+                    tighten_m: float = 0.0, max_iter: int | None = None) -> QpResult:
         lo = prep.lo.copy()
         if prep.layout.n_obs_rows:
             prep.layout.obstacle_bounds(lo, facets, prep.rhs + tighten_m if tighten_m else prep.rhs)
         wx, wy = warm if warm is not None else (None, None)
-        return solver.solve(prep.q, lo, prep.hi, warm_x=wx, warm_y=wy)
+        return solver.solve(prep.q, lo, prep.hi, warm_x=wx, warm_y=wy, max_iter=max_iter)
 
     def _margins(self, prep: _Prepared, z: np.ndarray, facets: np.ndarray) -> np.ndarray:
         """a_f . p - (a_f . o + R) for every fixed facet (metres; >= 0 means met)."""

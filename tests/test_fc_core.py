@@ -1,0 +1,39 @@
+"""The fc's tick without I/O: intruders are planned against where they are when the command lands."""
+
+import numpy as np
+import pytest
+
+from fc.cmpc.config import load_cmpc_config
+from fc.core import MAX_TRACK_PREDICTION_S, ControlCore
+from fc.traffic import Track
+
+HOVER = np.zeros(8)
+GOAL = np.array([2.0, 0.0, 0.0])
+
+
+def track(received_us, pos=(1.0, 1.0, 0.0), vel=(1.0, -0.5, 0.0)):
+    return Track("i1", received_us, received_us, np.array(pos), np.array(vel), 0.3, 0)
+
+
+@pytest.fixture(scope="module")
+def core():
+    return ControlCore(load_cmpc_config(), "cmpc", ("constant-velocity",), deadline_ms=None)
+
+
+def test_tracks_are_moved_at_their_velocity_to_the_plans_instant(core):
+    (seen,) = core.tick(HOVER, GOAL, [track(1_000_000)], at_us=1_020_000).intruders
+    assert seen.pos_ned_m == pytest.approx([1.02, 0.99, 0.0])
+    assert seen.vel_ned_m_s == pytest.approx([1.0, -0.5, 0.0])
+    # a tick that just got a 50 Hz report and one that just missed it see the same intruder
+    (fresh,) = core.tick(HOVER, GOAL, [track(1_100_000, pos=(1.1, 0.95, 0.0))], at_us=1_100_000).intruders
+    (late,) = core.tick(HOVER, GOAL, [track(1_080_000, pos=(1.08, 0.96, 0.0))], at_us=1_100_000).intruders
+    assert fresh.pos_ned_m == pytest.approx(late.pos_ned_m, abs=1e-12)
+
+
+def test_tracks_are_never_moved_back_nor_far(core):
+    (ahead,) = core.tick(HOVER, GOAL, [track(1_000_000)], at_us=990_000).intruders  # clocks a little apart
+    assert ahead.pos_ned_m == pytest.approx([1.0, 1.0, 0.0])
+    (old,) = core.tick(HOVER, GOAL, [track(1_000_000)], at_us=3_000_000).intruders
+    assert old.pos_ned_m == pytest.approx(np.array([1.0, 1.0, 0.0]) + MAX_TRACK_PREDICTION_S * np.array([1, -0.5, 0]))
+    (asis,) = core.tick(HOVER, GOAL, [track(1_000_000)]).intruders  # no instant given: as reported
+    assert asis.pos_ned_m == pytest.approx([1.0, 1.0, 0.0])
