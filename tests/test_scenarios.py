@@ -204,8 +204,7 @@ def test_headon_over_the_real_stack(tmp_path):
     fast = metrics.compute(run_fast(s, s.variant("cmpc")).trajectory, OWN_RADIUS, scenario="headon",
                            controller="cmpc", mode="fast")
     assert abs(m["min_separation_m"] - fast["min_separation_m"]) <= 0.15, (m, fast)
-    # Time to goal agrees within 0.5 s in most runs but not all (0.12-0.64 s measured): it is measured
-    # by `cmpc bench --only scenario`, not asserted here, so that a coin flip cannot fail the suite.
+    assert abs(m["time_to_goal_s"] - fast["time_to_goal_s"]) <= 0.5, (m, fast)
     from pymavlink import mavutil
 
     tlog = mavutil.mavlink_connection(str(out / "flight.tlog"))
