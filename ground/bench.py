@@ -6,6 +6,7 @@ process, so the ratios mean something even when absolute times vary with load.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -602,7 +603,11 @@ def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
     ccfg = load_cmpc_config()
     names = ("headon", "hold-line") if quick else ("headon", "headon-divert", "hold-pass", "hold-ballistic",
                                                    "hold-line")
-    worst = np.inf
+    # The encounters are chaotic at the millimetre level and the solve's cost follows the path, so
+    # each CMPC run is also flown with seeded measurement noise (2 mm, 5 mm/s): the band's median
+    # says more than one path does.
+    noisy = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, position_m=0.002, velocity_m_s=0.005))
+    worst = worst_median = np.inf
     for name in names:
         scn = scenario.load(name)
         for variant in (scenario.Variant("none", "none", "constant-velocity"), *scn.variants):
@@ -610,10 +615,16 @@ def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
             key = f"{name}_{variant.slug}_rtf"
             s.add(key, f"{name}, {variant.slug}: real-time factor", run.real_time_factor, "{:.1f}x")
             if variant.controller == "cmpc":
-                worst = min(worst, run.real_time_factor)
-    s.add("cmpc_rtf_worst", "worst with the CMPC in the loop (target >= 20x) / physics only", worst / physics,
-          "{:.3f}")
-    s.rows[-1] = (s.rows[-1][0], f"{worst:.1f}x / {physics:.0f}x ({'met' if worst >= 20 else 'NOT met'})")
+                band = [run.real_time_factor] + [run_fast(scn, variant, cmpc_cfg=ccfg, vehicle_cfg=noisy, seed=k)
+                                                 .real_time_factor for k in range(1, 2 if quick else 5)]
+                median = float(np.median(band))
+                s.rows[-1] = (s.rows[-1][0], f"{run.real_time_factor:.1f}x (with noise: median {median:.1f}x, "
+                              f"{min(band):.1f}-{max(band):.1f}x over {len(band)})")
+                worst, worst_median = min(worst, run.real_time_factor), min(worst_median, median)
+    s.add("cmpc_rtf_worst", "worst with the CMPC in the loop (target >= 20x), worst median / physics only",
+          worst / physics, "{:.3f}")
+    s.rows[-1] = (s.rows[-1][0], f"{worst:.1f}x, {worst_median:.1f}x / {physics:.0f}x "
+                  f"({'met' if worst >= 20 else 'NOT met'})")
     scn = scenario.load("headon")
     variant = scn.variant("cmpc")
     fast = metrics.compute(run_fast(scn, variant, cmpc_cfg=ccfg).trajectory, ccfg.ownship_radius_m,

@@ -9,8 +9,9 @@ Start-up: the vehicle spawns in Hold at the ownship's start; `cmpc fc` takes it 
 there; `cmpc traffic` starts, told to begin at a controller tick a few seconds ahead (t = 0 of the
 encounter; it reports the intruders waiting at their start from half a second before), and the
 goal is sent over Zenoh (as a ground station re-tasks a vehicle) just before that tick, so the
-ownship and the intruders start together, and the first tick knows both, as in lockstep. Shut-down: SIGTERM in reverse order,
-each process waited for (killed after a timeout and reported); ports are released with them.
+ownship and the intruders start together, and the first tick knows both, as in lockstep.
+Shut-down: SIGTERM in reverse order, each process waited for (killed after a timeout and
+reported); ports are released with them.
 The trajectory comes from the controller's per-tick log and the recorded broadcasts.
 """
 

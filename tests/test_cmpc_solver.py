@@ -1,5 +1,6 @@
 """The CMPC solves: structure, feasibility of what they return, optimality against SCIP, fallbacks."""
 
+import itertools
 import math
 
 import numpy as np
@@ -242,3 +243,62 @@ def test_exploration_keeps_step_with_the_task_not_with_uptime():
     finally:
         solver_module.CmpcSolver.solve_fast = real
     assert fresh == held and fresh[0] == "all" and fresh[10] == 1
+
+
+def test_a_fast_solve_spends_at_most_its_iteration_budget_and_says_the_same_on_any_machine(monkeypatch):
+    """`fast_max_iters` bounds the OSQP iterations of one fast solve (each QP capped by what is left),
+    whatever the clock says; the workspace's own cap is back for the next solve."""
+    import fc.cmpc.qp as qp
+
+    spent = []
+    real = qp.QpSolver.solve
+
+    def counting(self, *a, **k):
+        res = real(self, *a, **k)
+        spent.append(res.iters)
+        return res
+
+    monkeypatch.setattr(qp.QpSolver, "solve", counting)
+    s = solver("cmpc", fast_max_iters=60, fast_time_budget_ms=10_000.0)
+    plan = s.solve_fast(HEADON)
+    assert 0 < sum(spent) <= 60 and plan.nodes >= 1
+    again = solver("cmpc", fast_max_iters=60, fast_time_budget_ms=10_000.0).solve_fast(HEADON)
+    assert again.status == plan.status and again.u0 == pytest.approx(plan.u0, abs=1e-12)  # deterministic
+    workspace = s._solver("fast", 1)
+    prep = s.prepare(HEADON)
+    cold = (np.zeros(workspace.layout.n_var), np.zeros(workspace.layout.n_con))
+    capped = workspace.solve(prep.q, prep.lo, prep.hi, *cold, max_iter=25)
+    free = workspace.solve(prep.q, prep.lo, prep.hi, *cold)  # the workspace's own cap again
+    assert capped.iters <= 25 and capped.status != "solved"
+    assert free.status == "solved" and 25 < free.iters <= BASE.max_iter
+
+
+def test_the_warm_start_moves_the_plan_a_step_and_keeps_the_duals():
+    s = solver("cmpc")
+    plan = s.solve_fast(HEADON)
+    lay = s.layout(1)
+    z, y = plan.qp_solution
+    zs, ys = lay.shift(z, y)
+    for h in range(lay.K):
+        for t in range(1, lay.N):
+            assert zs[lay.x_index(h, t):lay.x_index(h, t) + 8] == pytest.approx(z[lay.x_index(h, t + 1):
+                                                                                   lay.x_index(h, t + 1) + 8])
+        last = lay.x_index(h, lay.N)
+        assert zs[last:last + 8] == pytest.approx(z[last:last + 8])  # the last step repeated
+    assert zs[0:3] == pytest.approx(z[lay.u_index(0, 1):lay.u_index(0, 1) + 3])  # the nominal's next input
+    assert ys == pytest.approx(y) and ys is not y
+
+
+def test_alternatives_try_over_and_under_a_level_head_on_intruder_first():
+    """Passed closest vertically (same altitude), the first alternatives flip the vertical side."""
+    s = solver("cmpc")
+    prep = s.prepare(HEADON)
+    base, first, second = list(itertools.islice(s._alternatives(HEADON, prep, None), 3))
+
+    def bits(facets):  # a facet index's sign bits: (north, east, down)
+        return np.stack([(facets >> 2) & 1, (facets >> 1) & 1, facets & 1], axis=-1)
+
+    for alt in (first, second):
+        changed = np.any(bits(alt) != bits(base), axis=(0, 1, 2))
+        assert not changed[0] and not changed[1], changed  # north and east as the path has them
+    assert np.all(bits(first)[..., 2] != bits(second)[..., 2])  # one over, one under

@@ -124,11 +124,12 @@ class QpLayout:
         return xs, us
 
     def shift(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A solution (primal ``z``, dual ``y``) moved one step ahead in time, the last step
-        repeated: the warm start for the next tick's QP."""
-        K, N, nb = self.K, self.N, len(self._x_bounded)
+        """A solution (primal ``z``, dual ``y``) as the next tick's warm start: the plan moved one
+        step ahead in time (the last step repeated), the duals as they were. Shifting the duals as
+        well made a worse start: on the same sequences of QPs, 30-45 % more OSQP iterations in the
+        hold scenarios (10-20 % fewer in a head-on)."""
+        K, N = self.K, self.N
         zs = z.copy()
-        ys = y.copy()
 
         def roll(vec, start, shape):
             block = vec[start:start + int(np.prod(shape))].reshape(shape)
@@ -139,15 +140,7 @@ class QpLayout:
             if N > 1:
                 zs[0:NU] = z[self.u_index(0, 1):self.u_index(0, 1) + NU]
                 roll(zs, self.u_index(h, 1), (N - 1, NU))
-        roll(ys, self.row_dyn, (K, N, NX))
-        if N > 1:
-            ys[self.row_ub:self.row_ub + NU] = y[self.row_ub + NU:self.row_ub + 2 * NU]
-            roll(ys, self.row_ub + NU, (K, N - 1, NU))
-        if nb:
-            roll(ys, self.row_xb, (K, N, nb))
-        if self.n_obs_rows:
-            roll(ys, self.row_obs, (len(self.obstacle_horizons) * self.n_intruders, N, N_FACETS))
-        return zs, ys
+        return zs, y.copy()
 
     # --- constant matrices ------------------------------------------------------------------
 

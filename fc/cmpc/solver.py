@@ -401,7 +401,8 @@ class CmpcSolver:
 
     def _alternatives(self, problem: Problem, prep: _Prepared, base_z):
         """Facet assignments from a path (each step on the side the path is on: the best plan so
-        far, else the obstacle-free one), then with each intruder passed on each side of each axis."""
+        far, else the obstacle-free one), then with each intruder passed on each side of each axis,
+        the axes along which the path passes closest to it first."""
         lay = prep.layout
         if base_z is not None:
             path = self._positions(lay, base_z)[:, None, :, :]
@@ -411,8 +412,8 @@ class CmpcSolver:
         signs = np.where(offset < 0, -1.0, 1.0)  # (K_obs, n, N, 3)
         yield facet_of(signs)
         for j in range(lay.n_intruders):
-            # the axes it is passed closest along first: the nearest sides, and the ones a short
-            # search (out of iterations) must not miss -- over or under a level head-on intruder
+            # nearest first: the sides a short search (out of iterations) must not miss, such as
+            # over or under a level head-on intruder
             for axis in np.argsort(np.abs(offset[:, j]).mean(axis=(0, 1)), kind="stable"):
                 for side in (1.0, -1.0):
                     alt = signs.copy()
