@@ -37,7 +37,7 @@ FAST_TIGHTEN_M = FEASIBILITY_TOL_M  # fast QPs ask for this much more clearance,
                           # boundary missed it by 1.0-1.5 mm (all 291 misses of a hold-line run): recoveries
 RECOVERY_PENALTY = (1e3, 1e2)  # recovery QP: cost per metre and per metre^2 of intrusion into a region
 RECOVERY_MAX_QPS = 4
-RECOVERY_ITER_FACTOR = 4
+RECOVERY_ITER_FACTOR = 2  # recovery QPs may take 2 x max_iter (4 x let one take 55 ms to fail)
 TIE_TOLERANCE = 0.01      # fast: plans within 1 % of the best cost tie; the higher one wins (see _better)
 
 
