@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 import time
 from pathlib import Path
@@ -207,7 +208,14 @@ def _common(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of noise and drops (fast mode; default 0)")
 
 
+def _interrupt(signum, frame) -> None:
+    """SIGTERM as Ctrl-C: the run stops every process it started on the way out (once)."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise KeyboardInterrupt
+
+
 def main(args: argparse.Namespace) -> int:
+    signal.signal(signal.SIGTERM, _interrupt)
     if not 0 <= getattr(args, "seed", 0) < 2**31:
         raise ScenarioError(f"--seed must be an integer within [0, 2^31), got {args.seed}")
     if args.action == "list":

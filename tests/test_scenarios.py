@@ -2,6 +2,7 @@
 
 import json
 import math
+import signal
 import subprocess
 import time
 import urllib.request
@@ -215,6 +216,38 @@ def test_headon_over_the_real_stack(tmp_path):
     for name in ("router", "sitl", "fc", "traffic"):
         assert (out / "logs" / f"{name}.log").exists()
     assert not _processes_mentioning(str(out)), "processes left behind"
+
+
+def test_a_terminated_sitl_run_stops_every_process_it_started(tmp_path):
+    """SIGTERM to `cmpc scenario run --mode sitl` (a CI timeout, a supervisor): nothing is left behind."""
+    out = tmp_path / "term"
+    proc = subprocess.Popen([*CMPC, "scenario", "run", "headon", "--mode", "sitl", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    children: set[int] = set()
+    try:
+        deadline = time.monotonic() + 60
+        while proc.poll() is None and time.monotonic() < deadline and len(children) < 3:  # router, sitl, fc
+            children |= _children(proc.pid)
+            time.sleep(0.2)
+        assert len(children) >= 3, children
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode != 0
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(Path(f"/proc/{pid}").exists() for pid in children):
+        time.sleep(0.1)
+    assert not [pid for pid in children if Path(f"/proc/{pid}").exists()], "processes left behind"
+
+
+def _children(pid: int) -> set[int]:
+    try:
+        return {int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()}
+    except OSError:
+        return set()
 
 
 def _processes_mentioning(text: str) -> list[str]:
