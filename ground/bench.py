@@ -632,9 +632,9 @@ def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(1 if quick else 3):
-            traj = run_sitl(scn, variant, Path(tmp) / str(k)).trajectory
-            rows.append(metrics.compute(traj, ccfg.ownship_radius_m, scenario="headon", controller=variant.slug,
-                                        mode="sitl"))
+            run = run_sitl(scn, variant, Path(tmp) / str(k))
+            rows.append(metrics.compute(run.trajectory, ccfg.ownship_radius_m, scenario="headon",
+                                        controller=variant.slug, mode="sitl") | {"starved": run.starved})
     s.add("headon_fast_min_sep_m", "headon CMPC fast: min separation m, time to goal s",
           fast["min_separation_m"], "{:.3f}")
     s.rows[-1] = (s.rows[-1][0], f"{fast['min_separation_m']:.3f}, {_s(fast['time_to_goal_s'])}")
@@ -645,7 +645,8 @@ def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
         s.add(f"headon_sitl{k}_dsep_m", f"headon CMPC sitl run {k + 1}: min sep, to goal (diff to fast; "
               "must be <= 0.15 m, <= 0.5 s)", dsep, "{:.3f}")
         s.rows[-1] = (s.rows[-1][0], f"{m['min_separation_m']:.3f}, {_s(m['time_to_goal_s'])} "
-                      f"({dsep:.3f} m, {dttg:.2f} s: {'agree' if dsep <= 0.15 and dttg <= 0.5 else 'DISAGREE'})")
+                      f"({dsep:.3f} m, {dttg:.2f} s: {'agree' if dsep <= 0.15 and dttg <= 0.5 else 'DISAGREE'}"
+                      + ("; starved: the machine did not keep it in real time)" if m["starved"] else ")"))
         s.values[f"headon_sitl{k}_dttg_s"] = dttg
     return s
 

@@ -47,6 +47,9 @@ START_TIMEOUT_S = 60.0
 START_LEAD_S = 4.0        # the encounter starts this long after the controller flies (traffic start-up)
 GOAL_LEAD_S = 0.05        # the goal is sent this long before the tick that starts the encounter
 TICK_JITTER_US = 20_000   # that tick may come this much early
+STARVED_GAP_S = 0.4       # ticks further apart than this, or planned from telemetry older than the
+STARVED_AGE_S = 0.15      # next, mean the processes did not get the CPU (measured: 0.1-0.3 s, 2-30 ms
+                          # when they do; a stalled VM made 1.8 s and 0.2 s, and 2 s later to the goal)
 STOP_TIMEOUT_S = 10.0
 
 
@@ -60,6 +63,13 @@ class SitlRun:
     tlog: Path
     exit_codes: dict[str, int | None] = field(default_factory=dict)
     start_skew_s: float = 0.0  # how late the intruders' first broadcast was (a slow traffic start-up if large)
+    max_tick_gap_s: float = 0.0  # the longest interval between two controller ticks in the run (0.1 s due)
+    max_telemetry_age_s: float = 0.0  # the oldest telemetry a tick planned from (the vehicle sends at 50 Hz)
+
+    @property
+    def starved(self) -> bool:
+        """The machine could not keep the stack in real time: the run is not comparable with lockstep."""
+        return self.max_tick_gap_s > STARVED_GAP_S or self.max_telemetry_age_s > STARVED_AGE_S
 
 
 class _Processes:
@@ -231,13 +241,21 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     skew_s = (min(r[0] for r in reports) - t0_us) * 1e-6 + LEAD_IN_S  # the first is due a lead-in early
     if skew_s > 0.1:
         log.warning("the traffic began %.2f s after t = 0 (slow start-up): the encounter is out of phase", skew_s)
-    traj = _trajectory(_read_ticks(fc_log), reports, t0_us, radii, sorted(ids), scn.goal_ned_m)
+    ticks = _read_ticks(fc_log)
+    traj = _trajectory(ticks, reports, t0_us, radii, sorted(ids), scn.goal_ned_m)
     end = scn.duration_s + 1e-9
     if scn.stop_when_goal_held_s is not None:
         held = goal_held_since(traj)
         if held is not None:
             end = min(end, held + scn.stop_when_goal_held_s + 1e-9)
-    return SitlRun(_cut(traj, end), tlog, codes, skew_s)
+    flown = [r for r in ticks if t0_us - TICK_JITTER_US <= r["t_us"] <= t0_us + end * 1e6]
+    gap_s = max(((b["t_us"] - a["t_us"]) * 1e-6 for a, b in zip(flown, flown[1:], strict=False)), default=0.0)
+    age_s = max((r["telemetry_age_ms"] * 1e-3 for r in flown), default=0.0)
+    run = SitlRun(_cut(traj, end), tlog, codes, skew_s, gap_s, age_s)
+    if run.starved:
+        log.warning("the processes did not get the CPU in time (ticks up to %.2f s apart, telemetry up to %.2f s "
+                    "old): a loaded machine; this run is not comparable with lockstep", gap_s, age_s)
+    return run
 
 
 def _tick_ahead(ticks: list[dict], not_before_s: float) -> int:
