@@ -73,8 +73,8 @@ class ControlCore:
         """Plan from ``measured`` (pos NED, vel NED, roll, pitch) as it will be ``delay_s`` later
         under the input in force, avoiding ``tracks`` (:class:`fc.traffic.Track`) as they will be
         then: each moved at its reported velocity from its reception to ``at_us`` (the same
-        instant, on the tracks' clock; None: as reported). A report's age is thus worth nothing:
-        a tick that just missed a 50 Hz report sees the same intruder as one that just got it."""
+        instant, on the tracks' clock; None: as reported). So a report's age does not matter: a
+        tick that just missed a 50 Hz report sees the same intruder as one that just got it."""
         x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s)
         intruders = tuple(Intruder(t.id, _predicted(t, at_us), t.vel_ned_m_s, t.radius_m,
                                    self.cfg.ballistic_max_speed_m_s) for t in tracks)

@@ -455,7 +455,8 @@ def bench_fc(cfg: VehicleConfig, quick: bool) -> Section:
     with_solve = age + st["read"] + st["tracks"] + st["solve"] + st["send"]
     without = age + st["read"] + st["tracks"] + st["send"]
     tick_ms = sum(st.values())
-    seps = [np.linalg.norm(np.array(r["pos_ned_m"]) - np.array(i["pos_ned_m"])) for r in rows for i in r["intruders"]]
+    seps = [np.linalg.norm(np.array(r["planned_from_ned_m"]) - np.array(i["pos_ned_m"]))  # both at the plan's instant
+            for r in rows for i in r["intruders"]]
     s.add("latency_p50_ms", "telemetry arrival -> setpoint sent, p50 / p99 ms", float(np.percentile(with_solve, 50)),
           "{:.2f}")
     s.rows[-1] = (s.rows[-1][0], f"{np.percentile(with_solve, 50):.2f} / {np.percentile(with_solve, 99):.2f}")
@@ -604,8 +605,8 @@ def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
     names = ("headon", "hold-line") if quick else ("headon", "headon-divert", "hold-pass", "hold-ballistic",
                                                    "hold-line")
     # The encounters are chaotic at the millimetre level and the solve's cost follows the path, so
-    # each CMPC run is also flown with seeded measurement noise (2 mm, 5 mm/s): the band's median
-    # says more than one path does.
+    # each CMPC run is also flown with seeded measurement noise (2 mm, 5 mm/s): the median of the
+    # clean run and the noisy ones says more than one path does.
     noisy = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, position_m=0.002, velocity_m_s=0.005))
     worst = worst_median = np.inf
     for name in names:
@@ -618,8 +619,8 @@ def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
                 band = [run.real_time_factor] + [run_fast(scn, variant, cmpc_cfg=ccfg, vehicle_cfg=noisy, seed=k)
                                                  .real_time_factor for k in range(1, 2 if quick else 5)]
                 median = float(np.median(band))
-                s.rows[-1] = (s.rows[-1][0], f"{run.real_time_factor:.1f}x (with noise: median {median:.1f}x, "
-                              f"{min(band):.1f}-{max(band):.1f}x over {len(band)})")
+                s.rows[-1] = (s.rows[-1][0], f"{run.real_time_factor:.1f}x (and {len(band) - 1} with noise: median "
+                              f"{median:.1f}x, {min(band):.1f}-{max(band):.1f}x)")
                 worst, worst_median = min(worst, run.real_time_factor), min(worst_median, median)
     s.add("cmpc_rtf_worst", "worst with the CMPC in the loop (target >= 20x), worst median / physics only",
           worst / physics, "{:.3f}")

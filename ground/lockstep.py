@@ -41,7 +41,7 @@ MAX_BUDGET_MS = 10_000.0
 class FastRun:
     trajectory: Trajectory
     wall_s: float             # wall time of the flight loop
-    sim_s: float
+    sim_s: float              # simulated time it flew (the lead-in included)
 
     @property
     def real_time_factor(self) -> float:
@@ -118,7 +118,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
             progress(k / n_steps)
     wall = time.perf_counter() - wall0
     traj = rec.trajectory()
-    return FastRun(traj, wall, float(traj.t_s[-1]))
+    return FastRun(traj, wall, float(traj.t_s[-1]) + lead_in * STEP_S)
 
 
 class _Recorder:

@@ -34,10 +34,11 @@ from ground.intruders import Broadcast, Divert, Hold, Intruder, Line, Pursuit, R
 
 log = logging.getLogger("cmpc.traffic")
 STEP_S = 0.02         # kinematics at 50 Hz
-LEAD_IN_S = 0.5       # with a start time, the aircraft are reported at their start this long before it,
+LEAD_IN_S = 0.54      # with a start time, the aircraft are reported at their start this long before it,
                       # so that every receiver knows them when the encounter begins: at t = 0 as at any
                       # other time (a first report racing the controller's first tick decided the
-                      # path of a head-on run: over the intruder or past it)
+                      # path of a head-on run: over the intruder or past it). Not a multiple of the
+                      # control period (t = 0 is a tick), so the first report races no tick either.
 PROGRESS_S = 5.0
 
 
@@ -300,13 +301,17 @@ class TrafficProcess:
     def run(self) -> tuple[int, int]:
         for target in self.sim.target_ids:
             self.bus.subscribe(wire.traffic_key(self.bus.ns, target), self._on_target)
-        first = 0
+        step, t0 = 0, time.monotonic()  # t0: the monotonic time of t = 0
         if self.start_at_s is not None:  # several processes starting one encounter together
             first = -round(LEAD_IN_S / STEP_S)
             self._stop.wait(max(0.0, self.start_at_s + first * STEP_S - time.time()))
-        t0 = time.monotonic() - first * STEP_S  # the monotonic time of t = 0
+            t0 = time.monotonic() + (self.start_at_s - time.time())
+            late = time.monotonic() - t0
+            if late < 0:  # a late wake-up skips what is past of the lead-in; t = 0 stays put
+                step = max(first, math.ceil(late / STEP_S))
+            else:  # past t = 0: the flight starts now, out of phase (the scenario runner reports it)
+                t0 = time.monotonic()
         next_progress = PROGRESS_S
-        step = first
         while not self._stop.is_set():
             t_s = step * STEP_S
             if self.duration_s is not None and t_s >= self.duration_s:

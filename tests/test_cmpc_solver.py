@@ -245,7 +245,7 @@ def test_exploration_keeps_step_with_the_task_not_with_uptime():
     assert fresh == held and fresh[0] == "all" and fresh[10] == 1
 
 
-def test_a_fast_solve_spends_at_most_its_iteration_budget_and_says_the_same_on_any_machine(monkeypatch):
+def test_a_fast_solve_spends_at_most_its_iteration_budget_and_is_repeatable(monkeypatch):
     """`fast_max_iters` bounds the OSQP iterations of one fast solve (each QP capped by what is left),
     whatever the clock says; the workspace's own cap is back for the next solve."""
     import fc.cmpc.qp as qp

@@ -208,6 +208,7 @@ def test_headon_over_the_real_stack(tmp_path):
     # Time to goal only in real time: a starved run (a stalled machine: ticks 1.8 s apart once) flies
     # late inputs and is no image of lockstep; the run says so (metrics.json "starved", a warning).
     assert m["max_tick_gap_s"] >= 0.09 and 0.0 <= m["max_telemetry_age_s"] < 10.0  # ticks are 0.1 s apart
+    assert fast["time_to_goal_s"] is not None, fast
     if not m["starved"]:
         assert abs(m["time_to_goal_s"] - fast["time_to_goal_s"]) <= 0.5, (m, fast)
     from pymavlink import mavutil

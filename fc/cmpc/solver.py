@@ -38,6 +38,7 @@ FAST_TIGHTEN_M = FEASIBILITY_TOL_M  # fast QPs ask for this much more clearance,
 RECOVERY_PENALTY = (1e3, 1e2)  # recovery QP: cost per metre and per metre^2 of intrusion into a region
 RECOVERY_MAX_QPS = 4
 RECOVERY_ITER_FACTOR = 2  # recovery QPs may take 2 x max_iter (4 x let one take 55 ms to fail)
+MIN_QP_ITERS = 50         # fast: no QP starts with fewer iterations left (OSQP checks convergence every 25)
 TIE_TOLERANCE = 0.01      # fast: plans within 1 % of the best cost tie; the higher one wins (see _better)
 
 
@@ -123,7 +124,7 @@ class _Search:
     iters_left: int = 1 << 62     # OSQP iterations: each QP may take at most these (deterministic)
 
     def out_of_budget(self, max_qps: int) -> bool:
-        return self.tried >= max_qps or self.iters_left <= 0 or (
+        return self.tried >= max_qps or self.iters_left < MIN_QP_ITERS or (
             self.tried > 0 and time.perf_counter() > self.budget_end)
 
     def spend(self, res: QpResult) -> QpResult:
