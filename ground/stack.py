@@ -47,9 +47,10 @@ START_TIMEOUT_S = 60.0
 START_LEAD_S = 4.0        # the encounter starts this long after the controller flies (traffic start-up)
 GOAL_LEAD_S = 0.05        # the goal is sent this long before the tick that starts the encounter
 TICK_JITTER_US = 20_000   # that tick may come this much early
-STARVED_GAP_S = 0.4       # ticks further apart than this, or planned from telemetry older than the
-STARVED_AGE_S = 0.15      # next, mean the processes did not get the CPU (measured: 0.1-0.3 s, 2-30 ms
-                          # when they do; a stalled VM made 1.8 s and 0.2 s, and 2 s later to the goal)
+STARVED_GAP_S = 0.3       # ticks further apart than 3 control periods, or planned from telemetry older
+STARVED_AGE_S = 0.1       # than 5 of its 50 Hz periods: the processes did not get the CPU in time (when
+                          # they do: 0.10-0.20 s and 2-30 ms; stalls made up to 1.8 s and 0.3 s, and
+                          # runs up to 2 s later to the goal)
 STOP_TIMEOUT_S = 10.0
 
 
