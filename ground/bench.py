@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import re
 import signal
@@ -593,26 +594,31 @@ def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
     ap.offboard_attitude(0, [1.0, 0.0, 0.0, 0.0], cfg.hover_thrust)  # as in lockstep: OFFBOARD, attitude
     ap.set_mode(0, *Mode.OFFBOARD.value)
     chunk, sim_s = round(cfg.simulation.physics_rate_hz * STEP_S), 20.0
-    t0 = time.perf_counter()
-    for k in range(int(sim_s / STEP_S)):  # the lockstep loop's vehicle part: physics, commander
-        if k % 5 == 0:
-            ap.offboard_attitude(v.clock.t_us, [1.0, 0.0, 0.0, 0.0], cfg.hover_thrust)
-        v.step(chunk)
-        ap.update(v.clock.t_us)
-    physics = sim_s / (time.perf_counter() - t0)
+    best = math.inf
+    for _ in range(3):  # best of 3, as the runs below
+        t0 = time.perf_counter()
+        for k in range(int(sim_s / STEP_S)):  # the lockstep loop's vehicle part: physics, commander
+            if k % 5 == 0:
+                ap.offboard_attitude(v.clock.t_us, [1.0, 0.0, 0.0, 0.0], cfg.hover_thrust)
+            v.step(chunk)
+            ap.update(v.clock.t_us)
+        best = min(best, time.perf_counter() - t0)
+    physics = sim_s / best
     s.add("physics_rtf", "physics only (vehicle + autopilot, 400 Hz): real-time factor", physics, "{:.0f}x")
     ccfg = load_cmpc_config()
     names = ("headon", "hold-line") if quick else ("headon", "headon-divert", "hold-pass", "hold-ballistic",
                                                    "hold-line")
-    # The encounters are chaotic at the millimetre level and the solve's cost follows the path, so
-    # each CMPC run is also flown with seeded measurement noise (2 mm, 5 mm/s): the median of the
-    # clean run and the noisy ones says more than one path does.
+    # A run is deterministic, so it is timed as the best of 3 (as timeit does: this VM's neighbours
+    # slow single runs by up to 2x). The encounters are chaotic at the millimetre level and the cost
+    # follows the path, so each CMPC run is also flown with seeded measurement noise (2 mm, 5 mm/s):
+    # the median of the clean run and the noisy ones says more than one path does.
     noisy = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, position_m=0.002, velocity_m_s=0.005))
     worst = worst_median = np.inf
     for name in names:
         scn = scenario.load(name)
         for variant in (scenario.Variant("none", "none", "constant-velocity"), *scn.variants):
-            run = run_fast(scn, variant, cmpc_cfg=ccfg)
+            run = max((run_fast(scn, variant, cmpc_cfg=ccfg) for _ in range(1 if quick else 3)),
+                      key=lambda r: r.real_time_factor)
             key = f"{name}_{variant.slug}_rtf"
             s.add(key, f"{name}, {variant.slug}: real-time factor", run.real_time_factor, "{:.1f}x")
             if variant.controller == "cmpc":
