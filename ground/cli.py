@@ -14,6 +14,7 @@ import sys
 
 from fc.cmpc.config import ConfigError as CmpcConfigError
 from fc.options import OptionError
+from ground.signals import Terminated
 from sitl.config import ConfigError
 
 
@@ -30,7 +31,9 @@ def _add_bench(sub) -> None:
 
 def _bench(args) -> int:
     from ground import bench
+    from ground.signals import unwind_on_sigterm
 
+    unwind_on_sigterm()  # its sections start processes: they are stopped on the way out
     bench.run(args.only, args.quick, args.json)
     return 0
 
@@ -241,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, CmpcConfigError, OptionError) as e:
         print(f"cmpc {args.command}: {e}", file=sys.stderr)
         return 2
+    except Terminated:
+        return 143
     except KeyboardInterrupt:
         return 130
 

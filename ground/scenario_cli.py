@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from fc.cmpc.predictors import PREDICTORS
 from ground import figures, metrics
 from ground import scenario as scenarios
 from ground.scenario import Scenario, ScenarioError, Variant
+from ground.signals import unwind_on_sigterm
 
 log = logging.getLogger("cmpc.scenario")
 TABLE_KEYS = (("collided", "collided"), ("min_separation_m", "min sep. m"), ("time_to_goal_s", "to goal s"),
@@ -209,14 +209,8 @@ def _common(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of noise and drops (fast mode; default 0)")
 
 
-def _interrupt(signum, frame) -> None:
-    """SIGTERM as Ctrl-C: the run stops every process it started on the way out (once)."""
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    raise KeyboardInterrupt
-
-
 def main(args: argparse.Namespace) -> int:
-    signal.signal(signal.SIGTERM, _interrupt)
+    unwind_on_sigterm()
     if not 0 <= getattr(args, "seed", 0) < 2**31:
         raise ScenarioError(f"--seed must be an integer within [0, 2^31), got {args.seed}")
     if args.action == "list":

@@ -241,7 +241,7 @@ def test_a_terminated_sitl_run_stops_every_process_it_started(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode != 0
+    assert proc.returncode == 143  # 128 + SIGTERM, as a shell reports it
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline and any(Path(f"/proc/{pid}").exists() for pid in children):
         time.sleep(0.1)
