@@ -104,10 +104,10 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
             targets[OWN_ID] = tick.x0[:3].copy()  # our broadcast, for pursuers
         if k >= 0:
             rec.add(t_s, vehicle.position, vehicle.velocity, goal, truth, tick, core.u_applied, autopilot.mode.name)
-        if k >= 0 and scn.stop_when_goal_held_s is not None and k % steps_per_tick == 0:
-            held = goal_held_since(rec.trajectory())
-            if held is not None and t_s - held >= scn.stop_when_goal_held_s:
-                break
+            if scn.stop_when_goal_held_s is not None and k % steps_per_tick == 0:
+                held = goal_held_since(rec.trajectory())
+                if held is not None and t_s - held >= scn.stop_when_goal_held_s:
+                    break
         if k == n_steps:
             break
         for a, pos, vel in traffic.step(t_s, targets):  # reports at t, then intruders advance

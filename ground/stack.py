@@ -7,7 +7,7 @@
 
 Start-up: the vehicle spawns in Hold at the ownship's start; `cmpc fc` takes it over and holds
 there; `cmpc traffic` starts, told to begin at a controller tick a few seconds ahead (t = 0 of the
-encounter; it reports the intruders waiting at their start from half a second before), and the
+encounter; it reports the intruders waiting at their start from LEAD_IN_S before), and the
 goal is sent over Zenoh (as a ground station re-tasks a vehicle) just before that tick, so the
 ownship and the intruders start together, and the first tick knows both, as in lockstep.
 Shut-down: SIGTERM in reverse order, each process waited for (killed after a timeout and
@@ -40,7 +40,6 @@ from ground.metrics import Trajectory, goal_held_since
 from ground.ports import free_tcp_port, free_udp_ports
 from ground.recording import TlogWriter
 from ground.scenario import OWN_ID, Scenario, Variant
-from ground.traffic import LEAD_IN_S
 
 log = logging.getLogger("cmpc.scenario")
 START_TIMEOUT_S = 60.0
@@ -239,7 +238,8 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         raise StackError("processes failed: " + ", ".join(f"cmpc {n} exit {c}" for n, c in failed.items())
                          + f"; logs in {logs}")
     reports = recorder.snapshot()
-    skew_s = (min(r[0] for r in reports) - t0_us) * 1e-6 + LEAD_IN_S  # the first is due a lead-in early
+    # the first report of the flight (t >= 0; the lead-in's come before), due at t = 0
+    skew_s = (min((r[0] for r in reports if r[0] >= t0_us - 5_000), default=t0_us) - t0_us) * 1e-6
     if skew_s > 0.1:
         log.warning("the traffic began %.2f s after t = 0 (slow start-up): the encounter is out of phase", skew_s)
     ticks = _read_ticks(fc_log)
