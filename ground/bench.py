@@ -227,13 +227,13 @@ def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
     problem = Problem(x, np.array([2.0, 2.0, 0.0]), tuple(_encounter(1)))
     previous = solver.solve_fast(problem)
     prep = solver.prepare(problem)
-    lo = prep.lo.copy()
-    prep.layout.obstacle_bounds(lo, previous.facets, prep.rhs)
+    lo, hi = prep.lo.copy(), prep.hi.copy()
+    prep.layout.obstacle_bounds(lo, hi, previous.facets, prep.rhs)
     warm = prep.layout.shift(*previous.qp_solution)
     import osqp
 
     bare = osqp.OSQP()
-    bare.setup(prep.layout.P, prep.q, prep.layout.A, lo, prep.hi, eps_abs=ccfg.eps_abs, eps_rel=ccfg.eps_rel,
+    bare.setup(prep.layout.P, prep.q, prep.layout.A, lo, hi, eps_abs=ccfg.eps_abs, eps_rel=ccfg.eps_rel,
                max_iter=ccfg.max_iter, polishing=False, verbose=False, rho=ccfg.osqp_rho,
                adaptive_rho_tolerance=ccfg.osqp_rho_tolerance)
     ours_ms, bare_ms = [], []
@@ -243,7 +243,7 @@ def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
         solver.solve_fast(problem, shifted_prev, explore="none")
         ours_ms.append((time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
-        bare.update(q=prep.q, l=lo, u=prep.hi)
+        bare.update(q=prep.q, l=lo, u=hi)
         bare.warm_start(x=warm[0], y=warm[1])
         bare.solve(raise_error=False)
         bare_ms.append((time.perf_counter() - t0) * 1e3)

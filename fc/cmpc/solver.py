@@ -334,9 +334,9 @@ class CmpcSolver:
         if not n:
             return self.solve_fast(problem, previous, "all")
         lay, solver = self._soft_solver(n)
-        q = np.concatenate([prep.q, np.full(lay.n_slack, lay.penalty)])
+        q0 = np.concatenate([prep.q, np.zeros(lay.n_slack)])
         lo0 = np.concatenate([prep.lo, np.zeros(lay.n_slack)])
-        hi = np.concatenate([prep.hi, np.full(lay.n_slack, np.inf)])
+        hi0 = np.concatenate([prep.hi, np.full(lay.n_slack, np.inf)])
         candidates = []
         if previous is not None and previous.facets is not None and previous.facets.shape[1] == n \
                 and previous.intruder_ids == tuple(i.id for i in problem.intruders[:n]):
@@ -351,8 +351,9 @@ class CmpcSolver:
                     break
                 key = facets.tobytes()  # repeated facet sets: solved once (see _refine)
                 if key not in solved:
-                    lo = lo0.copy()
-                    lay.obstacle_bounds(lo, facets, prep.rhs)
+                    q, lo, hi = q0.copy(), lo0.copy(), hi0.copy()
+                    lay.obstacle_bounds(lo, hi, facets, prep.rhs)
+                    lay.slack_cost(q, facets)
                     solved[key] = solver.solve(q, lo, hi)
                 res = solved[key]
                 tried += 1
@@ -432,11 +433,11 @@ class CmpcSolver:
 
     def _solve_with(self, solver: QpSolver, prep: _Prepared, facets: np.ndarray, warm=None,
                     tighten_m: float = 0.0, max_iter: int | None = None) -> QpResult:
-        lo = prep.lo.copy()
+        lo, hi = prep.lo.copy(), prep.hi.copy()
         if prep.layout.n_obs_rows:
-            prep.layout.obstacle_bounds(lo, facets, prep.rhs + tighten_m if tighten_m else prep.rhs)
+            prep.layout.obstacle_bounds(lo, hi, facets, prep.rhs + tighten_m if tighten_m else prep.rhs)
         wx, wy = warm if warm is not None else (None, None)
-        return solver.solve(prep.q, lo, prep.hi, warm_x=wx, warm_y=wy, max_iter=max_iter)
+        return solver.solve(prep.q, lo, hi, warm_x=wx, warm_y=wy, max_iter=max_iter)
 
     def _margins(self, prep: _Prepared, z: np.ndarray, facets: np.ndarray) -> np.ndarray:
         """a_f . p - (a_f . o + R) for every fixed facet (metres; >= 0 means met)."""
@@ -497,10 +498,10 @@ class CmpcSolver:
             bound, neg_depth, _, facets, wx, wy = heapq.heappop(heap)
             if prune(bound):
                 continue
-            lo = prep.lo.copy()
+            lo, hi = prep.lo.copy(), prep.hi.copy()
             if lay.n_obs_rows:
-                lay.obstacle_bounds(lo, facets, prep.rhs)
-            res = solver.solve(prep.q, lo, prep.hi, warm_x=wx, warm_y=wy)
+                lay.obstacle_bounds(lo, hi, facets, prep.rhs)
+            res = solver.solve(prep.q, lo, hi, warm_x=wx, warm_y=wy)
             nodes += 1
             if res.status != "solved":
                 continue  # infeasible (or unreliable): pruned
