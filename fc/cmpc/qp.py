@@ -284,11 +284,19 @@ class QpLayout:
 
 
 class QpSolver:
-    """One OSQP workspace for one layout: ``setup`` once, then vectors only."""
+    """One OSQP workspace for one layout: ``setup`` once, then vectors only.
+
+    Every solve starts at the configured ``rho``. OSQP keeps the step size it adapted to in its
+    last solve, and that one is often a bad start for the next QP (another facet set, another
+    tick): on recorded sequences of the paper's scenarios, starting each QP at ``rho`` took up to
+    30 % fewer iterations, and QPs that stalled at the iteration cap converged (see ``bench``).
+    Resetting costs one refactorization, done only after a solve that moved ``rho``.
+    """
 
     def __init__(self, layout: QpLayout, eps_abs: float, eps_rel: float, max_iter: int, polish: bool,
                  rho: float = 0.1, rho_tolerance: float = 5.0):
         self.layout = layout
+        self.rho, self._rho_moved = rho, False
         self.max_iter = self._max_iter_set = max_iter
         self._osqp = osqp.OSQP()
         self._osqp.setup(layout.P, np.zeros(layout.n_var), layout.A, layout.l0.copy(), layout.u0.copy(),
@@ -303,9 +311,12 @@ class QpSolver:
             self._osqp.update_settings(max_iter=cap)
             self._max_iter_set = cap
         self._osqp.update(q=q, l=lo, u=hi)
+        if self._rho_moved:
+            self._osqp.update_settings(rho=self.rho)
         if warm_x is not None:
             self._osqp.warm_start(x=warm_x, y=warm_y)
         res = self._osqp.solve(raise_error=False)
+        self._rho_moved = res.info.rho_updates > 0
         status = str(res.info.status)
         ok = status == "solved"
         if not ok and status in ("solved inaccurate", "maximum iterations reached", "run time limit reached") \
