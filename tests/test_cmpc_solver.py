@@ -302,3 +302,46 @@ def test_alternatives_try_over_and_under_a_level_head_on_intruder_first():
         changed = np.any(bits(alt) != bits(base), axis=(0, 1, 2))
         assert not changed[0] and not changed[1], changed  # north and east as the path has them
     assert np.all(bits(first)[..., 2] != bits(second)[..., 2])  # one over, one under
+
+
+def test_each_facet_is_one_bound_of_a_shared_row():
+    """Facets a and -a share a row: a's lower bound or -a's upper bound; a point meets the QP's
+    obstacle rows exactly when it is on the chosen facet's side of each step's half-space."""
+    from fc.cmpc.qp import FACETS
+
+    s = solver("cmpc")
+    prep = s.prepare(HEADON)
+    lay = prep.layout
+    rng = np.random.default_rng(7)
+    for f in range(8):
+        facets = np.full((1, 1, lay.N), -1, int)
+        facets[0, 0, 3] = f
+        lo, hi = prep.lo.copy(), prep.hi.copy()
+        lay.obstacle_bounds(lo, hi, facets, prep.rhs)
+        obs = slice(lay.row_obs, lay.row_obs + lay.n_obs_rows)
+        assert np.isfinite(np.r_[lo[obs], hi[obs]]).sum() == 1  # one bound of one row switched on
+        for _ in range(20):
+            z = rng.normal(0.0, 3.0, lay.n_var)
+            row = (lay.A @ z)[obs]
+            inside_rows = bool(np.all(row >= lo[obs]) and np.all(row <= hi[obs]))
+            p = z[lay.x_index(1, 4):lay.x_index(1, 4) + 3]  # step 4 of the contingency horizon
+            assert inside_rows == bool(FACETS[f] @ p >= prep.rhs[0, 0, 3, f]), f
+
+
+def test_a_qp_solves_the_same_whatever_the_workspace_solved_before():
+    """OSQP adapts its step size rho within a solve; the next solve starts at the configured rho
+    again, so a QP takes the same iterations in a used workspace as in a fresh one."""
+    s = solver("cmpc")
+    plan = s.solve_fast(HEADON)
+    inside = Problem(np.zeros(8), np.array([1.0, 0.0, 0.0]),
+                     (Intruder("on-top", np.array([0.1, 0.0, 0.0]), np.zeros(3), 0.3, 2.0),))
+    s.solve_fast(inside)  # infeasible QPs: their last one moves rho far from the configured one
+    used, fresh = s._solver("fast", 1), solver("cmpc")._solver("fast", 1)
+    prep = s.prepare(HEADON)
+    lo, hi = prep.lo.copy(), prep.hi.copy()
+    prep.layout.obstacle_bounds(lo, hi, plan.facets, prep.rhs)
+    warm = prep.layout.shift(*plan.qp_solution)
+    a = used.solve(prep.q, lo, hi, *warm)
+    b = fresh.solve(prep.q, lo, hi, *warm)
+    assert a.status == b.status == "solved"
+    assert a.iters == b.iters and a.x == pytest.approx(b.x, abs=1e-9)
