@@ -229,7 +229,7 @@ def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
     prep = solver.prepare(problem)
     lo, hi = prep.lo.copy(), prep.hi.copy()
     prep.layout.obstacle_bounds(lo, hi, previous.facets, prep.rhs)
-    warm = prep.layout.shift(*previous.qp_solution)
+    warm = solver.warm_start(previous, prep)
     import osqp
 
     bare = osqp.OSQP()

@@ -345,3 +345,30 @@ def test_a_qp_solves_the_same_whatever_the_workspace_solved_before():
     b = fresh.solve(prep.q, lo, hi, *warm)
     assert a.status == b.status == "solved"
     assert a.iters == b.iters and a.x == pytest.approx(b.x, abs=1e-9)
+
+
+def test_an_encounter_solves_the_same_wherever_it_happens():
+    """The QP is relative to the ownship: the same encounter 40 m higher and 150 m away gives the
+    same plan, moved (OSQP's accuracy followed the altitude when it was in NED coordinates)."""
+    offset = np.array([100.0, -110.0, -40.0])
+
+    def moved(p: Problem) -> Problem:
+        x0 = p.x0.copy()
+        x0[:3] += offset
+        return Problem(x0, p.goal_ned_m + offset, tuple(
+            Intruder(i.id, i.pos_ned_m + offset, i.vel_ned_m_s, i.radius_m, i.max_speed_m_s) for i in p.intruders))
+
+    here, there = solver("cmpc"), solver("cmpc")
+    up = Problem(np.r_[0.0, 0.0, -10.0, np.zeros(5)], HEADON.goal_ned_m + [0.0, 0.0, -10.0], tuple(
+        Intruder(i.id, i.pos_ned_m + [0.0, 0.0, -10.0], i.vel_ned_m_s, i.radius_m, i.max_speed_m_s)
+        for i in HEADON.intruders))  # 10 m up: the floor (0.5 m) far below in both
+    a, b = here.solve_fast(up), there.solve_fast(moved(up))
+    for _ in range(5):  # a few ticks, each warm-started from the last
+        up = Problem(a.horizons[0].x[1], up.goal_ned_m, tuple(
+            Intruder(i.id, i.pos_ned_m + 0.1 * i.vel_ned_m_s, i.vel_ned_m_s, i.radius_m, i.max_speed_m_s)
+            for i in up.intruders))
+        a, b = here.solve_fast(up, a), there.solve_fast(moved(up), b)
+        assert (a.status, a.nodes) == (b.status, b.nodes)
+        assert a.u0 == pytest.approx(b.u0, abs=1e-7) and a.cost == pytest.approx(b.cost, rel=1e-7)
+        for ha, hb in zip(a.horizons, b.horizons, strict=True):
+            assert hb.x[:, :3] - offset == pytest.approx(ha.x[:, :3], abs=1e-6)

@@ -129,6 +129,14 @@ class QpLayout:
                 us[h, 1:] = z[s:s + (self.N - 1) * NU].reshape(self.N - 1, NU)
         return xs, us
 
+    def translated(self, z: np.ndarray, offset: np.ndarray) -> np.ndarray:
+        """A copy of ``z`` with ``offset`` (3,) added to every planned position."""
+        out = z.copy()
+        for h in range(self.K):
+            s = self.x_index(h, 1)
+            out[s:s + self.N * NX].reshape(self.N, NX)[:, 0:3] += offset
+        return out
+
     def shift(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A solution (primal ``z``, dual ``y``) as the next tick's warm start: the plan moved one
         step ahead in time (the last step repeated), the duals as they were. Shifting the duals as

@@ -143,13 +143,14 @@ class _Prepared:
     const: float
     lo: np.ndarray
     hi: np.ndarray
-    predictions: np.ndarray      # (K_obs, n, N+1, 3)
+    predictions: np.ndarray      # (K_obs, n, N+1, 3), in the QP's frame
     radii: np.ndarray            # (n, N+1)
-    rhs: np.ndarray              # (K_obs, n, N, 8)
+    rhs: np.ndarray              # (K_obs, n, N, 8), in the QP's frame
     r0: np.ndarray               # (n,)
     margin: np.ndarray           # (n,) effective safety margin
-    x_ref: np.ndarray
+    x_ref: np.ndarray            # NED, as every output
     u_ref: np.ndarray
+    origin: np.ndarray           # (3,) NED position of the QP frame's origin: the ownship at x0
 
 
 class CmpcSolver:
@@ -209,23 +210,30 @@ class CmpcSolver:
     # --- per-solve data ---------------------------------------------------------------------
 
     def prepare(self, problem: Problem) -> _Prepared:
+        """The QP's data, in a frame centred on the ownship: positions are relative to where it is
+        now. OSQP's convergence test is relative to the size of the iterate, so in NED coordinates
+        its accuracy followed the altitude (at 50 m, hold-line fell back to recovery 28 times in
+        20 s, at 10 m never); relative to the ownship the same encounter solves the same anywhere.
+        (The dynamics keep their form: positions integrate, so a shift of every position is a
+        shift of the first step's right-hand side only.)"""
         c, m = self.cfg, self.model
         n = len(problem.intruders) if self.obstacle_horizons else 0
         lay = self.layout(n)
-        x_ref = m.x_ref(problem.goal_ned_m)
+        origin = np.array(problem.x0[POS], float)
+        x0 = np.array(problem.x0, float)
+        x0[POS] = 0.0
         u_ref = m.u_hover.copy()
-        q, const = lay.linear_cost(x_ref, u_ref)
+        q, const = lay.linear_cost(m.x_ref(problem.goal_ned_m - origin), u_ref)
         lo, hi = lay.l0.copy(), lay.u0.copy()
-        lay.dynamics_bounds(lo, hi, problem.x0)
-        if problem.x0[2] > m.x_max[2]:  # below the floor already (see LinearModel.state_max)
-            lay.state_upper(hi, 2, float(problem.x0[2]))
+        lay.dynamics_bounds(lo, hi, x0)
+        # the floor, from here; a vehicle below it already may climb back but not sink (LinearModel.state_max)
+        lay.state_upper(hi, 2, max(float(m.x_max[2]), float(problem.x0[2])) - origin[2])
         N = c.horizon_steps
-        own = problem.x0[POS]
         k_obs = len(self.obstacle_horizons)
         preds = np.zeros((k_obs, n, N + 1, 3))
         for k, h in enumerate(self.obstacle_horizons):
             for j, intr in enumerate(problem.intruders[:n]):
-                preds[k, j] = self.horizons[h].predictor(intr, own, N, c.dt_s)
+                preds[k, j] = self.horizons[h].predictor(intr, origin, N, c.dt_s) - origin
         r0 = np.array([c.ownship_radius_m + i.radius_m for i in problem.intruders[:n]])
         margin = c.safety_margin_m + self.reach_margin_m + (
             (math.sqrt(3.0) - 1.0) * r0 if c.clearance == "euclidean" else np.zeros(n))
@@ -233,7 +241,8 @@ class CmpcSolver:
         radii = r0[:, None] * c.gamma ** t[None, :] + np.asarray(margin)[:, None]
         # rhs[k, j, t-1, f] = a_f . o_{k,j,t} + R_{j,t}
         rhs = np.einsum("kjtd,fd->kjtf", preds[:, :, 1:], FACETS) + radii[None, :, 1:, None]
-        return _Prepared(lay, q, const, lo, hi, preds, radii, rhs, r0, np.asarray(margin, float), x_ref, u_ref)
+        return _Prepared(lay, q, const, lo, hi, preds, radii, rhs, r0, np.asarray(margin, float),
+                         m.x_ref(problem.goal_ned_m), u_ref, origin)
 
     # --- fast -------------------------------------------------------------------------------
 
@@ -255,7 +264,7 @@ class CmpcSolver:
         if deadline is not None:
             budget_end = min(budget_end, deadline)
         search = _Search(budget_end=budget_end, iters_left=self.cfg.fast_max_iters)
-        warm = self._shifted_warm_start(previous, prep.layout)
+        warm = self.warm_start(previous, prep)
         k_obs, n = len(self.obstacle_horizons), prep.layout.n_intruders
         free = np.full((k_obs, n, self.cfg.horizon_steps), -1, int)
         base_z = None
@@ -408,8 +417,8 @@ class CmpcSolver:
         lay = prep.layout
         if base_z is not None:
             path = self._positions(lay, base_z)[:, None, :, :]
-        else:
-            path = np.broadcast_to(problem.x0[POS], (len(self.obstacle_horizons), 1, lay.N, 3))
+        else:  # where the ownship is now: the frame's origin
+            path = np.zeros((len(self.obstacle_horizons), 1, lay.N, 3))
         offset = path - prep.predictions[:, :, 1:]
         signs = np.where(offset < 0, -1.0, 1.0)  # (K_obs, n, N, 3)
         yield facet_of(signs)
@@ -422,14 +431,17 @@ class CmpcSolver:
                     alt[:, j, :, axis] = side
                     yield facet_of(alt)
 
-    def _shifted_warm_start(self, previous: Plan | None, lay: QpLayout):
-        """The previous plan's QP solution shifted one step, as (z, y), if it fits this layout."""
+    def warm_start(self, previous: Plan | None, prep: _Prepared):
+        """The previous plan's QP solution shifted one step, as (z, y) in this QP's frame, if it
+        fits the layout (:attr:`Plan.qp_solution` holds NED positions)."""
+        lay = prep.layout
         if previous is None or previous.qp_solution is None:
             return None
         z, y = previous.qp_solution
         if z.shape != (lay.n_var,) or y.shape != (lay.n_con,):
             return None
-        return lay.shift(z, y)
+        zs, ys = lay.shift(z, y)
+        return lay.translated(zs, -prep.origin), ys
 
     def _solve_with(self, solver: QpSolver, prep: _Prepared, facets: np.ndarray, warm=None,
                     tighten_m: float = 0.0, max_iter: int | None = None) -> QpResult:
@@ -581,7 +593,7 @@ class CmpcSolver:
 
     def _plan(self, problem, prep, z, facets, status, mode, elapsed_ms, nodes, gap, y=None) -> Plan:
         lay = prep.layout
-        xs, us = lay.trajectories(z, problem.x0)
+        xs, us = lay.trajectories(lay.translated(z, prep.origin), problem.x0)  # NED from here on
         horizons = []
         for h, spec in enumerate(self.horizons):
             dx = xs[h, 1:] - prep.x_ref
@@ -591,12 +603,13 @@ class CmpcSolver:
         for k, h in enumerate(self.obstacle_horizons):
             for j, intr in enumerate(problem.intruders[:lay.n_intruders]):
                 chosen = [None] + [FACETS[f].astype(int).tolist() for f in facets[k, j]]
-                horizons[h].obstacles.append(ObstaclePlan(intr.id, prep.predictions[k, j], prep.radii[j], chosen,
+                horizons[h].obstacles.append(ObstaclePlan(intr.id, prep.predictions[k, j] + prep.origin,
+                                                          prep.radii[j], chosen,
                                                           float(prep.r0[j]), float(prep.margin[j])))
         total = float(sum(hp.weight * hp.cost for hp in horizons))
         return Plan(status, mode, total, us[0, 0].copy(), elapsed_ms, nodes, gap, prep.x_ref, prep.u_ref, horizons,
                     facets=facets, intruder_ids=tuple(i.id for i in problem.intruders[:lay.n_intruders]),
-                    qp_solution=(z, y) if y is not None else None)
+                    qp_solution=(lay.translated(z, prep.origin), y) if y is not None else None)
 
     def _infeasible(self, problem, prep, mode, elapsed_ms, nodes) -> Plan:
         return Plan("infeasible", mode, math.inf, prep.u_ref.copy(), elapsed_ms, nodes, None, prep.x_ref, prep.u_ref,
