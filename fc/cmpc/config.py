@@ -57,8 +57,8 @@ class CmpcConfig:
     fast_max_iters: int = 1200
     exact_time_limit_s: float = 30.0
     exact_gap: float = 1e-4
-    eps_abs: float = 1e-4
-    eps_rel: float = 1e-4
+    eps_abs: float = 5e-4
+    eps_rel: float = 5e-4
     max_iter: int = 600
     osqp_rho: float = 10.0
     osqp_rho_tolerance: float = 20.0
