@@ -293,7 +293,7 @@ def test_alternatives_try_over_and_under_a_level_head_on_intruder_first():
     """Passed closest vertically (same altitude), the first alternatives flip the vertical side."""
     s = solver("cmpc")
     prep = s.prepare(HEADON)
-    base, first, second = list(itertools.islice(s._alternatives(HEADON, prep, None), 3))
+    base, first, second = list(itertools.islice(s._alternatives(prep, None), 3))
 
     def bits(facets):  # a facet index's sign bits: (north, east, down)
         return np.stack([(facets >> 2) & 1, (facets >> 1) & 1, facets & 1], axis=-1)

@@ -288,7 +288,7 @@ class CmpcSolver:
         if explore != "none":
             if search.best is not None:
                 base_z = search.best[2].x
-            alternatives = list(self._alternatives(problem, prep, base_z))
+            alternatives = list(self._alternatives(prep, base_z))
             chosen = alternatives if explore == "all" else [alternatives[int(explore) % len(alternatives)]]
             for facets in chosen:
                 if search.out_of_budget(self.cfg.fast_max_qps):
@@ -350,7 +350,7 @@ class CmpcSolver:
         if previous is not None and previous.facets is not None and previous.facets.shape[1] == n \
                 and previous.intruder_ids == tuple(i.id for i in problem.intruders[:n]):
             candidates.append(np.concatenate([previous.facets[:, :, 1:], previous.facets[:, :, -1:]], axis=2))
-        candidates.extend(self._alternatives(problem, prep, None))
+        candidates.extend(self._alternatives(prep, None))
         best, tried, solved = None, 0, {}
         for facets in candidates:
             if facets.tobytes() in solved:  # the same start as an earlier candidate: nothing new
@@ -410,7 +410,7 @@ class CmpcSolver:
 
         return height(z) > height(best[2].x) + 1e-3
 
-    def _alternatives(self, problem: Problem, prep: _Prepared, base_z):
+    def _alternatives(self, prep: _Prepared, base_z):
         """Facet assignments from a path (each step on the side the path is on: the best plan so
         far, else the obstacle-free one), then with each intruder passed on each side of each axis,
         the axes along which the path passes closest to it first."""
