@@ -237,15 +237,17 @@ def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
                max_iter=ccfg.max_iter, polishing=False, verbose=False, rho=ccfg.osqp_rho,
                adaptive_rho_tolerance=ccfg.osqp_rho_tolerance)
     ours_ms, bare_ms = [], []
-    shifted_prev = previous
+    shifted_prev, moved = previous, False
     for _ in range(100 if quick else 300):
         t0 = time.perf_counter()
         solver.solve_fast(problem, shifted_prev, explore="none")
         ours_ms.append((time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
         bare.update(q=prep.q, l=lo, u=hi)
+        if moved:  # as QpSolver does: every solve starts at the configured rho
+            bare.update_settings(rho=ccfg.osqp_rho)
         bare.warm_start(x=warm[0], y=warm[1])
-        bare.solve(raise_error=False)
+        moved = bare.solve(raise_error=False).info.rho_updates > 0
         bare_ms.append((time.perf_counter() - t0) * 1e3)
     s.add("glue_ours_ms", "single-candidate fast solve, median ms", float(np.median(ours_ms)), "{:.3f}")
     s.add("glue_bare_osqp_ms", "bare OSQP solve of the same QP, median ms", float(np.median(bare_ms)), "{:.3f}")

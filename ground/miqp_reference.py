@@ -45,7 +45,8 @@ def _data(solver, problem) -> _Data:
     for h in range(len(solver.horizons)):
         if h in solver.obstacle_horizons:
             k = solver.obstacle_horizons.index(h)
-            obstacles.append([(prep.predictions[k, j], prep.radii[j]) for j in range(len(problem.intruders))])
+            obstacles.append([(prep.predictions[k, j] + prep.origin, prep.radii[j])  # NED, as x0
+                              for j in range(len(problem.intruders))])
         else:
             obstacles.append([])
     box = lambda v, s: np.where(np.isfinite(v), v, s * POS_BOX_M)  # noqa: E731

@@ -133,8 +133,11 @@ def reference_instances():
             pos = np.array([2.0 * np.cos(ang), 2.0 * np.sin(ang), rng.uniform(-0.3, 0.3)])
             vel = -pos / np.linalg.norm(pos) * rng.uniform(0.3, 1.0)
             goal = rng.uniform(-2, 2, 3) * [1, 1, 0.2]
-        out.append(pytest.param(n_steps, controller, Problem(np.zeros(8), goal, (Intruder("i", pos, vel, 0.3, 2.0),)),
-                                id=f"{i}-N{n_steps}-{controller}"))
+        # every other short one away from the field origin (SCIP took 75 s on the N = 30 one moved)
+        away = np.array([5.0, -3.0, 0.0]) * (i % 2 and n_steps < 20)
+        x0 = np.r_[away, np.zeros(5)]
+        problem = Problem(x0, goal + away, (Intruder("i", pos + away, vel, 0.3, 2.0),))
+        out.append(pytest.param(n_steps, controller, problem, id=f"{i}-N{n_steps}-{controller}"))
     return out
 
 
@@ -340,7 +343,7 @@ def test_a_qp_solves_the_same_whatever_the_workspace_solved_before():
     prep = s.prepare(HEADON)
     lo, hi = prep.lo.copy(), prep.hi.copy()
     prep.layout.obstacle_bounds(lo, hi, plan.facets, prep.rhs)
-    warm = prep.layout.shift(*plan.qp_solution)
+    warm = s.warm_start(plan, prep)
     a = used.solve(prep.q, lo, hi, *warm)
     b = fresh.solve(prep.q, lo, hi, *warm)
     assert a.status == b.status == "solved"
@@ -358,7 +361,7 @@ def test_an_encounter_solves_the_same_wherever_it_happens():
         return Problem(x0, p.goal_ned_m + offset, tuple(
             Intruder(i.id, i.pos_ned_m + offset, i.vel_ned_m_s, i.radius_m, i.max_speed_m_s) for i in p.intruders))
 
-    here, there = solver("cmpc"), solver("cmpc")
+    here, there = (solver("cmpc", fast_time_budget_ms=10_000.0) for _ in range(2))  # iterations decide, not the clock
     up = Problem(np.r_[0.0, 0.0, -10.0, np.zeros(5)], HEADON.goal_ned_m + [0.0, 0.0, -10.0], tuple(
         Intruder(i.id, i.pos_ned_m + [0.0, 0.0, -10.0], i.vel_ned_m_s, i.radius_m, i.max_speed_m_s)
         for i in HEADON.intruders))  # 10 m up: the floor (0.5 m) far below in both

@@ -338,7 +338,7 @@ class QpSolver:
 
 class SoftQpLayout(QpLayout):
     """The same QP with every obstacle step softened, for recovery from inside an avoidance region:
-    ``a_f . p_{h,t} + s_{k,j,t} >= a_f . o + R`` with ``s >= 0`` costing ``penalty s + quadratic s^2``.
+    ``a_f . p_{h,t} + |s_{k,j,t}| >= a_f . o + R`` costing ``penalty |s| + quadratic s^2``.
     Nearly an exact penalty: (almost) no slack where the hard rows can be met, otherwise the least
     intrusion over the horizon -- always feasible, so OSQP converges instead of proving infeasibility.
 
