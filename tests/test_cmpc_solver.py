@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from fc.cmpc.config import load_cmpc_config
 from fc.cmpc.controller import Controller, horizons_for
 from fc.cmpc.predictors import Intruder
+from fc.cmpc.qp import QpSolver
 from fc.cmpc.solver import CmpcSolver, Problem
 from ground.miqp_reference import scip_optimum
 
@@ -375,3 +376,33 @@ def test_an_encounter_solves_the_same_wherever_it_happens():
         assert a.u0 == pytest.approx(b.u0, abs=1e-7) and a.cost == pytest.approx(b.cost, rel=1e-7)
         for ha, hb in zip(a.horizons, b.horizons, strict=True):
             assert hb.x[:, :3] - offset == pytest.approx(ha.x[:, :3], abs=1e-6)
+
+
+def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
+    """A QP cut at a few iterations comes back at its optimum (the active rows solved exactly), and a
+    wrong guess of the active rows is refused rather than returned."""
+    s = solver("cmpc")
+    plan = s.solve_fast(HEADON)
+    workspace = s._solver("fast", 1)
+    prep = s.prepare(HEADON)
+    lo, hi = prep.lo.copy(), prep.hi.copy()
+    prep.layout.obstacle_bounds(lo, hi, plan.facets, prep.rhs)
+    cold = (np.zeros(prep.layout.n_var), np.zeros(prep.layout.n_con))
+    cut = workspace.solve(prep.q, lo, hi, *cold, max_iter=50)
+    assert cut.status != "solved" and cut.solved  # stopped short, polished
+    tight = QpSolver(prep.layout, 1e-9, 1e-9, 100_000, True, BASE.osqp_rho, BASE.osqp_rho_tolerance)
+    exact = tight.solve(prep.q, lo, hi)
+    assert exact.status == "solved"
+    assert cut.obj == pytest.approx(exact.obj, rel=1e-6) and cut.x == pytest.approx(exact.x, abs=1e-5)
+    assert workspace._residual(cut.x, lo, hi) <= 1e-6
+    # from iterates near the optimum, the guess of the active rows is right or wrong by chance: a
+    # polish comes back only if it meets every row
+    rng = np.random.default_rng(1)
+    outcomes = []
+    for _ in range(20):
+        noise = 10 ** rng.uniform(-3, 0)
+        got = workspace._polished(prep.q, lo, hi, exact.x + rng.normal(0, noise, exact.x.shape),
+                                  exact.y + rng.normal(0, noise, exact.y.shape))
+        outcomes.append(got is not None)
+        assert got is None or workspace._residual(got[0], lo, hi) <= 1e-6
+    assert any(outcomes) and not all(outcomes)

@@ -35,6 +35,8 @@ import scipy.sparse.linalg as spla
 from fc.cmpc.model import NU, NX, LinearModel
 
 ACCEPT_RESIDUAL = 1e-3  # an unconverged iterate is usable if no constraint is off by more than this
+POLISH_DELTA = 1e-9     # the polish's KKT regularization (quasi-definite, as OSQP's)
+POLISH_RESIDUAL = 1e-6  # a polished solution must meet every row within this (else the guess was wrong)
 FACETS = np.array(list(itertools.product((1.0, -1.0), repeat=3)))  # 8 sign vectors, NED order
 N_FACETS = len(FACETS)
 ROWS_PER_STEP = N_FACETS // 2       # facet f and facet 7 - f (= -a_f) share row min(f, 7 - f)
@@ -326,14 +328,49 @@ class QpSolver:
         res = self._osqp.solve(raise_error=False)
         self._rho_moved = res.info.rho_updates > 0
         status = str(res.info.status)
+        x, y, obj = res.x, res.y, float(res.info.obj_val)
         ok = status == "solved"
         if not ok and status in ("solved inaccurate", "maximum iterations reached", "run time limit reached") \
-                and res.x is not None and np.all(np.isfinite(res.x)):
-            az = self.layout.A @ res.x
-            ok = float(max(np.max(lo - az), np.max(az - hi), 0.0)) <= ACCEPT_RESIDUAL
+                and x is not None and np.all(np.isfinite(x)) and np.all(np.isfinite(y)):
+            polished = self._polished(q, lo, hi, x, y)
+            if polished is not None:
+                x, y = polished
+                obj = float(0.5 * x @ (self.layout.P @ x) + q @ x)
+            ok = self._residual(x, lo, hi) <= ACCEPT_RESIDUAL
         elapsed = time.perf_counter() - t0
-        return QpResult(status, res.x.copy() if ok else None, res.y.copy() if ok else None,
-                        float(res.info.obj_val) if ok else float("inf"), int(res.info.iter), elapsed)
+        return QpResult(status, x.copy() if ok else None, y.copy() if ok else None,
+                        obj if ok else float("inf"), int(res.info.iter), elapsed)
+
+    def _residual(self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+        az = self.layout.A @ x
+        return float(max(np.max(lo - az), np.max(az - hi), 0.0))
+
+    def _polished(self, q, lo, hi, x, y) -> tuple[np.ndarray, np.ndarray] | None:
+        """What OSQP's polish does, for an iterate it stopped short on (it polishes converged ones
+        only): take the rows the iterate says are active (OSQP's rule: closer to the bound than
+        the dual is large) as equalities and solve that QP exactly, one sparse KKT system. None
+        unless the result meets every row. QPs that stall on a region's boundary (~800 iterations
+        where the cap is 600; the iterate 2-3 mm off a row) come out at their optimum this way, in
+        a few ms, instead of failing the tick into a recovery."""
+        lay = self.layout
+        az = lay.A @ x
+        equal = hi - lo < 1e-9  # the dynamics (nan, never equal, where a bound is infinite)
+        lower = ~equal & np.isfinite(lo) & (az - lo < -y)
+        upper = ~equal & np.isfinite(hi) & (hi - az < y)
+        active = equal | lower | upper
+        a = lay.A[active]
+        n, m = lay.n_var, a.shape[0]
+        kkt = sp.bmat([[lay.P + POLISH_DELTA * sp.identity(n), a.T], [a, -POLISH_DELTA * sp.identity(m)]], format="csc")
+        try:
+            sol = spla.spsolve(kkt, np.concatenate([-q, np.where(upper, hi, lo)[active]]))
+        except RuntimeError:  # singular
+            return None
+        x = sol[:n]
+        if not np.all(np.isfinite(sol)) or self._residual(x, lo, hi) > POLISH_RESIDUAL:
+            return None
+        y_out = np.zeros_like(y)
+        y_out[active] = sol[n:]
+        return x, y_out
 
 
 class SoftQpLayout(QpLayout):
