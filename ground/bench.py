@@ -612,24 +612,27 @@ def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
                                                    "hold-line")
     # A run is deterministic, so it is timed as the best of 3 (as timeit does: this VM's neighbours
     # slow single runs by up to 2x). The encounters are chaotic at the millimetre level and the cost
-    # follows the path, so each CMPC run is also flown with seeded measurement noise (2 mm, 5 mm/s):
-    # the median of the clean run and the noisy ones says more than one path does.
+    # follows the path, so each CMPC run is also flown with seeded measurement noise (2 mm, 5 mm/s),
+    # each noisy run timed the same way: the median of the clean run and the noisy ones says more
+    # than one path does.
     noisy = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, position_m=0.002, velocity_m_s=0.005))
     worst = worst_median = np.inf
     for name in names:
         scn = scenario.load(name)
         for variant in (scenario.Variant("none", "none", "constant-velocity"), *scn.variants):
-            run = max((run_fast(scn, variant, cmpc_cfg=ccfg) for _ in range(1 if quick else 3)),
-                      key=lambda r: r.real_time_factor)
+            def best(seed: int = 0, scn=scn, variant=variant) -> float:
+                return max(run_fast(scn, variant, cmpc_cfg=ccfg, vehicle_cfg=noisy if seed else None, seed=seed)
+                           .real_time_factor for _ in range(1 if quick else 3))
+
+            rtf = best()
             key = f"{name}_{variant.slug}_rtf"
-            s.add(key, f"{name}, {variant.slug}: real-time factor", run.real_time_factor, "{:.1f}x")
+            s.add(key, f"{name}, {variant.slug}: real-time factor", rtf, "{:.1f}x")
             if variant.controller == "cmpc":
-                band = [run.real_time_factor] + [run_fast(scn, variant, cmpc_cfg=ccfg, vehicle_cfg=noisy, seed=k)
-                                                 .real_time_factor for k in range(1, 2 if quick else 5)]
+                band = [rtf] + [best(k) for k in range(1, 2 if quick else 5)]
                 median = float(np.median(band))
-                s.rows[-1] = (s.rows[-1][0], f"{run.real_time_factor:.1f}x (and {len(band) - 1} with noise: median "
+                s.rows[-1] = (s.rows[-1][0], f"{rtf:.1f}x (and {len(band) - 1} with noise: median "
                               f"{median:.1f}x, {min(band):.1f}-{max(band):.1f}x)")
-                worst, worst_median = min(worst, run.real_time_factor), min(worst_median, median)
+                worst, worst_median = min(worst, rtf), min(worst_median, median)
     s.add("cmpc_rtf_worst", "worst with the CMPC in the loop (target >= 20x), worst median / physics only",
           worst / physics, "{:.3f}")
     s.rows[-1] = (s.rows[-1][0], f"{worst:.1f}x, {worst_median:.1f}x / {physics:.0f}x "
