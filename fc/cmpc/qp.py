@@ -16,7 +16,7 @@ facet per (h, j, t). Opposite facets share a row: a step has 4 rows ``a . p`` (a
 component of +1), facet ``a`` their lower bound ``a . o + R``, facet ``-a`` their upper bound
 ``a . o - R``. Every row exists from the start and facets are switched on and off through the bounds
 only, so the matrix -- and OSQP's KKT factorization -- never changes. (Fewer rows, cheaper OSQP
-iterations: 8 rows a step cost ~12 % more per iteration than 4.)
+iterations: 8 rows a step cost ~7 % more per iteration than 4.)
 
 Cost: sum_h w_h [ sum_{t=1..N} |x_{h,t} - x_ref|_Q^2 + sum_{t=0..N-1} |u_{h,t} - u_ref|_R^2 ].
 """
@@ -299,7 +299,7 @@ class QpSolver:
     Every solve starts at the configured ``rho``. OSQP keeps the step size it adapted to in its
     last solve, and that one is often a bad start for the next QP (another facet set, another
     tick): on recorded sequences of the paper's scenarios, starting each QP at ``rho`` took up to
-    30 % fewer iterations, and QPs that stalled at the iteration cap converged (see ``bench``).
+    30 % fewer iterations, and QPs that had stalled at the iteration cap converged.
     Resetting costs one refactorization, done only after a solve that moved ``rho``.
     """
 
@@ -354,7 +354,7 @@ class QpSolver:
         a few ms, instead of failing the tick into a recovery."""
         lay = self.layout
         az = lay.A @ x
-        equal = hi - lo < 1e-9  # the dynamics (nan, never equal, where a bound is infinite)
+        equal = lo == hi  # the dynamics
         lower = ~equal & np.isfinite(lo) & (az - lo < -y)
         upper = ~equal & np.isfinite(hi) & (hi - az < y)
         active = equal | lower | upper
