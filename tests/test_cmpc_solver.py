@@ -395,14 +395,17 @@ def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
     assert exact.status == "solved"
     assert cut.obj == pytest.approx(exact.obj, rel=1e-6) and cut.x == pytest.approx(exact.x, abs=1e-5)
     assert workspace._residual(cut.x, lo, hi) <= 1e-6
+    assert cut.y == pytest.approx(exact.y, abs=1e-3)  # the multipliers too: they warm-start the next tick
     # from iterates near the optimum, the guess of the active rows is right or wrong by chance: a
-    # polish comes back only if it meets every row
+    # polish comes back only as the optimum (with this seed, both happen)
     rng = np.random.default_rng(1)
     outcomes = []
     for _ in range(20):
-        noise = 10 ** rng.uniform(-3, 0)
+        noise = 10 ** rng.uniform(-6, -1)
         got = workspace._polished(prep.q, lo, hi, exact.x + rng.normal(0, noise, exact.x.shape),
                                   exact.y + rng.normal(0, noise, exact.y.shape))
         outcomes.append(got is not None)
-        assert got is None or workspace._residual(got[0], lo, hi) <= 1e-6
+        if got is not None:
+            assert workspace._residual(got[0], lo, hi) <= 1e-6
+            assert 0.5 * got[0] @ (prep.layout.P @ got[0]) + prep.q @ got[0] == pytest.approx(exact.obj, rel=1e-6)
     assert any(outcomes) and not all(outcomes)

@@ -35,7 +35,8 @@ import scipy.sparse.linalg as spla
 from fc.cmpc.model import NU, NX, LinearModel
 
 ACCEPT_RESIDUAL = 1e-3  # an unconverged iterate is usable if no constraint is off by more than this
-POLISH_DELTA = 1e-9     # the polish's KKT regularization (quasi-definite, as OSQP's)
+POLISH_DELTA = 1e-9     # the polish's KKT regularization (quasi-definite, as OSQP's) ...
+POLISH_REFINE = 3       # ... and its iterative refinement steps on the exact system
 POLISH_RESIDUAL = 1e-6  # a polished solution must meet every row within this (else the guess was wrong)
 FACETS = np.array(list(itertools.product((1.0, -1.0), repeat=3)))  # 8 sign vectors, NED order
 N_FACETS = len(FACETS)
@@ -348,10 +349,11 @@ class QpSolver:
     def _polished(self, q, lo, hi, x, y) -> tuple[np.ndarray, np.ndarray] | None:
         """What OSQP's polish does, for an iterate it stopped short on (it polishes converged ones
         only): take the rows the iterate says are active (OSQP's rule: closer to the bound than
-        the dual is large) as equalities and solve that QP exactly, one sparse KKT system. None
-        unless the result meets every row. QPs that stall on a region's boundary (~800 iterations
-        where the cap is 600; the iterate 2-3 mm off a row) come out at their optimum this way, in
-        a few ms, instead of failing the tick into a recovery."""
+        the dual is large) as equalities and solve that QP exactly -- one sparse KKT system,
+        regularized and refined as OSQP does. Kept only if it is the QP's optimum: every row met,
+        every active row's multiplier of the right sign. QPs that stall on a region's boundary
+        (~800 iterations where the cap is 600; the iterate 2-3 mm off a row) come out at their
+        optimum this way, in a few ms, instead of failing the tick into a recovery."""
         lay = self.layout
         az = lay.A @ x
         equal = lo == hi  # the dynamics
@@ -360,18 +362,23 @@ class QpSolver:
         active = equal | lower | upper
         a = lay.A[active]
         n, m = lay.n_var, a.shape[0]
-        kkt = sp.bmat([[lay.P + POLISH_DELTA * sp.identity(n), a.T], [a, -POLISH_DELTA * sp.identity(m)]], format="csc")
+        exact = sp.bmat([[lay.P, a.T], [a, None]], format="csc")
+        rhs = np.concatenate([-q, np.where(upper, hi, lo)[active]])
         try:
-            sol = spla.spsolve(kkt, np.concatenate([-q, np.where(upper, hi, lo)[active]]))
+            lu = spla.splu((exact + sp.diags(np.r_[np.full(n, POLISH_DELTA), np.full(m, -POLISH_DELTA)])).tocsc())
         except RuntimeError:  # singular
             return None
-        x = sol[:n]
+        sol = lu.solve(rhs)
+        for _ in range(POLISH_REFINE):
+            sol += lu.solve(rhs - exact @ sol)
+        x, mult = sol[:n], sol[n:]
         if not np.all(np.isfinite(sol)) or self._residual(x, lo, hi) > POLISH_RESIDUAL:
             return None
         y_out = np.zeros_like(y)
-        y_out[active] = sol[n:]
+        y_out[active] = mult
+        if np.any(y_out[lower] > POLISH_RESIDUAL) or np.any(y_out[upper] < -POLISH_RESIDUAL):
+            return None  # feasible, but a guessed row pulls the wrong way: not the optimum
         return x, y_out
-
 
 class SoftQpLayout(QpLayout):
     """The same QP with every obstacle step softened, for recovery from inside an avoidance region:
