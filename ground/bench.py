@@ -227,8 +227,7 @@ def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
     problem = Problem(x, np.array([2.0, 2.0, 0.0]), tuple(_encounter(1)))
     previous = solver.solve_fast(problem)
     prep = solver.prepare(problem)
-    lo, hi = prep.lo.copy(), prep.hi.copy()
-    prep.layout.obstacle_bounds(lo, hi, previous.facets, prep.rhs)
+    lo, hi = prep.bounds(previous.facets)
     warm = solver.warm_start(previous, prep)
     import osqp
 

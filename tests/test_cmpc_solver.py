@@ -320,8 +320,7 @@ def test_each_facet_is_one_bound_of_a_shared_row():
     for f in range(8):
         facets = np.full((1, 1, lay.N), -1, int)
         facets[0, 0, 3] = f
-        lo, hi = prep.lo.copy(), prep.hi.copy()
-        lay.obstacle_bounds(lo, hi, facets, prep.rhs)
+        lo, hi = prep.bounds(facets)
         obs = slice(lay.row_obs, lay.row_obs + lay.n_obs_rows)
         assert np.isfinite(np.r_[lo[obs], hi[obs]]).sum() == 1  # one bound of one row switched on
         for _ in range(20):
@@ -342,8 +341,7 @@ def test_a_qp_solves_the_same_whatever_the_workspace_solved_before():
     s.solve_fast(inside)  # infeasible QPs: their last one moves rho far from the configured one
     used, fresh = s._solver("fast", 1), solver("cmpc")._solver("fast", 1)
     prep = s.prepare(HEADON)
-    lo, hi = prep.lo.copy(), prep.hi.copy()
-    prep.layout.obstacle_bounds(lo, hi, plan.facets, prep.rhs)
+    lo, hi = prep.bounds(plan.facets)
     warm = s.warm_start(plan, prep)
     a = used.solve(prep.q, lo, hi, *warm)
     b = fresh.solve(prep.q, lo, hi, *warm)
@@ -385,8 +383,7 @@ def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
     plan = s.solve_fast(HEADON)
     workspace = s._solver("fast", 1)
     prep = s.prepare(HEADON)
-    lo, hi = prep.lo.copy(), prep.hi.copy()
-    prep.layout.obstacle_bounds(lo, hi, plan.facets, prep.rhs)
+    lo, hi = prep.bounds(plan.facets)
     cold = (np.zeros(prep.layout.n_var), np.zeros(prep.layout.n_con))
     cut = workspace.solve(prep.q, lo, hi, *cold, max_iter=50)
     assert cut.status != "solved" and cut.solved  # stopped short, polished

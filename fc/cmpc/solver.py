@@ -152,6 +152,13 @@ class _Prepared:
     u_ref: np.ndarray
     origin: np.ndarray           # (3,) NED position of the QP frame's origin: the ownship at x0
 
+    def bounds(self, facets: np.ndarray, tighten_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) of the QP with ``facets`` switched on, each asking ``tighten_m`` more clearance."""
+        lo, hi = self.lo.copy(), self.hi.copy()
+        if self.layout.n_obs_rows:
+            self.layout.obstacle_bounds(lo, hi, facets, self.rhs + tighten_m if tighten_m else self.rhs)
+        return lo, hi
+
 
 class CmpcSolver:
     """The QPs of one controller structure (its horizons), built once per intruder count.
@@ -445,9 +452,7 @@ class CmpcSolver:
 
     def _solve_with(self, solver: QpSolver, prep: _Prepared, facets: np.ndarray, warm=None,
                     tighten_m: float = 0.0, max_iter: int | None = None) -> QpResult:
-        lo, hi = prep.lo.copy(), prep.hi.copy()
-        if prep.layout.n_obs_rows:
-            prep.layout.obstacle_bounds(lo, hi, facets, prep.rhs + tighten_m if tighten_m else prep.rhs)
+        lo, hi = prep.bounds(facets, tighten_m)
         wx, wy = warm if warm is not None else (None, None)
         return solver.solve(prep.q, lo, hi, warm_x=wx, warm_y=wy, max_iter=max_iter)
 
@@ -510,10 +515,7 @@ class CmpcSolver:
             bound, neg_depth, _, facets, wx, wy = heapq.heappop(heap)
             if prune(bound):
                 continue
-            lo, hi = prep.lo.copy(), prep.hi.copy()
-            if lay.n_obs_rows:
-                lay.obstacle_bounds(lo, hi, facets, prep.rhs)
-            res = solver.solve(prep.q, lo, hi, warm_x=wx, warm_y=wy)
+            res = solver.solve(prep.q, *prep.bounds(facets), warm_x=wx, warm_y=wy)
             nodes += 1
             if res.status != "solved":
                 continue  # infeasible (or unreliable): pruned
