@@ -1,0 +1,281 @@
+"""The CMPC as a condensed QP: the states eliminated, the inputs the only variables.
+
+Every horizon h starts at the measured x_0 and shares u_0 (the paper's eq. 6), so with
+U_h = (u_0, u_{h,1}, ..., u_{h,N-1}) its states are X_h = Phi x_0 + zeta + Gamma U_h (the exact
+discrete model, t = 1..N). The variables are v = (u_0 | u_{0,1..N-1} | ... | u_{K-1,1..N-1}),
+3 + 3 K (N - 1) numbers, and the QP of a tick is
+
+    minimize 1/2 v'Hv + f'v + const   subject to   lo <= A v <= hi
+
+with rows, in order:
+  inputs      u_min <= v <= u_max (one row per variable)
+  states      x_min <= x_{h,t} <= x_max for the components with a finite bound (roll, pitch, down)
+  obstacles   a . p_{k,t} for each obstacle horizon k, step t = 1..N and the 4 directions a of the
+              L1 ball with a first component of +1: facet a of intruder j is the lower bound
+              a . o_{j,t} + R_{j,t}, facet -a the upper bound a . o_{j,t} - R_{j,t}; intruders share
+              the rows (the tightest bound holds), so their number does not change the layout.
+
+H and A are the same every tick (:class:`CondensedLayout`, built once); x_0, the goal and the
+intruders move f and the bounds only (:class:`TickQp`). A facet is switched on through the bounds,
+so a branch-and-bound node is a bound change, and the Gram matrix A H^-1 A' that the dual
+active-set solver (:mod:`fc.cmpc.dualqp`) works on is computed once. Positions are relative to the
+ownship at x_0: the QP solves the same at any altitude and any distance from the field origin.
+
+Cost: sum_h w_h [ sum_{t=1..N} |x_{h,t} - x_ref|_Q^2 + sum_{t=0..N-1} |u_{h,t} - u_ref|_R^2 ]. Pure.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+from numba import njit
+
+from fc.cmpc.model import NU, NX, POS, LinearModel
+
+FACETS = np.array(list(itertools.product((1.0, -1.0), repeat=3)))  # 8 sign vectors, NED order
+N_FACETS = len(FACETS)
+ROWS_PER_STEP = N_FACETS // 2  # facet f and facet 7 - f (= -a_f) share row min(f, 7 - f)
+FACET_ROW = np.minimum(np.arange(N_FACETS), N_FACETS - 1 - np.arange(N_FACETS))
+FACET_IS_LOWER = np.arange(N_FACETS) < ROWS_PER_STEP  # a_f . p >= rhs; else -a_f . p <= -rhs
+HESSIAN_RIDGE = 1e-9  # added to H (relative to its largest diagonal) when a zero weight leaves it singular
+
+
+def facet_of(offset: np.ndarray) -> np.ndarray:
+    """Index of the facet whose half-space contains ``offset`` deepest (sign pattern; 0 -> +1).
+    Works on (..., 3) arrays."""
+    signs = offset < 0  # True where the facet's sign is -1
+    return (signs[..., 0] * 4 + signs[..., 1] * 2 + signs[..., 2]).astype(np.int64)
+
+
+class CondensedLayout:
+    """The constant part of the QP for K horizons of N steps (any number of intruders).
+
+    Args:
+        model: the discrete model.
+        n_horizons: K.
+        steps: N.
+        obstacle_horizons: which horizons (indices) avoid the intruders.
+        weights: w_h per horizon.
+        q_diag, r_diag: state and input weights.
+    """
+
+    def __init__(self, model: LinearModel, n_horizons: int, steps: int, obstacle_horizons: tuple[int, ...],
+                 weights: tuple[float, ...], q_diag, r_diag):
+        K, N = n_horizons, steps
+        self.model, self.K, self.N = model, K, N
+        self.obstacle_horizons = tuple(obstacle_horizons)
+        self.weights = np.asarray(weights, float)
+        self.Q, self.R = np.diag(q_diag), np.diag(r_diag)
+        self.n = NU + K * (N - 1) * NU
+        powers = [np.eye(NX)]
+        for _ in range(N):
+            powers.append(model.A @ powers[-1])
+        gamma = np.zeros((N * NX, N * NU))
+        self.phi = np.zeros((N * NX, NX))
+        self.zeta = np.zeros(N * NX)
+        drift = np.zeros(NX)
+        for t in range(1, N + 1):
+            self.phi[(t - 1) * NX:t * NX] = powers[t]
+            drift = model.A @ drift + model.c
+            self.zeta[(t - 1) * NX:t * NX] = drift
+            for s in range(t):
+                gamma[(t - 1) * NX:t * NX, s * NU:(s + 1) * NU] = powers[t - 1 - s] @ model.B
+        # E_h picks U_h out of v; S_h = Gamma E_h maps v to the states of horizon h
+        self.E, self.S = [], []
+        for h in range(K):
+            e = np.zeros((N * NU, self.n))
+            e[0:NU, 0:NU] = np.eye(NU)
+            start = self.input_index(h, 1)
+            e[NU:, start:start + (N - 1) * NU] = np.eye((N - 1) * NU)
+            self.E.append(e)
+            self.S.append(gamma @ e)
+        q_bar, r_bar = np.kron(np.eye(N), self.Q), np.kron(np.eye(N), self.R)
+        self.q_bar, self.r_bar = q_bar, r_bar
+        H = sum(2.0 * w * (s.T @ q_bar @ s + e.T @ r_bar @ e) for w, s, e in zip(self.weights, self.S, self.E))
+        H = 0.5 * (H + H.T)
+        try:
+            self._chol = sla.cho_factor(H, lower=True)
+        except np.linalg.LinAlgError:  # an input or horizon without cost: make it the least-norm choice
+            H = H + HESSIAN_RIDGE * max(float(np.max(np.diag(H))), 1.0) * np.eye(self.n)
+            self._chol = sla.cho_factor(H, lower=True)
+        self.H = H
+        # rows
+        self.bounded_states = np.nonzero(np.isfinite(model.x_min) | np.isfinite(model.x_max))[0]
+        nb = len(self.bounded_states)
+        self.row_states = self.n
+        self.row_obs = self.n + K * N * nb
+        k_obs = len(self.obstacle_horizons)
+        self.m = self.row_obs + k_obs * N * ROWS_PER_STEP
+        a = np.zeros((self.m, self.n))
+        a[:self.n, :self.n] = np.eye(self.n)
+        for h in range(K):
+            block = self.S[h].reshape(N, NX, self.n)[:, self.bounded_states, :].reshape(N * nb, self.n)
+            a[self.row_states + h * N * nb:self.row_states + (h + 1) * N * nb] = block
+        # positions of the obstacle horizons, (K_obs * N * 3, n), and the obstacle rows
+        self.spos = np.zeros((k_obs * N * 3, self.n))
+        for k, h in enumerate(self.obstacle_horizons):
+            sp = self.S[h].reshape(N, NX, self.n)[:, POS, :]
+            self.spos[k * N * 3:(k + 1) * N * 3] = sp.reshape(N * 3, self.n)
+            rows = np.einsum("ad,tdn->tan", FACETS[:ROWS_PER_STEP], sp).reshape(N * ROWS_PER_STEP, self.n)
+            a[self.row_obs + k * N * ROWS_PER_STEP:self.row_obs + (k + 1) * N * ROWS_PER_STEP] = rows
+        self.A = a
+        hi_a = sla.cho_solve(self._chol, a.T).T                      # (m, n): rows of A H^-1
+        gram = hi_a @ a.T
+        self.scale = 1.0 / np.sqrt(np.diag(gram))                     # rows scaled to G_ii = 1
+        self.G = np.ascontiguousarray(gram * self.scale[:, None] * self.scale[None, :])
+        self.hi_at = np.ascontiguousarray(hi_a * self.scale[:, None])  # x = x* - hi_at[W]' lam
+        self.pos_of_row = np.ascontiguousarray(self.hi_at @ self.spos.T)  # p = p* - pos_of_row[W]' lam
+
+    def input_index(self, h: int, t: int) -> int:
+        """First index of u_{h,t} in v (t = 0 is shared by every horizon)."""
+        return 0 if t == 0 else NU + h * (self.N - 1) * NU + (t - 1) * NU
+
+    def trajectories(self, v: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (K, N+1, NX) including ``x0`` and inputs (K, N, NU) of the plan ``v`` from ``x0``."""
+        xs = np.empty((self.K, self.N + 1, NX))
+        us = np.empty((self.K, self.N, NU))
+        free = self.phi @ x0 + self.zeta
+        for h in range(self.K):
+            xs[h, 0] = x0
+            xs[h, 1:] = (self.S[h] @ v + free).reshape(self.N, NX)
+            us[h] = (self.E[h] @ v).reshape(self.N, NU)
+        return xs, us
+
+    def tick(self, x0_rel: np.ndarray, x_ref_rel: np.ndarray, u_ref: np.ndarray, floor_rel: float,
+             predictions: np.ndarray, radii: np.ndarray) -> TickQp:
+        """The QP of one tick, in the frame of the ownship (positions relative to it).
+
+        Args:
+            x0_rel: measured state with a zero position (NX).
+            x_ref_rel: reference state (NX), u_ref: reference input (NU).
+            floor_rel: the highest down coordinate allowed (the floor), relative.
+            predictions: (K_obs, n, N+1, 3) intruder positions along each obstacle horizon, relative.
+            radii: (n, N+1) the whole right-hand side R_t of every intruder's L1 constraint.
+        """
+        N, m = self.N, self.model
+        free = self.phi @ x0_rel + self.zeta
+        dx = free - np.tile(x_ref_rel, N)
+        u_bar = np.tile(u_ref, N)
+        f = np.zeros(self.n)
+        const = 0.0
+        for w, s, e in zip(self.weights, self.S, self.E):
+            f += 2.0 * w * (s.T @ (self.q_bar @ dx) - e.T @ (self.r_bar @ u_bar))
+            const += w * (dx @ self.q_bar @ dx + u_bar @ self.r_bar @ u_bar)
+        x_star = -sla.cho_solve(self._chol, f)
+        lo = np.full(self.m, -np.inf)
+        hi = np.full(self.m, np.inf)
+        lo[:self.n] = np.tile(m.u_min, self.n // NU)
+        hi[:self.n] = np.tile(m.u_max, self.n // NU)
+        x_min, x_max = m.x_min.copy(), m.x_max.copy()
+        x_max[2] = floor_rel
+        free_steps = free.reshape(N, NX)
+        bs = self.bounded_states
+        for h in range(self.K):
+            r = self.row_states + h * N * len(bs)
+            lo[r:r + N * len(bs)] = (x_min[bs][None, :] - free_steps[:, bs]).ravel()
+            hi[r:r + N * len(bs)] = (x_max[bs][None, :] - free_steps[:, bs]).ravel()
+        k_obs = len(self.obstacle_horizons)
+        n = predictions.shape[1]
+        # rhs[k, j, t-1, f] = a_f . o_{k,j,t} + R_{j,t}, and what it asks of a_f . (S v)
+        rhs = np.einsum("kjtd,fd->kjtf", predictions[:, :, 1:], FACETS) + radii[None, :, 1:, None]
+        free_pos = free_steps[:, POS]
+        rhs_v = rhs - np.einsum("td,fd->tf", free_pos, FACETS)[None, None]
+        p_star = (self.spos @ x_star).reshape(k_obs, N, 3) + free_pos[None]
+        return TickQp(self, f, const, x_star, float(0.5 * f @ x_star), lo * self.scale, hi * self.scale,
+                      (self.A @ x_star) * self.scale, predictions, radii, rhs, np.ascontiguousarray(rhs_v),
+                      np.ascontiguousarray(p_star.reshape(k_obs * N * 3)), x0_rel, n)
+
+
+@dataclass(frozen=True)
+class TickQp:
+    """The QP of one tick: cost terms, bounds without obstacles and the obstacle data.
+
+    Bounds and ``d`` are in the layout's scaled row units; positions relative to the ownship.
+    The value of a plan v is ``1/2 v'Hv + f'v + const``; at the unconstrained optimum x* it is
+    ``j_star + const``, and the dual solver reports values relative to ``j_star``.
+    """
+
+    layout: CondensedLayout
+    f: np.ndarray            # (n,)
+    const: float
+    x_star: np.ndarray       # (n,) the unconstrained optimum
+    j_star: float            # 1/2 x*'Hx* + f'x*
+    lo: np.ndarray           # (m,) scaled, no obstacle row switched on
+    hi: np.ndarray
+    d: np.ndarray            # (m,) scaled row values at x*
+    predictions: np.ndarray  # (K_obs, n, N+1, 3)
+    radii: np.ndarray        # (n, N+1)
+    rhs: np.ndarray          # (K_obs, n, N, 8): a_f . o + R
+    rhs_v: np.ndarray        # (K_obs, n, N, 8): what facet f asks of a_f . (S v), before scaling
+    p_star: np.ndarray       # (K_obs * N * 3,) obstacle-horizon positions at x*
+    x0: np.ndarray           # (NX,) relative
+    n_intruders: int
+
+    def cost(self, v: np.ndarray) -> float:
+        lay = self.layout
+        return float(0.5 * v @ lay.H @ v + self.f @ v + self.const)
+
+    def bounds(self, facets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Scaled (lo, hi) with ``facets`` (K_obs, n, N; -1 = free) switched on."""
+        lo, hi = self.lo.copy(), self.hi.copy()
+        obstacle_bounds(self.lo, self.hi, self.layout.scale, facets, self.rhs_v, self.layout.row_obs, lo, hi)
+        return lo, hi
+
+    def positions(self, v: np.ndarray) -> np.ndarray:
+        """(K_obs, N, 3) positions of the obstacle horizons along the plan ``v``."""
+        lay = self.layout
+        return (lay.spos @ (v - self.x_star)).reshape(-1, lay.N, 3) + self.p_star.reshape(-1, lay.N, 3)
+
+    def shortfall(self, positions: np.ndarray) -> np.ndarray:
+        """(K_obs, n, N) metres by which each step is inside an intruder's region (> 0: violated)."""
+        offset = positions[:, None, :, :] - self.predictions[:, :, 1:]
+        return self.radii[None, :, 1:] - np.abs(offset).sum(axis=-1)
+
+    def settled_facets(self, positions: np.ndarray) -> np.ndarray:
+        """The facet each step of ``positions`` lies deepest in, per intruder."""
+        return facet_of(positions[:, None, :, :] - self.predictions[:, :, 1:])
+
+    def margins(self, positions: np.ndarray, facets: np.ndarray) -> np.ndarray:
+        """a_f . p - (a_f . o + R) for every fixed facet (metres; >= 0 means met)."""
+        on = facets >= 0
+        k, j, t = np.nonzero(on)
+        f = facets[on]
+        return np.einsum("id,id->i", FACETS[f], positions[k, t]) - self.rhs[k, j, t, f]
+
+
+@njit(cache=True)
+def obstacle_bounds(base_lo, base_hi, scale, facets, rhs_v, row_obs, lo, hi):
+    """lo/hi = the base bounds with every fixed facet's bound (the tightest per shared row)."""
+    for i in range(base_lo.shape[0]):
+        lo[i], hi[i] = base_lo[i], base_hi[i]
+    k_obs, n, N = facets.shape
+    for k in range(k_obs):
+        for j in range(n):
+            for t in range(N):
+                f = facets[k, j, t]
+                if f < 0:
+                    continue
+                row = row_obs + (k * N + t) * 4 + min(f, 7 - f)
+                if f < 4:
+                    lo[row] = max(lo[row], rhs_v[k, j, t, f] * scale[row])
+                else:
+                    hi[row] = min(hi[row], -rhs_v[k, j, t, f] * scale[row])
+
+
+def reachability_margin(model: LinearModel) -> float:
+    """Width, along the worst facet normal, of the positions one step of any input can reach: the
+    paper's III-C check keeps that whole set outside the avoidance region (added to the margin)."""
+    bp = model.B[POS]
+    span = model.u_max - model.u_min
+    return float(max(np.abs(a @ bp) @ span for a in FACETS))
+
+
+def radii(r0: np.ndarray, margin: np.ndarray, gamma: float, dt: float, steps: int) -> np.ndarray:
+    """(n, N+1): R_t = r0 gamma^t + margin, t in the unit ``dt`` gives (seconds: dt; steps: 1)."""
+    t = np.arange(steps + 1) * dt
+    return np.asarray(r0)[:, None] * gamma ** t[None, :] + np.asarray(margin)[:, None]
+
+
