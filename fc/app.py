@@ -32,6 +32,7 @@ from fc.bus import OwnshipBroadcaster, ZenohBus
 from fc.cmpc.config import ConfigError, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS
+from fc.cmpc.solver import SOLVERS
 from fc.core import ControlCore, attitude_command
 from fc.frames import Origin
 from fc.options import (
@@ -69,6 +70,7 @@ class FcOptions:
     log_file: str | None = None
     duration_s: float | None = None
     connect_timeout_s: float = CONNECT_TIMEOUT_S
+    solver: str | None = None  # exact | fast; None: the configuration's
 
     @property
     def url(self) -> str:
@@ -99,7 +101,7 @@ class FlightController:
     def __init__(self, opts: FcOptions):
         self.opts = opts
         self.cfg = load_cmpc_config(opts.config_file)
-        self.core = ControlCore(self.cfg, opts.controller, (opts.contingency,))
+        self.core = ControlCore(self.cfg, opts.controller, (opts.contingency,), solver=opts.solver)
         self.controller = self.core.controller
         self.origin = opts.origin or Origin.load()
         self.tracks = TrackTable(self.origin, own_id=opts.id, fleet_key=opts.fleet_key)
@@ -339,7 +341,7 @@ class FlightController:
         horizons = tuple((h.name, tuple(tuple(float(v) for v in p) for p in h.x[:, :3])) for h in plan.horizons)
         msg = wire.PlanMessage(self.opts.id, now_us, plan.status, decision.fallback, float(plan.solve_ms),
                                tuple(float(v) for v in decision.u), tuple(float(v) for v in self.goal), nearest,
-                               horizons)
+                               horizons, plan.mode, plan.gap, int(plan.nodes))
         self.bus.put(wire.plan_key(self.opts.ns, self.opts.id), msg.encode(self.opts.fleet_key))
 
     def _log_tick(self, now_us: int, result, stages: dict, age_s: float) -> None:
@@ -353,6 +355,7 @@ class FlightController:
                 "intruders": [{"id": i.id, "pos_ned_m": i.pos_ned_m.tolist(), "vel_ned_m_s": i.vel_ned_m_s.tolist(),
                                "radius_m": i.radius_m} for i in result.intruders],
                 "u0": decision.u.tolist(), "status": decision.plan.status, "fallback": decision.fallback,
+                "solver": decision.plan.mode, "gap": decision.plan.gap, "nodes": decision.plan.nodes,
                 "solve_ms": decision.plan.solve_ms, "overrun": result.overrun, "stages_ms": stages,
                 "telemetry_age_ms": age_s * 1e3, "nearest_intruder_m": result.nearest_m}
         self._log_file.write(json.dumps(line) + "\n")
@@ -406,6 +409,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=CONTROLLERS, default="cmpc", help="cmpc (default), mpc or none")
     p.add_argument("--contingency", choices=sorted(PREDICTORS), default="constant-velocity",
                    help="what the contingency horizon assumes of intruders (default constant-velocity)")
+    p.add_argument("--solver", choices=SOLVERS,
+                   help="exact: the certified optimum each tick, the best found by the tick's budget when the "
+                        "search runs out of time (its gap said); fast: the same search cut at a fixed number of "
+                        "QPs (default: configs/cmpc.toml, exact)")
     p.add_argument("--goal", metavar="N,E,D", help="goal, metres NED about the field origin (default: where it is)")
     p.add_argument("--mavlink", metavar="URL", help="MAVSDK connection (default udpin://0.0.0.0:14540+I)")
     p.add_argument("--id", metavar="ID", help="our aircraft id on Zenoh (default ownship-I)")
@@ -430,7 +437,7 @@ def main(args: argparse.Namespace) -> int:
         opts = FcOptions(args.instance, args.config, args.controller, args.contingency, goal, args.mavlink,
                          aircraft_id, wire.check_ns(args.ns), args.zenoh_connect, args.zenoh_listen, args.zenoh_config,
                          origin_from_args(args), fleet_key_from_args(args), args.log, args.duration,
-                         args.connect_timeout)
+                         args.connect_timeout, args.solver)
         fcp = FlightController(opts)
     except ValueError as e:
         raise OptionError(str(e)) from None

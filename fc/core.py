@@ -3,8 +3,9 @@
 `cmpc fc` runs :meth:`ControlCore.tick` every 0.1 s on telemetry from MAVSDK; the lockstep scenario
 runner runs the same tick on the simulated vehicle's state, so both fly the same controller:
 
-    measured state -> latency compensation -> intruders from the track table -> CMPC
-    -> deadline check (late: the plan's next input instead of its first) -> attitude command
+    measured state -> latency compensation -> intruders from the track table -> CMPC (no new QP
+    after the solve budget) -> deadline check (late: the plan's next input instead of its first)
+    -> attitude command
 
 Pure apart from timing its own solve (wall time, for the deadline); time is passed in.
 """
@@ -35,6 +36,7 @@ class Tick:
     step_ms: float                   # wall time of the controller's step (solve and fallback choice)
     overrun: bool                    # the step missed the deadline: decision is the fallback
     nearest_m: float | None          # centre distance to the nearest intruder
+    goal_ned_m: np.ndarray           # the goal it planned to
 
     @property
     def u(self) -> np.ndarray:
@@ -48,14 +50,16 @@ class ControlCore:
         cfg: controller configuration.
         controller: ``none``, ``mpc`` or ``cmpc``.
         contingencies: predictor names of the contingency horizons.
-        deadline_ms: a step slower than this is replaced by the fallback; ``None`` never does
-            (lockstep runs, which must not depend on the machine's load).
+        deadline_ms: a step slower than this is replaced by the fallback, and the search starts no
+            new QP after ``solve_budget_ms``; ``None``: neither (lockstep runs, which must not depend
+            on the machine's load).
+        solver: ``exact`` or ``fast`` (default: the configuration's).
     """
 
     def __init__(self, cfg: CmpcConfig, controller: str, contingencies: tuple[str, ...],
-                 deadline_ms: float | None = DEADLINE_MS):
+                 deadline_ms: float | None = DEADLINE_MS, solver: str | None = None):
         self.cfg = cfg
-        self.controller = Controller(cfg, controller, contingencies)
+        self.controller = Controller(cfg, controller, contingencies, solver)
         self.model = self.controller.model
         self.deadline_ms = deadline_ms
         self.u_applied = self.model.u_hover.copy()
@@ -79,7 +83,8 @@ class ControlCore:
         intruders = tuple(Intruder(t.id, _predicted(t, at_us), t.vel_ned_m_s, t.radius_m,
                                    self.cfg.ballistic_max_speed_m_s) for t in tracks)
         t0 = time.perf_counter()
-        decision = self.controller.step(x0, goal_ned_m, intruders)
+        budget = None if self.deadline_ms is None else t0 + self.cfg.solve_budget_ms * 1e-3
+        decision = self.controller.step(x0, goal_ned_m, intruders, budget)
         step_ms = (time.perf_counter() - t0) * 1e3
         overrun = self.deadline_ms is not None and step_ms > self.deadline_ms
         if overrun:  # fly the next input of the last plan (made this tick, but late), counted once
@@ -89,7 +94,7 @@ class ControlCore:
         self.u_applied = decision.u
         self.ticks += 1
         nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)
-        return Tick(x0, intruders, decision, step_ms, overrun, nearest)
+        return Tick(x0, intruders, decision, step_ms, overrun, nearest, np.asarray(goal_ned_m, float))
 
 
 def _predicted(track, at_us: int | None) -> np.ndarray:

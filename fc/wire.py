@@ -125,6 +125,9 @@ class PlanMessage:
 
     ``horizons``: (name, positions NED (m) for t = 0..N); ``u0``: (roll_cmd rad, pitch_cmd rad,
     thrust 0..1); ``nearest_intruder_m``: centre distance to the nearest track, or None.
+    ``solver`` (fast | exact), ``gap`` (the proven relative optimality gap of the plan, 0 when
+    certified, None without one) and ``nodes`` (QPs solved) are optional on the wire: a plan
+    without them decodes with None, so older controllers still show.
     """
 
     id: str
@@ -136,12 +139,16 @@ class PlanMessage:
     goal_ned_m: tuple[float, float, float]
     nearest_intruder_m: float | None
     horizons: tuple[tuple[str, tuple[tuple[float, float, float], ...]], ...]
+    solver: str | None = None
+    gap: float | None = None
+    nodes: int | None = None
 
     def to_dict(self) -> dict:
         return {"v": VERSION, "id": self.id, "t_us": self.t_us, "status": self.status, "fallback": self.fallback,
                 "solve_ms": self.solve_ms, "u0": list(self.u0), "goal_ned_m": list(self.goal_ned_m),
                 "nearest_intruder_m": self.nearest_intruder_m,
-                "horizons": [{"name": n, "pos_ned_m": [list(p) for p in pts]} for n, pts in self.horizons]}
+                "horizons": [{"name": n, "pos_ned_m": [list(p) for p in pts]} for n, pts in self.horizons],
+                "solver": self.solver, "gap": self.gap, "nodes": self.nodes}
 
     def encode(self, fleet_key: bytes | None = None) -> bytes:
         return _encode(self.to_dict(), fleet_key)
@@ -163,6 +170,7 @@ class GoalMessage:
 
 
 PLAN_STATUSES = ("optimal", "feasible", "infeasible", "fallback", "idle")
+PLAN_SOLVERS = ("fast", "exact")
 
 
 # --- encoding and signing ---------------------------------------------------------------------
@@ -299,7 +307,12 @@ def decode_plan(payload: bytes, key_id: str | None = None, fleet_key: bytes | No
     try:
         d = _load(payload, fleet_key)
         _fields(d, {"id", "t_us", "status", "fallback", "solve_ms", "u0", "goal_ned_m", "nearest_intruder_m",
-                    "horizons"})
+                    "horizons"}, {"solver", "gap", "nodes"})
+        solver, gap, nodes = d.get("solver"), d.get("gap"), d.get("nodes")
+        if solver not in (None, *PLAN_SOLVERS):
+            raise _BadPayloadError("range", f"solver {solver!r}")
+        gap = None if gap is None else _f(d, "gap", 0.0, 1e30)
+        nodes = None if nodes is None else _int(d, "nodes", 0, 2**31 - 1)
         if d["status"] not in PLAN_STATUSES:
             raise _BadPayloadError("range", f"status {d['status']!r}")
         if d["fallback"] not in (None, "recovery", "previous-contingency", "hover"):
@@ -321,6 +334,6 @@ def decode_plan(payload: bytes, key_id: str | None = None, fleet_key: bytes | No
             parsed.append((h["name"], tuple(_vec3(p, "pos_ned_m", 1e5) for p in pts)))
         return PlanMessage(_id(d, key_id), _int(d, "t_us", 0, 2**63 - 1), d["status"], d["fallback"],
                            _f(d, "solve_ms", 0.0, 1e7), _vec3(d["u0"], "u0", 10.0),
-                           _vec3(d["goal_ned_m"], "goal_ned_m", 1e5), nearest, tuple(parsed))
+                           _vec3(d["goal_ned_m"], "goal_ned_m", 1e5), nearest, tuple(parsed), solver, gap, nodes)
     except _BadPayloadError as e:
         return Rejected(e.reason, e.detail)

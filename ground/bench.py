@@ -197,61 +197,32 @@ def _closed_loop_solve_times(controller, n_intruders: int, ticks: int) -> tuple[
 
 
 def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
-    """CMPC solve times: fast by structure, glue overhead against bare OSQP, exact against SCIP and CPLEX."""
+    """CMPC solve times: both solvers by structure along closed-loop encounters, one branch-and-bound
+    node against DAQP and OSQP on the same QP, exact against SCIP and CPLEX."""
     from fc.cmpc.config import load_cmpc_config
     from fc.cmpc.controller import Controller
-    from fc.cmpc.solver import Problem
 
-    s = Section("cmpc: fast solve along closed-loop encounters; exact against independent MIQP solvers")
+    s = Section("cmpc: fast and exact along closed-loop encounters (exact with the loop's deadline); one node's QP "
+                "against DAQP and OSQP; exact against independent MIQP solvers")
     ccfg = load_cmpc_config()
     ticks = 40 if quick else 60
     structures = {1: ("mpc", ("constant-velocity",)), 2: ("cmpc", ("constant-velocity",)),
                   3: ("cmpc", ("constant-velocity", "ballistic"))}
     for k, (name, conts) in structures.items():
         for n in (1, 2, 4):
-            ctl = Controller(ccfg.replace({"max_intruders": 4}), name, conts)
-            ctl.warm_up()
-            times, fallbacks = _closed_loop_solve_times(ctl, n, ticks)
-            s.add(f"fast_K{k}_n{n}_p50_ms", f"fast K={k} ({name}), {n} intruder(s): p50 / p99 ms, fallbacks",
-                  float(np.percentile(times, 50)), "{:.2f}")
-            p50, p99 = np.percentile(times, 50), np.percentile(times, 99)
-            s.rows[-1] = (s.rows[-1][0], f"{p50:.2f} / {p99:.2f}  ({fallbacks})")
-            s.values[f"fast_K{k}_n{n}_p99_ms"] = float(np.percentile(times, 99))
-            s.values[f"fast_K{k}_n{n}_fallbacks"] = fallbacks
-    s.rows.append(("target", "K=2, 1 intruder: p50 <= 1 ms, p99 <= 5 ms"))
-
-    # Glue overhead: our single-candidate fast solve (one QP) against a bare OSQP solve of the same QP.
-    ctl = Controller(ccfg.replace({"fast_refine_rounds": 1}), "cmpc", ("constant-velocity",))
-    solver = ctl.solver
-    x = np.zeros(8)
-    problem = Problem(x, np.array([2.0, 2.0, 0.0]), tuple(_encounter(1)))
-    previous = solver.solve_fast(problem)
-    prep = solver.prepare(problem)
-    lo, hi = prep.bounds(previous.facets)
-    warm = solver.warm_start(previous, prep)
-    import osqp
-
-    bare = osqp.OSQP()
-    bare.setup(prep.layout.P, prep.q, prep.layout.A, lo, hi, eps_abs=ccfg.eps_abs, eps_rel=ccfg.eps_rel,
-               max_iter=ccfg.max_iter, polishing=False, verbose=False, rho=ccfg.osqp_rho,
-               adaptive_rho_tolerance=ccfg.osqp_rho_tolerance)
-    ours_ms, bare_ms = [], []
-    shifted_prev, moved = previous, False
-    for _ in range(100 if quick else 300):
-        t0 = time.perf_counter()
-        solver.solve_fast(problem, shifted_prev, explore="none")
-        ours_ms.append((time.perf_counter() - t0) * 1e3)
-        t0 = time.perf_counter()
-        bare.update(q=prep.q, l=lo, u=hi)
-        if moved:  # as QpSolver does: every solve starts at the configured rho
-            bare.update_settings(rho=ccfg.osqp_rho)
-        bare.warm_start(x=warm[0], y=warm[1])
-        moved = bare.solve(raise_error=False).info.rho_updates > 0
-        bare_ms.append((time.perf_counter() - t0) * 1e3)
-    s.add("glue_ours_ms", "single-candidate fast solve, median ms", float(np.median(ours_ms)), "{:.3f}")
-    s.add("glue_bare_osqp_ms", "bare OSQP solve of the same QP, median ms", float(np.median(bare_ms)), "{:.3f}")
-    s.add("glue_ratio", "ratio: ours / bare OSQP (target <= 1.5)", float(np.median(ours_ms) / np.median(bare_ms)),
-          "{:.2f}")
+            for solver in ("fast", "exact"):
+                ctl = Controller(ccfg.replace({"max_intruders": 4}), name, conts, solver)
+                ctl.warm_up()
+                times, fallbacks = _closed_loop_solve_times(ctl, n, ticks)
+                key = f"{solver}_K{k}_n{n}"
+                s.add(f"{key}_p50_ms", f"{solver} K={k} ({name}), {n} intruder(s): p50 / p99 ms, fallbacks",
+                      float(np.percentile(times, 50)), "{:.2f}")
+                p50, p99 = np.percentile(times, 50), np.percentile(times, 99)
+                s.rows[-1] = (s.rows[-1][0], f"{p50:.2f} / {p99:.2f}  ({fallbacks})")
+                s.values[f"{key}_p99_ms"] = float(p99)
+                s.values[f"{key}_fallbacks"] = fallbacks
+    s.rows.append(("target", "K=2, 1 intruder: p50 <= 5 ms, p99 <= 50 ms"))
+    _bench_node(s, ccfg, quick)
 
     # Exact against SCIP and CPLEX on N = 30 collision instances.
     from ground.miqp_reference import cplex_optimum, scip_optimum
@@ -262,9 +233,10 @@ def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
         ours_t, ours_nodes, scip_t, cplex_t, cplex_nodes, agree, gaps = [], [], [], [], [], [], []
         for problem in instances:
             ctl = Controller(ccfg, name, conts)
-            fast = ctl.solver.solve_fast(problem)
+            ctl.warm_up(1)
+            fast = ctl.solver.solve(problem, solver="fast")
             t0 = time.perf_counter()
-            exact = ctl.solver.solve_exact(problem)
+            exact = ctl.solver.solve(problem)
             ours_t.append(time.perf_counter() - t0)
             ours_nodes.append(exact.nodes)
             gaps.append((fast.cost - exact.cost) / exact.cost if fast.found else float("nan"))
@@ -278,14 +250,14 @@ def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
                 agree.append(abs(value - exact.cost) <= 1e-4 * abs(exact.cost))
             except Exception as e:  # noqa: BLE001 - e.g. the Community Edition's size limit
                 s.rows.append((f"cplex K={k}", f"failed: {str(e)[:60]}"))
-        s.add(f"exact_K{k}_ours_median_s", f"exact K={k}: ours median s (nodes)", float(np.median(ours_t)), "{:.3f}")
-        s.rows[-1] = (s.rows[-1][0], f"{np.median(ours_t):.3f}  ({int(np.median(ours_nodes))})")
+        s.add(f"exact_K{k}_ours_median_s", f"exact K={k}: ours median s (nodes)", float(np.median(ours_t)), "{:.4f}")
+        s.rows[-1] = (s.rows[-1][0], f"{np.median(ours_t):.4f}  ({int(np.median(ours_nodes))})")
         if cplex_t:
             s.add(f"exact_K{k}_cplex_median_s", f"exact K={k}: CPLEX median s (nodes)", float(np.median(cplex_t)),
                   "{:.3f}")
             s.rows[-1] = (s.rows[-1][0], f"{np.median(cplex_t):.3f}  ({int(np.median(cplex_nodes))})")
             s.add(f"exact_K{k}_ratio_cplex_over_ours", f"ratio: CPLEX / ours, K={k}",
-                  float(np.median(cplex_t) / np.median(ours_t)), "{:.1f}x")
+                  float(np.median(cplex_t) / np.median(ours_t)), "{:.0f}x")
             s.add(f"exact_K{k}_same_optimum", f"same optimum as CPLEX (within 1e-4), K={k}", float(all(agree)),
                   "{:.0f}")
         s.add(f"exact_K{k}_scip_median_s", f"exact K={k}: SCIP median s (limit {scip_limit:g} s)",
@@ -662,6 +634,95 @@ def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
     return s
 
 
+def _bench_node(s: Section, ccfg, quick: bool) -> None:
+    """One branch-and-bound node: the head-on's optimal facets less one (the parent), then that
+    facet added (the child), solved by our dual active set from the parent's working set, by DAQP
+    (C, warm-started from the same working set through its sense flags) and by OSQP on the sparse
+    layout (warm-started from the parent's solution), each the same QP."""
+    import daqp
+    import osqp
+
+    from fc.cmpc.controller import horizons_for
+    from fc.cmpc.qp import QpLayout
+    from fc.cmpc.solver import CmpcSolver, Problem
+
+    sv = CmpcSolver(ccfg, horizons_for("cmpc", ("constant-velocity",), ccfg))
+    sv.warm_up(1)
+    problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), tuple(_encounter(1)))
+    plan = sv.solve(problem)
+    tick, lay, node = sv.tick_qp(problem), sv.layout, sv.search.node
+    child = plan.facets
+    parent = child.copy()
+    path = np.stack([plan.horizons[h].x[1:, :3] - tick.origin for h in sv.obstacle_horizons])
+    parent.ravel()[int(np.argmin(tick.margins(path, child)))] = -1  # free the most binding step
+    node.solve(tick, parent)
+    warm = node.ws.working_set()
+    reps = 200 if quick else 1000
+
+    def timed(fn) -> float:
+        fn()
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            fn()
+        return (time.perf_counter() - t0) / reps * 1e3
+
+    ours_warm = timed(lambda: node.solve(tick, child, warm))
+    ours_cold = timed(lambda: node.solve(tick, child))
+    lo, hi = tick.bounds(child)
+    scale = lay.scale
+    big = 1e30
+    lo_d, hi_d = np.where(np.isfinite(lo), lo / scale, -big), np.where(np.isfinite(hi), hi / scale, big)
+    model = daqp.Model()
+    model.setup(lay.H, tick.f, np.ascontiguousarray(lay.A[lay.n:]), hi_d, lo_d, np.zeros(lay.m, np.intc))
+    sense = np.zeros(lay.m, np.intc)
+    W, sign, _ = warm
+    sense[W] = np.where(sign > 0, 1, 3)  # active; 2 = at the lower bound
+
+    def daqp_warm():
+        model.update(bupper=hi_d, blower=lo_d, sense=sense)
+        return model.solve()
+
+    daqp_ms = timed(daqp_warm)
+    same = abs(daqp_warm()[1] + tick.const - plan.cost) <= 1e-6 * plan.cost
+    sparse = QpLayout(sv.model, len(sv.horizons), ccfg.horizon_steps, sv.obstacle_horizons, 1,
+                      tuple(h.weight for h in sv.horizons), ccfg.state_weights, ccfg.input_weights)
+    q, _ = sparse.linear_cost(tick.x_ref, tick.u_ref)
+    slo, shi = sparse.l0.copy(), sparse.u0.copy()
+    sparse.dynamics_bounds(slo, shi, tick.x0)
+    sparse.state_upper(shi, 2, tick.floor)
+    plo, phi_ = slo.copy(), shi.copy()
+    sparse.obstacle_bounds(plo, phi_, parent, tick.rhs)
+    sparse.obstacle_bounds(slo, shi, child, tick.rhs)
+    bare = osqp.OSQP()
+    bare.setup(sparse.P, q, sparse.A, plo, phi_, eps_abs=1e-5, eps_rel=1e-5, max_iter=20000, polishing=False,
+               verbose=False, rho=ccfg.osqp_rho, adaptive_rho_tolerance=ccfg.osqp_rho_tolerance)
+    res = bare.solve(raise_error=False)
+    zx, zy = res.x.copy(), res.y.copy()
+
+    def osqp_warm():
+        bare.update(l=slo, u=shi)
+        bare.update_settings(rho=ccfg.osqp_rho)
+        bare.warm_start(x=zx, y=zy)
+        return bare.solve(raise_error=False)
+
+    osqp_ms = timed(osqp_warm)
+    s.add("node_ours_ms", "one node (child of the head-on's optimum): ours from the parent's working set, ms",
+          ours_warm, "{:.4f}")
+    s.add("node_ours_cold_ms", "  ... ours from an empty working set, ms", ours_cold, "{:.4f}")
+    s.add("node_daqp_ms", "  ... DAQP from the same working set (update + solve), ms"
+          + ("" if same else " -- a DIFFERENT optimum"), daqp_ms, "{:.4f}")
+    s.add("node_osqp_ms", "  ... OSQP, sparse layout, warm from the parent's solution (eps 1e-5), ms", osqp_ms,
+          "{:.4f}")
+    s.add("node_ratio_daqp", "ratio: DAQP / ours", daqp_ms / ours_warm, "{:.1f}x")
+    s.add("node_ratio_osqp", "ratio: OSQP / ours", osqp_ms / ours_warm, "{:.0f}x")
+
+
+def bench_exact(cfg: VehicleConfig, quick: bool) -> Section:
+    from ground.bench_solver import bench_exact_loop
+
+    return bench_exact_loop(cfg, quick)
+
+
 def _s(v) -> str:
     return "never" if v is None else f"{v:.2f}"
 
@@ -681,6 +742,7 @@ SECTIONS: dict[str, Callable[[VehicleConfig, bool], Section]] = {
     "physics": bench_physics,
     "sitl": bench_sitl,
     "cmpc": bench_cmpc,
+    "exact-loop": bench_exact,
     "gamma": bench_gamma,
     "traffic": bench_traffic,
     "fc": bench_fc,

@@ -25,7 +25,8 @@ def _add_bench(sub) -> None:
     p.add_argument("--quick", action="store_true", help="shorter runs (for a smoke check)")
     p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
     p.add_argument("--only", metavar="SECTION", action="append",
-                   help="run only this section (repeatable): physics, sitl, cmpc, gamma, traffic, fc, scenario")
+                   help="run only this section (repeatable): physics, sitl, cmpc, exact-loop, gamma, traffic, fc, "
+                        "scenario, monitor")
     p.set_defaults(func=_bench)
 
 
@@ -34,6 +35,11 @@ def _bench(args) -> int:
     from ground.signals import unwind_on_sigterm
 
     unwind_on_sigterm()  # its sections start processes: they are stopped on the way out
+    unknown = sorted(set(args.only or ()) - set(bench.SECTIONS))
+    if unknown:
+        print(f"cmpc bench: --only {unknown[0]}: no such section (one of {', '.join(bench.SECTIONS)})",
+              file=sys.stderr)
+        return 2
     bench.run(args.only, args.quick, args.json)
     return 0
 
@@ -99,10 +105,10 @@ def _add_model(sub) -> None:
 
 
 def _model(args) -> int:
+    from fc.cmpc.condensed import reachability_margin
     from fc.cmpc.config import load_cmpc_config
     from fc.cmpc.instance import model_json
     from fc.cmpc.model import build_model
-    from fc.cmpc.solver import reachability_margin
 
     cfg = load_cmpc_config(args.config)
     model = build_model(cfg)
@@ -118,7 +124,8 @@ def _add_solve(sub) -> None:
                     "config: {overrides}}. Prints the plan as JSON; exit 2 on a bad instance.")
     p.add_argument("instance", metavar="INSTANCE.json", help="the instance file ('-' for standard input)")
     p.add_argument("--mode", choices=("fast", "exact"), default="fast",
-                   help="fast: the 10 Hz loop's solve; exact: branch and bound to the certified optimum")
+                   help="exact: branch and bound to the certified optimum; fast: the same search cut at "
+                        "fast_max_nodes QPs (its proven gap reported)")
     p.add_argument("--config", metavar="FILE", help="controller TOML (default: configs/cmpc.toml)")
     p.set_defaults(func=_solve)
 
@@ -140,7 +147,7 @@ def _solve(args) -> int:
     except InstanceError as e:
         print(f"cmpc solve: {args.instance}: {e}", file=sys.stderr)
         return 2
-    plan = solver.solve_fast(problem) if args.mode == "fast" else solver.solve_exact(problem)
+    plan = solver.solve(problem, solver=args.mode)
     print(json.dumps(plan_json(plan)))
     return 0
 

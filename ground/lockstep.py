@@ -8,8 +8,7 @@ before t = 0, as `cmpc traffic --start-at` does), and the control tick of
 MAVSDK would send it (3-2-1 Euler -> quaternion, thrust rescaled by MPC_THR_HOVER).
 
 Deterministic: time is the simulated clock, and nothing depends on the machine's speed (no
-solve deadline, and the fast solve's wall-time budget is lifted; both are safety nets of the real
-process that a healthy run never needs).
+solve deadline and no wall-time budget for the search: the exact solver certifies every tick).
 """
 
 from __future__ import annotations
@@ -34,7 +33,6 @@ from sitl.vehicle import Vehicle
 
 NS = "lockstep"
 CONTROL_PERIOD_S = 0.1
-MAX_BUDGET_MS = 10_000.0
 
 
 @dataclass
@@ -50,17 +48,19 @@ class FastRun:
 
 def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | None = None,
              cmpc_cfg: CmpcConfig | None = None, origin: Origin | None = None, seed: int = 0,
-             progress=None) -> FastRun:
-    """Fly ``scn`` with ``variant`` in lockstep; ``progress(fraction)`` is called now and then."""
+             solver: str | None = None, progress=None, on_tick=None) -> FastRun:
+    """Fly ``scn`` with ``variant`` in lockstep; ``progress(fraction)`` is called now and then,
+    ``on_tick(tick)`` with every controller tick (:class:`fc.core.Tick`). ``solver``: ``exact`` or
+    ``fast`` (default: the configuration's)."""
     vcfg = vehicle_cfg or load_vehicle_config()
     if seed:
         vcfg = dataclasses.replace(vcfg, noise=dataclasses.replace(vcfg.noise, seed=vcfg.noise.seed + seed))
-    cfg = dataclasses.replace(cmpc_cfg or load_cmpc_config(), fast_time_budget_ms=MAX_BUDGET_MS)
+    cfg = cmpc_cfg or load_cmpc_config()
     origin = origin or Origin.load()
     vehicle = Vehicle(vcfg, scn.start_ned_m, airborne=True)
     vehicle.warm_up()
     autopilot = Autopilot(vehicle)
-    core = ControlCore(cfg, variant.controller, (variant.contingency,), deadline_ms=None)
+    core = ControlCore(cfg, variant.controller, (variant.contingency,), deadline_ms=None, solver=solver)
     tracks = TrackTable(origin, own_id=OWN_ID)
     aircraft = scn.aircraft()
     core.controller.warm_up(len(aircraft))  # the workspaces this encounter can use
@@ -101,6 +101,8 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
             tick = core.tick(np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad[:2]]), goal,
                              tracks.snapshot(t_us), at_us=t_us)
             command(t_us, tick.u)
+            if on_tick is not None:
+                on_tick(tick)
             targets[OWN_ID] = tick.x0[:3].copy()  # our broadcast, for pursuers
         if k >= 0:
             rec.add(t_s, vehicle.position, vehicle.velocity, goal, truth, tick, core.u_applied, autopilot.mode.name)
@@ -132,6 +134,8 @@ class _Recorder:
         self.ipos, self.ivel = np.zeros((capacity, m, 3)), np.zeros((capacity, m, 3))
         self.tick = np.zeros(capacity, bool)
         self.solve = np.full(capacity, math.nan)
+        self.gap = np.full(capacity, math.nan)
+        self.nodes = np.full(capacity, math.nan)
         self.status: list[str] = []
         self.fallback: list[str] = []
         self.mode: list[str] = []
@@ -143,7 +147,11 @@ class _Recorder:
             self.ipos[k, m], self.ivel[k, m] = p, v
         if tick is not None:
             self.tick[k] = True
-            self.solve[k] = tick.decision.plan.solve_ms
+            plan = tick.decision.plan
+            self.solve[k] = plan.solve_ms
+            self.nodes[k] = plan.nodes
+            if tick.decision.fallback is None and plan.gap is not None:
+                self.gap[k] = plan.gap
         self.status.append(tick.decision.plan.status if tick else "")
         self.fallback.append((tick.decision.fallback or "") if tick else "")
         self.mode.append(mode)
@@ -153,4 +161,4 @@ class _Recorder:
         n = self.n
         return Trajectory(self.t[:n], self.pos[:n], self.vel[:n], self.goal[:n], list(self.ids), self.radii,
                           self.ipos[:n], self.ivel[:n], self.tick[:n], self.u[:n], self.solve[:n],
-                          self.status[:n], self.fallback[:n], self.mode[:n])
+                          self.status[:n], self.fallback[:n], self.mode[:n], self.gap[:n], self.nodes[:n])

@@ -34,6 +34,23 @@ class Trajectory:
     status: list[str]              # (T,) the plan's status ("" where it did not tick)
     fallback: list[str]            # (T,) the fallback taken ("" for none)
     mode: list[str]                # (T,) the vehicle's flight mode
+    gap: np.ndarray | None = None    # (T,) the flown plan's proven optimality gap; NaN without one
+    nodes: np.ndarray | None = None  # (T,) QPs its search solved; NaN where it did not tick
+
+    def __post_init__(self) -> None:
+        if self.gap is None:
+            self.gap = np.full(len(self.t_s), math.nan)
+        if self.nodes is None:
+            self.nodes = np.full(len(self.t_s), math.nan)
+
+    def rows(self, keep: np.ndarray) -> Trajectory:
+        """The samples where ``keep`` (a boolean mask) holds."""
+        idx = np.flatnonzero(keep)
+        return Trajectory(self.t_s[keep], self.own_pos[keep], self.own_vel[keep], self.goal[keep], self.intruder_ids,
+                          self.intruder_radius_m, self.intruder_pos[keep], self.intruder_vel[keep], self.tick[keep],
+                          self.u[keep], self.solve_ms[keep], [self.status[i] for i in idx],
+                          [self.fallback[i] for i in idx], [self.mode[i] for i in idx], self.gap[keep],
+                          self.nodes[keep])
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -45,7 +62,7 @@ class Trajectory:
     def write_csv(self, path: Path) -> None:
         head = ["t_s", *(f"own_{a}_m" for a in AXES), *(f"own_v{a}_m_s" for a in AXES),
                 *(f"goal_{a}_m" for a in AXES), "tick", "roll_cmd_rad", "pitch_cmd_rad", "thrust", "solve_ms",
-                "status", "fallback", "mode"]
+                "status", "fallback", "mode", "gap", "nodes"]
         for i in self.intruder_ids:
             head += [*(f"{i}_{a}_m" for a in AXES), *(f"{i}_v{a}_m_s" for a in AXES)]
         with open(path, "w", newline="") as f:
@@ -54,7 +71,9 @@ class Trajectory:
             for k in range(len(self)):
                 row = [f"{self.t_s[k]:.4f}", *_fmt(self.own_pos[k]), *_fmt(self.own_vel[k]), *_fmt(self.goal[k]),
                        int(self.tick[k]), *_fmt(self.u[k], 5), "" if math.isnan(self.solve_ms[k]) else
-                       f"{self.solve_ms[k]:.3f}", self.status[k], self.fallback[k], self.mode[k]]
+                       f"{self.solve_ms[k]:.3f}", self.status[k], self.fallback[k], self.mode[k],
+                       "" if math.isnan(self.gap[k]) else f"{self.gap[k]:.3e}",
+                       "" if math.isnan(self.nodes[k]) else str(int(self.nodes[k]))]
                 for m in range(len(self.intruder_ids)):
                     row += [*_fmt(self.intruder_pos[k, m]), *_fmt(self.intruder_vel[k, m])]
                 w.writerow(row)
@@ -79,7 +98,9 @@ class Trajectory:
                    col([f"goal_{a}_m" for a in AXES]), ids, np.array([radii[i] for i in ids]),
                    per_intruder(lambda a: f"{a}_m"), per_intruder(lambda a: f"v{a}_m_s"),
                    col(["tick"])[:, 0] > 0, col(["roll_cmd_rad", "pitch_cmd_rad", "thrust"]), col(["solve_ms"])[:, 0],
-                   [r["status"] for r in rows], [r["fallback"] for r in rows], [r["mode"] for r in rows])
+                   [r["status"] for r in rows], [r["fallback"] for r in rows], [r["mode"] for r in rows],
+                   col(["gap"])[:, 0] if rows and "gap" in rows[0] else None,
+                   col(["nodes"])[:, 0] if rows and "nodes" in rows[0] else None)
 
 
 def _fmt(v, digits: int = 4) -> list[str]:
@@ -109,8 +130,12 @@ def goal_held_since(traj: Trajectory, tolerance_m: float = GOAL_TOLERANCE_M) -> 
     return float(traj.t_s[out[-1] + 1]) if out.size else float(traj.t_s[0])
 
 
-def compute(traj: Trajectory, own_radius_m: float, *, scenario: str, controller: str, mode: str) -> dict:
-    """metrics.json: the keys of DESIGN.md section 7, then a few more (after ``duration_s``)."""
+def compute(traj: Trajectory, own_radius_m: float, *, scenario: str, controller: str, mode: str,
+            solver: str | None = None) -> dict:
+    """metrics.json: the keys of DESIGN.md section 7, then a few more (after ``duration_s``).
+
+    ``gap_p50``/``gap_max``: over the ticks that flew a plan of their own (not a fallback);
+    ``certified_fraction``: the share of all ticks whose plan was certified optimal."""
     sep = traj.separations()
     combined = own_radius_m + traj.intruder_radius_m
     known = ~np.isnan(sep)
@@ -121,6 +146,9 @@ def compute(traj: Trajectory, own_radius_m: float, *, scenario: str, controller:
     steps = np.linalg.norm(np.diff(traj.own_pos, axis=0), axis=1)
     speed = np.linalg.norm(traj.own_vel, axis=1)
     late = traj.t_s >= traj.t_s[-1] / 2 if len(traj) else np.zeros(0, bool)
+    ticks = np.flatnonzero(traj.tick)
+    gaps = traj.gap[ticks][~np.isnan(traj.gap[ticks])]
+    nodes = traj.nodes[ticks][~np.isnan(traj.nodes[ticks])]
     return {
         "scenario": scenario,
         "controller": controller,
@@ -135,6 +163,11 @@ def compute(traj: Trajectory, own_radius_m: float, *, scenario: str, controller:
         "solve_ms_p99": float(np.percentile(solve, 99)) if solve.size else None,
         "fallbacks": int(sum(1 for k in np.flatnonzero(traj.tick) if traj.fallback[k])),
         "duration_s": float(traj.t_s[-1] - traj.t_s[0]) if len(traj) else 0.0,
+        "solver": solver,
+        "gap_p50": float(np.percentile(gaps, 50)) if gaps.size else None,
+        "gap_max": float(gaps.max()) if gaps.size else None,
+        "certified_fraction": float(np.mean([traj.status[k] == "optimal" for k in ticks])) if ticks.size else None,
+        "nodes_p99": float(np.percentile(nodes, 99)) if nodes.size else None,
         # beyond the contract
         "min_clearance_m": float(np.nanmin(sep - combined[None, :])) if known.any() else None,
         "ticks": int(traj.tick.sum()),

@@ -40,18 +40,19 @@ class _Data:
 
 def _data(solver, problem) -> _Data:
     cfg, m = solver.cfg, solver.model
-    prep = solver.prepare(problem)
+    tick = solver.tick_qp(problem)
     obstacles = []
     for h in range(len(solver.horizons)):
         if h in solver.obstacle_horizons:
             k = solver.obstacle_horizons.index(h)
-            obstacles.append([(prep.predictions[k, j] + prep.origin, prep.radii[j])  # NED, as x0
+            obstacles.append([(tick.predictions[k, j] + tick.origin, tick.radii[j])  # NED, as x0
                               for j in range(len(problem.intruders))])
         else:
             obstacles.append([])
     box = lambda v, s: np.where(np.isfinite(v), v, s * POS_BOX_M)  # noqa: E731
     return _Data(cfg.horizon_steps, m.A, m.B, m.c, problem.x0, box(m.x_min, -1), box(m.state_max(problem.x0), 1),
-                 m.u_min, m.u_max, np.array(cfg.state_weights), np.array(cfg.input_weights), prep.x_ref, prep.u_ref,
+                 m.u_min, m.u_max, np.array(cfg.state_weights), np.array(cfg.input_weights),
+                 m.x_ref(problem.goal_ned_m), m.u_hover,
                  [h.weight for h in solver.horizons], obstacles)
 
 

@@ -216,7 +216,8 @@ class Monitor:
             traffic.append(row)
         alerts.sort(key=lambda a: (-LEVELS.index(a["level"]), a["distance_m"]))
         plan_rows = [{"id": pid, "age_s": round(now - rx, 3), "status": p.status, "fallback": p.fallback,
-                      "solve_ms": round(p.solve_ms, 2), "goal_ned_m": list(p.goal_ned_m),
+                      "solve_ms": round(p.solve_ms, 2), "solver": p.solver, "gap": p.gap, "nodes": p.nodes,
+                      "goal_ned_m": list(p.goal_ned_m),
                       "nearest_intruder_m": p.nearest_intruder_m,
                       "horizons": [{"name": n, "pos_ned_m": [_r(x) for x in _thin(pts)]} for n, pts in p.horizons]}
                      for pid, (p, rx) in sorted(plans.items())]

@@ -19,6 +19,7 @@ from pathlib import Path
 from fc.cmpc.config import load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS
+from fc.cmpc.solver import SOLVERS
 from ground import figures, metrics
 from ground import scenario as scenarios
 from ground.scenario import Scenario, ScenarioError, Variant
@@ -28,7 +29,7 @@ log = logging.getLogger("cmpc.scenario")
 TABLE_KEYS = (("collided", "collided"), ("min_separation_m", "min sep. m"), ("time_to_goal_s", "to goal s"),
               ("mean_goal_deviation_m", "mean dev. m"), ("max_goal_deviation_m", "max dev. m"),
               ("path_length_m", "path m"), ("solve_ms_p50", "solve p50 ms"), ("solve_ms_p99", "solve p99 ms"),
-              ("fallbacks", "fallbacks"))
+              ("certified_fraction", "certified"), ("fallbacks", "fallbacks"))
 SETTLED_SPEED_M_S = 0.05  # "stationary": mean speed over the second half of the run below this
 LOOPING_SPEED_M_S = 0.1   # "loops": faster than this over the second half, and twice the other's
 
@@ -65,31 +66,33 @@ class Progress:
 
 
 def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0, progress=None,
-            monitor_http: tuple[str, int] | None = None) -> dict:
+            monitor_http: tuple[str, int] | None = None, solver: str | None = None) -> dict:
     """Fly one run and write its outputs; returns the metrics."""
     out.mkdir(parents=True, exist_ok=True)
     cfg = load_cmpc_config()
+    solver = solver or cfg.solver
     extra = {}
     if mode == "fast":
         from ground.lockstep import run_fast
 
-        run = run_fast(scn, variant, cmpc_cfg=cfg, seed=seed, progress=progress)
+        run = run_fast(scn, variant, cmpc_cfg=cfg, seed=seed, solver=solver, progress=progress)
         traj = run.trajectory
         extra = {"real_time_factor": run.real_time_factor, "seed": seed}
     else:
         from ground.stack import run_sitl
 
-        run = run_sitl(scn, variant, out, progress=progress, monitor_http=monitor_http)
+        run = run_sitl(scn, variant, out, progress=progress, monitor_http=monitor_http, solver=solver)
         traj = run.trajectory
         extra = {"tlog": run.tlog.name, "start_skew_s": run.start_skew_s, "max_tick_gap_s": run.max_tick_gap_s,
                  "max_telemetry_age_s": run.max_telemetry_age_s, "starved": run.starved}
-    m = metrics.compute(traj, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode=mode)
+    m = metrics.compute(traj, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode=mode,
+                        solver=solver)
     m.update(label=variant.label, **extra)
     traj.write_csv(out / "trajectory.csv")
     figures.trajectory_png(out / "trajectory.png", traj, scn.base_ned_m, f"{scn.title}: {variant.label} ({mode})",
                            scn.figure_window_s)
     (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n")
-    (out / "report.md").write_text(f"# {scn.title} ({scn.paper}): {variant.label}, mode `{mode}`\n\n"
+    (out / "report.md").write_text(f"# {scn.title} ({scn.paper}): {variant.label}, mode `{mode}`, solver `{solver}`\n\n"
                                    + table([m]) + "\n\n![trajectory](trajectory.png)\n")
     return m
 
@@ -139,7 +142,8 @@ def verdict(scn: Scenario, first: dict, second: dict) -> tuple[str, str]:
     return ("supported" if all(parts) else "partly supported" if any(parts) else "not supported"), why
 
 
-def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None) -> tuple[Path, list[dict]]:
+def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None,
+          solver: str | None = None) -> tuple[Path, list[dict]]:
     out.mkdir(parents=True, exist_ok=True)
     scns = [scenarios.load(n) for n in (names or [p.stem for p in scenarios.available()])]
     order = {"headon": 0, "headon-divert": 1, "hold-pass": 2, "hold-ballistic": 3, "hold-line": 4}
@@ -150,7 +154,7 @@ def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None) -
     t0 = time.monotonic()
     for k, (scn, variant) in enumerate(runs, 1):
         bar = Progress(f"[{k}/{len(runs)}] {scn.name} {variant.slug}")
-        m = run_one(scn, variant, mode, out / scn.name / variant.slug, seed, bar)
+        m = run_one(scn, variant, mode, out / scn.name / variant.slug, seed, bar, solver=solver)
         bar.done(f"min sep {_cell(m['min_separation_m'])} m, to goal {_cell(m['time_to_goal_s'])} s")
         rows.append(m)
     for scn in scns:
@@ -169,7 +173,7 @@ def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None) -
                         f"The figure shows the first {scn.figure_window_s:g} s; a dot every 0.1 s.\n")
     report = out / "report.md"
     report.write_text(
-        f"# The paper's experiments, mode `{mode}`\n\n"
+        f"# The paper's experiments, mode `{mode}`, solver `{rows[0]['solver'] if rows else solver}`\n\n"
         f"Every scenario of `configs/scenarios/` with each of the controllers it compares "
         f"(seed {seed}, {time.monotonic() - t0:.0f} s). Minimum separation is the centre distance; a "
         f"collision is a centre distance below the sum of the two radii. Time to goal: the first time "
@@ -207,6 +211,10 @@ def _common(p: argparse.ArgumentParser, default_out: str) -> None:
                    help="fast: lockstep in one process, faster than real time (default); sitl: the real processes")
     p.add_argument("--out", metavar="DIR", help=f"output directory (default {default_out})")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of noise and drops (fast mode; default 0)")
+    p.add_argument("--solver", choices=SOLVERS,
+                   help="exact: the certified optimum every tick, the paper's method (in fast mode without a "
+                        "time limit; over the processes the best found by each tick's budget, its gap said); "
+                        "fast: the same search cut at a fixed number of QPs (default: configs/cmpc.toml, exact)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -233,14 +241,14 @@ def main(args: argparse.Namespace) -> int:
             http = parse_http(args.monitor, "--monitor")
             print(f"dashboard: http://{http[0]}:{http[1]}/ (from when the vehicle is up)")
         bar = Progress(f"{scn.name} {variant.slug} ({args.mode})")
-        m = run_one(scn, variant, args.mode, out, args.seed, bar, http)
+        m = run_one(scn, variant, args.mode, out, args.seed, bar, http, args.solver)
         bar.done()
         print(table([m]))
         print(f"report: {out / 'report.md'} (metrics.json, trajectory.csv, trajectory.png"
               + (", flight.tlog, logs/" if args.mode == "sitl" else "") + ")")
         return 0
     out = Path(args.out or f"runs/paper-{args.mode}")
-    report, rows = paper(out, args.mode, args.seed, args.only)
+    report, rows = paper(out, args.mode, args.seed, args.only, args.solver)
     print(table(rows))
     print(f"report: {report}")
     return 0

@@ -159,9 +159,10 @@ class _TrafficRecorder:
 
 
 def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin | None = None,
-             progress=None, monitor_http: tuple[str, int] | None = None) -> SitlRun:
+             progress=None, monitor_http: tuple[str, int] | None = None, solver: str | None = None) -> SitlRun:
     """Fly ``scn`` over the real process stack; raises :class:`StackError` if any part fails.
-    ``monitor_http``: also serve the monitor's live dashboard there while it flies."""
+    ``monitor_http``: also serve the monitor's live dashboard there while it flies. ``solver``:
+    the controller's (exact or fast; default: the configuration's)."""
     origin = origin or Origin.load()
     logs = out_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -194,7 +195,8 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
             dashboard = _dashboard(gcs, bus, origin, monitor_http)
         procs.start("fc", "fc", "--mavlink", f"udpin://127.0.0.1:{off_to}", "--goal", start,
                     "--controller", variant.controller, "--contingency", variant.contingency, "--id", OWN_ID,
-                    "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg, "--log", str(fc_log))
+                    "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg, "--log", str(fc_log),
+                    *(("--solver", solver) if solver else ()))
         _wait(lambda: any(r["mode"] == "OFFBOARD" for r in _read_ticks(fc_log)), START_TIMEOUT_S,
               "cmpc fc to fly the vehicle in OFFBOARD", procs)
         # t = 0: a tick of the controller a few seconds ahead (its ticks are 0.1 s apart); the
@@ -317,13 +319,10 @@ def _trajectory(ticks: list[dict], reports: list, t0_us: int, radii: dict[str, f
     return Trajectory((t_us - t0_us) * 1e-6, arr("pos_ned_m"), arr("vel_ned_m_s"), np.tile(goal_ned_m, (n, 1)),
                       list(ids), np.array([radii[i] for i in ids]), ipos, ivel, np.ones(n, bool), arr("u0"),
                       np.array([r["solve_ms"] for r in ticks], float), [r["status"] for r in ticks],
-                      [r["fallback"] or "" for r in ticks], [r["mode"] for r in ticks])
+                      [r["fallback"] or "" for r in ticks], [r["mode"] for r in ticks],
+                      np.array([math.nan if r["fallback"] or r["gap"] is None else r["gap"] for r in ticks], float),
+                      np.array([r["nodes"] for r in ticks], float))
 
 
 def _cut(traj: Trajectory, end_s: float) -> Trajectory:
-    k = traj.t_s <= end_s
-    idx = np.flatnonzero(k)
-    return Trajectory(traj.t_s[k], traj.own_pos[k], traj.own_vel[k], traj.goal[k], traj.intruder_ids,
-                      traj.intruder_radius_m, traj.intruder_pos[k], traj.intruder_vel[k], traj.tick[k], traj.u[k],
-                      traj.solve_ms[k], [traj.status[i] for i in idx], [traj.fallback[i] for i in idx],
-                      [traj.mode[i] for i in idx])
+    return traj.rows(traj.t_s <= end_s)

@@ -193,10 +193,15 @@ def test_router_and_traffic_stop_cleanly_on_sigint():
     import signal
 
     ns = unique_ns()
+    raw = []
     with router() as (ep, rproc):
+        bus = listen(ep, ns, raw=raw)
         with process("traffic", "--id", "i1", "--behavior", "hold", "--at", "0,0,-10", "--zenoh-connect", ep,
                      "--ns", ns) as tproc:
-            time.sleep(2.0)
+            try:
+                wait_for(lambda: raw, 20, "a report (the traffic is up)")  # a slow start is not the test
+            finally:
+                bus.close()
             for p in (tproc, rproc):
                 t0 = time.monotonic()
                 p.send_signal(signal.SIGINT)

@@ -92,9 +92,13 @@ class CondensedLayout:
             e[NU:, start:start + (N - 1) * NU] = np.eye((N - 1) * NU)
             self.E.append(e)
             self.S.append(gamma @ e)
-        q_bar, r_bar = np.kron(np.eye(N), self.Q), np.kron(np.eye(N), self.R)
-        self.q_bar, self.r_bar = q_bar, r_bar
-        H = sum(2.0 * w * (s.T @ q_bar @ s + e.T @ r_bar @ e) for w, s, e in zip(self.weights, self.S, self.E))
+        q_bar, r_bar = np.tile(np.diag(self.Q), N), np.tile(np.diag(self.R), N)  # diagonals
+        H = sum(2.0 * w * (s.T @ (q_bar[:, None] * s) + e.T @ (r_bar[:, None] * e))
+                for w, s, e in zip(self.weights, self.S, self.E, strict=True))
+        # every horizon starts at x_0 and tracks the same reference: f = f_x dx - f_u u_bar
+        self._f_x = sum(2.0 * w * s.T * q_bar[None, :] for w, s in zip(self.weights, self.S, strict=True))
+        self._f_u = sum(2.0 * w * e.T * r_bar[None, :] for w, e in zip(self.weights, self.E, strict=True))
+        self._q_bar, self._r_bar = q_bar, r_bar
         H = 0.5 * (H + H.T)
         try:
             self._chol = sla.cho_factor(H, lower=True)
@@ -122,6 +126,12 @@ class CondensedLayout:
             rows = np.einsum("ad,tdn->tan", FACETS[:ROWS_PER_STEP], sp).reshape(N * ROWS_PER_STEP, self.n)
             a[self.row_obs + k * N * ROWS_PER_STEP:self.row_obs + (k + 1) * N * ROWS_PER_STEP] = rows
         self.A = a
+        # each state row's range over the input box (u_min <= v <= u_max), before the free response:
+        # a row whose whole range lies within its bounds cannot bind (tilt, with |tilt cmd| <= tilt max)
+        states = a[self.row_states:self.row_obs]
+        u_lo, u_hi = np.tile(model.u_min, self.n // NU), np.tile(model.u_max, self.n // NU)
+        self._state_reach = (np.minimum(states * u_lo, states * u_hi).sum(axis=1),
+                             np.maximum(states * u_lo, states * u_hi).sum(axis=1))
         hi_a = sla.cho_solve(self._chol, a.T).T                      # (m, n): rows of A H^-1
         gram = hi_a @ a.T
         self.scale = 1.0 / np.sqrt(np.diag(gram))                     # rows scaled to G_ii = 1
@@ -145,7 +155,8 @@ class CondensedLayout:
         return xs, us
 
     def tick(self, x0_rel: np.ndarray, x_ref_rel: np.ndarray, u_ref: np.ndarray, floor_rel: float,
-             predictions: np.ndarray, radii: np.ndarray) -> TickQp:
+             predictions: np.ndarray, radii: np.ndarray, origin: np.ndarray, r0: np.ndarray,
+             margin: np.ndarray) -> TickQp:
         """The QP of one tick, in the frame of the ownship (positions relative to it).
 
         Args:
@@ -154,16 +165,15 @@ class CondensedLayout:
             floor_rel: the highest down coordinate allowed (the floor), relative.
             predictions: (K_obs, n, N+1, 3) intruder positions along each obstacle horizon, relative.
             radii: (n, N+1) the whole right-hand side R_t of every intruder's L1 constraint.
+            origin: (3,) NED position of the frame's origin (the ownship at x_0).
+            r0, margin: (n,) each intruder's collision radius and the margin added to it.
         """
         N, m = self.N, self.model
         free = self.phi @ x0_rel + self.zeta
         dx = free - np.tile(x_ref_rel, N)
         u_bar = np.tile(u_ref, N)
-        f = np.zeros(self.n)
-        const = 0.0
-        for w, s, e in zip(self.weights, self.S, self.E):
-            f += 2.0 * w * (s.T @ (self.q_bar @ dx) - e.T @ (self.r_bar @ u_bar))
-            const += w * (dx @ self.q_bar @ dx + u_bar @ self.r_bar @ u_bar)
+        f = self._f_x @ dx - self._f_u @ u_bar
+        const = float(self.weights.sum() * (dx @ (self._q_bar * dx) + u_bar @ (self._r_bar * u_bar)))
         x_star = -sla.cho_solve(self._chol, f)
         lo = np.full(self.m, -np.inf)
         hi = np.full(self.m, np.inf)
@@ -177,6 +187,10 @@ class CondensedLayout:
             r = self.row_states + h * N * len(bs)
             lo[r:r + N * len(bs)] = (x_min[bs][None, :] - free_steps[:, bs]).ravel()
             hi[r:r + N * len(bs)] = (x_max[bs][None, :] - free_steps[:, bs]).ravel()
+        states = slice(self.row_states, self.row_obs)
+        cannot_bind = (self._state_reach[0] >= lo[states]) & (self._state_reach[1] <= hi[states])
+        lo[states] = np.where(cannot_bind, -np.inf, lo[states])
+        hi[states] = np.where(cannot_bind, np.inf, hi[states])
         k_obs = len(self.obstacle_horizons)
         n = predictions.shape[1]
         # rhs[k, j, t-1, f] = a_f . o_{k,j,t} + R_{j,t}, and what it asks of a_f . (S v)
@@ -184,9 +198,11 @@ class CondensedLayout:
         free_pos = free_steps[:, POS]
         rhs_v = rhs - np.einsum("td,fd->tf", free_pos, FACETS)[None, None]
         p_star = (self.spos @ x_star).reshape(k_obs, N, 3) + free_pos[None]
+        implied = implied_regions(predictions[:, :, 1:], radii[:, 1:])
         return TickQp(self, f, const, x_star, float(0.5 * f @ x_star), lo * self.scale, hi * self.scale,
                       (self.A @ x_star) * self.scale, predictions, radii, rhs, np.ascontiguousarray(rhs_v),
-                      np.ascontiguousarray(p_star.reshape(k_obs * N * 3)), x0_rel, n)
+                      np.ascontiguousarray(p_star.reshape(k_obs * N * 3)), x0_rel, n, x_ref_rel, u_ref, floor_rel,
+                      origin, r0, margin, implied)
 
 
 @dataclass(frozen=True)
@@ -213,6 +229,13 @@ class TickQp:
     p_star: np.ndarray       # (K_obs * N * 3,) obstacle-horizon positions at x*
     x0: np.ndarray           # (NX,) relative
     n_intruders: int
+    x_ref: np.ndarray        # (NX,) relative
+    u_ref: np.ndarray        # (NU,)
+    floor: float             # the highest down coordinate allowed, relative
+    origin: np.ndarray       # (3,) NED position of the frame's origin: the ownship at x_0
+    r0: np.ndarray           # (n,) collision radius (ownship + intruder)
+    margin: np.ndarray       # (n,) what the radii add to r0 gamma^t
+    implied: np.ndarray      # (K_obs, n, N) bool: the step's region lies inside another intruder's
 
     def cost(self, v: np.ndarray) -> float:
         lay = self.layout
@@ -263,6 +286,27 @@ def obstacle_bounds(base_lo, base_hi, scale, facets, rhs_v, row_obs, lo, hi):
                     lo[row] = max(lo[row], rhs_v[k, j, t, f] * scale[row])
                 else:
                     hi[row] = min(hi[row], -rhs_v[k, j, t, f] * scale[row])
+
+
+def implied_regions(centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """(K_obs, n, N) True where intruder j's region at step t lies inside another's, so that
+    keeping out of that one keeps out of it: ``|o_j - o_i|_1 + R_j <= R_i`` (of two equal regions,
+    the later one). Ballistic intruders all end at the ownship's position; their regions then
+    coincide, and branching on each of them would only repeat the same choice.
+
+    Args:
+        centres: (K_obs, n, N, 3) predicted positions; radii: (n, N).
+    """
+    k_obs, n, N, _ = centres.shape
+    out = np.zeros((k_obs, n, N), bool)
+    for j in range(n):
+        for i in range(n):
+            if i == j:
+                continue
+            apart = np.abs(centres[:, j] - centres[:, i]).sum(axis=-1)  # (K_obs, N)
+            slack = radii[i][None, :] - radii[j][None, :] - apart
+            out[:, j] |= (slack > 1e-12) | ((slack >= -1e-12) & (i < j))
+    return out
 
 
 def reachability_margin(model: LinearModel) -> float:

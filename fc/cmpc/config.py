@@ -50,16 +50,14 @@ class CmpcConfig:
     reachability_margin: bool = False
     max_intruders: int = 8
     # [solver]
-    fast_max_qps: int = 8
-    fast_refine_rounds: int = 4
-    fast_explore_every: int = 10
-    fast_time_budget_ms: float = 50.0
-    fast_max_iters: int = 1200
-    exact_time_limit_s: float = 30.0
+    solver: str = "exact"
     exact_gap: float = 1e-4
+    fast_max_nodes: int = 64
+    settle_rounds: int = 4
+    solve_budget_ms: float = 60.0
     eps_abs: float = 5e-4
     eps_rel: float = 5e-4
-    max_iter: int = 600
+    max_iter: int = 1200
     osqp_rho: float = 10.0
     osqp_rho_tolerance: float = 20.0
     ballistic_max_speed_m_s: float = 2.0
@@ -86,9 +84,8 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "cost": ("state_weights", "input_weights", "nominal_weight", "contingency_weight"),
     "obstacles": ("ownship_radius_m", "gamma", "gamma_time", "safety_margin_m", "clearance",
                   "reachability_margin", "max_intruders"),
-    "solver": ("fast_max_qps", "fast_refine_rounds", "fast_explore_every", "fast_time_budget_ms", "fast_max_iters",
-               "exact_time_limit_s", "exact_gap", "eps_abs", "eps_rel", "max_iter", "osqp_rho",
-               "osqp_rho_tolerance", "ballistic_max_speed_m_s"),
+    "solver": ("solver", "exact_gap", "fast_max_nodes", "settle_rounds", "solve_budget_ms", "eps_abs", "eps_rel",
+               "max_iter", "osqp_rho", "osqp_rho_tolerance", "ballistic_max_speed_m_s"),
 }
 
 # key -> (low, high) inclusive; None = unbounded on that side. Non-numeric keys are checked below.
@@ -99,13 +96,12 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "min_altitude_m": (-1e4, 1e5),
     "nominal_weight": (0.0, 1e6), "contingency_weight": (0.0, 1e6), "ownship_radius_m": (0.0, 100.0),
     "gamma": (1.0, 2.0), "safety_margin_m": (0.0, 100.0), "max_intruders": (1, 64),
-    "fast_max_qps": (1, 256), "fast_refine_rounds": (1, 10), "fast_explore_every": (1, 1000),
-    "fast_time_budget_ms": (0.1, 10_000.0), "fast_max_iters": (10, 1_000_000_000),
-    "exact_time_limit_s": (0.01, 3600.0), "exact_gap": (0.0, 1.0), "eps_abs": (1e-10, 1.0), "eps_rel": (1e-10, 1.0),
+    "exact_gap": (0.0, 1.0), "fast_max_nodes": (1, 1_000_000), "settle_rounds": (1, 20),
+    "solve_budget_ms": (1.0, 10_000.0), "eps_abs": (1e-10, 1.0), "eps_rel": (1e-10, 1.0),
     "max_iter": (10, 1_000_000), "osqp_rho": (1e-6, 1e6), "osqp_rho_tolerance": (1.0, 1e6),
     "ballistic_max_speed_m_s": (0.0, 100.0),
 }
-_CHOICES = {"gamma_time": ("seconds", "steps"), "clearance": ("euclidean", "l1")}
+_CHOICES = {"gamma_time": ("seconds", "steps"), "clearance": ("euclidean", "l1"), "solver": ("fast", "exact")}
 _VECTORS = {"state_weights": 8, "input_weights": 3}
 
 

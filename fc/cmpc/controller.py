@@ -7,11 +7,11 @@
   holding every intruder; all share x0 and u0 (the paper's CMPC; more than one contingency as its
   conclusion proposes).
 
-:class:`Controller` runs the fast solve each tick and never hands out an unchecked input: when a
-solve is infeasible it flies a recovery plan (the least intrusion into the avoidance regions over
-the horizon: out as fast as it can); failing that (or when the caller says the solve was late) it
-flies the previous plan's next contingency input, then a level hover command, and says which.
-No I/O; one clock: the step's wall-time budget (``fast_time_budget_ms``), after which no new QP starts.
+:class:`Controller` solves each tick (``exact`` or ``fast``, see :mod:`fc.cmpc.solver`) and never
+hands out an unchecked input: when no plan is found it flies a recovery plan (the least intrusion
+into the avoidance regions over the horizon: out as fast as it can); failing that (or when the
+caller says the solve was late) it flies the previous plan's next contingency input, then a level
+hover command, and says which. No I/O; the one clock is the caller's deadline for the step.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 from fc.cmpc.config import CmpcConfig
 from fc.cmpc.model import NU
 from fc.cmpc.predictors import PREDICTORS, Intruder
-from fc.cmpc.solver import CmpcSolver, HorizonSpec, Plan, Problem
+from fc.cmpc.solver import SOLVERS, CmpcSolver, HorizonSpec, Plan, Problem
 
 CONTROLLERS = ("none", "mpc", "cmpc")
 
@@ -63,19 +63,22 @@ class Controller:
         cfg: controller configuration.
         controller: ``none``, ``mpc`` or ``cmpc``.
         contingencies: hypotheses, e.g. ``("constant-velocity",)`` or ``("ballistic",)``.
+        solver: ``exact`` or ``fast`` (default: the configuration's ``solver``).
     """
 
     def __init__(self, cfg: CmpcConfig, controller: str = "cmpc",
-                 contingencies: tuple[str, ...] = ("constant-velocity",)):
+                 contingencies: tuple[str, ...] = ("constant-velocity",), solver: str | None = None):
+        solver = cfg.solver if solver is None else solver
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         self.cfg = cfg
         self.name = controller
+        self.solver_name = solver
         self.solver = CmpcSolver(cfg, horizons_for(controller, tuple(contingencies), cfg))
         self.model = self.solver.model
         self.fallbacks = 0
         self._previous: Plan | None = None  # the last plan that was found
         self._since_previous = 0            # ticks since that plan was made
-        self._since_goal = 0                # ticks since the goal last changed
-        self._goal: np.ndarray | None = None
         contingency = self.solver.obstacle_horizons
         self._contingency = contingency[0] if contingency else 0
 
@@ -84,31 +87,16 @@ class Controller:
         self.solver.warm_up(self.cfg.max_intruders if max_intruders is None else min(max_intruders,
                                                                                      self.cfg.max_intruders))
 
-    def step(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = ()) -> Decision:
+    def step(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = (),
+             deadline: float | None = None) -> Decision:
         """Plan from the measured state and decide the input. Intruders beyond ``max_intruders``
-        are dropped, farthest first."""
+        are dropped, farthest first. ``deadline`` (``time.perf_counter()`` time; None: none): the
+        exact search and the recovery start no new QP after it."""
         intruders = self._nearest(x0, intruders)
         problem = Problem(np.asarray(x0, float), np.asarray(goal_ned_m, float), intruders)
-        prev = self._previous
-        goal_changed = self._goal is None or not np.array_equal(self._goal, problem.goal_ned_m)
-        changed = prev is None or prev.intruder_ids != tuple(i.id for i in intruders) or goal_changed
-        # Every side when something changed; else one alternative every few ticks, counted from the
-        # last new goal, not from the process's start: `cmpc fc` holds for a while before it is sent
-        # on its way, and a task must be explored on the same ticks however long that was.
-        if goal_changed:
-            self._goal, self._since_goal = np.array(problem.goal_ned_m, float), 0
-        every = self.cfg.fast_explore_every
-        if changed or self._since_previous > 0:
-            explore: str | int = "all"
-        elif self._since_goal % every == 0:
-            explore = self._since_goal // every
-        else:
-            explore = "none"
-        self._since_goal += 1
-        # One time budget for the whole step (plan, then recovery): late inputs are worth little.
         t0 = time.perf_counter()
-        deadline = t0 + self.cfg.fast_time_budget_ms * 1e-3
-        plan = self.solver.solve_fast(problem, prev if self._since_previous == 0 else None, explore, deadline)
+        prev = self._previous if self._since_previous == 0 else None
+        plan = self.solver.solve(problem, prev, self.solver_name, deadline)
         if plan.found and self._valid(plan.u0):
             self._previous, self._since_previous = plan, 0
             return Decision(self._clip(plan.u0), plan, None)
@@ -145,7 +133,7 @@ class Controller:
     def _mark(self, plan: Plan | None, kind: str) -> Plan:
         if plan is None:
             m = self.model
-            return Plan("fallback", "fast", float("inf"), m.u_hover.copy(), 0.0, 0, None, np.zeros(8),
+            return Plan("fallback", self.solver_name, float("inf"), m.u_hover.copy(), 0.0, 0, None, np.zeros(8),
                         m.u_hover.copy(), [], fallback=kind)
         return replace(plan, status="fallback", fallback=kind)
 

@@ -52,6 +52,7 @@ class Workspace:
         self.tmp = np.zeros(cap)
         self.active = np.zeros(m, np.bool_)
         self.rows = np.zeros(m)  # every row's value a_i'x at the last point
+        self.live = np.zeros(m, np.int64)  # the rows with a finite bound
         self.n_active = 0
 
     def clear(self) -> None:
@@ -70,7 +71,7 @@ class Workspace:
         """(status, value - J*, iterations); see :func:`solve`."""
         status, n_active, value, iters = solve(G, d, lo, hi, self.W, self.sign, self.lam, self.n_active,
                                                self.L, self.D, self.lam_star, self.tmp, self.active,
-                                               self.rows, bound, max_iter)
+                                               self.rows, self.live, bound, max_iter)
         self.n_active = n_active
         return status, value, iters
 
@@ -144,7 +145,7 @@ def _solve_kkt(G, d, lo, hi, W, sign, k, L, D, out, tmp) -> None:
 
 
 @njit(cache=True)
-def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, rows, bound, max_iter):
+def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, rows, live, bound, max_iter):
     """Solve from the working set ``W[:n_active]`` (signs, multipliers: a dual feasible start).
 
     Entries whose bound is infinite, whose multiplier has the wrong sign or that depend on the
@@ -153,10 +154,14 @@ def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, row
     """
     m = d.shape[0]
     cap = D.shape[0]
+    n_live = 0
     for i in range(m):
         active[i] = False
         if lo[i] > hi[i] + PRIMAL_TOL:
             return INFEASIBLE, 0, 0.0, 0
+        if lo[i] > -np.inf or hi[i] < np.inf:  # only these can be violated
+            live[n_live] = i
+            n_live += 1
     k = 0
     for r in range(n_active):  # rebuild the factorization of the warm start
         i = W[r]
@@ -196,15 +201,18 @@ def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, row
                 return PRUNED, k, value, it + 1
             if value > DIVERGED:
                 return INFEASIBLE, k, value, it + 1
-            for i in range(m):  # every row's value at the working set's point: d - G_:W lam
+            for q in range(n_live):  # every live row's value at the working set's point: d - G_:W lam
+                i = live[q]
                 rows[i] = d[i]
             for r in range(k):
                 gr = G[W[r]]
                 lr = lam[r]
-                for i in range(m):
+                for q in range(n_live):
+                    i = live[q]
                     rows[i] -= gr[i] * lr
             worst, add, add_sign = PRIMAL_TOL, -1, 0
-            for i in range(m):  # the most violated row
+            for q in range(n_live):  # the most violated row
+                i = live[q]
                 if active[i]:
                     continue
                 lo_i, hi_i = lo[i], hi[i]

@@ -1,4 +1,8 @@
-"""The CMPC quadratic program: layout built once, data updated in place, one OSQP workspace.
+"""The CMPC as a sparse QP over states and inputs, on OSQP: the recovery's QP (:mod:`fc.cmpc.recovery`).
+
+The search solves the condensed QP (:mod:`fc.cmpc.condensed`); this layout keeps the states as
+variables, which the recovery's softened obstacle rows need (a slack per step). Built once, data
+updated in place, one OSQP workspace.
 
 Variables ``z`` = [u_0 | for each horizon h: x_{h,1..N}, u_{h,1..N-1}]: every horizon starts at
 the measured x_0 (a constant, never a variable, so never bounded) and shares the first input u_0
@@ -23,7 +27,6 @@ Cost: sum_h w_h [ sum_{t=1..N} |x_{h,t} - x_ref|_Q^2 + sum_{t=0..N-1} |u_{h,t} -
 
 from __future__ import annotations
 
-import itertools
 import time
 from dataclasses import dataclass
 
@@ -32,24 +35,13 @@ import osqp
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from fc.cmpc.condensed import FACET_IS_LOWER, FACET_ROW, FACETS, ROWS_PER_STEP
 from fc.cmpc.model import NU, NX, LinearModel
 
 ACCEPT_RESIDUAL = 1e-3  # an unconverged iterate is usable if no constraint is off by more than this
 POLISH_DELTA = 1e-9     # the polish's KKT regularization (quasi-definite, as OSQP's) ...
 POLISH_REFINE = 3       # ... and its iterative refinement steps on the exact system
 POLISH_RESIDUAL = 1e-6  # a polished solution must meet every row within this (else the guess was wrong)
-FACETS = np.array(list(itertools.product((1.0, -1.0), repeat=3)))  # 8 sign vectors, NED order
-N_FACETS = len(FACETS)
-ROWS_PER_STEP = N_FACETS // 2       # facet f and facet 7 - f (= -a_f) share row min(f, 7 - f)
-FACET_ROW = np.minimum(np.arange(N_FACETS), N_FACETS - 1 - np.arange(N_FACETS))
-FACET_IS_LOWER = np.arange(N_FACETS) < ROWS_PER_STEP  # a_f . p >= rhs; else -a_f . p <= -rhs
-
-
-def facet_of(offset: np.ndarray) -> np.ndarray:
-    """Index of the facet whose half-space contains ``offset`` deepest (sign pattern; 0 -> +1).
-    Works on (..., 3) arrays."""
-    signs = offset < 0  # True where the facet's sign is -1
-    return (signs[..., 0] * 4 + signs[..., 1] * 2 + signs[..., 2]).astype(int)
 
 
 @dataclass(frozen=True)
@@ -118,47 +110,6 @@ class QpLayout:
         """First of the 4 rows of intruder slot j at step t (1..N) in the k-th obstacle horizon."""
         return self.row_obs + (((k * self.n_intruders + j) * self.N + (t - 1)) * ROWS_PER_STEP)
 
-    def trajectories(self, z: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """States (K, N+1, NX) including x0, and inputs (K, N, NU), from a solution vector."""
-        xs = np.empty((self.K, self.N + 1, NX))
-        us = np.empty((self.K, self.N, NU))
-        for h in range(self.K):
-            xs[h, 0] = x0
-            s = self.x_index(h, 1)
-            xs[h, 1:] = z[s:s + self.N * NX].reshape(self.N, NX)
-            us[h, 0] = z[0:NU]
-            if self.N > 1:
-                s = self.u_index(h, 1)
-                us[h, 1:] = z[s:s + (self.N - 1) * NU].reshape(self.N - 1, NU)
-        return xs, us
-
-    def translated(self, z: np.ndarray, offset: np.ndarray) -> np.ndarray:
-        """A copy of ``z`` with ``offset`` (3,) added to every planned position."""
-        out = z.copy()
-        for h in range(self.K):
-            s = self.x_index(h, 1)
-            out[s:s + self.N * NX].reshape(self.N, NX)[:, 0:3] += offset
-        return out
-
-    def shift(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A solution (primal ``z``, dual ``y``) as the next tick's warm start: the plan moved one
-        step ahead in time (the last step repeated), the duals as they were. Shifting the duals as
-        well made a worse start: on the same sequences of QPs, 30-45 % more OSQP iterations in the
-        hold scenarios (10-20 % fewer in a head-on)."""
-        K, N = self.K, self.N
-        zs = z.copy()
-
-        def roll(vec, start, shape):
-            block = vec[start:start + int(np.prod(shape))].reshape(shape)
-            block[..., :-1, :] = block[..., 1:, :].copy()
-
-        for h in range(K):
-            roll(zs, self.x_index(h, 1), (N, NX))
-            if N > 1:
-                zs[0:NU] = z[self.u_index(0, 1):self.u_index(0, 1) + NU]
-                roll(zs, self.u_index(h, 1), (N - 1, NU))
-        return zs, y.copy()
-
     # --- constant matrices ------------------------------------------------------------------
 
     def _build_p(self) -> sp.csc_matrix:
@@ -225,30 +176,6 @@ class QpLayout:
         nb = len(self._x_bounded)
         j = int(np.flatnonzero(self._x_bounded == i)[0])
         hi[self.row_xb + j:self.row_obs:nb] = value
-
-    def position_curvature(self) -> np.ndarray | None:
-        """(K, N, 3, 3): the position blocks of M = Z (Z' P Z)^-1 Z', the inverse Hessian on the
-        dynamics' null space. Adding one violated row a . p_{h,t} >= b (violated by d at a node's
-        optimum) raises that node's QP value by at least d^2 / (2 a' M a): a free lower bound for
-        branching. None when the cost is not strictly convex in the inputs."""
-        if hasattr(self, "_curv"):
-            return self._curv
-        n_dyn = self.K * self.N * NX
-        e = self.A[self.row_dyn:self.row_dyn + n_dyn]
-        kkt = sp.bmat([[self.P, e.T], [e, None]]).tocsc()
-        cols = np.array([self.x_index(h, t) + i for h in range(self.K) for t in range(1, self.N + 1)
-                         for i in range(3)])
-        rhs = np.zeros((self.n_var + n_dyn, len(cols)))
-        rhs[cols, np.arange(len(cols))] = 1.0
-        try:
-            sol = spla.splu(kkt).solve(rhs)
-        except RuntimeError:  # singular: some input has no cost
-            self._curv = None
-            return None
-        m = sol[cols].reshape(self.K, self.N, 3, self.K, self.N, 3)
-        idx = np.arange(self.K)[:, None], np.arange(self.N)[None, :]
-        self._curv = m[idx[0], idx[1], :, idx[0], idx[1], :]  # (K, N, 3, 3) diagonal blocks
-        return self._curv
 
     # --- per-solve data ---------------------------------------------------------------------
 

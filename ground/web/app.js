@@ -129,6 +129,8 @@ function renderTraffic(snap) {
 function renderPlans(snap) {
   $("plan-table").tBodies[0].replaceChildren(...snap.plans.map((p) => row([
     ["id", p.id], ["status", p.status], ["fallback", p.fallback || ""], ["solve", `${fmt(p.solve_ms, 1)} ms`],
+    ["solver", p.solver || ""], ["gap", p.gap === null || p.gap === undefined ? "-" : p.gap.toExponential(1)],
+    ["nodes", p.nodes === null || p.nodes === undefined ? "-" : String(p.nodes)],
     ["goal", p.goal_ned_m.map((x) => fmt(x, 1)).join(", ")], ["age", `${fmt(p.age_s, 1)} s`],
   ], { "data-id": p.id })));
 }
