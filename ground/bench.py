@@ -182,13 +182,15 @@ def _encounter(n_intruders: int) -> list:
 
 
 def _closed_loop_solve_times(controller, n_intruders: int, ticks: int) -> tuple[np.ndarray, int]:
-    """Solve times (ms) of the fast mode along a closed-loop encounter on the controller's own model."""
+    """Solve times (ms) along a closed-loop encounter on the controller's own model, each step with
+    the deadline `cmpc fc` gives it (the configuration's solve budget)."""
     m = controller.model
     x = np.zeros(8)
     intruders = _encounter(n_intruders)
     times = []
+    budget_s = controller.cfg.solve_budget_ms * 1e-3
     for _ in range(ticks):
-        d = controller.step(x, np.array([2.0, 2.0, 0.0]), tuple(intruders))
+        d = controller.step(x, np.array([2.0, 2.0, 0.0]), tuple(intruders), time.perf_counter() + budget_s)
         times.append(d.plan.solve_ms)
         x = m.step(x, d.u)
         intruders = [type(i)(i.id, i.pos_ned_m + 0.1 * i.vel_ned_m_s, i.vel_ned_m_s, i.radius_m, i.max_speed_m_s)

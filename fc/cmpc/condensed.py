@@ -106,7 +106,7 @@ class CondensedLayout:
             H = H + HESSIAN_RIDGE * max(float(np.max(np.diag(H))), 1.0) * np.eye(self.n)
             self._chol = sla.cho_factor(H, lower=True)
         self.H = H
-        # rows
+        self._h_inv = sla.cho_solve(self._chol, np.eye(self.n))        # rows
         self.bounded_states = np.nonzero(np.isfinite(model.x_min) | np.isfinite(model.x_max))[0]
         nb = len(self.bounded_states)
         self.row_states = self.n
@@ -151,7 +151,9 @@ class CondensedLayout:
         for h in range(self.K):
             xs[h, 0] = x0
             xs[h, 1:] = (self.S[h] @ v + free).reshape(self.N, NX)
-            us[h] = (self.E[h] @ v).reshape(self.N, NU)
+            us[h, 0] = v[0:NU]
+            start = self.input_index(h, 1)
+            us[h, 1:] = v[start:start + (self.N - 1) * NU].reshape(self.N - 1, NU)
         return xs, us
 
     def tick(self, x0_rel: np.ndarray, x_ref_rel: np.ndarray, u_ref: np.ndarray, floor_rel: float,
@@ -174,7 +176,7 @@ class CondensedLayout:
         u_bar = np.tile(u_ref, N)
         f = self._f_x @ dx - self._f_u @ u_bar
         const = float(self.weights.sum() * (dx @ (self._q_bar * dx) + u_bar @ (self._r_bar * u_bar)))
-        x_star = -sla.cho_solve(self._chol, f)
+        x_star = -(self._h_inv @ f)
         lo = np.full(self.m, -np.inf)
         hi = np.full(self.m, np.inf)
         lo[:self.n] = np.tile(m.u_min, self.n // NU)

@@ -137,20 +137,25 @@ def _solve_kkt(G, d, lo, hi, W, sign, k, L, D, out, tmp) -> None:
         for c in range(r):
             s -= L[r, c] * tmp[c]
         tmp[r] = s
-    for r in range(k - 1, -1, -1):
-        s = tmp[r] / D[r]
-        for c in range(r + 1, k):
-            s -= L[c, r] * out[c]
-        out[r] = s
+    for r in range(k):
+        tmp[r] /= D[r]
+    for c in range(k - 1, -1, -1):  # backward by rows of L (contiguous): out_c, then out of the rest
+        oc = tmp[c]
+        out[c] = oc
+        for r in range(c):
+            tmp[r] -= L[c, r] * oc
 
 
 @njit(cache=True)
-def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, rows, live, bound, max_iter):
+def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, rows, live, bound, max_iter,
+          factored=False):
     """Solve from the working set ``W[:n_active]`` (signs, multipliers: a dual feasible start).
 
     Entries whose bound is infinite, whose multiplier has the wrong sign or that depend on the
-    ones before them are dropped first. ``bound``: give up (PRUNED) once the value J - J* passes
-    it. Returns (status, n_active, J - J*, iterations); the working set is updated in place.
+    ones before them are dropped first. ``factored``: ``L`` and ``D`` already hold the
+    factorization of exactly this working set (the last solve's, its bounds since tightened).
+    ``bound``: give up (PRUNED) once the value J - J* passes it. Returns (status, n_active,
+    J - J*, iterations); the working set is updated in place.
     """
     m = d.shape[0]
     cap = D.shape[0]
@@ -163,7 +168,17 @@ def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, row
             live[n_live] = i
             n_live += 1
     k = 0
-    for r in range(n_active):  # rebuild the factorization of the warm start
+    if factored:  # W, L and D hold the factorization of this working set already (the parent's)
+        for r in range(n_active):
+            i = W[r]
+            if not np.isfinite(hi[i] if sign[r] > 0 else lo[i]):
+                factored = False
+                break
+    if factored:
+        for r in range(n_active):
+            active[W[r]] = True
+        k = n_active
+    for r in range(0 if factored else n_active):  # else rebuild the factorization of the warm start
         i = W[r]
         b = hi[i] if sign[r] > 0 else lo[i]
         if not np.isfinite(b) or sign[r] * lam[r] < 0.0 or active[i]:
@@ -201,14 +216,12 @@ def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, row
                 return PRUNED, k, value, it + 1
             if value > DIVERGED:
                 return INFEASIBLE, k, value, it + 1
-            for q in range(n_live):  # every live row's value at the working set's point: d - G_:W lam
-                i = live[q]
-                rows[i] = d[i]
+            for i in range(m):  # every row's value at the working set's point: d - G_:W lam (all
+                rows[i] = d[i]  # rows: contiguous, it vectorizes; only the live ones are read)
             for r in range(k):
                 gr = G[W[r]]
                 lr = lam[r]
-                for q in range(n_live):
-                    i = live[q]
+                for i in range(m):
                     rows[i] -= gr[i] * lr
             worst, add, add_sign = PRIMAL_TOL, -1, 0
             for q in range(n_live):  # the most violated row

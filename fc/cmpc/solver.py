@@ -233,10 +233,11 @@ class CmpcSolver:
         xs[..., POS] += tick.origin  # NED from here on
         x_ref = self.model.x_ref(problem.goal_ned_m)
         horizons = []
+        q, r = np.diag(lay.Q), np.diag(lay.R)
         for h, spec in enumerate(self.horizons):
             dx = xs[h, 1:] - x_ref
             du = us[h] - tick.u_ref
-            cost = float(np.einsum("ti,ij,tj->", dx, lay.Q, dx) + np.einsum("ti,ij,tj->", du, lay.R, du))
+            cost = float(((dx * dx) @ q).sum() + ((du * du) @ r).sum())
             horizons.append(HorizonPlan(spec.name, spec.weight, cost, xs[h], us[h]))
         for k, h in enumerate(self.obstacle_horizons):
             for j, intr in enumerate(problem.intruders[:tick.n_intruders]):

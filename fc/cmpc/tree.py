@@ -20,8 +20,8 @@ from fc.cmpc.condensed import obstacle_bounds
 
 DONE, PAUSED, FULL = 0, 1, 2
 # counts[...]: nodes solved, pushes so far (the heap's tie-break), heap size, nodes stored,
-# working sets stored, pool entries used, 1 once there is a plan
-NODES, SEQ, HEAP, STORED, SETS, POOL, HAS_PLAN = range(7)
+# working sets stored, pool entries used, 1 once there is a plan, dual active-set iterations
+NODES, SEQ, HEAP, STORED, SETS, POOL, HAS_PLAN, ITERS = range(8)
 # values[...]: the plan's cost, the lowest bound of a node that could not be solved reliably
 COST, UNRESOLVED = range(2)
 SHORTLIST = 8  # violated steps whose children get the tighter bound when choosing a branch
@@ -46,7 +46,7 @@ class Tree:
         self.facets = np.full(facet_shape, -1, np.int64)  # scratch: the node being solved
         self.best_facets = np.full(facet_shape, -1, np.int64)
         self.best_v = np.empty(n_vars)
-        self.counts = np.zeros(7, np.int64)
+        self.counts = np.zeros(8, np.int64)
         self.values = np.zeros(2)
 
     def start(self, cost: float, v, facets) -> None:
@@ -175,6 +175,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
     pos = np.empty(p_star.shape[0])
     z = np.empty(2 * cap_W)
     dive = -1  # until there is a plan, the best child of the last branching goes next (depth first)
+    held = -1  # the stored working set whose factorization the workspace still holds
     while counts[HEAP] > 0 or dive >= 0:
         if counts[NODES] >= stop_at:
             return PAUSED
@@ -204,11 +205,14 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
             for r in range(n_act):
                 W[r], sign[r], lam[r] = pool_W[s0 + r], pool_sign[s0 + r], pool_lam[s0 + r]
         rel = level - offset
-        status, k_act, value, _ = dualqp.solve(G, d, lo, hi, W, sign, lam, n_act, L, D, lam_star, tmp, active,
-                                               rows, live, rel, max_iter)
+        status, k_act, value, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, n_act, L, D, lam_star, tmp, active,
+                                                   rows, live, rel, max_iter, e >= 0 and e == held)
+        held = -1
+        counts[ITERS] += iters
         if status == dualqp.ITERATION_LIMIT and n_act > 0:  # once more from scratch
-            status, k_act, value, _ = dualqp.solve(G, d, lo, hi, W, sign, lam, 0, L, D, lam_star, tmp, active,
-                                                   rows, live, rel, max_iter)
+            status, k_act, value, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, 0, L, D, lam_star, tmp, active,
+                                                       rows, live, rel, max_iter)
+            counts[ITERS] += iters
         counts[NODES] += 1
         cost = value + offset
         if status == dualqp.ITERATION_LIMIT:
@@ -244,6 +248,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                     pool_W[s0 + r], pool_sign[s0 + r], pool_lam[s0 + r] = W[r], sign[r], lam[r]
                 counts[SETS] += 1
                 counts[POOL] += k_act
+                held = e
                 if round_every > 0 and e % round_every == 0 and counts[NODES] < stop_at:
                     # a plan nearby: every free step on the facet the node's path lies in
                     for kk in range(k_obs):
@@ -257,9 +262,11 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                                         + (1 if pos[b + 2] < o[2] else 0)
                                 rounded[kk, jj, tt] = f
                     obstacle_bounds(lo0, hi0, scale, rounded, rhs_v, row_obs, lo, hi)
-                    status2, k2, value2, _ = dualqp.solve(G, d, lo, hi, W, sign, lam, k_act, L, D, lam_star, tmp,
-                                                          active, rows, live, values[COST] - offset, max_iter)
+                    status2, k2, value2, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, k_act, L, D, lam_star,
+                                                              tmp, active, rows, live, values[COST] - offset, max_iter)
                     counts[NODES] += 1
+                    counts[ITERS] += iters
+                    held = -1
                     if status2 == dualqp.OPTIMAL and value2 + offset < values[COST]:
                         values[COST] = value2 + offset
                         counts[HAS_PLAN] = 1
@@ -303,11 +310,12 @@ def _row_step(G, W, sign, lam, k_act, L, D, row, z, out):
     for r in range(k_act):
         sq -= z[r] * z[r] / D[r]
     out[0] = max(sq, 1e-12)
-    for r in range(k_act - 1, -1, -1):  # w = L'^-1 D^-1 z, kept after z
-        acc = z[r] / D[r]
-        for c in range(r + 1, k_act):
-            acc -= L[c, r] * z[c + k_act]
-        z[r + k_act] = acc
+    for r in range(k_act):  # w = L'^-1 D^-1 z, kept after z (backward by rows of L: contiguous)
+        z[r + k_act] = z[r] / D[r]
+    for c in range(k_act - 1, -1, -1):
+        wc = z[c + k_act]
+        for r in range(c):
+            z[r + k_act] -= L[c, r] * wc
     for side in range(2):  # 0: a lower bound (lam_p moves down), 1: an upper bound (up)
         sigma = -1.0 if side == 0 else 1.0
         tb = np.inf
