@@ -619,20 +619,25 @@ def bench_scenario(cfg: VehicleConfig, quick: bool) -> Section:
         for k in range(1 if quick else 3):
             run = run_sitl(scn, variant, Path(tmp) / str(k))
             rows.append(metrics.compute(run.trajectory, ccfg.ownship_radius_m, scenario="headon",
-                                        controller=variant.slug, mode="sitl") | {"starved": run.starved})
-    s.add("headon_fast_min_sep_m", "headon CMPC fast: min separation m, time to goal s",
+                                        controller=variant.slug, mode="sitl")
+                        | {"starved": run.starved, "overruns": run.overruns})
+    s.add("headon_fast_min_sep_m", f"headon CMPC fast ({ccfg.solver}): min separation m, time to goal s",
           fast["min_separation_m"], "{:.3f}")
     s.rows[-1] = (s.rows[-1][0], f"{fast['min_separation_m']:.3f}, {_s(fast['time_to_goal_s'])}")
     for k, m in enumerate(rows):
         dsep = abs(m["min_separation_m"] - fast["min_separation_m"])
         dttg = abs(m["time_to_goal_s"] - fast["time_to_goal_s"]) if None not in (
             m["time_to_goal_s"], fast["time_to_goal_s"]) else float("inf")
+        agree = dsep <= 0.15 and dttg <= 0.1
         s.add(f"headon_sitl{k}_dsep_m", f"headon CMPC sitl run {k + 1}: min sep, to goal (diff to fast; "
-              "must be <= 0.15 m, <= 0.5 s)", dsep, "{:.3f}")
+              "target <= 0.15 m, <= 0.1 s); overruns, certified share", dsep, "{:.3f}")
         s.rows[-1] = (s.rows[-1][0], f"{m['min_separation_m']:.3f}, {_s(m['time_to_goal_s'])} "
-                      f"({dsep:.3f} m, {dttg:.2f} s: {'agree' if dsep <= 0.15 and dttg <= 0.5 else 'DISAGREE'}"
-                      + ("; starved: the machine did not keep it in real time)" if m["starved"] else ")"))
+                      f"({dsep:.3f} m, {dttg:.2f} s: {'agree' if agree else 'DISAGREE'}"
+                      + ("; starved: the machine did not keep it in real time" if m["starved"] else "")
+                      + f"); {m['overruns']}, {m['certified_fraction']:.3f}")
         s.values[f"headon_sitl{k}_dttg_s"] = dttg
+        s.values[f"headon_sitl{k}_overruns"] = m["overruns"]
+        s.values[f"headon_sitl{k}_certified"] = m["certified_fraction"]
     return s
 
 

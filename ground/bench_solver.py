@@ -21,6 +21,8 @@ import numpy as np
 
 from ground.bench import Section, _encounter
 
+CPLEX_LIMIT_S = 60.0
+
 
 def _record_paper(cfg, quick: bool) -> list[tuple[str, str, tuple, list]]:
     """(scenario, variant slug, contingencies, [(problem, ...)]) of every run, exact in the loop."""
@@ -42,21 +44,25 @@ def _record_paper(cfg, quick: bool) -> list[tuple[str, str, tuple, list]]:
 
 
 def _replay(solver, problems, mode: str, deadline_ms: float | None = None, chained: bool = True):
-    """Per tick (ms, nodes, certified, cost) of ``solver`` solving ``problems`` in order."""
+    """Per tick (ms, nodes, status, cost) of ``solver`` solving ``problems`` in order."""
     out, previous = [], None
     for p in problems:
         t0 = time.perf_counter()
         plan = solver.solve(p, previous if chained else None, mode,
                             None if deadline_ms is None else t0 + deadline_ms * 1e-3)
-        out.append(((time.perf_counter() - t0) * 1e3, plan.nodes, plan.status == "optimal", plan.cost))
+        out.append(((time.perf_counter() - t0) * 1e3, plan.nodes, plan.status, plan.cost))
         previous = plan if plan.found else None
     return out
 
 
-def _stats(rows) -> tuple[np.ndarray, np.ndarray, float]:
+def _stats(rows) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """ms, nodes, the share of the ticks with a plan that are certified, and the ticks proved
+    infeasible (no plan keeps out: the controller flies its recovery there)."""
     ms = np.array([r[0] for r in rows])
     nodes = np.array([r[1] for r in rows])
-    return ms, nodes, float(np.mean([r[2] for r in rows])) if rows else float("nan")
+    planned = [r[2] for r in rows if r[2] != "infeasible"]
+    return ms, nodes, float(np.mean([s == "optimal" for s in planned])) if planned else float("nan"), \
+        len(rows) - len(planned)
 
 
 def _fmt_ms(ms: np.ndarray) -> str:
@@ -101,7 +107,7 @@ def bench_exact_loop(vcfg, quick: bool) -> Section:
     s.rows.append(("recorded", f"{sum(len(r[3]) for r in runs)} ticks of {len(runs)} runs "
                                f"({', '.join(sorted({r[0] for r in runs}))})"))
     for k, label in ((1, "K=1 (mpc)"), (2, "K=2 (cmpc), 1 intruder")):
-        ms, nodes, certified = _stats(by_k[k])
+        ms, nodes, certified, infeasible = _stats(by_k[k])
         s.add(f"exact_K{k}_p50_ms", f"exact {label}: p50 / p99 / max ms", float(np.percentile(ms, 50)), "{:.2f}")
         s.rows[-1] = (s.rows[-1][0], _fmt_ms(ms))
         s.values[f"exact_K{k}_p99_ms"], s.values[f"exact_K{k}_max_ms"] = float(np.percentile(ms, 99)), float(ms.max())
@@ -110,7 +116,7 @@ def bench_exact_loop(vcfg, quick: bool) -> Section:
         s.rows[-1] = (s.rows[-1][0], f"{np.percentile(nodes, 50):.0f} / {np.percentile(nodes, 99):.0f} / "
                                      f"{nodes.max()}; {certified:.4f}")
         s.values[f"exact_K{k}_certified"] = certified
-        cms, _, _ = _stats(cold[k])
+        cms = _stats(cold[k])[0]
         s.add(f"exact_K{k}_cold_median_ms", "  ... cold (no previous plan, every 5th tick): median / max ms",
               float(np.median(cms)), "{:.2f}")
         s.rows[-1] = (s.rows[-1][0], f"{np.median(cms):.2f} / {cms.max():.2f}")
@@ -120,23 +126,30 @@ def bench_exact_loop(vcfg, quick: bool) -> Section:
         s.rows[-1] = (s.rows[-1][0], f"{np.percentile(ex, 50):.2e} / {np.percentile(ex, 99):.2e} / {ex.max():.2e}")
     s.rows.append(("targets", "K=2, 1 intruder: p50 <= 5, p99 <= 50, max <= 100 ms, all certified; cold median "
                               "<= 10 ms; fast excess p99 <= 1 %"))
-    ours, theirs, agree = [], [], []
+    ours, theirs, agree, unfinished = [], [], [], []
     for sv, problem, (ms, _, _, cost) in sample:
         try:
-            value, _, _, wall = cplex_optimum(sv, problem, 60.0)
+            value, status, _, wall = cplex_optimum(sv, problem, CPLEX_LIMIT_S)
         except Exception as e:  # noqa: BLE001 - e.g. the Community Edition's size limit
             s.rows.append(("cplex", f"failed: {str(e)[:60]}"))
             continue
         ours.append(ms)
         theirs.append(wall * 1e3)
-        agree.append(abs(value - cost) <= 1e-4 * max(abs(cost), 1e-9))
+        if "optimal" in status:
+            agree.append(abs(value - cost) <= 1e-4 * max(abs(cost), 1e-9))
+        else:  # its time limit: its best plan so far, which ours must not be worse than
+            unfinished.append((value - cost) / max(abs(cost), 1e-9))
     if ours:
         s.add("cplex_median_ms", f"CPLEX CE on {len(ours)} of those ticks: median ms (ours on them)",
               float(np.median(theirs)), "{:.1f}")
         s.rows[-1] = (s.rows[-1][0], f"{np.median(theirs):.1f} ({np.median(ours):.2f})")
-        s.add("cplex_ratio", "ratio: CPLEX / ours, median of the per-tick ratios",
-              float(np.median(np.array(theirs) / np.array(ours))), "{:.0f}x")
-        s.add("cplex_same_optimum", "same optimum as CPLEX within 1e-4 (share)", float(np.mean(agree)), "{:.3f}")
+        s.add("cplex_ratio", f"ratio: CPLEX / ours, median of the per-tick ratios (CPLEX capped at "
+              f"{CPLEX_LIMIT_S:g} s)", float(np.median(np.array(theirs) / np.array(ours))), "{:.0f}x")
+        s.add("cplex_same_optimum", f"same optimum where CPLEX proved one, within 1e-4 (of {len(agree)})",
+              float(np.mean(agree)) if agree else float("nan"), "{:.3f}")
+        if unfinished:
+            s.add("cplex_unfinished", f"CPLEX out of time on {len(unfinished)}: its best above ours by (min)",
+                  float(min(unfinished)), "{:.2e}")
     # more intruders: fly the crossing encounter on the controller's model with the loop's deadline
     multi = cfg.replace({"max_intruders": 4})
     for k, conts in ((2, ("constant-velocity",)), (3, ("constant-velocity", "ballistic"))):
@@ -153,7 +166,7 @@ def bench_exact_loop(vcfg, quick: bool) -> Section:
                 intruders = [type(i)(i.id, i.pos_ned_m + 0.1 * i.vel_ned_m_s, i.vel_ned_m_s, i.radius_m,
                                      i.max_speed_m_s) for i in intruders]
             sv = solver_for("cmpc", conts, multi)
-            ms, nodes, certified = _stats(_replay(sv, problems, "exact", multi.solve_budget_ms))
+            ms, nodes, certified, _ = _stats(_replay(sv, problems, "exact", multi.solve_budget_ms))
             s.add(f"exact_K{k}_n{n}_p99_ms", f"exact K={k}, {n} intruders, deadline {multi.solve_budget_ms:g} ms: "
                   "p50 / p99 / max ms; certified share", float(np.percentile(ms, 99)), "{:.1f}")
             s.rows[-1] = (s.rows[-1][0], f"{_fmt_ms(ms)}; {certified:.3f}")

@@ -84,7 +84,7 @@ def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0
         run = run_sitl(scn, variant, out, progress=progress, monitor_http=monitor_http, solver=solver)
         traj = run.trajectory
         extra = {"tlog": run.tlog.name, "start_skew_s": run.start_skew_s, "max_tick_gap_s": run.max_tick_gap_s,
-                 "max_telemetry_age_s": run.max_telemetry_age_s, "starved": run.starved}
+                 "max_telemetry_age_s": run.max_telemetry_age_s, "starved": run.starved, "overruns": run.overruns}
     m = metrics.compute(traj, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode=mode,
                         solver=solver)
     m.update(label=variant.label, **extra)

@@ -65,6 +65,7 @@ class SitlRun:
     start_skew_s: float = 0.0  # how late the intruders' first broadcast was (a slow traffic start-up if large)
     max_tick_gap_s: float = 0.0  # the longest interval between two controller ticks in the run (0.1 s due)
     max_telemetry_age_s: float = 0.0  # the oldest telemetry a tick planned from (the vehicle sends at 50 Hz)
+    overruns: int = 0  # ticks whose step missed the controller's deadline (flown: the last plan's next input)
 
     @property
     def starved(self) -> bool:
@@ -254,7 +255,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     flown = [r for r in ticks if t0_us - TICK_JITTER_US <= r["t_us"] <= t0_us + end * 1e6]
     gap_s = max(((b["t_us"] - a["t_us"]) * 1e-6 for a, b in zip(flown, flown[1:], strict=False)), default=0.0)
     age_s = max((r["telemetry_age_ms"] * 1e-3 for r in flown), default=0.0)
-    run = SitlRun(_cut(traj, end), tlog, codes, skew_s, gap_s, age_s)
+    run = SitlRun(_cut(traj, end), tlog, codes, skew_s, gap_s, age_s, sum(bool(r["overrun"]) for r in flown))
     if run.starved:
         log.warning("the processes did not get the CPU in time (ticks up to %.2f s apart, telemetry up to %.2f s "
                     "old): a loaded machine; this run is not comparable with lockstep", gap_s, age_s)

@@ -442,3 +442,19 @@ def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
             assert workspace._residual(got[0], lo, hi) <= 1e-6
             assert 0.5 * got[0] @ (lay.P @ got[0]) + q @ got[0] == pytest.approx(exact.obj, rel=1e-6)
     assert any(outcomes) and not all(outcomes)
+
+
+def test_a_tree_that_outgrows_its_storage_grows_and_finds_the_same_optimum():
+    from fc.cmpc.tree import Tree
+
+    s = solver("cmpc", ("constant-velocity", "ballistic"))
+    problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), HEADON.intruders + (
+        Intruder("i2", np.array([2.0, 0.0, 0.0]), np.array([-0.5, 0.5, 0.0]), 0.3, 2.0),))
+    roomy = s.solve(problem)
+    tick = s.tick_qp(problem)
+    shape = (len(s.obstacle_horizons), 2, s.layout.N)
+    s.search._trees[shape] = small = Tree(s.layout.n, shape, nodes=8)
+    cramped = s.solve(problem)
+    assert small.parent.shape[0] > 8 and cramped.nodes == roomy.nodes > 8
+    assert cramped.status == roomy.status == "optimal" and cramped.cost == pytest.approx(roomy.cost, rel=1e-12)
+    assert np.array_equal(cramped.facets, roomy.facets) and tick.n_intruders == 2

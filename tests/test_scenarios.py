@@ -43,8 +43,14 @@ def test_the_cmpc_never_collides_in_fast_mode(name):
         if v.controller != "cmpc":
             continue
         run = run_fast(s, v)
-        m = metrics.compute(run.trajectory, OWN_RADIUS, scenario=name, controller=v.slug, mode="fast")
+        m = metrics.compute(run.trajectory, OWN_RADIUS, scenario=name, controller=v.slug, mode="fast",
+                            solver="exact")
         assert not m["collided"], (v.slug, m)
+        # lockstep flies the paper's method: every tick with a plan of its own is certified optimal
+        flown = [k for k in np.flatnonzero(run.trajectory.tick) if not run.trajectory.fallback[k]]
+        assert all(run.trajectory.status[k] == "optimal" for k in flown)
+        assert m["solver"] == "exact" and m["gap_max"] <= 1e-4 and m["nodes_p99"] >= 1
+        assert m["certified_fraction"] == pytest.approx(len(flown) / m["ticks"])
         assert m["min_separation_m"] > 0.6
         assert m["duration_s"] <= s.duration_s + 1e-9
         if s.stop_when_goal_held_s is not None:  # head-on: reaches and holds its goal
@@ -124,10 +130,14 @@ def test_cli_run_writes_the_outputs_and_rejects_unknown_names(tmp_path):
             "mean_goal_deviation_m", "max_goal_deviation_m", "path_length_m", "solve_ms_p50", "solve_ms_p99",
             "fallbacks", "duration_s"}
     assert keys <= set(m) and m["scenario"] == "hold-pass" and m["controller"] == "cmpc-ballistic"
+    assert m["solver"] == "exact" and m["certified_fraction"] == 1.0 and m["gap_max"] <= 1e-4  # the default
     assert (out / "trajectory.png").stat().st_size > 10_000
     assert (out / "trajectory.csv").read_text().count("\n") == 1002  # header + t = 0 + 20 s at 50 Hz
     bad = subprocess.run([*CMPC, "scenario", "run", "nowhere"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "no scenario named 'nowhere'" in bad.stderr
+    bad = subprocess.run([*CMPC, "scenario", "run", "headon", "--solver", "best"], capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 2 and "invalid choice: 'best'" in bad.stderr
     for args, words in ((["--monitor", "127.0.0.1:8080"], "--monitor needs --mode sitl"),
                         (["--mode", "sitl", "--monitor", "8080"], "--monitor: expected HOST:PORT")):
         bad = subprocess.run([*CMPC, "scenario", "run", "headon", *args], capture_output=True, text=True, timeout=60)
@@ -136,10 +146,12 @@ def test_cli_run_writes_the_outputs_and_rejects_unknown_names(tmp_path):
 
 def test_paper_report_states_each_claim(tmp_path):
     out = tmp_path / "paper"
-    r = subprocess.run([*CMPC, "scenario", "paper", "--only", "hold-pass", "--out", str(out)], capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run([*CMPC, "scenario", "paper", "--only", "hold-pass", "--solver", "fast", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     report = (out / "report.md").read_text()
+    assert "solver `fast`" in report
+    assert all(m["solver"] == "fast" for m in json.loads((out / "metrics.json").read_text()))
     assert "| hold-pass | MPC (ballistic) |" in report and "| hold-pass | CMPC {no intruder, ballistic} |" in report
     assert "smaller mean deviation from its hold point" in report
     assert any(f"**{v}** by this run" in report for v in ("supported", "partly supported", "not supported"))

@@ -132,6 +132,8 @@ class CondensedLayout:
         u_lo, u_hi = np.tile(model.u_min, self.n // NU), np.tile(model.u_max, self.n // NU)
         self._state_reach = (np.minimum(states * u_lo, states * u_hi).sum(axis=1),
                              np.maximum(states * u_lo, states * u_hi).sum(axis=1))
+        self._lo0, self._hi0 = np.full(self.m, -np.inf), np.full(self.m, np.inf)  # the inputs' box; no other row
+        self._lo0[:self.n], self._hi0[:self.n] = u_lo, u_hi
         hi_a = sla.cho_solve(self._chol, a.T).T                      # (m, n): rows of A H^-1
         gram = hi_a @ a.T
         self.scale = 1.0 / np.sqrt(np.diag(gram))                     # rows scaled to G_ii = 1
@@ -172,27 +174,22 @@ class CondensedLayout:
         """
         N, m = self.N, self.model
         free = self.phi @ x0_rel + self.zeta
-        dx = free - np.tile(x_ref_rel, N)
-        u_bar = np.tile(u_ref, N)
+        free_steps = free.reshape(N, NX)
+        dx = (free_steps - x_ref_rel).ravel()
+        u_bar = np.broadcast_to(u_ref, (N, NU)).ravel()
         f = self._f_x @ dx - self._f_u @ u_bar
         const = float(self.weights.sum() * (dx @ (self._q_bar * dx) + u_bar @ (self._r_bar * u_bar)))
         x_star = -(self._h_inv @ f)
-        lo = np.full(self.m, -np.inf)
-        hi = np.full(self.m, np.inf)
-        lo[:self.n] = np.tile(m.u_min, self.n // NU)
-        hi[:self.n] = np.tile(m.u_max, self.n // NU)
+        lo, hi = self._lo0.copy(), self._hi0.copy()
         x_min, x_max = m.x_min.copy(), m.x_max.copy()
         x_max[2] = floor_rel
-        free_steps = free.reshape(N, NX)
         bs = self.bounded_states
-        for h in range(self.K):
-            r = self.row_states + h * N * len(bs)
-            lo[r:r + N * len(bs)] = (x_min[bs][None, :] - free_steps[:, bs]).ravel()
-            hi[r:r + N * len(bs)] = (x_max[bs][None, :] - free_steps[:, bs]).ravel()
         states = slice(self.row_states, self.row_obs)
-        cannot_bind = (self._state_reach[0] >= lo[states]) & (self._state_reach[1] <= hi[states])
-        lo[states] = np.where(cannot_bind, -np.inf, lo[states])
-        hi[states] = np.where(cannot_bind, np.inf, hi[states])
+        lo_s = np.broadcast_to(x_min[bs] - free_steps[:, bs], (self.K, N, len(bs))).ravel()  # every horizon
+        hi_s = np.broadcast_to(x_max[bs] - free_steps[:, bs], (self.K, N, len(bs))).ravel()  # starts at x_0
+        cannot_bind = (self._state_reach[0] >= lo_s) & (self._state_reach[1] <= hi_s)
+        lo[states] = np.where(cannot_bind, -np.inf, lo_s)
+        hi[states] = np.where(cannot_bind, np.inf, hi_s)
         k_obs = len(self.obstacle_horizons)
         n = predictions.shape[1]
         # rhs[k, j, t-1, f] = a_f . o_{k,j,t} + R_{j,t}, and what it asks of a_f . (S v)

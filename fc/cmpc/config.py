@@ -52,7 +52,7 @@ class CmpcConfig:
     # [solver]
     solver: str = "exact"
     exact_gap: float = 1e-4
-    fast_max_nodes: int = 64
+    fast_max_nodes: int = 96
     settle_rounds: int = 4
     solve_budget_ms: float = 60.0
     eps_abs: float = 5e-4
