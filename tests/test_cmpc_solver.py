@@ -445,16 +445,16 @@ def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
 
 
 def test_a_tree_that_outgrows_its_storage_grows_and_finds_the_same_optimum():
-    from fc.cmpc.tree import Tree
+    from fc.cmpc.search import Search
 
     s = solver("cmpc", ("constant-velocity", "ballistic"))
     problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), HEADON.intruders + (
         Intruder("i2", np.array([2.0, 0.0, 0.0]), np.array([-0.5, 0.5, 0.0]), 0.3, 2.0),))
     roomy = s.solve(problem)
     tick = s.tick_qp(problem)
-    shape = (len(s.obstacle_horizons), 2, s.layout.N)
-    s.search._trees[shape] = small = Tree(s.layout.n, shape, nodes=8)
+    s.search = Search(s.layout, s.cfg.exact_gap, tree_nodes=8)
     cramped = s.solve(problem)
+    small = s.search.tree((len(s.obstacle_horizons), 2, s.layout.N))
     assert small.parent.shape[0] > 8 and cramped.nodes == roomy.nodes > 8
     assert cramped.status == roomy.status == "optimal" and cramped.cost == pytest.approx(roomy.cost, rel=1e-12)
     assert np.array_equal(cramped.facets, roomy.facets) and tick.n_intruders == 2

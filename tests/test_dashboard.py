@@ -98,6 +98,18 @@ def test_dashboard_shows_vehicle_intruder_alert_and_commands_the_vehicle(tmp_pat
                 return "traffic:missing-field" in page.text_content("#counters")
 
             wait_for(rejected_shown, 10.0, "the rejection shown", period_s=0.3)
+            # a controller's plan: its row says the solver, the proven gap and the QPs it took
+            plan = wire.PlanMessage("ownship-0", int(time.time() * 1e6), "optimal", None, 3.5, (0.0, 0.0, 0.25),
+                                    (2.0, 2.0, -10.0), 1.5, (("nominal", ((0.0, 0.0, -10.0), (0.1, 0.1, -10.0))),),
+                                    "exact", 0.0, 37)
+
+            def plan_shown():
+                pub.put(wire.plan_key(ns, "ownship-0"), plan.encode())
+                return _cell(page, "plan-table", "data-id", "ownship-0", "nodes") == "37"
+
+            wait_for(plan_shown, 10.0, "the plan's row", period_s=0.3)
+            assert _cell(page, "plan-table", "data-id", "ownship-0", "solver") == "exact"
+            assert _cell(page, "plan-table", "data-id", "ownship-0", "gap") == "0.0e+0"
         finally:
             pub.close()
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

@@ -1,5 +1,6 @@
 """The Zenoh payload schema: round trips, every rejection reason, signing, and a fuzz of the decoder."""
 
+import dataclasses
 import json
 import math
 
@@ -26,6 +27,14 @@ def test_round_trip_and_keys():
     plan = wire.PlanMessage("own", 5, "feasible", None, 0.8, (0.1, 0.0, 0.25), (2.0, 2.0, 0.0), 1.2,
                             (("nominal", ((0.0, 0.0, 0.0), (0.1, 0.1, 0.0))),))
     assert wire.decode_plan(plan.encode(), "own") == plan
+    certified = dataclasses.replace(plan, status="optimal", solver="exact", gap=0.0, nodes=42)
+    assert wire.decode_plan(certified.encode(), "own") == certified
+    older = {k: v for k, v in plan.to_dict().items() if k not in ("solver", "gap", "nodes")}
+    assert wire.decode_plan(json.dumps(older).encode(), "own") == plan  # without the optional fields
+    for bad, reason in (({"solver": "best"}, "range"), ({"gap": -1.0}, "range"), ({"nodes": 1.5}, "type"),
+                        ({"gap": float("nan")}, None)):
+        out = wire.decode_plan(json.dumps(certified.to_dict() | bad).encode(), "own")
+        assert isinstance(out, wire.Rejected) and (reason is None or out.reason == reason), (bad, out)
     goal = wire.GoalMessage("own", 9, (1.0, 2.0, -3.0))
     assert wire.decode_goal(goal.encode(), "own") == goal
 

@@ -109,7 +109,7 @@ class Controller:
         """Inside an avoidance region (tracking error, a late report) the problem can be infeasible
         whatever the facets. Rather than fly old inputs toward the intruder, fly the plan that
         intrudes least over the horizon (so it gets out as fast as it can) and costs least after."""
-        plan = self.solver.solve_recovery(problem, self._previous, deadline)
+        plan = self.solver.solve_recovery(problem, self._previous, deadline, self.solver_name)
         if not (plan.found and self._valid(plan.u0)):
             return None
         self.fallbacks += 1

@@ -6,11 +6,12 @@ outside of; with the facets fixed the problem is one convex QP (:class:`fc.cmpc.
 * **Settling** (one loop for every caller): solve with a facet set, re-derive each step's facet
   from the solved path (the facet it lies deepest in, which keeps that path feasible, so the cost
   never rises), repeat until the facets settle. Each start gives a feasible plan: an incumbent.
-* **Branch and bound**: a node fixes some facets and leaves the others free; its QP value is a
-  lower bound for every completion. A node whose free steps all keep out is a feasible plan. Else
-  it branches at one violated free step into its 8 facets, with the bound of each child raised by
-  the least its violated facet can cost (``deficit^2 / (2 a'H^-1 a)``, the dual step on that
-  row alone). Nodes are taken lowest bound first; each starts from its parent's working set.
+* **Branch and bound** (:mod:`fc.cmpc.tree`, compiled): a node fixes some facets and leaves the
+  others free; its QP value is a lower bound for every completion. A node whose free steps all keep
+  out is a feasible plan; else it branches at a violated free step into its 8 facets, each child's
+  bound raised by the dual step on its facet's row. Lowest bound first, each node from its parent's
+  working set; a dive until the first plan, and every few branchings the node's path rounded to a
+  plan.
 * **Anytime**: a :class:`Budget` (nodes, and an optional clock read only after ``min_nodes``)
   cuts the search; the result carries the best plan and the proven gap to the lowest open bound,
   and is certified when that gap is at most the configured one.
@@ -31,7 +32,6 @@ from fc.cmpc import tree as tree_mod
 from fc.cmpc.condensed import CondensedLayout, TickQp, obstacle_bounds
 
 FEASIBILITY_TOL_M = 1e-6  # a free step counts as outside its region within this (the QP rows are exact)
-ABS_GAP = 1e-9            # costs this close are equal (a zero-cost plan is optimal at any relative gap)
 CLOCK_EVERY = 4          # with a deadline, the clock is read every this many nodes
 NODE_MAX_ITER = 2000      # dual active-set iterations per node (a few are typical)
 
@@ -72,9 +72,9 @@ class SearchResult:
         """Relative optimality gap proven; None without a plan."""
         if self.v is None:
             return None
-        if self.cost - self.lower <= ABS_GAP:
+        if self.cost - self.lower <= tree_mod.ABS_GAP:
             return 0.0
-        return (self.cost - self.lower) / max(abs(self.cost), ABS_GAP)
+        return (self.cost - self.lower) / max(abs(self.cost), tree_mod.ABS_GAP)
 
 
 class NodeSolver:
@@ -120,25 +120,22 @@ class NodeSolver:
 class Search:
     """Incumbents and branch and bound over one tick's QP."""
 
-    def __init__(self, layout: CondensedLayout, gap: float):
+    def __init__(self, layout: CondensedLayout, gap: float, tree_nodes: int = 4096):
         self.layout = layout
         self.gap = gap
+        self.tree_nodes = tree_nodes  # the trees' first capacity (they grow as they need)
         self.node = NodeSolver(layout)
-        self._trees: dict[int, tree_mod.Tree] = {}
-        self._facet_shape = None
+        self._trees: dict[tuple[int, int, int], tree_mod.Tree] = {}  # one per facet shape (intruder count)
 
-    @property
-    def tree(self) -> tree_mod.Tree:
-        shape = self._facet_shape
+    def tree(self, shape: tuple[int, int, int]) -> tree_mod.Tree:
         if shape not in self._trees:
-            self._trees[shape] = tree_mod.Tree(self.layout.n, shape)
+            self._trees[shape] = tree_mod.Tree(self.layout.n, shape, self.tree_nodes)
         return self._trees[shape]
 
     def run(self, tick: TickQp, starts: list[tuple[np.ndarray, int]], budget: Budget) -> SearchResult:
         """Settle each of ``starts`` ((complete facet set, rounds), in order), then branch and bound."""
         lay, node = self.layout, self.node
         k_obs, n, N = len(lay.obstacle_horizons), tick.n_intruders, lay.N
-        self._facet_shape = (k_obs, n, N)
 
         def solve(facets, warm):
             status, cost = node.solve(tick, facets, warm)
@@ -148,7 +145,7 @@ class Search:
 
         found, nodes = settle(starts, solve, tick.settled_facets, budget.exhausted)
         incumbent_nodes = nodes
-        tree = self.tree
+        tree = self.tree((k_obs, n, N))
         if found is None:
             tree.start(math.inf, None, None)
         else:

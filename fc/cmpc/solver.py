@@ -25,6 +25,7 @@ from fc.cmpc.condensed import FACETS, CondensedLayout, TickQp, facet_of, radii, 
 from fc.cmpc.config import CmpcConfig
 from fc.cmpc.model import NX, POS, LinearModel, build_model
 from fc.cmpc.predictors import Intruder, Predictor
+from fc.cmpc.recovery import Recovery
 from fc.cmpc.search import Budget, Search, SearchResult
 
 SOLVERS = ("fast", "exact")
@@ -114,22 +115,14 @@ class CmpcSolver:
                                       tuple(h.weight for h in horizons), cfg.state_weights, cfg.input_weights)
         self.search = Search(self.layout, cfg.exact_gap)
         self.reach_margin_m = reachability_margin(self.model) if cfg.reachability_margin else 0.0
-        self._recovery = None
-
-    @property
-    def recovery(self):
-        if self._recovery is None:
-            from fc.cmpc.recovery import Recovery  # OSQP workspaces: built when first needed (or warm_up)
-
-            self._recovery = Recovery(self)
-        return self._recovery
+        self.recovery = Recovery(self)  # its OSQP workspaces: built when first needed (or by warm_up)
 
     def warm_up(self, max_intruders: int) -> None:
         """Compile the search's kernels and build the recovery's workspaces for 1..max_intruders now,
         not in the first ticks that need them."""
         x0 = np.zeros(NX)
-        far = Intruder("warm-up", np.array([1.0, 1.0, 0.0]), np.zeros(3), 0.3, 1.0)
-        self.solve(Problem(x0, np.array([2.0, 2.0, 0.0]), (far,) if self.obstacle_horizons else ()))
+        ahead = Intruder("warm-up", np.array([1.0, 1.0, 0.0]), np.zeros(3), 0.3, 1.0)
+        self.solve(Problem(x0, np.array([2.0, 2.0, 0.0]), (ahead,) if self.obstacle_horizons else ()))
         if self.obstacle_horizons:
             self.recovery.warm_up(max_intruders)
 
@@ -205,18 +198,20 @@ class CmpcSolver:
                 out.append((facet_of(alt), ALTERNATIVE_ROUNDS))
         return out
 
-    def solve_recovery(self, problem: Problem, previous: Plan | None = None, deadline: float | None = None) -> Plan:
+    def solve_recovery(self, problem: Problem, previous: Plan | None = None, deadline: float | None = None,
+                       solver: str = "exact") -> Plan:
         """The plan that intrudes least into the avoidance regions (summed over the horizon), then
-        costs least: for when no plan keeps out of them (see :mod:`fc.cmpc.recovery`)."""
+        costs least: for when no plan keeps out of them (see :mod:`fc.cmpc.recovery`). ``solver``
+        only names the mode the plan reports."""
         t0 = time.perf_counter()
         tick = self.tick_qp(problem)
         if not tick.n_intruders:
-            return self.solve(problem, previous)
+            return self.solve(problem, previous, solver, deadline)
         found = self.recovery.solve(tick, [f for f, _ in self.starts(tick, problem, previous)], deadline)
         if found is None:
-            return self._empty(problem, tick, "infeasible", "exact", t0, self.recovery.tried)
+            return self._empty(problem, tick, "infeasible", solver, t0, self.recovery.tried)
         v, facets, intrusion = found
-        plan = self._build(problem, tick, v, facets, "feasible", "exact", t0, self.recovery.tried, None)
+        plan = self._build(problem, tick, v, facets, "feasible", solver, t0, self.recovery.tried, None)
         return replace(plan, intrusion_m=intrusion)
 
     # --- results ----------------------------------------------------------------------------

@@ -24,6 +24,7 @@ DONE, PAUSED, FULL = 0, 1, 2
 NODES, SEQ, HEAP, STORED, SETS, POOL, HAS_PLAN, ITERS = range(8)
 # values[...]: the plan's cost, the lowest bound of a node that could not be solved reliably
 COST, UNRESOLVED = range(2)
+ABS_GAP = 1e-9  # costs this close are equal (a zero-cost plan is optimal at any relative gap)
 SHORTLIST = 8  # violated steps whose children get the tighter bound when choosing a branch
 ROUND_EVERY = 4  # every this many branchings, the node's path rounded to facets is solved: a plan
 
@@ -64,9 +65,10 @@ class Tree:
         c[HEAP], c[STORED], c[SEQ] = 1, 1, 1
 
     def open_bound(self) -> float:
-        """The lowest bound in the heap (inf when empty)."""
+        """The lowest bound of a node still open (inf when none): in the heap and not solved by a dive."""
         h = self.counts[HEAP]
-        return float(self.heap_bound[:h].min()) if h else np.inf
+        open_ = ~self.node_done[self.heap_node[:h]]
+        return float(self.heap_bound[:h][open_].min()) if open_.any() else np.inf
 
     def grow(self) -> None:
         for name in ("heap_bound", "heap_depth", "heap_seq", "heap_node", "parent", "depth", "change", "node_set",
@@ -192,7 +194,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                 continue
         bound = node_bound[node]
         node_done[node] = True
-        level = _prune_level(values[COST], gap, 1e-9)
+        level = _prune_level(values[COST], gap, ABS_GAP)
         if bound >= level:
             continue
         _mark(facets, parent, change, node, 1)
@@ -272,7 +274,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                         counts[HAS_PLAN] = 1
                         dualqp.primal(x_star, hi_at, W, lam, k2, best_v)
                         best_facets[...] = rounded
-                level = _prune_level(values[COST], gap, 1e-9)
+                level = _prune_level(values[COST], gap, ABS_GAP)
                 for f in np.argsort(child_bounds):
                     if child_bounds[f] >= level:
                         continue
