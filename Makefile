@@ -10,9 +10,11 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 
-# Reinstall only when the project's metadata changes.
+# Reinstall only when the project's metadata changes; then compile the solver's kernels into
+# numba's cache once (about a minute), so that no test or process start pays for it.
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m ground.precompile
 	touch $(STAMP)
 
 # The head-on encounter over the real processes (router, sitl, fc, traffic), CMPC, end to end.

@@ -353,7 +353,9 @@ def test_two_intruders_on_one_row_keep_the_tighter_bound():
 
 def test_an_encounter_solves_the_same_wherever_it_happens():
     """The QP is relative to the ownship: the same encounter 40 m higher and 150 m away gives the
-    same plan, moved."""
+    same plan, moved. (The intruder comes a little off the diagonal and from a little above: in
+    the exactly symmetric head-on, passing left or right, over or under cost the same, and which of
+    the tied plans a search returns can follow the last bit of rounding.)"""
     offset = np.array([100.0, -110.0, -40.0])
 
     def moved(p: Problem) -> Problem:
@@ -363,19 +365,18 @@ def test_an_encounter_solves_the_same_wherever_it_happens():
             Intruder(i.id, i.pos_ned_m + offset, i.vel_ned_m_s, i.radius_m, i.max_speed_m_s) for i in p.intruders))
 
     here, there = solver("cmpc"), solver("cmpc")
-    up = Problem(np.r_[0.0, 0.0, -10.0, np.zeros(5)], HEADON.goal_ned_m + [0.0, 0.0, -10.0], tuple(
-        Intruder(i.id, i.pos_ned_m + [0.0, 0.0, -10.0], i.vel_ned_m_s, i.radius_m, i.max_speed_m_s)
-        for i in HEADON.intruders))  # 10 m up: the floor (0.5 m) far below in both
-    a, b = here.solve(up), there.solve(moved(up))
-    for _ in range(5):  # a few ticks, each from the last plan
+    up = Problem(np.r_[0.0, 0.0, -10.0, np.zeros(5)], HEADON.goal_ned_m + [0.0, 0.0, -10.0],
+                 (Intruder("i1", np.array([2.0, 1.7, -10.2]), np.array([-0.7, -0.6, 0.05]), 0.3, 2.0),))
+    a, b = here.solve(up), there.solve(moved(up))  # 10 m up: the floor (0.5 m) far below in both
+    for _ in range(6):  # a few ticks, each from the last plan
+        assert a.status == b.status == "optimal" and a.nodes == b.nodes
+        assert a.u0 == pytest.approx(b.u0, abs=1e-9) and a.cost == pytest.approx(b.cost, rel=1e-9)
+        for ha, hb in zip(a.horizons, b.horizons, strict=True):
+            assert hb.x[:, :3] - offset == pytest.approx(ha.x[:, :3], abs=1e-8)
         up = Problem(a.horizons[0].x[1], up.goal_ned_m, tuple(
             Intruder(i.id, i.pos_ned_m + 0.1 * i.vel_ned_m_s, i.vel_ned_m_s, i.radius_m, i.max_speed_m_s)
             for i in up.intruders))
         a, b = here.solve(up, a), there.solve(moved(up), b)
-        assert (a.status, a.nodes) == (b.status, b.nodes)
-        assert a.u0 == pytest.approx(b.u0, abs=1e-9) and a.cost == pytest.approx(b.cost, rel=1e-9)
-        for ha, hb in zip(a.horizons, b.horizons, strict=True):
-            assert hb.x[:, :3] - offset == pytest.approx(ha.x[:, :3], abs=1e-8)
 
 
 # --- the recovery's OSQP workspace ---------------------------------------------------------------

@@ -95,9 +95,6 @@ class CondensedLayout:
         q_bar, r_bar = np.tile(np.diag(self.Q), N), np.tile(np.diag(self.R), N)  # diagonals
         H = sum(2.0 * w * (s.T @ (q_bar[:, None] * s) + e.T @ (r_bar[:, None] * e))
                 for w, s, e in zip(self.weights, self.S, self.E, strict=True))
-        # every horizon starts at x_0 and tracks the same reference: f = f_x dx - f_u u_bar
-        self._f_x = sum(2.0 * w * s.T * q_bar[None, :] for w, s in zip(self.weights, self.S, strict=True))
-        self._f_u = sum(2.0 * w * e.T * r_bar[None, :] for w, e in zip(self.weights, self.E, strict=True))
         self._q_bar, self._r_bar = q_bar, r_bar
         H = 0.5 * (H + H.T)
         try:
@@ -105,8 +102,7 @@ class CondensedLayout:
         except np.linalg.LinAlgError:  # an input or horizon without cost: make it the least-norm choice
             H = H + HESSIAN_RIDGE * max(float(np.max(np.diag(H))), 1.0) * np.eye(self.n)
             self._chol = sla.cho_factor(H, lower=True)
-        self.H = H
-        self._h_inv = sla.cho_solve(self._chol, np.eye(self.n))        # rows
+        self.H = H        # rows
         self.bounded_states = np.nonzero(np.isfinite(model.x_min) | np.isfinite(model.x_max))[0]
         nb = len(self.bounded_states)
         self.row_states = self.n
@@ -140,23 +136,39 @@ class CondensedLayout:
         self.G = np.ascontiguousarray(gram * self.scale[:, None] * self.scale[None, :])
         self.hi_at = np.ascontiguousarray(hi_a * self.scale[:, None])  # x = x* - hi_at[W]' lam
         self.pos_of_row = np.ascontiguousarray(self.hi_at @ self.spos.T)  # p = p* - pos_of_row[W]' lam
+        # A tick's data is affine in w = (x_0, x_ref, u_ref, 1): every horizon starts at x_0 and tracks
+        # the same reference, so f = f_x dx - f_u u_bar with dx = Phi x_0 + zeta - (x_ref per step) and
+        # u_bar = (u_ref per step). The maps below are small (20 columns): a tick reads them, not the
+        # large matrices (~2 MB, out of the cache by the next tick in a flight's loop).
+        f_x = sum(2.0 * w * s.T * q_bar[None, :] for w, s in zip(self.weights, self.S, strict=True))
+        f_u = sum(2.0 * w * e.T * r_bar[None, :] for w, e in zip(self.weights, self.E, strict=True))
+        tile_x, tile_u = np.tile(np.eye(NX), (N, 1)), np.tile(np.eye(NU), (N, 1))
+        free_of_w = np.hstack([self.phi, np.zeros((N * NX, NX + NU)), self.zeta[:, None]])  # Phi x_0 + zeta
+        dx_of_w = free_of_w - np.hstack([np.zeros((N * NX, NX)), tile_x, np.zeros((N * NX, NU + 1))])
+        ubar_of_w = np.hstack([np.zeros((N * NU, 2 * NX)), tile_u, np.zeros((N * NU, 1))])
+        f_of_w = f_x @ dx_of_w - f_u @ ubar_of_w
+        x_star_of_w = -sla.cho_solve(self._chol, f_of_w)
+        self._maps = {
+            "free": free_of_w, "dx": dx_of_w, "ubar": ubar_of_w, "f": f_of_w, "x_star": x_star_of_w,
+            "d": (a @ x_star_of_w) * self.scale[:, None],
+            "p_star": self.spos @ x_star_of_w  # + the free response's positions, once per obstacle horizon
+            + np.tile(free_of_w.reshape(N, NX, -1)[:, POS].reshape(N * 3, -1), (k_obs, 1)),
+        }
 
     def input_index(self, h: int, t: int) -> int:
         """First index of u_{h,t} in v (t = 0 is shared by every horizon)."""
         return 0 if t == 0 else NU + h * (self.N - 1) * NU + (t - 1) * NU
 
     def trajectories(self, v: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """States (K, N+1, NX) including ``x0`` and inputs (K, N, NU) of the plan ``v`` from ``x0``."""
-        xs = np.empty((self.K, self.N + 1, NX))
+        """States (K, N+1, NX) including ``x0`` and inputs (K, N, NU) of the plan ``v`` from ``x0``
+        (the model stepped forward: the same states as ``S_h v + Phi x0 + zeta``, reading less)."""
         us = np.empty((self.K, self.N, NU))
-        free = self.phi @ x0 + self.zeta
         for h in range(self.K):
-            xs[h, 0] = x0
-            xs[h, 1:] = (self.S[h] @ v + free).reshape(self.N, NX)
             us[h, 0] = v[0:NU]
             start = self.input_index(h, 1)
             us[h, 1:] = v[start:start + (self.N - 1) * NU].reshape(self.N - 1, NU)
-        return xs, us
+        m = self.model
+        return _rollout(m.A, m.B, m.c, np.asarray(x0, float), us), us
 
     def tick(self, x0_rel: np.ndarray, x_ref_rel: np.ndarray, u_ref: np.ndarray, floor_rel: float,
              predictions: np.ndarray, radii: np.ndarray, origin: np.ndarray, r0: np.ndarray,
@@ -172,14 +184,12 @@ class CondensedLayout:
             origin: (3,) NED position of the frame's origin (the ownship at x_0).
             r0, margin: (n,) each intruder's collision radius and the margin added to it.
         """
-        N, m = self.N, self.model
-        free = self.phi @ x0_rel + self.zeta
-        free_steps = free.reshape(N, NX)
-        dx = (free_steps - x_ref_rel).ravel()
-        u_bar = np.broadcast_to(u_ref, (N, NU)).ravel()
-        f = self._f_x @ dx - self._f_u @ u_bar
+        N, m, maps = self.N, self.model, self._maps
+        w = np.concatenate([x0_rel, x_ref_rel, u_ref, [1.0]])
+        free_steps = (maps["free"] @ w).reshape(N, NX)
+        dx, u_bar = maps["dx"] @ w, maps["ubar"] @ w
+        f, x_star = maps["f"] @ w, maps["x_star"] @ w
         const = float(self.weights.sum() * (dx @ (self._q_bar * dx) + u_bar @ (self._r_bar * u_bar)))
-        x_star = -(self._h_inv @ f)
         lo, hi = self._lo0.copy(), self._hi0.copy()
         x_min, x_max = m.x_min.copy(), m.x_max.copy()
         x_max[2] = floor_rel
@@ -190,18 +200,14 @@ class CondensedLayout:
         cannot_bind = (self._state_reach[0] >= lo_s) & (self._state_reach[1] <= hi_s)
         lo[states] = np.where(cannot_bind, -np.inf, lo_s)
         hi[states] = np.where(cannot_bind, np.inf, hi_s)
-        k_obs = len(self.obstacle_horizons)
         n = predictions.shape[1]
         # rhs[k, j, t-1, f] = a_f . o_{k,j,t} + R_{j,t}, and what it asks of a_f . (S v)
         rhs = np.einsum("kjtd,fd->kjtf", predictions[:, :, 1:], FACETS) + radii[None, :, 1:, None]
-        free_pos = free_steps[:, POS]
-        rhs_v = rhs - np.einsum("td,fd->tf", free_pos, FACETS)[None, None]
-        p_star = (self.spos @ x_star).reshape(k_obs, N, 3) + free_pos[None]
+        rhs_v = rhs - np.einsum("td,fd->tf", free_steps[:, POS], FACETS)[None, None]
         implied = implied_regions(predictions[:, :, 1:], radii[:, 1:])
         return TickQp(self, f, const, x_star, float(0.5 * f @ x_star), lo * self.scale, hi * self.scale,
-                      (self.A @ x_star) * self.scale, predictions, radii, rhs, np.ascontiguousarray(rhs_v),
-                      np.ascontiguousarray(p_star.reshape(k_obs * N * 3)), x0_rel, n, x_ref_rel, u_ref, floor_rel,
-                      origin, r0, margin, implied)
+                      maps["d"] @ w, predictions, radii, rhs, np.ascontiguousarray(rhs_v), maps["p_star"] @ w,
+                      x0_rel, n, x_ref_rel, u_ref, floor_rel, origin, r0, margin, implied)
 
 
 @dataclass(frozen=True)
@@ -266,6 +272,24 @@ class TickQp:
         k, j, t = np.nonzero(on)
         f = facets[on]
         return np.einsum("id,id->i", FACETS[f], positions[k, t]) - self.rhs[k, j, t, f]
+
+
+@njit(cache=True)
+def _rollout(A, B, c, x0, us):
+    K, N, nu = us.shape
+    nx = x0.shape[0]
+    xs = np.empty((K, N + 1, nx))
+    for h in range(K):
+        xs[h, 0] = x0
+        for t in range(N):
+            for i in range(nx):
+                acc = c[i]
+                for j in range(nx):
+                    acc += A[i, j] * xs[h, t, j]
+                for j in range(nu):
+                    acc += B[i, j] * us[h, t, j]
+                xs[h, t + 1, i] = acc
+    return xs
 
 
 @njit(cache=True)

@@ -71,7 +71,7 @@ class Workspace:
         """(status, value - J*, iterations); see :func:`solve`."""
         status, n_active, value, iters = solve(G, d, lo, hi, self.W, self.sign, self.lam, self.n_active,
                                                self.L, self.D, self.lam_star, self.tmp, self.active,
-                                               self.rows, self.live, bound, max_iter)
+                                               self.rows, self.live, float(bound), int(max_iter), False)
         self.n_active = n_active
         return status, value, iters
 
@@ -147,8 +147,7 @@ def _solve_kkt(G, d, lo, hi, W, sign, k, L, D, out, tmp) -> None:
 
 
 @njit(cache=True)
-def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, rows, live, bound, max_iter,
-          factored=False):
+def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, rows, live, bound, max_iter, factored):
     """Solve from the working set ``W[:n_active]`` (signs, multipliers: a dual feasible start).
 
     Entries whose bound is infinite, whose multiplier has the wrong sign or that depend on the

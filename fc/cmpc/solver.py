@@ -116,6 +116,7 @@ class CmpcSolver:
         self.search = Search(self.layout, cfg.exact_gap)
         self.reach_margin_m = reachability_margin(self.model) if cfg.reachability_margin else 0.0
         self.recovery = Recovery(self)  # its OSQP workspaces: built when first needed (or by warm_up)
+        self._q_diag, self._r_diag = np.asarray(cfg.state_weights, float), np.asarray(cfg.input_weights, float)
 
     def warm_up(self, max_intruders: int) -> None:
         """Compile the search's kernels and build the recovery's workspaces for 1..max_intruders now,
@@ -228,7 +229,7 @@ class CmpcSolver:
         xs[..., POS] += tick.origin  # NED from here on
         x_ref = self.model.x_ref(problem.goal_ned_m)
         horizons = []
-        q, r = np.diag(lay.Q), np.diag(lay.R)
+        q, r = self._q_diag, self._r_diag
         for h, spec in enumerate(self.horizons):
             dx = xs[h, 1:] - x_ref
             du = us[h] - tick.u_ref

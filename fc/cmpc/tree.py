@@ -20,8 +20,10 @@ from fc.cmpc.condensed import obstacle_bounds
 
 DONE, PAUSED, FULL = 0, 1, 2
 # counts[...]: nodes solved, pushes so far (the heap's tie-break), heap size, nodes stored,
-# working sets stored, pool entries used, 1 once there is a plan, dual active-set iterations
-NODES, SEQ, HEAP, STORED, SETS, POOL, HAS_PLAN, ITERS = range(8)
+# working sets stored, pool entries used, 1 once there is a plan, dual active-set iterations, the
+# node a dive takes next (-1: none), the stored working set the workspace's factorization is of
+# (-1: none) -- kept here so that a loop paused (a clock check, a storage grown) goes on the same
+NODES, SEQ, HEAP, STORED, SETS, POOL, HAS_PLAN, ITERS, DIVE, HELD = range(10)
 # values[...]: the plan's cost, the lowest bound of a node that could not be solved reliably
 COST, UNRESOLVED = range(2)
 ABS_GAP = 1e-9  # costs this close are equal (a zero-cost plan is optimal at any relative gap)
@@ -47,7 +49,7 @@ class Tree:
         self.facets = np.full(facet_shape, -1, np.int64)  # scratch: the node being solved
         self.best_facets = np.full(facet_shape, -1, np.int64)
         self.best_v = np.empty(n_vars)
-        self.counts = np.zeros(8, np.int64)
+        self.counts = np.zeros(10, np.int64)
         self.values = np.zeros(2)
 
     def start(self, cost: float, v, facets) -> None:
@@ -63,6 +65,7 @@ class Tree:
         self.change[0] = -1
         self.heap_bound[0], self.heap_depth[0], self.heap_seq[0], self.heap_node[0] = -np.inf, 0, 0, 0
         c[HEAP], c[STORED], c[SEQ] = 1, 1, 1
+        c[DIVE], c[HELD] = -1, -1
 
     def open_bound(self) -> float:
         """The lowest bound of a node still open (inf when none): in the heap and not solved by a dive."""
@@ -176,9 +179,10 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
     child_bounds = np.empty(8)
     pos = np.empty(p_star.shape[0])
     z = np.empty(2 * cap_W)
-    dive = -1  # until there is a plan, the best child of the last branching goes next (depth first)
-    held = -1  # the stored working set whose factorization the workspace still holds
+    dive = counts[DIVE]  # until there is a plan, the best child of the last branching goes next
+    held = counts[HELD]  # the stored working set whose factorization the workspace still holds
     while counts[HEAP] > 0 or dive >= 0:
+        counts[DIVE], counts[HELD] = dive, held
         if counts[NODES] >= stop_at:
             return PAUSED
         if counts[STORED] + 8 > parent.shape[0] or counts[HEAP] + 8 > hb.shape[0] \
@@ -213,7 +217,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
         counts[ITERS] += iters
         if status == dualqp.ITERATION_LIMIT and n_act > 0:  # once more from scratch
             status, k_act, value, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, 0, L, D, lam_star, tmp, active,
-                                                       rows, live, rel, max_iter)
+                                                       rows, live, rel, max_iter, False)
             counts[ITERS] += iters
         counts[NODES] += 1
         cost = value + offset
@@ -265,7 +269,8 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                                 rounded[kk, jj, tt] = f
                     obstacle_bounds(lo0, hi0, scale, rounded, rhs_v, row_obs, lo, hi)
                     status2, k2, value2, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, k_act, L, D, lam_star,
-                                                              tmp, active, rows, live, values[COST] - offset, max_iter)
+                                                              tmp, active, rows, live, values[COST] - offset, max_iter,
+                                                              False)
                     counts[NODES] += 1
                     counts[ITERS] += iters
                     held = -1
@@ -289,6 +294,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                                               counts[SEQ], c)
                     counts[SEQ] += 1
         _mark(facets, parent, change, node, -1)
+    counts[DIVE], counts[HELD] = -1, held
     return DONE
 
 
