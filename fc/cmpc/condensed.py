@@ -103,7 +103,10 @@ class CondensedLayout:
             H = H + HESSIAN_RIDGE * max(float(np.max(np.diag(H))), 1.0) * np.eye(self.n)
             self._chol = sla.cho_factor(H, lower=True)
         self.H = H        # rows
-        self.bounded_states = np.nonzero(np.isfinite(model.x_min) | np.isfinite(model.x_max))[0]
+        # bounded state components, the floor (down) first: their rows come in blocks of one component
+        # (every horizon and step), so that the blocks that cannot bind this tick (tilt, usually) trail
+        bounded = np.nonzero(np.isfinite(model.x_min) | np.isfinite(model.x_max))[0]
+        self.bounded_states = np.array(sorted(bounded, key=lambda i: (i != 2, i)))
         nb = len(self.bounded_states)
         self.row_states = self.n
         self.row_obs = self.n + K * N * nb
@@ -111,9 +114,8 @@ class CondensedLayout:
         self.m = self.row_obs + k_obs * N * ROWS_PER_STEP
         a = np.zeros((self.m, self.n))
         a[:self.n, :self.n] = np.eye(self.n)
-        for h in range(K):
-            block = self.S[h].reshape(N, NX, self.n)[:, self.bounded_states, :].reshape(N * nb, self.n)
-            a[self.row_states + h * N * nb:self.row_states + (h + 1) * N * nb] = block
+        states = np.stack([s.reshape(N, NX, self.n)[:, self.bounded_states, :] for s in self.S])  # (K, N, nb, n)
+        a[self.row_states:self.row_obs] = states.transpose(2, 0, 1, 3).reshape(nb * K * N, self.n)
         # positions of the obstacle horizons, (K_obs * N * 3, n), and the obstacle rows
         self.spos = np.zeros((k_obs * N * 3, self.n))
         for k, h in enumerate(self.obstacle_horizons):
@@ -193,13 +195,18 @@ class CondensedLayout:
         lo, hi = self._lo0.copy(), self._hi0.copy()
         x_min, x_max = m.x_min.copy(), m.x_max.copy()
         x_max[2] = floor_rel
-        bs = self.bounded_states
+        bs, nb = self.bounded_states, len(self.bounded_states)
         states = slice(self.row_states, self.row_obs)
-        lo_s = np.broadcast_to(x_min[bs] - free_steps[:, bs], (self.K, N, len(bs))).ravel()  # every horizon
-        hi_s = np.broadcast_to(x_max[bs] - free_steps[:, bs], (self.K, N, len(bs))).ravel()  # starts at x_0
+        shape = (nb, self.K, N)  # every horizon starts at x_0: the same free response
+        lo_s = np.broadcast_to((x_min[bs] - free_steps[:, bs]).T[:, None, :], shape).ravel()
+        hi_s = np.broadcast_to((x_max[bs] - free_steps[:, bs]).T[:, None, :], shape).ravel()
         cannot_bind = (self._state_reach[0] >= lo_s) & (self._state_reach[1] <= hi_s)
         lo[states] = np.where(cannot_bind, -np.inf, lo_s)
         hi[states] = np.where(cannot_bind, np.inf, hi_s)
+        # the row values are computed densely up to the last state block that can bind, beyond it
+        # only for the rows switched on (the obstacle rows of fixed facets, mostly)
+        live_blocks = np.flatnonzero(~cannot_bind.reshape(nb, -1).all(axis=1))
+        dense_end = self.row_states + (int(live_blocks[-1]) + 1) * self.K * N if live_blocks.size else self.row_states
         n = predictions.shape[1]
         # rhs[k, j, t-1, f] = a_f . o_{k,j,t} + R_{j,t}, and what it asks of a_f . (S v)
         rhs = np.einsum("kjtd,fd->kjtf", predictions[:, :, 1:], FACETS) + radii[None, :, 1:, None]
@@ -207,7 +214,7 @@ class CondensedLayout:
         implied = implied_regions(predictions[:, :, 1:], radii[:, 1:])
         return TickQp(self, f, const, x_star, float(0.5 * f @ x_star), lo * self.scale, hi * self.scale,
                       maps["d"] @ w, predictions, radii, rhs, np.ascontiguousarray(rhs_v), maps["p_star"] @ w,
-                      x0_rel, n, x_ref_rel, u_ref, floor_rel, origin, r0, margin, implied)
+                      x0_rel, n, x_ref_rel, u_ref, floor_rel, origin, r0, margin, implied, dense_end)
 
 
 @dataclass(frozen=True)
@@ -241,6 +248,7 @@ class TickQp:
     r0: np.ndarray           # (n,) collision radius (ownship + intruder)
     margin: np.ndarray       # (n,) what the radii add to r0 gamma^t
     implied: np.ndarray      # (K_obs, n, N) bool: the step's region lies inside another intruder's
+    dense_end: int           # rows before this are evaluated densely by the solver, the rest if bounded
 
     def cost(self, v: np.ndarray) -> float:
         lay = self.layout

@@ -67,11 +67,13 @@ class Workspace:
         k = self.n_active
         return self.W[:k].copy(), self.sign[:k].copy(), self.lam[:k].copy()
 
-    def solve(self, G, d, lo, hi, bound: float = np.inf, max_iter: int = 1000) -> tuple[int, float, int]:
-        """(status, value - J*, iterations); see :func:`solve`."""
+    def solve(self, G, d, lo, hi, bound: float = np.inf, max_iter: int = 1000,
+              dense_end: int | None = None) -> tuple[int, float, int]:
+        """(status, value - J*, iterations); see :func:`solve` (``dense_end`` None: every row)."""
         status, n_active, value, iters = solve(G, d, lo, hi, self.W, self.sign, self.lam, self.n_active,
                                                self.L, self.D, self.lam_star, self.tmp, self.active,
-                                               self.rows, self.live, float(bound), int(max_iter), False)
+                                               self.rows, self.live, float(bound), int(max_iter), False,
+                                               int(d.shape[0] if dense_end is None else dense_end))
         self.n_active = n_active
         return status, value, iters
 
@@ -147,18 +149,21 @@ def _solve_kkt(G, d, lo, hi, W, sign, k, L, D, out, tmp) -> None:
 
 
 @njit(cache=True)
-def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, rows, live, bound, max_iter, factored):
+def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, rows, live, bound, max_iter, factored,
+          dense_end):
     """Solve from the working set ``W[:n_active]`` (signs, multipliers: a dual feasible start).
 
     Entries whose bound is infinite, whose multiplier has the wrong sign or that depend on the
     ones before them are dropped first. ``factored``: ``L`` and ``D`` already hold the
     factorization of exactly this working set (the last solve's, its bounds since tightened).
-    ``bound``: give up (PRUNED) once the value J - J* passes it. Returns (status, n_active,
-    J - J*, iterations); the working set is updated in place.
+    ``bound``: give up (PRUNED) once the value J - J* passes it. The rows before ``dense_end`` are
+    evaluated as one contiguous block (it vectorizes), the bounded ones after it one by one.
+    Returns (status, n_active, J - J*, iterations); the working set is updated in place.
     """
     m = d.shape[0]
     cap = D.shape[0]
     n_live = 0
+    n_sparse = 0  # live rows at or after dense_end: live[first_sparse:]
     for i in range(m):
         active[i] = False
         if lo[i] > hi[i] + PRIMAL_TOL:
@@ -166,6 +171,9 @@ def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, row
         if lo[i] > -np.inf or hi[i] < np.inf:  # only these can be violated
             live[n_live] = i
             n_live += 1
+            if i >= dense_end:
+                n_sparse += 1
+    first_sparse = n_live - n_sparse
     k = 0
     if factored:  # W, L and D hold the factorization of this working set already (the parent's)
         for r in range(n_active):
@@ -215,12 +223,17 @@ def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, row
                 return PRUNED, k, value, it + 1
             if value > DIVERGED:
                 return INFEASIBLE, k, value, it + 1
-            for i in range(m):  # every row's value at the working set's point: d - G_:W lam (all
-                rows[i] = d[i]  # rows: contiguous, it vectorizes; only the live ones are read)
+            for i in range(dense_end):  # the rows' values at the working set's point: d - G_:W lam
+                rows[i] = d[i]
+            for q in range(first_sparse, n_live):
+                rows[live[q]] = d[live[q]]
             for r in range(k):
                 gr = G[W[r]]
                 lr = lam[r]
-                for i in range(m):
+                for i in range(dense_end):
+                    rows[i] -= gr[i] * lr
+                for q in range(first_sparse, n_live):
+                    i = live[q]
                     rows[i] -= gr[i] * lr
             worst, add, add_sign = PRIMAL_TOL, -1, 0
             for q in range(n_live):  # the most violated row

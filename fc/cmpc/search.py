@@ -98,10 +98,10 @@ class NodeSolver:
         else:
             ws.load(*warm)
         rel = bound - tick.j_star - tick.const if math.isfinite(bound) else math.inf
-        status, value, _ = ws.solve(lay.G, tick.d, self.lo, self.hi, rel, NODE_MAX_ITER)
+        status, value, _ = ws.solve(lay.G, tick.d, self.lo, self.hi, rel, NODE_MAX_ITER, tick.dense_end)
         if status == dualqp.ITERATION_LIMIT and warm is not None:  # once more from scratch
             ws.clear()
-            status, value, _ = ws.solve(lay.G, tick.d, self.lo, self.hi, rel, NODE_MAX_ITER)
+            status, value, _ = ws.solve(lay.G, tick.d, self.lo, self.hi, rel, NODE_MAX_ITER, tick.dense_end)
         return status, value + tick.j_star + tick.const
 
     def plan(self, tick: TickQp) -> np.ndarray:

@@ -27,7 +27,7 @@ NODES, SEQ, HEAP, STORED, SETS, POOL, HAS_PLAN, ITERS, DIVE, HELD = range(10)
 # values[...]: the plan's cost, the lowest bound of a node that could not be solved reliably
 COST, UNRESOLVED = range(2)
 ABS_GAP = 1e-9  # costs this close are equal (a zero-cost plan is optimal at any relative gap)
-SHORTLIST = 8  # violated steps whose children get the tighter bound when choosing a branch
+SHORTLIST = 4  # violated steps whose children get the tighter bound when choosing a branch
 ROUND_EVERY = 4  # every this many branchings, the node's path rounded to facets is solved: a plan
 
 
@@ -95,7 +95,7 @@ def run(tree: Tree, node_solver, tick, gap: float, tol: float, stop_at: int, max
                     tick.d, tick.lo, tick.hi, tick.rhs_v, tick.rhs, tick.predictions, tick.radii, tick.implied,
                     tick.p_star, tick.x_star, tick.j_star + tick.const,
                     ws.W, ws.sign, ws.lam, ws.L, ws.D, ws.lam_star, ws.tmp, ws.active, ws.rows, ws.live,
-                    node_solver.lo, node_solver.hi, gap, tol, stop_at, max_iter, ROUND_EVERY)
+                    node_solver.lo, node_solver.hi, gap, tol, stop_at, max_iter, ROUND_EVERY, tick.dense_end)
         if code != FULL:
             return code
         tree.grow()
@@ -172,7 +172,8 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
          facets, best_facets, best_v, counts, values,
          G, scale, row_obs, pos_of_row, hi_at,
          d, lo0, hi0, rhs_v, rhs, predictions, radii, implied, p_star, x_star, offset,
-         W, sign, lam, L, D, lam_star, tmp, active, rows, live, lo, hi, gap, tol, stop_at, max_iter, round_every):
+         W, sign, lam, L, D, lam_star, tmp, active, rows, live, lo, hi, gap, tol, stop_at, max_iter, round_every,
+         dense_end):
     k_obs, n, N = facets.shape
     rounded = np.empty_like(facets)
     cap_W = D.shape[0]
@@ -212,12 +213,12 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                 W[r], sign[r], lam[r] = pool_W[s0 + r], pool_sign[s0 + r], pool_lam[s0 + r]
         rel = level - offset
         status, k_act, value, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, n_act, L, D, lam_star, tmp, active,
-                                                   rows, live, rel, max_iter, e >= 0 and e == held)
+                                                   rows, live, rel, max_iter, e >= 0 and e == held, dense_end)
         held = -1
         counts[ITERS] += iters
         if status == dualqp.ITERATION_LIMIT and n_act > 0:  # once more from scratch
             status, k_act, value, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, 0, L, D, lam_star, tmp, active,
-                                                       rows, live, rel, max_iter, False)
+                                                       rows, live, rel, max_iter, False, dense_end)
             counts[ITERS] += iters
         counts[NODES] += 1
         cost = value + offset
@@ -270,7 +271,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                     obstacle_bounds(lo0, hi0, scale, rounded, rhs_v, row_obs, lo, hi)
                     status2, k2, value2, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, k_act, L, D, lam_star,
                                                               tmp, active, rows, live, values[COST] - offset, max_iter,
-                                                              False)
+                                                              False, dense_end)
                     counts[NODES] += 1
                     counts[ITERS] += iters
                     held = -1
