@@ -241,7 +241,7 @@ class QpSolver:
                          eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter, polishing=polish, verbose=False,
                          warm_starting=True, rho=rho, adaptive_rho_tolerance=rho_tolerance)
 
-    def solve(self, q, lo, hi, warm_x=None, warm_y=None, max_iter: int | None = None) -> QpResult:
+    def solve(self, q, lo, hi, max_iter: int | None = None) -> QpResult:
         """One solve; ``max_iter`` lowers the workspace's iteration cap for this solve only."""
         t0 = time.perf_counter()
         cap = self.max_iter if max_iter is None else max(1, min(int(max_iter), self.max_iter))
@@ -251,8 +251,6 @@ class QpSolver:
         self._osqp.update(q=q, l=lo, u=hi)
         if self._rho_moved:
             self._osqp.update_settings(rho=self.rho)
-        if warm_x is not None:
-            self._osqp.warm_start(x=warm_x, y=warm_y)
         res = self._osqp.solve(raise_error=False)
         self._rho_moved = res.info.rho_updates > 0
         status = str(res.info.status)

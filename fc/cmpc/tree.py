@@ -174,7 +174,6 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
          d, lo0, hi0, rhs_v, rhs, predictions, radii, implied, p_star, x_star, offset,
          W, sign, lam, L, D, lam_star, tmp, active, rows, live, lo, hi, gap, tol, stop_at, max_iter, round_every,
          dense_end):
-    k_obs, n, N = facets.shape
     rounded = np.empty_like(facets)
     cap_W = D.shape[0]
     child_bounds = np.empty(8)
@@ -237,16 +236,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                 values[COST] = cost
                 counts[HAS_PLAN] = 1
                 dualqp.primal(x_star, hi_at, W, lam, k_act, best_v)
-                for kk in range(k_obs):
-                    for tt in range(N):
-                        b = (kk * N + tt) * 3
-                        for jj in range(n):
-                            f = facets[kk, jj, tt]
-                            if f < 0:
-                                o = predictions[kk, jj, tt + 1]
-                                f = (4 if pos[b] < o[0] else 0) + (2 if pos[b + 1] < o[1] else 0) \
-                                    + (1 if pos[b + 2] < o[2] else 0)
-                            best_facets[kk, jj, tt] = f
+                _completed(facets, pos, predictions, best_facets)
             else:
                 e = counts[SETS]
                 s0 = counts[POOL]
@@ -257,17 +247,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                 counts[POOL] += k_act
                 held = e
                 if round_every > 0 and e % round_every == 0 and counts[NODES] < stop_at:
-                    # a plan nearby: every free step on the facet the node's path lies in
-                    for kk in range(k_obs):
-                        for tt in range(N):
-                            b = (kk * N + tt) * 3
-                            for jj in range(n):
-                                f = facets[kk, jj, tt]
-                                if f < 0:
-                                    o = predictions[kk, jj, tt + 1]
-                                    f = (4 if pos[b] < o[0] else 0) + (2 if pos[b + 1] < o[1] else 0) \
-                                        + (1 if pos[b + 2] < o[2] else 0)
-                                rounded[kk, jj, tt] = f
+                    _completed(facets, pos, predictions, rounded)  # a plan nearby: the path's facets
                     obstacle_bounds(lo0, hi0, scale, rounded, rhs_v, row_obs, lo, hi)
                     status2, k2, value2, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, k_act, L, D, lam_star,
                                                               tmp, active, rows, live, values[COST] - offset, max_iter,
@@ -297,6 +277,21 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
         _mark(facets, parent, change, node, -1)
     counts[DIVE], counts[HELD] = -1, held
     return DONE
+
+
+@njit(cache=True)
+def _completed(facets, pos, predictions, out):
+    """out = ``facets`` with every free step on the facet the path ``pos`` lies deepest in."""
+    k_obs, n, N = facets.shape
+    for k in range(k_obs):
+        for t in range(N):
+            b = (k * N + t) * 3
+            for j in range(n):
+                f = facets[k, j, t]
+                if f < 0:
+                    o = predictions[k, j, t + 1]
+                    f = (4 if pos[b] < o[0] else 0) + (2 if pos[b + 1] < o[1] else 0) + (1 if pos[b + 2] < o[2] else 0)
+                out[k, j, t] = f
 
 
 @njit(cache=True)
