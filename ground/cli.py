@@ -18,10 +18,7 @@ from ground.signals import Terminated
 from sitl.config import ConfigError
 
 
-def _add_bench(sub) -> None:
-    p = sub.add_parser(
-        "bench", help="run the benchmarks (ratios measured side by side in one run)",
-        description="Benchmarks that print ratios measured side by side in one run.")
+def _bench_args(p) -> None:
     p.add_argument("--quick", action="store_true", help="shorter runs (for a smoke check)")
     p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
     p.add_argument("--only", metavar="SECTION", action="append",
@@ -44,11 +41,7 @@ def _bench(args) -> int:
     return 0
 
 
-def _add_identify(sub) -> None:
-    p = sub.add_parser(
-        "identify", help="measure the simulated vehicle's attitude response time constant",
-        description="Fly a roll step on the simulated vehicle and fit the first-order model "
-                    "d(roll)/dt = (roll_cmd - roll) / tau that the controller uses. Prints JSON.")
+def _identify_args(p) -> None:
     p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: configs/vehicle.toml)")
     p.add_argument("--step-deg", type=float, default=10.0, metavar="DEG",
                    help="roll step size in degrees (default: 10)")
@@ -68,37 +61,21 @@ def _identify(args) -> int:
     return 0
 
 
-def _add_sitl(sub) -> None:
+def _sitl_args(p) -> None:
     from sitl import app
 
-    p = sub.add_parser(
-        "sitl", help="run a simulated quadrotor that speaks MAVLink like PX4 SITL",
-        description="A simulated quadrotor that behaves on the wire like a PX4 autopilot in SITL: "
-                    "MAVSDK, QGroundControl and MAVProxy work with it unchanged. Offboard link: binds "
-                    "udp 127.0.0.1:14580+I, sends to 14540+I (MAVSDK: udpin://0.0.0.0:14540+I). GCS link: "
-                    "binds 18570+I, sends to 14550. Stops cleanly on SIGINT/SIGTERM.")
     app.add_arguments(p)
     p.set_defaults(func=app.main)
 
 
-def _add_fc(sub) -> None:
+def _fc_args(p) -> None:
     from fc import app
 
-    p = sub.add_parser(
-        "fc", help="run the offboard flight controller (CMPC over MAVSDK, traffic over Zenoh)",
-        description="The offboard flight controller: connects to the vehicle with MAVSDK, takes off or takes "
-                    "over, and flies the contingency MPC at 10 Hz with attitude + thrust setpoints, avoiding the "
-                    "aircraft it hears on <ns>/traffic/*/state. Publishes its own state and its plan; takes new "
-                    "goals on <ns>/fc/<id>/goal. SIGINT/SIGTERM: Hold, then exit 0 with a summary.")
     app.add_arguments(p)
     p.set_defaults(func=app.main)
 
 
-def _add_model(sub) -> None:
-    p = sub.add_parser(
-        "model", help="print the controller's model, weights and bounds",
-        description="The controller's linear model x+ = A x + B u + c at dt, with names, cost weights, bounds, "
-                    "tau, gamma, r0 and how x_ref/u_ref are formed.")
+def _model_args(p) -> None:
     p.add_argument("--json", action="store_true", required=True, help="as JSON on stdout (the only format)")
     p.add_argument("--config", metavar="FILE", help="controller TOML (default: configs/cmpc.toml)")
     p.set_defaults(func=_model)
@@ -116,12 +93,7 @@ def _model(args) -> int:
     return 0
 
 
-def _add_solve(sub) -> None:
-    p = sub.add_parser(
-        "solve", help="solve one CMPC instance (JSON in, JSON plan out)",
-        description="Solve one instance: {x0: {pos_ned_m, vel_ned_m_s, roll_rad, pitch_rad}, goal: {pos_ned_m}, "
-                    "controller, contingency, intruders: [{id, pos_ned_m, vel_ned_m_s, radius_m, max_speed_m_s}], "
-                    "config: {overrides}}. Prints the plan as JSON; exit 2 on a bad instance.")
+def _solve_args(p) -> None:
     p.add_argument("instance", metavar="INSTANCE.json", help="the instance file ('-' for standard input)")
     p.add_argument("--mode", choices=("fast", "exact"), default="fast",
                    help="exact: branch and bound to the certified optimum; fast: the same search cut at "
@@ -152,49 +124,30 @@ def _solve(args) -> int:
     return 0
 
 
-def _add_router(sub) -> None:
+def _router_args(p) -> None:
     from ground import router
 
-    p = sub.add_parser("router", help="run a Zenoh router for this machine",
-                       description="A Zenoh router (a session in router mode) that the processes of a flight "
-                                   "connect to. Multicast scouting is off. Stops cleanly on SIGINT/SIGTERM.")
     router.add_arguments(p)
     p.set_defaults(func=router.main)
 
 
-def _add_traffic(sub) -> None:
+def _traffic_args(p) -> None:
     from ground import traffic
 
-    p = sub.add_parser(
-        "traffic", help="fly simulated intruders that broadcast their state over Zenoh",
-        description="Simulated intruders (point masses with maximum speed and acceleration) that broadcast "
-                    "their state on <ns>/traffic/<id>/state as aircraft do (ADS-B / Remote ID). Behaviors: "
-                    "line, divert, pursuit, hold, waypoints, replay. Positions are metres NED about the field "
-                    "origin. Clean by default: no noise, latency or drops unless asked.")
     traffic.add_arguments(p)
     p.set_defaults(func=traffic.main)
 
 
-def _add_monitor(sub) -> None:
+def _monitor_args(p) -> None:
     from ground import monitor
 
-    p = sub.add_parser(
-        "monitor", help="the ground station: live web dashboard, operator actions, flight recording",
-        description="Listens like QGroundControl (MAVLink on UDP 14550, several vehicles by system id, GCS "
-                    "heartbeat) and on Zenoh (traffic and the controllers' plans), serves a live dashboard "
-                    "(loopback by default) with separation alerts and Hold / Land / new-goal actions, and "
-                    "records the flight (.tlog and JSONL). --once prints what it sees and exits.")
     monitor.add_arguments(p)
     p.set_defaults(func=monitor.main)
 
 
-def _add_scenario(sub) -> None:
+def _scenario_args(p) -> None:
     from ground import scenario_cli
 
-    p = sub.add_parser(
-        "scenario", help="the paper's experiments: list, run one, or run them all into a report",
-        description="Scripted encounters from configs/scenarios/ (the paper's section IV), flown in lockstep "
-                    "faster than real time (--mode fast) or over the real processes (--mode sitl).")
     scenario_cli.add_arguments(p)
     p.set_defaults(func=_scenario)
 
@@ -214,17 +167,70 @@ def _scenario(args) -> int:
         return 1
 
 
-def build_parser() -> argparse.ArgumentParser:
+# name: (one-line help, description, the function that adds its options). A command's module is
+# imported only when that command runs (or its --help is asked), so a process starts in a fraction of a
+# second instead of importing every other command's dependencies (matplotlib, numba kernels, MAVSDK).
+COMMANDS = {
+    "sitl": ("run a simulated quadrotor that speaks MAVLink like PX4 SITL",
+             "A simulated quadrotor that behaves on the wire like a PX4 autopilot in SITL: MAVSDK, QGroundControl "
+             "and MAVProxy work with it unchanged. Offboard link: binds udp 127.0.0.1:14580+I, sends to 14540+I "
+             "(MAVSDK: udpin://0.0.0.0:14540+I). GCS link: binds 18570+I, sends to 14550. Stops cleanly on "
+             "SIGINT/SIGTERM.", _sitl_args),
+    "fc": ("run the offboard flight controller (CMPC over MAVSDK, traffic over Zenoh)",
+           "The offboard flight controller: connects to the vehicle with MAVSDK, takes off or takes over, and flies "
+           "the contingency MPC at 10 Hz with attitude + thrust setpoints, avoiding the aircraft it hears on "
+           "<ns>/traffic/*/state. Publishes its own state and its plan; takes new goals on <ns>/fc/<id>/goal. "
+           "SIGINT/SIGTERM: Hold, then exit 0 with a summary.", _fc_args),
+    "router": ("run a Zenoh router for this machine",
+               "A Zenoh router (a session in router mode) that the processes of a flight connect to. Multicast "
+               "scouting is off. Stops cleanly on SIGINT/SIGTERM.", _router_args),
+    "traffic": ("fly simulated intruders that broadcast their state over Zenoh",
+                "Simulated intruders (point masses with maximum speed and acceleration) that broadcast their state "
+                "on <ns>/traffic/<id>/state as aircraft do (ADS-B / Remote ID). Behaviors: line, divert, pursuit, "
+                "hold, waypoints, replay. Positions are metres NED about the field origin. Clean by default: no "
+                "noise, latency or drops unless asked.", _traffic_args),
+    "monitor": ("the ground station: live web dashboard, operator actions, flight recording",
+                "Listens like QGroundControl (MAVLink on UDP 14550, several vehicles by system id, GCS heartbeat) "
+                "and on Zenoh (traffic and the controllers' plans), serves a live dashboard (loopback by default) "
+                "with separation alerts and Hold / Land / new-goal actions, and records the flight (.tlog and "
+                "JSONL). --once prints what it sees and exits.", _monitor_args),
+    "scenario": ("the paper's experiments: list, run one, or run them all into a report",
+                 "Scripted encounters from configs/scenarios/ (the paper's section IV), flown in lockstep faster "
+                 "than real time (--mode fast) or over the real processes (--mode sitl).", _scenario_args),
+    "model": ("print the controller's model, weights and bounds",
+              "The controller's linear model x+ = A x + B u + c at dt, with names, cost weights, bounds, tau, "
+              "gamma, r0 and how x_ref/u_ref are formed.", _model_args),
+    "solve": ("solve one CMPC instance (JSON in, JSON plan out)",
+              "Solve one instance: {x0: {pos_ned_m, vel_ned_m_s, roll_rad, pitch_rad}, goal: {pos_ned_m}, "
+              "controller, contingency, intruders: [{id, pos_ned_m, vel_ned_m_s, radius_m, max_speed_m_s}], "
+              "config: {overrides}}. Prints the plan as JSON; exit 2 on a bad instance.", _solve_args),
+    "identify": ("measure the simulated vehicle's attitude response time constant",
+                 "Fly a roll step on the simulated vehicle and fit the first-order model "
+                 "d(roll)/dt = (roll_cmd - roll) / tau that the controller uses. Prints JSON.", _identify_args),
+    "bench": ("run the benchmarks (ratios measured side by side in one run)",
+              "Benchmarks that print ratios measured side by side in one run.", _bench_args),
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser; with ``command``, only that command's options are added (and its module
+    imported): the others are listed by name and help."""
     parser = argparse.ArgumentParser(
         prog="cmpc",
         description="A MAVLink SITL quadrotor stack with Contingency MPC collision avoidance.",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_sitl, _add_fc, _add_router, _add_traffic, _add_monitor, _add_scenario, _add_model, _add_solve,
-                _add_identify, _add_bench):
-        add(sub)
+    for name, (help_text, description, add_options) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=description)
+        if command is None or command == name:
+            add_options(p)
     return parser
+
+
+def _command_of(argv: list[str]) -> str:
+    """The command word of ``argv`` ("" if none): the first argument that is not a global option."""
+    return next((a for a in argv if not a.startswith("-")), "")
 
 
 _NEGATIVE_VECTOR = re.compile(r"^-[0-9.]")
@@ -243,7 +249,8 @@ def glue_negative_vectors(argv: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(glue_negative_vectors(sys.argv[1:] if argv is None else argv))
+    argv = glue_negative_vectors(sys.argv[1:] if argv is None else argv)
+    args = build_parser(_command_of(argv)).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
