@@ -92,6 +92,7 @@ class Telemetry:
     in_air: bool | None = None  # None until the vehicle has said (EXTENDED_SYS_STATE)
     flight_mode: str = "?"
     vehicle_time_us: int | None = None  # the vehicle's clock (ODOMETRY.time_usec), if it sends one
+    rejected: int = 0  # position or attitude samples that were not numbers (an invalid estimate): not used
 
     def age_s(self, now: float) -> float:
         return now - self.t_position
@@ -169,13 +170,20 @@ class FlightController:
         async def position():
             async for pv in tel.subscribe_position_velocity_ned():
                 p, v = pv.position, pv.velocity
-                t.pos_ned_m = np.array([p.north_m, p.east_m, p.down_m])
-                t.vel_ned_m_s = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
+                pos, vel = np.array([p.north_m, p.east_m, p.down_m]), np.array([v.north_m_s, v.east_m_s, v.down_m_s])
+                if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+                    t.rejected += 1  # the position goes stale: the setpoints stop, the vehicle's failsafe acts
+                    continue
+                t.pos_ned_m, t.vel_ned_m_s = pos, vel
                 t.t_position = time.monotonic()
 
         async def attitude():
             async for e in tel.subscribe_attitude_euler():
-                t.euler_rad = np.radians([e.roll_deg, e.pitch_deg, e.yaw_deg])
+                euler = np.radians([e.roll_deg, e.pitch_deg, e.yaw_deg])
+                if not np.all(np.isfinite(euler)):
+                    t.rejected += 1
+                    continue
+                t.euler_rad = euler
 
         async def in_air():
             async for a in tel.subscribe_in_air():
@@ -400,7 +408,8 @@ class FlightController:
                           "solve_ms_p99": float(np.percentile(s, 99)), "fallbacks": self.controller.fallbacks,
                           "overruns": self.core.overruns, "stale_ticks": self.stale_ticks,
                           "traffic_accepted": self.tracks.accepted, "traffic_rejected": rejected,
-                          "goals_rejected": self.goal_rejected}), flush=True)
+                          "goals_rejected": self.goal_rejected, "telemetry_rejected": self.telemetry.rejected,
+                          "controller_rejected": dict(self.controller.rejected)}), flush=True)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

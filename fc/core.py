@@ -3,8 +3,8 @@
 `cmpc fc` runs :meth:`ControlCore.tick` every 0.1 s on telemetry from MAVSDK; the lockstep scenario
 runner runs the same tick on the simulated vehicle's state, so both fly the same controller:
 
-    measured state -> latency compensation -> intruders from the track table -> CMPC (no new QP
-    after the solve budget) -> deadline check (late: the plan's next input instead of its first)
+    measured state -> latency compensation -> intruders from the track table -> CMPC (stops within
+    a few QPs of the solve budget) -> deadline check (late: the plan's next input instead of its first)
     -> attitude command
 
 Pure apart from timing its own solve (wall time, for the deadline); time is passed in.
@@ -50,8 +50,8 @@ class ControlCore:
         cfg: controller configuration.
         controller: ``none``, ``mpc`` or ``cmpc``.
         contingencies: predictor names of the contingency horizons.
-        deadline_ms: a step slower than this is replaced by the fallback, and the search starts no
-            new QP after ``solve_budget_ms``; ``None``: neither (lockstep runs, which must not depend
+        deadline_ms: a step slower than this is replaced by the fallback, and the search stops
+            within a few QPs of ``solve_budget_ms``; ``None``: neither (lockstep runs, which must not depend
             on the machine's load).
         solver: ``exact`` or ``fast`` (default: the configuration's).
     """

@@ -125,9 +125,9 @@ class PlanMessage:
 
     ``horizons``: (name, positions NED (m) for t = 0..N); ``u0``: (roll_cmd rad, pitch_cmd rad,
     thrust 0..1); ``nearest_intruder_m``: centre distance to the nearest track, or None.
-    ``solver`` (fast | exact), ``gap`` (the proven relative optimality gap of the plan, 0 when
-    certified, None without one) and ``nodes`` (QPs solved) are optional on the wire: a plan
-    without them decodes with None, so older controllers still show.
+    ``solver`` (fast | exact), ``gap`` (the proven relative optimality gap of the plan, at most
+    the configured exact_gap when certified, None without one) and ``nodes`` (QPs solved) are
+    optional on the wire: a plan without them decodes with None, so older controllers still show.
     """
 
     id: str

@@ -180,6 +180,9 @@ def test_exact_equals_an_independent_miqp_optimum_and_every_cut_search_bounds_it
             assert cut.status == "unsolved"
             continue
         assert cut.lower <= optimum * (1 + 1e-6) + 1e-9              # a true lower bound
+        if cut.gap is None:  # the root not solved yet: a plan, but no bound proven
+            assert cut.lower == -math.inf and cut.status == "feasible"
+            continue
         assert (cut.cost - optimum) / cut.cost <= cut.gap + 1e-6      # the gap covers the excess
         if cut.status == "optimal":
             assert cut.cost == pytest.approx(optimum, rel=1e-4)
@@ -199,7 +202,8 @@ def test_exact_is_never_worse_than_fast_even_when_its_deadline_has_passed():
         assert late.nodes >= fast.nodes
         if fast.found:
             assert late.found and late.cost <= fast.cost * (1 + 1e-12)
-            assert late.gap <= fast.gap + 1e-12
+            assert late.gap is not None or fast.gap is None
+            assert fast.gap is None or late.gap <= fast.gap + 1e-12
 
 
 def test_a_deadline_in_the_middle_of_a_search_still_flies_a_safe_input():
@@ -459,3 +463,52 @@ def test_a_tree_that_outgrows_its_storage_grows_and_finds_the_same_optimum():
     assert small.parent.shape[0] > 8 and cramped.nodes == roomy.nodes > 8
     assert cramped.status == roomy.status == "optimal" and cramped.cost == pytest.approx(roomy.cost, rel=1e-12)
     assert np.array_equal(cramped.facets, roomy.facets) and tick.n_intruders == 2
+
+
+def test_a_search_paused_anywhere_is_the_same_search():
+    """Cut into clock slices of a few QPs (as a deadline does) or run in one go, the search solves
+    the same QPs in the same order: the same plan, node count and bound."""
+    s = solver("cmpc", ("constant-velocity", "ballistic"))
+    rng = np.random.default_rng(11)
+    for trial in range(6):  # 2 to 4 intruders: searches that outlast the limits below
+        intruders = tuple(Intruder(f"i{j}", rng.uniform(0.5, 2.5, 3) * [1, 1, 0.2], rng.uniform(-0.8, 0.8, 3)
+                                   * [1, 1, 0.2], 0.3, 2.0) for j in range(2 + trial % 3))
+        problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), intruders)
+        tick = s.tick_qp(problem)
+        for limit in (30, 61, 150):
+            whole = s.search.run(tick, s.starts(tick, problem, None), Budget(max_nodes=limit))
+            sliced = s.search.run(tick, s.starts(tick, problem, None),
+                                  Budget(max_nodes=limit, deadline=time.perf_counter() + 3600.0))
+            assert (sliced.nodes, sliced.status, sliced.cost, sliced.lower) == \
+                (whole.nodes, whole.status, whole.cost, whole.lower)
+            assert whole.nodes <= limit
+
+
+def test_a_search_cut_before_its_root_has_a_plan_but_no_gap():
+    """Settling the starts can use a small budget up: the plan is flown, its gap unknown (None, not
+    infinite), and the plan message that carries it encodes."""
+    from fc import wire
+
+    s = solver("cmpc", fast_max_nodes=2)
+    plan = s.solve(HEADON, solver="fast")
+    assert plan.found and plan.status == "feasible" and plan.gap is None
+    msg = wire.PlanMessage("own", 1, plan.status, None, plan.solve_ms, (0.0, 0.0, 0.25), (2.0, 2.0, 0.0), None,
+                           (), plan.mode, plan.gap, plan.nodes)
+    assert wire.decode_plan(msg.encode()).gap is None
+
+
+def test_inputs_that_are_not_numbers_never_reach_the_solver():
+    ctl = Controller(BASE, "cmpc")
+    good = ctl.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders)
+    assert good.fallback is None
+    bad_state = HEADON.x0.copy()
+    bad_state[4] = math.nan
+    d = ctl.step(bad_state, HEADON.goal_ned_m, HEADON.intruders)
+    assert d.fallback == "previous-contingency" and np.all(np.isfinite(d.u))
+    d = ctl.step(HEADON.x0, np.array([2.0, math.inf, 0.0]), HEADON.intruders)
+    assert d.fallback is not None and np.all(np.isfinite(d.u))
+    ghost = Intruder("ghost", np.array([1.0, math.nan, 0.0]), np.zeros(3), 0.3, 2.0)
+    d = ctl.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders + (ghost,))
+    assert d.fallback is None and d.plan.intruder_ids == ("i1",)
+    assert ctl.rejected == {"state": 1, "goal": 1, "intruder": 1}
+    assert np.isfinite(d.plan.cost) and all(np.all(np.isfinite(h.x)) for h in d.plan.horizons)

@@ -9,7 +9,7 @@ discrete model, t = 1..N). The variables are v = (u_0 | u_{0,1..N-1} | ... | u_{
 
 with rows, in order:
   inputs      u_min <= v <= u_max (one row per variable)
-  states      x_min <= x_{h,t} <= x_max for the components with a finite bound (roll, pitch, down)
+  states      x_min <= x_{h,t} <= x_max for the components with a finite bound (down, then roll, pitch)
   obstacles   a . p_{k,t} for each obstacle horizon k, step t = 1..N and the 4 directions a of the
               L1 ball with a first component of +1: facet a of intruder j is the lower bound
               a . o_{j,t} + R_{j,t}, facet -a the upper bound a . o_{j,t} - R_{j,t}; intruders share
@@ -102,7 +102,7 @@ class CondensedLayout:
         except np.linalg.LinAlgError:  # an input or horizon without cost: make it the least-norm choice
             H = H + HESSIAN_RIDGE * max(float(np.max(np.diag(H))), 1.0) * np.eye(self.n)
             self._chol = sla.cho_factor(H, lower=True)
-        self.H = H        # rows
+        self.H = H
         # bounded state components, the floor (down) first: their rows come in blocks of one component
         # (every horizon and step), so that the blocks that cannot bind this tick (tilt, usually) trail
         bounded = np.nonzero(np.isfinite(model.x_min) | np.isfinite(model.x_max))[0]
@@ -250,10 +250,6 @@ class TickQp:
     implied: np.ndarray      # (K_obs, n, N) bool: the step's region lies inside another intruder's
     dense_end: int           # rows before this are evaluated densely by the solver, the rest if bounded
 
-    def cost(self, v: np.ndarray) -> float:
-        lay = self.layout
-        return float(0.5 * v @ lay.H @ v + self.f @ v + self.const)
-
     def bounds(self, facets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Scaled (lo, hi) with ``facets`` (K_obs, n, N; -1 = free) switched on."""
         lo, hi = self.lo.copy(), self.hi.copy()
@@ -264,11 +260,6 @@ class TickQp:
         """(K_obs, N, 3) positions of the obstacle horizons along the plan ``v``."""
         lay = self.layout
         return (lay.spos @ (v - self.x_star)).reshape(-1, lay.N, 3) + self.p_star.reshape(-1, lay.N, 3)
-
-    def shortfall(self, positions: np.ndarray) -> np.ndarray:
-        """(K_obs, n, N) metres by which each step is inside an intruder's region (> 0: violated)."""
-        offset = positions[:, None, :, :] - self.predictions[:, :, 1:]
-        return self.radii[None, :, 1:] - np.abs(offset).sum(axis=-1)
 
     def settled_facets(self, positions: np.ndarray) -> np.ndarray:
         """The facet each step of ``positions`` lies deepest in, per intruder."""

@@ -53,6 +53,7 @@ class CmpcConfig:
     solver: str = "exact"
     exact_gap: float = 1e-4
     fast_max_nodes: int = 96
+    exact_max_nodes: int = 50_000
     settle_rounds: int = 4
     solve_budget_ms: float = 60.0
     eps_abs: float = 5e-4
@@ -84,8 +85,8 @@ SECTIONS: dict[str, tuple[str, ...]] = {
     "cost": ("state_weights", "input_weights", "nominal_weight", "contingency_weight"),
     "obstacles": ("ownship_radius_m", "gamma", "gamma_time", "safety_margin_m", "clearance",
                   "reachability_margin", "max_intruders"),
-    "solver": ("solver", "exact_gap", "fast_max_nodes", "settle_rounds", "solve_budget_ms", "eps_abs", "eps_rel",
-               "max_iter", "osqp_rho", "osqp_rho_tolerance", "ballistic_max_speed_m_s"),
+    "solver": ("solver", "exact_gap", "fast_max_nodes", "exact_max_nodes", "settle_rounds", "solve_budget_ms",
+               "eps_abs", "eps_rel", "max_iter", "osqp_rho", "osqp_rho_tolerance", "ballistic_max_speed_m_s"),
 }
 
 # key -> (low, high) inclusive; None = unbounded on that side. Non-numeric keys are checked below.
@@ -96,7 +97,8 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "min_altitude_m": (-1e4, 1e5),
     "nominal_weight": (0.0, 1e6), "contingency_weight": (0.0, 1e6), "ownship_radius_m": (0.0, 100.0),
     "gamma": (1.0, 2.0), "safety_margin_m": (0.0, 100.0), "max_intruders": (1, 64),
-    "exact_gap": (0.0, 1.0), "fast_max_nodes": (1, 1_000_000), "settle_rounds": (1, 20),
+    "exact_gap": (0.0, 1.0), "fast_max_nodes": (1, 1_000_000),
+    "exact_max_nodes": (1, 10_000_000), "settle_rounds": (1, 20),
     "solve_budget_ms": (1.0, 10_000.0), "eps_abs": (1e-10, 1.0), "eps_rel": (1e-10, 1.0),
     "max_iter": (10, 1_000_000), "osqp_rho": (1e-6, 1e6), "osqp_rho_tolerance": (1.0, 1e6),
     "ballistic_max_speed_m_s": (0.0, 100.0),
@@ -164,6 +166,8 @@ def _validated(values: dict, where: str) -> CmpcConfig:
     cfg = CmpcConfig(**out)
     if cfg.thrust_min >= cfg.thrust_max:
         raise ConfigError(f"{where}: thrust_min must be below thrust_max")
+    if cfg.exact_max_nodes < cfg.fast_max_nodes:
+        raise ConfigError(f"{where}: exact_max_nodes must be at least fast_max_nodes (exact is never cut shorter)")
     if not cfg.thrust_min <= cfg.hover_thrust <= cfg.thrust_max:
         raise ConfigError(f"{where}: hover thrust {cfg.hover_thrust:g} is outside [thrust_min, thrust_max]")
     return cfg

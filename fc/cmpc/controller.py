@@ -17,6 +17,7 @@ hover command, and says which. No I/O; the one clock is the caller's deadline fo
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -77,6 +78,7 @@ class Controller:
         self.solver = CmpcSolver(cfg, horizons_for(controller, tuple(contingencies), cfg))
         self.model = self.solver.model
         self.fallbacks = 0
+        self.rejected = Counter()           # inputs that are not numbers, by kind: state, goal, intruder
         self._previous: Plan | None = None  # the last plan that was found
         self._since_previous = 0            # ticks since that plan was made
         contingency = self.solver.obstacle_horizons
@@ -91,9 +93,20 @@ class Controller:
              deadline: float | None = None) -> Decision:
         """Plan from the measured state and decide the input. Intruders beyond ``max_intruders``
         are dropped, farthest first. ``deadline`` (``time.perf_counter()`` time; None: none): the
-        exact search and the recovery start no new QP after it."""
-        intruders = self._nearest(x0, intruders)
-        problem = Problem(np.asarray(x0, float), np.asarray(goal_ned_m, float), intruders)
+        exact search stops within a few QPs of it (once past fast's share), the recovery starts no
+        new QP after it. A state or goal that is not finite gets the fallback; an intruder that is
+        not finite is left out (both counted in :attr:`rejected`): no NaN reaches the solver."""
+        x0, goal = np.asarray(x0, float), np.asarray(goal_ned_m, float)
+        for kind, value in (("state", x0), ("goal", goal)):
+            if not np.all(np.isfinite(value)):
+                self.rejected[kind] += 1
+                return self.fallback()
+        intruders = tuple(intruders)
+        finite = tuple(i for i in intruders if _finite(i))
+        if len(finite) < len(intruders):
+            self.rejected["intruder"] += len(intruders) - len(finite)
+        intruders = self._nearest(x0, finite)
+        problem = Problem(x0, goal, intruders)
         t0 = time.perf_counter()
         prev = self._previous if self._since_previous == 0 else None
         plan = self.solver.solve(problem, prev, self.solver_name, deadline)
@@ -152,3 +165,8 @@ class Controller:
         own = np.asarray(x0, float)[:3]
         ranked = sorted(intruders, key=lambda i: float(np.linalg.norm(i.pos_ned_m - own)))
         return tuple(ranked[:self.cfg.max_intruders])
+
+
+def _finite(i: Intruder) -> bool:
+    return bool(np.all(np.isfinite(i.pos_ned_m)) and np.all(np.isfinite(i.vel_ned_m_s))
+                and np.isfinite(i.radius_m) and np.isfinite(i.max_speed_m_s))

@@ -28,7 +28,6 @@ import numpy as np
 from numba import njit
 
 OPTIMAL, INFEASIBLE, PRUNED, ITERATION_LIMIT = 0, 1, 2, 3
-STATUS_NAMES = ("optimal", "infeasible", "pruned", "iteration limit")
 PRIMAL_TOL = 1e-9    # a row is met within this (scaled units: G_ii = 1)
 DUAL_TOL = 1e-12     # a multiplier of the wrong sign by less than this is zero
 SINGULAR_TOL = 1e-10  # a pivot of G_WW below this: the new row depends on the working set

@@ -42,7 +42,8 @@ class Budget:
 
     Args:
         max_nodes: QP solves at most (None: no limit).
-        deadline: ``time.perf_counter()`` time after which no new QP starts (None: no clock) ...
+        deadline: ``time.perf_counter()`` time after which the search stops at its next clock
+            check, every :data:`CLOCK_EVERY` nodes (None: no clock) ...
         min_nodes: ... once this many have been solved: a deadline never cuts the search shorter
             than a search of ``min_nodes`` would be (so it is never worse than one).
     """
@@ -69,12 +70,18 @@ class SearchResult:
 
     @property
     def gap(self) -> float | None:
-        """Relative optimality gap proven; None without a plan."""
-        if self.v is None:
+        """Relative optimality gap proven; None without a plan or without a finite lower bound."""
+        if self.v is None or not math.isfinite(self.lower):
             return None
         if self.cost - self.lower <= tree_mod.ABS_GAP:
             return 0.0
         return (self.cost - self.lower) / max(abs(self.cost), tree_mod.ABS_GAP)
+
+    def within(self, gap: float) -> bool:
+        """The plan is proven within relative ``gap`` of the optimum (the search prunes at exactly
+        that level, so the test allows its rounding)."""
+        slack = max(gap * abs(self.cost), tree_mod.ABS_GAP) * (1.0 + 1e-9)
+        return self.v is not None and math.isfinite(self.lower) and self.cost - self.lower <= slack
 
 
 class NodeSolver:
@@ -154,19 +161,22 @@ class Search:
         limit = budget.max_nodes if budget.max_nodes is not None else 1 << 62
         stop_at = limit if budget.deadline is None else min(limit, max(budget.min_nodes, nodes))
         while True:
+            before = nodes
             code = tree_mod.run(tree, node, tick, self.gap, FEASIBILITY_TOL_M, stop_at, NODE_MAX_ITER)
             nodes = int(tree.counts[tree_mod.NODES])
-            if code == tree_mod.DONE or nodes >= limit or budget.exhausted(nodes):
+            if code == tree_mod.DONE or nodes >= limit or budget.exhausted(nodes) \
+                    or (nodes == before and stop_at >= limit):  # the next node needs more than is left
                 break
             stop_at = min(limit, nodes + CLOCK_EVERY)
         plan = bool(tree.counts[tree_mod.HAS_PLAN])
         cost = float(tree.values[tree_mod.COST])
-        lower = min(tree.open_bound(), cost, float(tree.values[tree_mod.UNRESOLVED]))
+        lower = min(tree.open_bound(), cost, float(tree.values[tree_mod.UNRESOLVED]),
+                    float(tree.values[tree_mod.DISCARDED]))
         result = SearchResult("feasible", cost, tree.best_v.copy() if plan else None,
                               tree.best_facets.copy() if plan else None, lower, nodes, incumbent_nodes)
         if not plan:  # proved infeasible only when nothing is left open
             result.status = "infeasible" if math.isinf(lower) else "unsolved"
-        elif result.gap <= self.gap:
+        elif result.within(self.gap):
             result.status = "optimal"
         return result
 

@@ -5,8 +5,8 @@
 
 ``fast`` and ``exact`` are one search with two budgets (:data:`SOLVERS`): ``fast`` stops after
 ``fast_max_nodes`` QPs (deterministic: the same plan on any machine); ``exact`` goes on until the
-plan is certified optimal within ``exact_gap``, or until its deadline -- but never stops before
-the fast search would, so it is never worse. Every plan carries its proven optimality gap.
+plan is certified optimal within ``exact_gap``, until its deadline or ``exact_max_nodes`` -- but
+never stops before the fast search would, so it is never worse. Every plan carries its proven optimality gap.
 
 When no plan keeps out of the avoidance regions (the vehicle is already inside one, say),
 :meth:`CmpcSolver.solve_recovery` gives the one that intrudes least (:mod:`fc.cmpc.recovery`).
@@ -161,15 +161,17 @@ class CmpcSolver:
         Args:
             previous: the last plan: its facets moved a step are the first start.
             solver: ``fast`` or ``exact``.
-            deadline: ``exact`` only: a ``time.perf_counter()`` time after which no new QP starts
-                (None: until certified).
+            deadline: ``exact`` only: a ``time.perf_counter()`` time after which the search stops
+                at its next clock check (every few QPs, once past fast's share; None: until
+                certified or ``exact_max_nodes``).
         """
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         t0 = time.perf_counter()
         tick = self.tick_qp(problem)
         fast = self.cfg.fast_max_nodes
-        budget = Budget(max_nodes=fast) if solver == "fast" else Budget(deadline=deadline, min_nodes=fast)
+        budget = Budget(max_nodes=fast) if solver == "fast" else \
+            Budget(max_nodes=self.cfg.exact_max_nodes, deadline=deadline, min_nodes=fast)
         result = self.search.run(tick, self.starts(tick, problem, previous), budget)
         return self._plan(problem, tick, result, solver, t0)
 
@@ -248,7 +250,7 @@ class CmpcSolver:
     def _empty(self, problem, tick: TickQp, status, mode, t0, nodes) -> Plan:
         return Plan(status, mode, math.inf, tick.u_ref.copy(), _ms(t0), nodes, None,
                     self.model.x_ref(problem.goal_ned_m), tick.u_ref, [],
-                    intruder_ids=tuple(i.id for i in problem.intruders))
+                    intruder_ids=tuple(i.id for i in problem.intruders[:tick.n_intruders]))
 
 
 def _ms(t0: float) -> float:

@@ -24,8 +24,9 @@ DONE, PAUSED, FULL = 0, 1, 2
 # node a dive takes next (-1: none), the stored working set the workspace's factorization is of
 # (-1: none) -- kept here so that a loop paused (a clock check, a storage grown) goes on the same
 NODES, SEQ, HEAP, STORED, SETS, POOL, HAS_PLAN, ITERS, DIVE, HELD = range(10)
-# values[...]: the plan's cost, the lowest bound of a node that could not be solved reliably
-COST, UNRESOLVED = range(2)
+# values[...]: the plan's cost, the lowest bound of a node that could not be solved reliably, the
+# lowest bound of a node given up within the gap (its bound above the pruning level, below the cost)
+COST, UNRESOLVED, DISCARDED = range(3)
 ABS_GAP = 1e-9  # costs this close are equal (a zero-cost plan is optimal at any relative gap)
 SHORTLIST = 4  # violated steps whose children get the tighter bound when choosing a branch
 ROUND_EVERY = 4  # every this many branchings, the node's path rounded to facets is solved: a plan
@@ -50,13 +51,13 @@ class Tree:
         self.best_facets = np.full(facet_shape, -1, np.int64)
         self.best_v = np.empty(n_vars)
         self.counts = np.zeros(10, np.int64)
-        self.values = np.zeros(2)
+        self.values = np.zeros(3)
 
     def start(self, cost: float, v, facets) -> None:
         """An empty tree with the root (nothing fixed) in its heap; the incumbent, if any."""
         c = self.counts
         c[:] = 0
-        self.values[COST], self.values[UNRESOLVED] = cost, np.inf
+        self.values[COST], self.values[UNRESOLVED], self.values[DISCARDED] = cost, np.inf, np.inf
         if v is not None:
             self.best_v[:], self.best_facets[...] = v, facets
             c[HAS_PLAN] = 1
@@ -83,8 +84,9 @@ class Tree:
 
 
 def run(tree: Tree, node_solver, tick, gap: float, tol: float, stop_at: int, max_iter: int) -> int:
-    """Branch and bound until the heap is empty or ``stop_at`` nodes are solved (DONE or PAUSED),
-    growing the storage whenever it fills."""
+    """Branch and bound until the heap is empty or ``stop_at`` nodes are solved (DONE or PAUSED;
+    a node that may take two QPs waits for a slice with room for both), growing the storage
+    whenever it fills."""
     lay, ws = node_solver.layout, node_solver.ws
     while True:
         code = _run(tree.heap_bound, tree.heap_depth, tree.heap_seq, tree.heap_node, tree.parent, tree.depth,
@@ -185,6 +187,8 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
         counts[DIVE], counts[HELD] = dive, held
         if counts[NODES] >= stop_at:
             return PAUSED
+        if round_every > 0 and counts[SETS] % round_every == 0 and counts[NODES] + 2 > stop_at:
+            return PAUSED  # this node may branch and round (2 QPs): whole in the next slice, whatever the pauses
         if counts[STORED] + 8 > parent.shape[0] or counts[HEAP] + 8 > hb.shape[0] \
                 or counts[SETS] + 1 > set_start.shape[0] or counts[POOL] + cap_W > pool_W.shape[0]:
             return FULL
@@ -200,6 +204,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
         node_done[node] = True
         level = _prune_level(values[COST], gap, ABS_GAP)
         if bound >= level:
+            values[DISCARDED] = min(values[DISCARDED], bound)
             continue
         _mark(facets, parent, change, node, 1)
         obstacle_bounds(lo0, hi0, scale, facets, rhs_v, row_obs, lo, hi)
@@ -223,7 +228,9 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
         cost = value + offset
         if status == dualqp.ITERATION_LIMIT:
             values[UNRESOLVED] = min(values[UNRESOLVED], bound)
-        elif status == dualqp.OPTIMAL and cost < level:
+        elif status != dualqp.INFEASIBLE and not (status == dualqp.OPTIMAL and cost < level):
+            values[DISCARDED] = min(values[DISCARDED], cost)  # the dual value reached bounds the node
+        elif status == dualqp.OPTIMAL:
             for i in range(pos.shape[0]):
                 pos[i] = p_star[i]
             for r in range(k_act):
@@ -246,7 +253,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                 counts[SETS] += 1
                 counts[POOL] += k_act
                 held = e
-                if round_every > 0 and e % round_every == 0 and counts[NODES] < stop_at:
+                if round_every > 0 and e % round_every == 0:
                     _completed(facets, pos, predictions, rounded)  # a plan nearby: the path's facets
                     obstacle_bounds(lo0, hi0, scale, rounded, rhs_v, row_obs, lo, hi)
                     status2, k2, value2, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, k_act, L, D, lam_star,
@@ -263,6 +270,7 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                 level = _prune_level(values[COST], gap, ABS_GAP)
                 for f in np.argsort(child_bounds):
                     if child_bounds[f] >= level:
+                        values[DISCARDED] = min(values[DISCARDED], child_bounds[f])
                         continue
                     c = counts[STORED]
                     parent[c], depth[c], node_set[c] = node, depth[node] + 1, e
