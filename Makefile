@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test test-unit bench lint clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The unit tests alone (no processes, sockets or browser), on both cores: well under a minute.
+test-unit: $(STAMP)
+	$(PY) -m pytest -q -m "not integration" -n 2
 
 bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[test,bench]'

@@ -10,7 +10,6 @@ import argparse
 import math
 
 from fc import wire
-from fc.bus import ZenohBus
 from fc.frames import Origin
 
 
@@ -35,7 +34,11 @@ def add_origin_argument(p: argparse.ArgumentParser) -> None:
                         "(default configs/field.toml)")
 
 
-def bus_from_args(args, mode: str = "peer") -> ZenohBus:
+def bus_from_args(args, mode: str = "peer"):
+    """The :class:`fc.bus.ZenohBus` the options ask for (imported here: the modules that only need
+    this file's option parsing stay free of Zenoh)."""
+    from fc.bus import ZenohBus
+
     try:
         return ZenohBus(args.ns, mode, args.zenoh_connect, args.zenoh_listen, args.zenoh_config)
     except ValueError as e:

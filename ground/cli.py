@@ -6,16 +6,25 @@ Each subcommand lives in the module that implements it; this file only wires the
 
 from __future__ import annotations
 
-import argparse
-import json
-import logging
-import re
-import sys
+import os
 
-from fc.cmpc.config import ConfigError as CmpcConfigError
-from fc.options import OptionError
-from ground.signals import Terminated
-from sitl.config import ConfigError
+# Set before numpy loads (this module starts every process): OpenBLAS's worker threads spin while
+# they wait for work, and the controller's many small matrix products kept one spinning all the
+# time -- `cmpc fc` used 113 % CPU instead of 15 % (measured), starving the other processes of a
+# flight on 2 cores. Small matrices gain nothing from BLAS threads. A user's own setting wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402 - after the thread settings
+import json  # noqa: E402
+import logging  # noqa: E402
+import re  # noqa: E402
+import sys  # noqa: E402
+
+from fc.cmpc.config import ConfigError as CmpcConfigError  # noqa: E402
+from fc.options import OptionError  # noqa: E402
+from ground.signals import Terminated  # noqa: E402
+from sitl.config import ConfigError  # noqa: E402
 
 
 def _bench_args(p) -> None:
@@ -28,7 +37,7 @@ def _bench_args(p) -> None:
 
 
 def _bench(args) -> int:
-    from ground import bench
+    from ground.bench import sections as bench
     from ground.signals import unwind_on_sigterm
 
     unwind_on_sigterm()  # its sections start processes: they are stopped on the way out
@@ -132,29 +141,29 @@ def _router_args(p) -> None:
 
 
 def _traffic_args(p) -> None:
-    from ground import traffic
+    from ground.traffic import app as traffic
 
     traffic.add_arguments(p)
     p.set_defaults(func=traffic.main)
 
 
 def _monitor_args(p) -> None:
-    from ground import monitor
+    from ground.monitor import app as monitor
 
     monitor.add_arguments(p)
     p.set_defaults(func=monitor.main)
 
 
 def _scenario_args(p) -> None:
-    from ground import scenario_cli
+    from ground.scenario import cli as scenario_cli
 
     scenario_cli.add_arguments(p)
     p.set_defaults(func=_scenario)
 
 
 def _scenario(args) -> int:
-    from ground import scenario_cli
-    from ground.stack import StackError
+    from ground.scenario import cli as scenario_cli
+    from ground.scenario.stack import StackError
 
     try:
         return scenario_cli.main(args)

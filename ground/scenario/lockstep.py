@@ -1,0 +1,164 @@
+"""`cmpc scenario run --mode fast`: one process, lockstep, faster than real time.
+
+The same code the processes run, only without the transport: the vehicle and its autopilot of
+`cmpc sitl` (physics at 400 Hz, commander at 50 Hz), the traffic of `cmpc traffic` (50 Hz, each
+report encoded and decoded as on Zenoh, into the track table of `cmpc fc`; reported at their start
+before t = 0, as `cmpc traffic --start-at` does), and the control tick of
+`cmpc fc` (:class:`fc.core.ControlCore`, 10 Hz) whose attitude command reaches the autopilot as
+MAVSDK would send it (3-2-1 Euler -> quaternion, thrust rescaled by MPC_THR_HOVER).
+
+Deterministic: time is the simulated clock, and nothing depends on the machine's speed (no
+solve deadline and no wall-time budget for the search: the exact solver certifies every tick).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from fc.cmpc.config import CmpcConfig, load_cmpc_config
+from fc.core import ControlCore, attitude_command
+from fc.frames import Origin, euler_to_quat
+from fc.traffic import TrackTable
+from ground.scenario.metrics import Trajectory, goal_held_since
+from ground.scenario.spec import OWN_ID, Scenario, ScenarioError, Variant
+from ground.traffic.sim import LEAD_IN_S, STEP_S, TrafficSim, encode_report
+from sitl.autopilot import Autopilot, Mode
+from sitl.config import VehicleConfig, load_vehicle_config
+from sitl.vehicle import Vehicle
+
+NS = "lockstep"
+CONTROL_PERIOD_S = 0.1
+
+
+@dataclass
+class FastRun:
+    trajectory: Trajectory
+    wall_s: float             # wall time of the flight loop
+    sim_s: float              # simulated time it flew (the lead-in included)
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
+
+
+def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | None = None,
+             cmpc_cfg: CmpcConfig | None = None, origin: Origin | None = None, seed: int = 0,
+             solver: str | None = None, progress=None, on_tick=None) -> FastRun:
+    """Fly ``scn`` with ``variant`` in lockstep; ``progress(fraction)`` is called now and then,
+    ``on_tick(tick)`` with every controller tick (:class:`fc.core.Tick`). ``solver``: ``exact`` or
+    ``fast`` (default: the configuration's)."""
+    vcfg = vehicle_cfg or load_vehicle_config()
+    if seed:
+        vcfg = dataclasses.replace(vcfg, noise=dataclasses.replace(vcfg.noise, seed=vcfg.noise.seed + seed))
+    cfg = cmpc_cfg or load_cmpc_config()
+    origin = origin or Origin.load()
+    vehicle = Vehicle(vcfg, scn.start_ned_m, airborne=True)
+    vehicle.warm_up()
+    autopilot = Autopilot(vehicle)
+    core = ControlCore(cfg, variant.controller, (variant.contingency,), deadline_ms=None, solver=solver)
+    tracks = TrackTable(origin, own_id=OWN_ID)
+    aircraft = scn.aircraft()
+    core.controller.warm_up(len(aircraft))  # the workspaces this encounter can use
+    for a in aircraft if seed else ():  # a seed moves every intruder's noise and drops together
+        a.broadcast.rng = np.random.default_rng(a.broadcast.rng.integers(2**32) + seed)
+    traffic = TrafficSim(aircraft)
+    hover_thrust = vehicle.params["MPC_THR_HOVER"]
+
+    def command(t_us: int, u: np.ndarray) -> None:
+        roll_deg, pitch_deg, yaw_deg, thrust = attitude_command(u, cfg.hover_thrust, hover_thrust)
+        q = euler_to_quat(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
+        autopilot.offboard_attitude(t_us, q, thrust)
+
+    # the fc's start-up: a first setpoint, then OFFBOARD
+    command(0, core.model.u_hover)
+    main, sub = Mode.OFFBOARD.value
+    autopilot.set_mode(0, main, sub)
+    physics_per_step = round(vcfg.simulation.physics_rate_hz * STEP_S)
+    if abs(physics_per_step - vcfg.simulation.physics_rate_hz * STEP_S) > 1e-9:
+        raise ScenarioError(f"lockstep needs a physics rate that is a multiple of {1 / STEP_S:g} Hz, "
+                            f"got {vcfg.simulation.physics_rate_hz}")
+    steps_per_tick = round(CONTROL_PERIOD_S / STEP_S)
+    n_steps = int(round(scn.duration_s / STEP_S))
+    rec = _Recorder([a.intruder.id for a in aircraft], [a.intruder.radius_m for a in aircraft], n_steps + 1)
+    targets: dict[str, np.ndarray] = {}
+    wall0 = time.perf_counter()
+    # As over the processes, the ownship holds its start under the controller while the intruders
+    # are reported waiting at theirs (the lead-in of `cmpc traffic --start-at`), then both go at
+    # t = 0. Times: the vehicle's clock (from the lead-in's start) stamps the tracks; t_s is t.
+    lead_in = round(LEAD_IN_S / STEP_S)
+    for k in range(-lead_in, n_steps + 1):
+        t_s, t_us = k * STEP_S, vehicle.clock.t_us
+        goal = scn.goal_ned_m if k >= 0 else scn.start_ned_m
+        truth = [(a.intruder.pos.copy(), a.intruder.vel.copy()) for a in aircraft]
+        tick = None
+        if k % steps_per_tick == 0:
+            s = vehicle.measure()
+            tick = core.tick(np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad[:2]]), goal,
+                             tracks.snapshot(t_us), at_us=t_us)
+            command(t_us, tick.u)
+            if on_tick is not None:
+                on_tick(tick)
+            targets[OWN_ID] = tick.x0[:3].copy()  # our broadcast, for pursuers
+        if k >= 0:
+            rec.add(t_s, vehicle.position, vehicle.velocity, goal, truth, tick, core.u_applied, autopilot.mode.name)
+            if scn.stop_when_goal_held_s is not None and k % steps_per_tick == 0:
+                held = goal_held_since(rec.trajectory())
+                if held is not None and t_s - held >= scn.stop_when_goal_held_s:
+                    break
+        if k == n_steps:
+            break
+        for a, pos, vel in traffic.step(t_s, targets):  # reports at t, then intruders advance
+            tracks.offer(*encode_report(a, pos, vel, t_us, origin, NS), t_us)
+        vehicle.step(physics_per_step)
+        autopilot.update(vehicle.clock.t_us)
+        if progress is not None and k % 50 == 0 and k >= 0:
+            progress(k / n_steps)
+    wall = time.perf_counter() - wall0
+    traj = rec.trajectory()
+    return FastRun(traj, wall, float(traj.t_s[-1]) + lead_in * STEP_S)
+
+
+class _Recorder:
+    """Samples into preallocated arrays (one row per 50 Hz step)."""
+
+    def __init__(self, ids: list[str], radii: list[float], capacity: int):
+        m = len(ids)
+        self.ids, self.radii, self.n = ids, np.array(radii, float), 0
+        self.t = np.zeros(capacity)
+        self.pos, self.vel, self.goal, self.u = (np.zeros((capacity, 3)) for _ in range(4))
+        self.ipos, self.ivel = np.zeros((capacity, m, 3)), np.zeros((capacity, m, 3))
+        self.tick = np.zeros(capacity, bool)
+        self.solve = np.full(capacity, math.nan)
+        self.gap = np.full(capacity, math.nan)
+        self.nodes = np.full(capacity, math.nan)
+        self.status: list[str] = []
+        self.fallback: list[str] = []
+        self.mode: list[str] = []
+
+    def add(self, t_s, pos, vel, goal, truth, tick, u, mode: str) -> None:
+        k = self.n
+        self.t[k], self.pos[k], self.vel[k], self.goal[k], self.u[k] = t_s, pos, vel, goal, u
+        for m, (p, v) in enumerate(truth):
+            self.ipos[k, m], self.ivel[k, m] = p, v
+        if tick is not None:
+            self.tick[k] = True
+            plan = tick.decision.plan
+            self.solve[k] = plan.solve_ms
+            self.nodes[k] = plan.nodes
+            if tick.decision.fallback is None and plan.gap is not None:
+                self.gap[k] = plan.gap
+        self.status.append(tick.decision.plan.status if tick else "")
+        self.fallback.append((tick.decision.fallback or "") if tick else "")
+        self.mode.append(mode)
+        self.n += 1
+
+    def trajectory(self) -> Trajectory:
+        n = self.n
+        return Trajectory(self.t[:n], self.pos[:n], self.vel[:n], self.goal[:n], list(self.ids), self.radii,
+                          self.ipos[:n], self.ivel[:n], self.tick[:n], self.u[:n], self.solve[:n],
+                          self.status[:n], self.fallback[:n], self.mode[:n], self.gap[:n], self.nodes[:n])

@@ -1,0 +1,329 @@
+"""`cmpc scenario run --mode sitl`: the real stack as processes, supervised.
+
+    cmpc router  <-  cmpc sitl --airborne  <-MAVLink->  cmpc fc  <-Zenoh->  cmpc traffic
+                                   | GCS link                      | traffic/*/state
+                                   v                               v
+                      this process: GCS link + .tlog      traffic recorder, goal sender
+
+Start-up: the vehicle spawns in Hold at the ownship's start; `cmpc fc` takes it over and holds
+there; `cmpc traffic` starts, told to begin at a controller tick a few seconds ahead (t = 0 of the
+encounter; it reports the intruders waiting at their start from LEAD_IN_S before), and the
+goal is sent over Zenoh (as a ground station re-tasks a vehicle) just before that tick, so the
+ownship and the intruders start together, and the first tick knows both, as in lockstep.
+Shut-down: SIGTERM in reverse order, each process waited for (killed after a timeout and
+reported); ports are released with them.
+The trajectory comes from the controller's per-tick log and the recorded broadcasts.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fc import wire
+from fc.bus import ZenohBus
+from fc.frames import Origin, geodetic_to_ned
+from ground.monitor.gcs_link import GcsLink
+from ground.monitor.recording import TlogWriter
+from ground.ports import free_tcp_port, free_udp_ports
+from ground.scenario.metrics import Trajectory, goal_held_since
+from ground.scenario.spec import OWN_ID, Scenario, Variant
+
+log = logging.getLogger("cmpc.scenario")
+START_TIMEOUT_S = 60.0
+START_LEAD_S = 4.0        # the encounter starts this long after the controller flies (traffic start-up)
+GOAL_LEAD_S = 0.05        # the goal is sent this long before the tick that starts the encounter
+TICK_JITTER_US = 20_000   # that tick may come this much early
+STARVED_GAP_S = 0.3       # ticks further apart than 3 control periods, or planned from telemetry older
+STARVED_AGE_S = 0.1       # than 5 of its 50 Hz periods: the processes did not get the CPU in time (when
+                          # they do: 0.10-0.20 s and 2-30 ms; stalls made up to 1.8 s and 0.3 s, and
+                          # runs up to 2 s later to the goal)
+STOP_TIMEOUT_S = 10.0
+
+
+class StackError(RuntimeError):
+    """A part of the stack failed; the message says which and where its log is."""
+
+
+@dataclass
+class SitlRun:
+    trajectory: Trajectory
+    tlog: Path
+    exit_codes: dict[str, int | None] = field(default_factory=dict)
+    start_skew_s: float = 0.0  # how late the intruders' first broadcast was (a slow traffic start-up if large)
+    max_tick_gap_s: float = 0.0  # the longest interval between two controller ticks in the run (0.1 s due)
+    max_telemetry_age_s: float = 0.0  # the oldest telemetry a tick planned from (the vehicle sends at 50 Hz)
+    overruns: int = 0  # ticks whose step missed the controller's deadline (flown: the last plan's next input)
+
+    @property
+    def starved(self) -> bool:
+        """The machine could not keep the stack in real time: the run is not comparable with lockstep."""
+        return self.max_tick_gap_s > STARVED_GAP_S or self.max_telemetry_age_s > STARVED_AGE_S
+
+
+class _Processes:
+    """Started processes, stopped in reverse order however the run ends."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.procs: list[tuple[str, subprocess.Popen, object]] = []
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        out = open(self.log_dir / f"{name}.log", "w")
+        proc = subprocess.Popen([sys.executable, "-m", "ground.cli", *args], stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+        self.procs.append((name, proc, out))
+        return proc
+
+    def check_alive(self) -> None:
+        for name, proc, _ in self.procs:
+            if proc.poll() is not None:
+                raise StackError(f"cmpc {name} exited early with code {proc.returncode}; "
+                                 f"see {self.log_dir / (name + '.log')}")
+
+    def stop_all(self) -> dict[str, int | None]:
+        codes = {}
+        for name, proc, out in reversed(self.procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                codes[name] = proc.wait(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                codes[name] = None  # did not stop on SIGTERM: a failure
+                log.error("cmpc %s did not stop within %.0f s of SIGTERM: killed", name, STOP_TIMEOUT_S)
+            out.close()
+        self.procs.clear()
+        return codes
+
+
+def _dashboard(link: GcsLink, bus: ZenohBus, origin: Origin, http: tuple[str, int]) -> threading.Thread:
+    """`cmpc monitor`'s dashboard on this run's own GCS link and Zenoh session, in a thread."""
+    from ground.monitor.airspace import load_monitor_config
+    from ground.monitor.app import Monitor
+    from ground.monitor.dashboard import serve
+
+    monitor = Monitor(load_monitor_config(), origin, link, bus).open(start_links=False)
+    stop = threading.Event()
+    thread = threading.Thread(target=serve, args=(monitor, *http, stop), name="dashboard", daemon=True)
+    thread.stop = stop
+    thread.start()
+    return thread
+
+
+class _TrafficRecorder:
+    """Every intruder broadcast (decoded, in local NED) and the time of the first."""
+
+    def __init__(self, bus: ZenohBus, origin: Origin, ids: set[str], path: Path):
+        self.origin, self.ids = origin, ids
+        self.rows: list[tuple[int, str, np.ndarray, np.ndarray]] = []
+        self.rejected = 0
+        self._lock = threading.Lock()
+        self._file = open(path, "w", buffering=1)
+        self.first = threading.Event()
+        bus.subscribe(wire.traffic_selector(bus.ns), self._on)
+
+    def _on(self, key: str, payload: bytes) -> None:
+        state = wire.decode_traffic(payload, wire.id_from_key(key))
+        if not state:
+            self.rejected += 1
+            return
+        if state.id not in self.ids:
+            return  # the ownship's own broadcast
+        pos = geodetic_to_ned(state.lat_deg, state.lon_deg, state.alt_m, self.origin)
+        vel = np.array(state.vel_ned_m_s, float)
+        with self._lock:
+            self.rows.append((state.t_us, state.id, pos, vel))
+            self._file.write(json.dumps({"t_us": state.t_us, "id": state.id, "pos_ned_m": pos.tolist(),
+                                         "vel_ned_m_s": vel.tolist(), "radius_m": state.radius_m}) + "\n")
+        self.first.set()
+
+    def snapshot(self) -> list:
+        with self._lock:
+            return list(self.rows)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin | None = None,
+             progress=None, monitor_http: tuple[str, int] | None = None, solver: str | None = None) -> SitlRun:
+    """Fly ``scn`` over the real process stack; raises :class:`StackError` if any part fails.
+    ``monitor_http``: also serve the monitor's live dashboard there while it flies. ``solver``:
+    the controller's (exact or fast; default: the configuration's)."""
+    origin = origin or Origin.load()
+    logs = out_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    fc_log, tlog = out_dir / "fc.jsonl", out_dir / "flight.tlog"
+    for stale in (fc_log, tlog, out_dir / "traffic.jsonl"):  # a previous run's files must not be read as ours
+        stale.unlink(missing_ok=True)
+    aircraft = scn.aircraft()
+    ids = {a.intruder.id for a in aircraft}
+    radii = {a.intruder.id: a.intruder.radius_m for a in aircraft}
+    ns = f"scn-{uuid.uuid4().hex[:10]}"
+    zport = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    off_to, off_bind, gcs_to, gcs_bind = free_udp_ports(4)
+    origin_arg = f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
+    start = ",".join(repr(float(v)) for v in scn.start_ned_m)
+    procs = _Processes(logs)
+    bus = gcs = recorder = dashboard = None
+    codes: dict[str, int | None] = {}
+    try:
+        procs.start("router", "router", "--listen", endpoint)
+        _wait(lambda: _listening(zport), 15.0, "cmpc router to listen", procs)
+        gcs = GcsLink(f"udpin:127.0.0.1:{gcs_to}", TlogWriter(tlog)).start()  # the monitor's link
+        procs.start("sitl", "sitl", "--airborne", "--spawn", start, "--origin", origin_arg,
+                    "--offboard-port", str(off_to), "--offboard-bind-port", str(off_bind),
+                    "--gcs-port", str(gcs_to), "--gcs-bind-port", str(gcs_bind))
+        bus = ZenohBus(ns, "peer", [endpoint], ["tcp/127.0.0.1:0"])
+        bus.open()
+        recorder = _TrafficRecorder(bus, origin, ids, out_dir / "traffic.jsonl")
+        if monitor_http is not None:
+            dashboard = _dashboard(gcs, bus, origin, monitor_http)
+        procs.start("fc", "fc", "--mavlink", f"udpin://127.0.0.1:{off_to}", "--goal", start,
+                    "--controller", variant.controller, "--contingency", variant.contingency, "--id", OWN_ID,
+                    "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg, "--log", str(fc_log),
+                    *(("--solver", solver) if solver else ()))
+        _wait(lambda: any(r["mode"] == "OFFBOARD" for r in _read_ticks(fc_log)), START_TIMEOUT_S,
+              "cmpc fc to fly the vehicle in OFFBOARD", procs)
+        # t = 0: a tick of the controller a few seconds ahead (its ticks are 0.1 s apart); the
+        # traffic starts then, and the goal arrives just before, so that tick flies it.
+        t0_us = _tick_ahead(_read_ticks(fc_log), time.time() + START_LEAD_S)
+        procs.start("traffic", "traffic", "--scenario", str(scn.path), "--ns", ns, "--zenoh-connect", endpoint,
+                    "--origin", origin_arg, "--duration", f"{scn.duration_s + 5.0:g}", "--start-at",
+                    f"{t0_us * 1e-6:.6f}")
+        while (left := t0_us * 1e-6 - GOAL_LEAD_S - time.time()) > 0:
+            procs.check_alive()
+            time.sleep(min(left, 0.05))
+        goal = wire.GoalMessage(OWN_ID, int(time.time() * 1e6), tuple(float(v) for v in scn.goal_ned_m))
+        bus.put(wire.goal_key(ns, OWN_ID), goal.encode())
+        _wait(recorder.first.is_set, START_TIMEOUT_S, "the first intruder broadcast", procs)
+        t_end = time.monotonic() + scn.duration_s
+        while time.monotonic() < t_end:
+            procs.check_alive()
+            time.sleep(0.2)
+            elapsed = scn.duration_s - (t_end - time.monotonic())
+            if progress is not None:
+                progress(min(elapsed / scn.duration_s, 1.0))
+            if scn.stop_when_goal_held_s is not None:
+                traj = _trajectory(_read_ticks(fc_log), recorder.snapshot(), t0_us, radii, sorted(ids), scn.goal_ned_m)
+                held = goal_held_since(traj) if len(traj) else None
+                if held is not None and traj.t_s[-1] - held >= scn.stop_when_goal_held_s:
+                    break
+    finally:
+        if dashboard is not None:
+            dashboard.stop.set()
+            dashboard.join(timeout=5.0)
+        codes = procs.stop_all()
+        if gcs is not None:
+            gcs.stop()
+            gcs.tlog.close()
+        if bus is not None:
+            bus.close()
+        if recorder is not None:
+            recorder.close()
+    failed = {n: c for n, c in codes.items() if c != 0}
+    if failed:
+        raise StackError("processes failed: " + ", ".join(f"cmpc {n} exit {c}" for n, c in failed.items())
+                         + f"; logs in {logs}")
+    reports = recorder.snapshot()
+    # the first report of the flight (t >= 0; the lead-in's come before), due at t = 0
+    skew_s = (min((r[0] for r in reports if r[0] >= t0_us - 5_000), default=t0_us) - t0_us) * 1e-6
+    if skew_s > 0.1:
+        log.warning("the traffic began %.2f s after t = 0 (slow start-up): the encounter is out of phase", skew_s)
+    ticks = _read_ticks(fc_log)
+    traj = _trajectory(ticks, reports, t0_us, radii, sorted(ids), scn.goal_ned_m)
+    end = scn.duration_s + 1e-9
+    if scn.stop_when_goal_held_s is not None:
+        held = goal_held_since(traj)
+        if held is not None:
+            end = min(end, held + scn.stop_when_goal_held_s + 1e-9)
+    flown = [r for r in ticks if t0_us - TICK_JITTER_US <= r["t_us"] <= t0_us + end * 1e6]
+    gap_s = max(((b["t_us"] - a["t_us"]) * 1e-6 for a, b in zip(flown, flown[1:], strict=False)), default=0.0)
+    age_s = max((r["telemetry_age_ms"] * 1e-3 for r in flown), default=0.0)
+    run = SitlRun(_cut(traj, end), tlog, codes, skew_s, gap_s, age_s, sum(bool(r["overrun"]) for r in flown))
+    if run.starved:
+        log.warning("the processes did not get the CPU in time (ticks up to %.2f s apart, telemetry up to %.2f s "
+                    "old): a loaded machine; this run is not comparable with lockstep", gap_s, age_s)
+    return run
+
+
+def _tick_ahead(ticks: list[dict], not_before_s: float) -> int:
+    """The controller's first tick time (UNIX us) at or after ``not_before_s``, from its log."""
+    last = ticks[-1]["t_us"]
+    period = round(np.median(np.diff([r["t_us"] for r in ticks[-11:]]))) if len(ticks) > 2 else 100_000
+    n = max(0, math.ceil((not_before_s * 1e6 - last) / period))
+    return int(last + n * period)
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _wait(predicate, timeout_s: float, what: str, procs: _Processes) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        procs.check_alive()
+        if time.monotonic() > deadline:
+            raise StackError(f"timed out after {timeout_s:.0f} s waiting for {what}; logs in {procs.log_dir}")
+        time.sleep(0.05)
+
+
+def _read_ticks(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            break  # a line being written
+    return rows
+
+
+def _trajectory(ticks: list[dict], reports: list, t0_us: int, radii: dict[str, float], ids: list[str],
+                goal_ned_m: np.ndarray) -> Trajectory:
+    """One sample per controller tick from t0 on; intruders interpolated from their broadcasts. The
+    goal is the scenario's from t0 on (the controller's log shows it a tick later)."""
+    ticks = [r for r in ticks if r["t_us"] >= t0_us - TICK_JITTER_US]
+    # each row at the time of its position sample: the tick's time less the telemetry's age
+    t_us = np.array([r["t_us"] - r["telemetry_age_ms"] * 1e3 for r in ticks], float)
+    n, m = len(ticks), len(ids)
+    ipos, ivel = np.full((n, m, 3), math.nan), np.full((n, m, 3), math.nan)
+    for j, i in enumerate(ids):
+        rep = sorted((r for r in reports if r[1] == i), key=lambda r: r[0])
+        if not rep:
+            continue
+        rt = np.array([r[0] for r in rep], float)
+        for d in range(3):
+            ipos[:, j, d] = np.interp(t_us, rt, [r[2][d] for r in rep], left=math.nan)
+            ivel[:, j, d] = np.interp(t_us, rt, [r[3][d] for r in rep], left=math.nan)
+
+    def arr(key):
+        return np.array([r[key] for r in ticks], float).reshape(n, 3)
+
+    return Trajectory((t_us - t0_us) * 1e-6, arr("pos_ned_m"), arr("vel_ned_m_s"), np.tile(goal_ned_m, (n, 1)),
+                      list(ids), np.array([radii[i] for i in ids]), ipos, ivel, np.ones(n, bool), arr("u0"),
+                      np.array([r["solve_ms"] for r in ticks], float), [r["status"] for r in ticks],
+                      [r["fallback"] or "" for r in ticks], [r["mode"] for r in ticks],
+                      np.array([math.nan if r["fallback"] or r["gap"] is None else r["gap"] for r in ticks], float),
+                      np.array([r["nodes"] for r in ticks], float))
+
+
+def _cut(traj: Trajectory, end_s: float) -> Trajectory:
+    return traj.rows(traj.t_s <= end_s)

@@ -1,0 +1,514 @@
+"""The CMPC solves: structure, feasibility of what they return, optimality against SCIP, the
+anytime gap, fallbacks."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fc.cmpc.condensed import FACETS
+from fc.cmpc.config import load_cmpc_config
+from fc.cmpc.controller import Controller, horizons_for
+from fc.cmpc.predictors import Intruder
+from fc.cmpc.qp import QpLayout, QpSolver
+from fc.cmpc.search import Budget
+from fc.cmpc.solver import CmpcSolver, Problem
+from ground.bench.miqp_reference import scip_optimum
+
+BASE = load_cmpc_config()
+HEADON = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]),
+                 (Intruder("i1", np.array([2.0, 2.0, 0.0]), np.array([-0.7, -0.7, 0.0]), 0.3, 2.0),))
+
+
+def solver(controller="cmpc", contingencies=("constant-velocity",), **overrides):
+    cfg = BASE.replace(overrides)
+    return CmpcSolver(cfg, horizons_for(controller, contingencies, cfg))
+
+
+def check_plan(s, plan, tol=1e-5):
+    """Dynamics, bounds and every chosen obstacle facet hold along every returned horizon."""
+    m = s.model
+    assert plan.found
+    for h in plan.horizons:
+        assert h.x.shape == (s.cfg.horizon_steps + 1, 8) and h.u.shape == (s.cfg.horizon_steps, 3)
+        for t in range(s.cfg.horizon_steps):
+            assert m.step(h.x[t], h.u[t]) == pytest.approx(h.x[t + 1], abs=1e-9)
+        assert np.all(h.u >= m.u_min - tol) and np.all(h.u <= m.u_max + tol)
+        assert np.all(np.abs(h.x[1:, 6:]) <= s.cfg.tilt_max_rad + tol)
+        for o in h.obstacles:
+            for t in range(1, s.cfg.horizon_steps + 1):
+                a = np.array(o.facets[t])
+                assert a @ (h.x[t, :3] - o.predicted_ned_m[t]) >= o.radii_m[t] - tol, (h.name, o.id, t)
+            assert o.facets[0] is None
+
+
+@pytest.mark.parametrize("contingencies", [("constant-velocity",), ("constant-velocity", "ballistic")])
+def test_every_horizon_starts_at_x0_and_shares_u0(contingencies):
+    s = solver("cmpc", contingencies)
+    for plan in (s.solve(HEADON, solver="fast"), s.solve(HEADON)):
+        assert len(plan.horizons) == 1 + len(contingencies)
+        for h in plan.horizons:
+            assert h.x[0] == pytest.approx(HEADON.x0)
+            assert h.u[0] == pytest.approx(plan.u0, abs=1e-12)
+        check_plan(s, plan)
+        assert plan.cost == pytest.approx(sum(h.weight * h.cost for h in plan.horizons))
+
+
+def test_radii_are_r0_gamma_t_plus_s_and_guarantee_euclidean_clearance():
+    s = solver("mpc")
+    plan = s.solve(HEADON)
+    o = plan.horizons[0].obstacles[0]
+    r0 = 0.6
+    t = np.arange(31) * 0.1
+    assert o.r0_m == pytest.approx(r0)
+    assert o.radii_m == pytest.approx(r0 * 1.1 ** t + o.safety_margin_m)
+    assert o.safety_margin_m == pytest.approx((math.sqrt(3) - 1) * r0 + BASE.safety_margin_m)  # Euclidean
+    dist = np.linalg.norm(plan.horizons[0].x[1:, :3] - o.predicted_ned_m[1:], axis=1)
+    assert dist.min() >= r0 - 1e-6
+    l1 = solver("mpc", clearance="l1", safety_margin_m=0.0).solve(HEADON).horizons[0].obstacles[0]
+    assert l1.safety_margin_m == 0.0 and l1.radii_m[0] == pytest.approx(r0)
+    steps = solver("mpc", gamma_time="steps").solve(HEADON).horizons[0].obstacles[0]
+    assert steps.radii_m == pytest.approx(r0 * 1.1 ** np.arange(31) + steps.safety_margin_m)
+
+
+def test_no_intruder_tracks_the_goal_and_is_certified():
+    s = solver("none")
+    plan = s.solve(Problem(np.zeros(8), np.array([1.0, 0.0, 0.0])), solver="fast")
+    assert plan.status == "optimal" and plan.gap == 0.0 and plan.u0[1] < 0  # pitch down to go north
+    check_plan(s, plan)
+
+
+def test_a_far_intruder_changes_nothing():
+    far = Problem(np.zeros(8), np.array([1.0, 0.0, 0.0]),
+                  (Intruder("far", np.array([50.0, 50.0, 0.0]), np.zeros(3), 0.3, 2.0),))
+    with_far = solver("cmpc").solve(far)
+    without = solver("none").solve(Problem(np.zeros(8), np.array([1.0, 0.0, 0.0])))
+    assert with_far.status == "optimal" and with_far.u0 == pytest.approx(without.u0, abs=1e-9)
+
+
+@st.composite
+def encounters(draw):
+    n = draw(st.integers(1, 2))
+    intruders = []
+    for j in range(n):
+        pos = draw(st.lists(st.floats(-3, 3), min_size=3, max_size=3))
+        pos[2] = draw(st.floats(-0.5, 0.5))
+        if np.abs(pos).sum() < 1.2:
+            pos[0] += 2.0  # start outside the avoidance region: otherwise infeasible by design
+        vel = draw(st.lists(st.floats(-1, 1), min_size=3, max_size=3))
+        intruders.append(Intruder(f"i{j}", np.array(pos), np.array(vel), 0.3, 2.0))
+    goal = np.array(draw(st.lists(st.floats(-3, 3), min_size=3, max_size=3)))
+    return Problem(np.zeros(8), goal, tuple(intruders))
+
+
+_SOLVERS = {}
+
+
+def _cached(controller):
+    if controller not in _SOLVERS:
+        _SOLVERS[controller] = solver(controller)
+    return _SOLVERS[controller]
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(problem=encounters(), controller=st.sampled_from(["mpc", "cmpc"]))
+def test_fast_never_returns_a_plan_that_violates_its_own_obstacle_rows(problem, controller):
+    s = _cached(controller)
+    plan = s.solve(problem, solver="fast")
+    if plan.found:
+        check_plan(s, plan)
+        assert plan.gap is not None and plan.gap >= 0.0
+    else:
+        assert plan.status in ("infeasible", "unsolved")
+
+
+def reference_instances():
+    """20 generated encounters, N from 10 to 30, sized so that SCIP proves optimality in seconds."""
+    rng = np.random.default_rng(7)
+    out = []
+    plan = [(10, "mpc")] * 8 + [(10, "cmpc")] * 5 + [(12, "mpc")] * 3 + [(15, "mpc")] * 2 + [(20, "mpc"), (30, "mpc")]
+    for i, (n_steps, controller) in enumerate(plan):
+        if n_steps >= 20:
+            # A crossing that binds only briefly, so that SCIP finishes at long horizons too.
+            pos, vel = np.array([3.0, -1.5, 0.0]), np.array([-0.2, 1.0, 0.0])
+            goal = np.array([1.5, 0.0, 0.0])
+        else:
+            ang = rng.uniform(0, 2 * np.pi)
+            pos = np.array([2.0 * np.cos(ang), 2.0 * np.sin(ang), rng.uniform(-0.3, 0.3)])
+            vel = -pos / np.linalg.norm(pos) * rng.uniform(0.3, 1.0)
+            goal = rng.uniform(-2, 2, 3) * [1, 1, 0.2]
+        # every other short one away from the field origin (SCIP took 75 s on the N = 30 one moved)
+        away = np.array([5.0, -3.0, 0.0]) * (i % 2 and n_steps < 20)
+        x0 = np.r_[away, np.zeros(5)]
+        problem = Problem(x0, goal + away, (Intruder("i", pos + away, vel, 0.3, 2.0),))
+        out.append(pytest.param(n_steps, controller, problem, id=f"{i}-N{n_steps}-{controller}"))
+    return out
+
+
+_REFERENCE = {}
+
+
+def reference_optimum(s, problem, key):
+    if key not in _REFERENCE:
+        value, status = scip_optimum(s, problem, time_limit_s=120.0)
+        assert status in ("optimal", "gaplimit")  # gaplimit: proved within SCIP's gap of 1e-6
+        _REFERENCE[key] = value
+    return _REFERENCE[key]
+
+
+@pytest.mark.parametrize(("n_steps", "controller", "problem"), reference_instances())
+def test_exact_equals_an_independent_miqp_optimum_and_every_cut_search_bounds_its_gap(n_steps, controller,
+                                                                                       problem, request):
+    s = solver(controller, horizon_steps=n_steps)
+    plan = s.solve(problem)
+    assert plan.status == "optimal" and plan.gap <= 1e-4
+    check_plan(s, plan)
+    optimum = reference_optimum(s, problem, request.node.callspec.id)
+    assert plan.cost == pytest.approx(optimum, rel=1e-4)
+    fast = s.solve(problem, solver="fast")
+    assert fast.cost >= optimum * (1 - 1e-4)  # fast is never better than the certified optimum
+    # Anytime: the search cut after any number of QPs returns a feasible plan whose reported gap
+    # bounds its true distance from the optimum, and says optimal only when it is.
+    tick = s.tick_qp(problem)
+    for nodes in (1, 2, 3, 5, 8, 13, 21):
+        cut = s.search.run(tick, s.starts(tick, problem, None), Budget(max_nodes=nodes))
+        assert cut.nodes <= nodes
+        if cut.v is None:
+            assert cut.status == "unsolved"
+            continue
+        assert cut.lower <= optimum * (1 + 1e-6) + 1e-9              # a true lower bound
+        if cut.gap is None:  # the root not solved yet: a plan, but no bound proven
+            assert cut.lower == -math.inf and cut.status == "feasible"
+            continue
+        assert (cut.cost - optimum) / cut.cost <= cut.gap + 1e-6      # the gap covers the excess
+        if cut.status == "optimal":
+            assert cut.cost == pytest.approx(optimum, rel=1e-4)
+
+
+def test_exact_is_never_worse_than_fast_even_when_its_deadline_has_passed():
+    """The exact search is the fast one continued: a deadline never stops it earlier."""
+    rng = np.random.default_rng(3)
+    s = solver("cmpc", ("constant-velocity", "ballistic"), fast_max_nodes=6)
+    for _ in range(8):
+        intruders = tuple(Intruder(f"i{j}", rng.uniform(-2.5, 2.5, 3) * [1, 1, 0.2] + [1.5, 1.5, 0],
+                                   rng.uniform(-0.8, 0.8, 3) * [1, 1, 0.2], 0.3, 2.0) for j in range(2))
+        intruders = tuple(i for i in intruders if np.abs(i.pos_ned_m).sum() > 1.5)
+        problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), intruders)
+        fast = s.solve(problem, solver="fast")
+        late = s.solve(problem, solver="exact", deadline=time.perf_counter() - 1.0)
+        assert late.nodes >= fast.nodes
+        if fast.found:
+            assert late.found and late.cost <= fast.cost * (1 + 1e-12)
+            assert late.gap is not None or fast.gap is None
+            assert fast.gap is None or late.gap <= fast.gap + 1e-12
+
+
+def test_a_deadline_in_the_middle_of_a_search_still_flies_a_safe_input():
+    """Four intruders, two contingency horizons: far more than a tick's search. Cut by its deadline,
+    the controller still flies a finite input within bounds from a plan that keeps out of every
+    region (or says which fallback it flies)."""
+    cfg = BASE.replace({"fast_max_nodes": 1})
+    ctl = Controller(cfg, "cmpc", ("constant-velocity", "ballistic"))
+    intruders = (Intruder("a", np.array([2.0, 2.0, 0.0]), np.array([-0.7, -0.7, 0.0]), 0.3, 2.0),
+                 Intruder("b", np.array([2.0, 0.0, 0.0]), np.array([-0.5, 0.5, 0.0]), 0.3, 2.0),
+                 Intruder("c", np.array([0.0, 2.0, 0.0]), np.array([0.5, -0.5, 0.0]), 0.3, 2.0),
+                 Intruder("d", np.array([1.0, 1.0, -1.6]), np.array([0.0, 0.0, 0.6]), 0.3, 2.0))
+    t0 = time.perf_counter()
+    d = ctl.step(np.zeros(8), np.array([2.0, 2.0, 0.0]), intruders, deadline=t0 + 0.002)
+    assert np.all(np.isfinite(d.u)) and np.all(d.u >= ctl.model.u_min) and np.all(d.u <= ctl.model.u_max)
+    if d.fallback is None:
+        assert d.plan.status in ("optimal", "feasible") and d.plan.gap is not None
+        check_plan(ctl.solver, d.plan)
+    unlimited = Controller(cfg, "cmpc", ("constant-velocity", "ballistic")).step(
+        np.zeros(8), np.array([2.0, 2.0, 0.0]), intruders)
+    assert unlimited.plan.status == "optimal" and unlimited.plan.nodes > d.plan.nodes
+
+
+def test_infeasible_instance_falls_back_safely():
+    inside = Problem(np.zeros(8), np.array([1.0, 0.0, 0.0]),
+                     (Intruder("on-top", np.array([0.1, 0.0, 0.0]), np.zeros(3), 0.3, 2.0),))
+    s = solver("cmpc")
+    assert s.solve(inside, solver="fast").status == "infeasible"
+    assert s.solve(inside).status == "infeasible"
+    # Inside the avoidance region the controller flies the least intrusion: out, never closer, and says so.
+    ctl = Controller(BASE, "cmpc")
+    d = ctl.step(inside.x0, inside.goal_ned_m, inside.intruders)
+    assert d.fallback == "recovery" and d.plan.status == "fallback" and ctl.fallbacks == 1
+    assert d.plan.intrusion_m > 0.5
+    o = d.plan.horizons[1].obstacles[0]
+    l1 = np.abs(d.plan.horizons[1].x[1:, :3] - o.predicted_ned_m[1:]).sum(axis=1)
+    assert l1.min() >= 0.1 - 2e-3  # never closer than the 0.1 m it is at now
+    out = np.flatnonzero(l1 >= o.radii_m[1:] - 2e-3)
+    assert out.size and out[0] < 10 and np.all(np.diff(l1[:out[0] + 1]) > 0)  # straight out, within 1 s
+    assert np.all(l1[out[0]:] >= o.radii_m[1 + out[0]:] - 2e-3)                 # and stays out
+    assert np.all(np.isfinite(d.u)) and np.all(d.u >= ctl.model.u_min) and np.all(d.u <= ctl.model.u_max)
+    # A late solve with no plan to fall back on: level hover.
+    late = Controller(BASE, "cmpc")
+    assert late.fallback().fallback == "hover" and late.fallback().u == pytest.approx([0.0, 0.0, 0.25])
+    # A late solve after a good plan: that plan's next contingency input.
+    late = Controller(BASE, "cmpc")
+    good = late.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders)
+    assert good.fallback is None
+    d = late.fallback()
+    assert d.fallback == "previous-contingency" and late.fallbacks == 1
+    assert d.u == pytest.approx(good.plan.horizons[1].u[1], abs=1e-5)  # clipped to the bounds
+
+
+def test_recovery_of_a_feasible_problem_intrudes_nowhere():
+    s = solver("cmpc")
+    soft = s.solve_recovery(HEADON)  # a penalty, not a constraint: a few mm of slack at most
+    assert soft.intrusion_m < 5e-3
+    check_plan(s, soft, tol=5e-3)
+    assert soft.cost >= s.solve(HEADON).cost * (1 - 1e-3)
+
+
+def test_reachability_margin_is_the_one_step_reach_of_the_inputs():
+    s = solver("mpc", reachability_margin=True)
+    bp = s.model.B[:3]
+    span = s.model.u_max - s.model.u_min
+    assert s.reach_margin_m == pytest.approx(max(np.abs(np.array(a) @ bp) @ span
+                                                 for a in np.array(np.meshgrid(*[[1, -1]] * 3)).T.reshape(-1, 3)))
+    plan = s.solve(HEADON)
+    expected = (math.sqrt(3) - 1) * 0.6 + s.reach_margin_m + BASE.safety_margin_m
+    assert plan.horizons[0].obstacles[0].safety_margin_m == pytest.approx(expected)
+
+
+def test_plans_keep_above_the_floor_and_climb_back_from_below_it():
+    floor_d = -BASE.min_altitude_m
+    # a goal under the floor: the plan goes down to the floor and no lower
+    low = Problem(np.array([0, 0, -3.0, 0, 0, 0, 0, 0]), np.array([0.0, 0.0, 2.0]), ())
+    for mode in ("fast", "exact"):
+        plan = solver("mpc").solve(low, solver=mode)
+        assert plan.found and plan.horizons[0].x[1:, 2].max() <= floor_d + 1e-6, mode
+        assert plan.horizons[0].x[-1, 2] > floor_d - 0.3  # it does go down to it
+    # already below it (on the ground, say): feasible, never lower than now, climbing to the goal
+    under = Problem(np.array([0, 0, 0.0, 0, 0, 0, 0, 0]), np.array([0.0, 0.0, -2.0]), ())
+    plan = solver("mpc").solve(under)
+    assert plan.found and plan.horizons[0].x[1:, 2].max() <= 1e-6 and plan.horizons[0].x[-1, 2] < -0.5
+
+
+def test_the_starts_pass_a_level_head_on_intruder_over_and_under_first():
+    """Passed closest vertically (same altitude), the first alternatives flip the vertical side; the
+    previous plan moved a step comes before all of them."""
+    s = solver("cmpc")
+    tick = s.tick_qp(HEADON)
+    previous = s.solve(HEADON)
+    starts = [f for f, _ in s.starts(tick, HEADON, previous)]
+    shifted = np.concatenate([previous.facets[:, :, 1:], previous.facets[:, :, -1:]], axis=2)
+    assert np.array_equal(starts[0], shifted)
+    base, first, second = starts[1:4]
+
+    def bits(facets):  # a facet index's sign bits: (north, east, down)
+        return np.stack([(facets >> 2) & 1, (facets >> 1) & 1, facets & 1], axis=-1)
+
+    for alt in (first, second):
+        changed = np.any(bits(alt) != bits(base), axis=(0, 1, 2))
+        assert not changed[0] and not changed[1], changed  # north and east as the path has them
+    assert np.all(bits(first)[..., 2] != bits(second)[..., 2])  # one over, one under
+    assert len(s.starts(tick, HEADON, None)) == len(starts) - 1  # no previous plan: no shifted start
+    renamed = Problem(HEADON.x0, HEADON.goal_ned_m, (Intruder("other", *[getattr(HEADON.intruders[0], k) for k in
+                                                                         ("pos_ned_m", "vel_ned_m_s", "radius_m",
+                                                                          "max_speed_m_s")]),))
+    assert len(s.starts(s.tick_qp(renamed), renamed, previous)) == len(starts) - 1  # another intruder
+
+
+def test_each_facet_is_one_bound_of_a_shared_row():
+    """Facets a and -a share a row: a's lower bound or -a's upper bound; a plan meets the QP's
+    obstacle rows exactly when it is on the chosen facet's side of each step's half-space."""
+    s = solver("cmpc")
+    tick = s.tick_qp(HEADON)
+    lay = s.layout
+    obs = slice(lay.row_obs, lay.m)
+    rng = np.random.default_rng(7)
+    for f in range(8):
+        facets = np.full((1, 1, lay.N), -1)
+        facets[0, 0, 3] = f
+        lo, hi = tick.bounds(facets)
+        assert np.isfinite(np.r_[lo[obs], hi[obs]]).sum() == 1  # one bound of one row switched on
+        for _ in range(20):
+            v = rng.normal(0.0, 3.0, lay.n)
+            row = (lay.A @ v * lay.scale)[obs]
+            inside_rows = bool(np.all(row >= lo[obs] - 1e-12) and np.all(row <= hi[obs] + 1e-12))
+            p = tick.positions(v)[0, 3]  # step 4 of the contingency horizon
+            assert inside_rows == bool(FACETS[f] @ p >= tick.rhs[0, 0, 3, f]), f
+
+
+def test_two_intruders_on_one_row_keep_the_tighter_bound():
+    """Intruders share the obstacle rows: two facets on the same side of a row keep the larger lower
+    bound, opposite sides give both bounds."""
+    two = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), HEADON.intruders + (
+        Intruder("i2", np.array([2.5, 2.0, 0.0]), np.array([-0.7, -0.7, 0.0]), 0.3, 2.0),))
+    s = solver("cmpc")
+    tick = s.tick_qp(two)
+    lay = s.layout
+    facets = np.full((1, 2, lay.N), -1)
+    facets[0, :, 5] = 0
+    lo, _ = tick.bounds(facets)
+    row = lay.row_obs + 5 * 4
+    assert lo[row] == pytest.approx(max(tick.rhs_v[0, 0, 5, 0], tick.rhs_v[0, 1, 5, 0]) * lay.scale[row])
+    facets[0, 1, 5] = 7  # the opposite facet of the same row: its upper bound
+    lo, hi = tick.bounds(facets)
+    assert lo[row] == pytest.approx(tick.rhs_v[0, 0, 5, 0] * lay.scale[row])
+    assert hi[row] == pytest.approx(-tick.rhs_v[0, 1, 5, 7] * lay.scale[row])
+
+
+def test_an_encounter_solves_the_same_wherever_it_happens():
+    """The QP is relative to the ownship: the same encounter 40 m higher and 150 m away gives the
+    same plan, moved. (The intruder comes a little off the diagonal and from a little above: in
+    the exactly symmetric head-on, passing left or right, over or under cost the same, and which of
+    the tied plans a search returns can follow the last bit of rounding.)"""
+    offset = np.array([100.0, -110.0, -40.0])
+
+    def moved(p: Problem) -> Problem:
+        x0 = p.x0.copy()
+        x0[:3] += offset
+        return Problem(x0, p.goal_ned_m + offset, tuple(
+            Intruder(i.id, i.pos_ned_m + offset, i.vel_ned_m_s, i.radius_m, i.max_speed_m_s) for i in p.intruders))
+
+    here, there = solver("cmpc"), solver("cmpc")
+    up = Problem(np.r_[0.0, 0.0, -10.0, np.zeros(5)], HEADON.goal_ned_m + [0.0, 0.0, -10.0],
+                 (Intruder("i1", np.array([2.0, 1.7, -10.2]), np.array([-0.7, -0.6, 0.05]), 0.3, 2.0),))
+    a, b = here.solve(up), there.solve(moved(up))  # 10 m up: the floor (0.5 m) far below in both
+    for _ in range(6):  # a few ticks, each from the last plan
+        assert a.status == b.status == "optimal" and a.nodes == b.nodes
+        assert a.u0 == pytest.approx(b.u0, abs=1e-9) and a.cost == pytest.approx(b.cost, rel=1e-9)
+        for ha, hb in zip(a.horizons, b.horizons, strict=True):
+            assert hb.x[:, :3] - offset == pytest.approx(ha.x[:, :3], abs=1e-8)
+        up = Problem(a.horizons[0].x[1], up.goal_ned_m, tuple(
+            Intruder(i.id, i.pos_ned_m + 0.1 * i.vel_ned_m_s, i.vel_ned_m_s, i.radius_m, i.max_speed_m_s)
+            for i in up.intruders))
+        a, b = here.solve(up, a), there.solve(moved(up), b)
+
+
+# --- the recovery's OSQP workspace ---------------------------------------------------------------
+
+def _sparse_qp(s, problem, facets):
+    """The sparse OSQP layout of ``problem`` with ``facets`` (the recovery's QP without slacks)."""
+    tick = s.tick_qp(problem)
+    c = s.cfg
+    lay = QpLayout(s.model, len(s.horizons), c.horizon_steps, s.obstacle_horizons, len(problem.intruders),
+                   tuple(h.weight for h in s.horizons), c.state_weights, c.input_weights)
+    q, _ = lay.linear_cost(tick.x_ref, tick.u_ref)
+    lo, hi = lay.l0.copy(), lay.u0.copy()
+    lay.dynamics_bounds(lo, hi, tick.x0)
+    lay.state_upper(hi, 2, tick.floor)
+    lay.obstacle_bounds(lo, hi, facets, tick.rhs)
+    return lay, q, lo, hi
+
+
+def test_a_qp_solves_the_same_whatever_the_workspace_solved_before():
+    """OSQP adapts its step size rho within a solve; the next solve starts at the configured rho
+    again, so a QP takes the same iterations in a used workspace as in a fresh one."""
+    s = solver("cmpc")
+    plan = s.solve(HEADON)
+    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.facets)
+    inside = Problem(np.zeros(8), np.array([1.0, 0.0, 0.0]),
+                     (Intruder("on-top", np.array([0.1, 0.0, 0.0]), np.zeros(3), 0.3, 2.0),))
+    _, q_in, lo_in, hi_in = _sparse_qp(s, inside, plan.facets)
+    used = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
+    fresh = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
+    used.solve(q_in, lo_in, hi_in)  # infeasible: its last iterations move rho far from the configured one
+    a, b = used.solve(q, lo, hi), fresh.solve(q, lo, hi)
+    assert a.status == b.status == "solved"
+    assert a.iters == b.iters and a.x == pytest.approx(b.x, abs=1e-9)
+
+
+def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
+    """A QP cut at a few iterations comes back at its optimum (the active rows solved exactly), and a
+    wrong guess of the active rows is refused rather than returned."""
+    s = solver("cmpc")
+    plan = s.solve(HEADON)
+    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.facets)
+    workspace = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho,
+                         BASE.osqp_rho_tolerance)
+    cut = workspace.solve(q, lo, hi, max_iter=50)
+    assert cut.status != "solved" and cut.solved  # stopped short, polished
+    exact = QpSolver(lay, 1e-9, 1e-9, 100_000, True, BASE.osqp_rho, BASE.osqp_rho_tolerance).solve(q, lo, hi)
+    assert exact.status == "solved"
+    assert cut.obj == pytest.approx(exact.obj, rel=1e-6) and cut.x == pytest.approx(exact.x, abs=1e-5)
+    assert workspace._residual(cut.x, lo, hi) <= 1e-6
+    assert cut.y == pytest.approx(exact.y, abs=1e-3)
+    # the same optimum as the condensed QP's exact solve of these facets
+    assert cut.obj + lay.linear_cost(s.tick_qp(HEADON).x_ref, s.tick_qp(HEADON).u_ref)[1] == pytest.approx(
+        plan.cost, rel=1e-5)
+    # from iterates near the optimum, the guess of the active rows is right or wrong by chance: a
+    # polish comes back only as the optimum (with this seed, both happen)
+    rng = np.random.default_rng(1)
+    outcomes = []
+    for _ in range(20):
+        noise = 10 ** rng.uniform(-6, -1)
+        got = workspace._polished(q, lo, hi, exact.x + rng.normal(0, noise, exact.x.shape),
+                                  exact.y + rng.normal(0, noise, exact.y.shape))
+        outcomes.append(got is not None)
+        if got is not None:
+            assert workspace._residual(got[0], lo, hi) <= 1e-6
+            assert 0.5 * got[0] @ (lay.P @ got[0]) + q @ got[0] == pytest.approx(exact.obj, rel=1e-6)
+    assert any(outcomes) and not all(outcomes)
+
+
+def test_a_tree_that_outgrows_its_storage_grows_and_finds_the_same_optimum():
+    from fc.cmpc.search import Search
+
+    s = solver("cmpc", ("constant-velocity", "ballistic"))
+    problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), HEADON.intruders + (
+        Intruder("i2", np.array([2.0, 0.0, 0.0]), np.array([-0.5, 0.5, 0.0]), 0.3, 2.0),))
+    roomy = s.solve(problem)
+    tick = s.tick_qp(problem)
+    s.search = Search(s.layout, s.cfg.exact_gap, tree_nodes=8)
+    cramped = s.solve(problem)
+    small = s.search.tree((len(s.obstacle_horizons), 2, s.layout.N))
+    assert small.parent.shape[0] > 8 and cramped.nodes == roomy.nodes > 8
+    assert cramped.status == roomy.status == "optimal" and cramped.cost == pytest.approx(roomy.cost, rel=1e-12)
+    assert np.array_equal(cramped.facets, roomy.facets) and tick.n_intruders == 2
+
+
+def test_a_search_paused_anywhere_is_the_same_search():
+    """Cut into clock slices of a few QPs (as a deadline does) or run in one go, the search solves
+    the same QPs in the same order: the same plan, node count and bound."""
+    s = solver("cmpc", ("constant-velocity", "ballistic"))
+    rng = np.random.default_rng(11)
+    for trial in range(6):  # 2 to 4 intruders: searches that outlast the limits below
+        intruders = tuple(Intruder(f"i{j}", rng.uniform(0.5, 2.5, 3) * [1, 1, 0.2], rng.uniform(-0.8, 0.8, 3)
+                                   * [1, 1, 0.2], 0.3, 2.0) for j in range(2 + trial % 3))
+        problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), intruders)
+        tick = s.tick_qp(problem)
+        for limit in (30, 61, 150):
+            whole = s.search.run(tick, s.starts(tick, problem, None), Budget(max_nodes=limit))
+            sliced = s.search.run(tick, s.starts(tick, problem, None),
+                                  Budget(max_nodes=limit, deadline=time.perf_counter() + 3600.0))
+            assert (sliced.nodes, sliced.status, sliced.cost, sliced.lower) == \
+                (whole.nodes, whole.status, whole.cost, whole.lower)
+            assert whole.nodes <= limit
+
+
+def test_a_search_cut_before_its_root_has_a_plan_but_no_gap():
+    """Settling the starts can use a small budget up: the plan is flown, its gap unknown (None, not
+    infinite), and the plan message that carries it encodes."""
+    from fc import wire
+
+    s = solver("cmpc", fast_max_nodes=2)
+    plan = s.solve(HEADON, solver="fast")
+    assert plan.found and plan.status == "feasible" and plan.gap is None
+    msg = wire.PlanMessage("own", 1, plan.status, None, plan.solve_ms, (0.0, 0.0, 0.25), (2.0, 2.0, 0.0), None,
+                           (), plan.mode, plan.gap, plan.nodes)
+    assert wire.decode_plan(msg.encode()).gap is None
+
+
+def test_inputs_that_are_not_numbers_never_reach_the_solver():
+    ctl = Controller(BASE, "cmpc")
+    good = ctl.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders)
+    assert good.fallback is None
+    bad_state = HEADON.x0.copy()
+    bad_state[4] = math.nan
+    d = ctl.step(bad_state, HEADON.goal_ned_m, HEADON.intruders)
+    assert d.fallback == "previous-contingency" and np.all(np.isfinite(d.u))
+    d = ctl.step(HEADON.x0, np.array([2.0, math.inf, 0.0]), HEADON.intruders)
+    assert d.fallback is not None and np.all(np.isfinite(d.u))
+    ghost = Intruder("ghost", np.array([1.0, math.nan, 0.0]), np.zeros(3), 0.3, 2.0)
+    d = ctl.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders + (ghost,))
+    assert d.fallback is None and d.plan.intruder_ids == ("i1",)
+    assert ctl.rejected == {"state": 1, "goal": 1, "intruder": 1}
+    assert np.isfinite(d.plan.cost) and all(np.all(np.isfinite(h.x)) for h in d.plan.horizons)

@@ -1,0 +1,150 @@
+"""`cmpc sitl` flown by MAVSDK 4.x over real UDP, as a user's offboard program would."""
+
+import asyncio
+import time
+
+import pytest
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync
+from mavsdk.asyncio.plugins.param import ParamAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.offboard import Attitude
+from mavsdk.plugins.telemetry import FlightMode
+
+from tests.gcs import GroundStation
+from tests.sitl_process import sitl_process
+
+pytestmark = pytest.mark.integration  # real processes, sockets or a browser
+
+
+def run(coro, timeout_s):
+    return asyncio.run(asyncio.wait_for(coro, timeout_s))
+
+
+async def connect(url):
+    mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    await mavsdk.add_any_connection(url)
+    system = await mavsdk.first_autopilot(timeout_s=10.0)
+    assert system is not None, "no autopilot found"
+    return mavsdk, system
+
+
+async def first(gen, predicate=lambda _: True, timeout_s=15.0):
+    async def scan():
+        async for item in gen:
+            if predicate(item):
+                return item
+
+    return await asyncio.wait_for(scan(), timeout_s)
+
+
+async def ned(tel):
+    return (await first(tel.subscribe_position_velocity_ned()))
+
+
+def test_connect_arm_takeoff_offboard_hold_land():
+    async def flight(url):
+        mavsdk, system = await connect(url)
+        try:
+            tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+            param = ParamAsync(system)
+            health = await first(tel.subscribe_health(),
+                                 lambda h: h.is_local_position_ok and h.is_home_position_ok and h.is_armable)
+            assert health.is_global_position_ok
+            assert await param.get_param_float("MPC_THR_HOVER") == pytest.approx(0.25)
+            assert await param.get_param_int("COM_OBL_RC_ACT") == 5
+            assert await first(tel.subscribe_in_air()) is False
+
+            await action.arm()
+            await first(tel.subscribe_armed(), lambda a: a)
+            await action.takeoff()
+            await first(tel.subscribe_in_air(), lambda a: a)
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, timeout_s=15)
+            pos = await first(tel.subscribe_position())
+            assert pos.relative_altitude_m == pytest.approx(2.5, abs=0.2)
+
+            # Offboard attitude: above hover climbs, below descends, roll right moves east.
+            await offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.25))
+            await offboard.start()
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
+            await offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.30))
+            await asyncio.sleep(1.0)
+            assert (await ned(tel)).velocity.down_m_s < -0.3
+            await offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.21))
+            await asyncio.sleep(1.5)
+            assert (await ned(tel)).velocity.down_m_s > 0.3
+            await offboard.set_attitude(Attitude(8.0, 0.0, 0.0, 0.253))
+            await asyncio.sleep(1.0)
+            v = (await ned(tel)).velocity
+            assert v.east_m_s > 0.5 and abs(v.north_m_s) < 0.1
+
+            # Hold stops offboard and holds where it is.
+            await action.hold()
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
+            await asyncio.sleep(3.0)
+            assert abs((await ned(tel)).velocity.east_m_s) < 0.3
+
+            await action.land()
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.LAND)
+            await first(tel.subscribe_armed(), lambda a: not a, timeout_s=30)
+            assert await first(tel.subscribe_in_air()) is False
+        finally:
+            mavsdk.destroy()
+
+    with sitl_process(airborne=False, spawn="0,0,0") as sitl:
+        run(flight(sitl.mavsdk_url), 90)
+    assert sitl.proc.returncode == 0, sitl.stderr
+    assert "Traceback" not in sitl.stderr
+
+
+def test_offboard_loss_puts_the_vehicle_in_hold_within_com_of_loss_t():
+    async def fly_then_vanish(url):
+        mavsdk, system = await connect(url)
+        offboard, tel = OffboardAsync(system), TelemetryAsync(system)
+        await first(tel.subscribe_health(), lambda h: h.is_local_position_ok)
+        await offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.25))
+        await offboard.start()
+        await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
+        await asyncio.sleep(1.0)
+        mavsdk.destroy()  # the offboard computer dies: setpoints stop now
+        return time.monotonic()
+
+    with sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
+        gcs.wait_heartbeat()
+        t_lost = run(fly_then_vanish(sitl.mavsdk_url), 40)
+        hb = gcs.wait_mode(main=4, sub=3, timeout_s=5.0, since=t_lost)  # AUTO.LOITER: Hold
+        elapsed = hb.received_at - t_lost
+        assert 0.9 <= elapsed <= 1.0 + 0.3, f"Hold after {elapsed:.2f} s"
+        assert hb.system_status == 5  # MAV_STATE_CRITICAL while the failsafe holds
+        assert any("offboard control lost" in t for t in gcs.statustexts)
+
+
+def test_offboard_position_setpoints_fly_to_a_point():
+    from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
+
+    async def fly(url):
+        mavsdk, system = await connect(url)
+        try:
+            offboard, tel = OffboardAsync(system), TelemetryAsync(system)
+            await first(tel.subscribe_health(), lambda h: h.is_local_position_ok)
+            await offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -10.0, 0.0))
+            await offboard.start()
+            await offboard.set_position_ned(PositionNedYaw(2.0, -1.0, -11.0, 45.0))
+            reached = await first(tel.subscribe_position_velocity_ned(),
+                                  lambda pv: abs(pv.position.north_m - 2.0) < 0.1
+                                  and abs(pv.position.east_m + 1.0) < 0.1 and abs(pv.position.down_m + 11.0) < 0.1,
+                                  timeout_s=20)
+            assert reached
+            assert (await first(tel.subscribe_attitude_euler())).yaw_deg == pytest.approx(45.0, abs=3.0)
+            # Velocity setpoints (position ignored) move the vehicle at that velocity.
+            await offboard.set_velocity_ned(VelocityNedYaw(0.0, 1.0, 0.0, 45.0))
+            await asyncio.sleep(4.0)
+            v = (await ned(tel)).velocity
+            assert v.east_m_s == pytest.approx(1.0, abs=0.1) and abs(v.down_m_s) < 0.1
+        finally:
+            mavsdk.destroy()
+
+    with sitl_process() as sitl:
+        run(fly(sitl.mavsdk_url), 60)
+    assert "Traceback" not in sitl.stderr

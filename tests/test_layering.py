@@ -1,0 +1,73 @@
+"""The layering rules, read from the source: sitl and fc never import each other, neither imports
+ground, and the pure modules load no I/O (sockets, Zenoh, MAVSDK, processes), directly or through
+the project's modules they load."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("sitl", "fc", "ground")
+IO = {"socket", "select", "selectors", "subprocess", "zenoh", "mavsdk", "aiohttp", "http", "urllib"}
+PURE = ("fc/cmpc", "fc/core.py", "fc/frames.py", "fc/wire.py", "fc/traffic.py", "sitl/dynamics.py",
+        "sitl/vehicle.py", "sitl/autopilot.py", "ground/traffic/spec.py", "ground/traffic/sim.py",
+        "ground/traffic/intruders.py", "ground/scenario/spec.py", "ground/scenario/lockstep.py",
+        "ground/scenario/metrics.py")
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {module_name(p): p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")}
+
+
+def imports(path: Path, top_level_only: bool) -> set[str]:
+    """Absolute module names ``path`` imports (every import, or those that run when it loads)."""
+    tree = ast.parse(path.read_text(), str(path))
+    nodes = tree.body if top_level_only else list(ast.walk(tree))
+    out = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.add(node.module)
+            out |= {f"{node.module}.{a.name}" for a in node.names if f"{node.module}.{a.name}" in MODULES}
+    return out
+
+
+def loaded(module: str) -> set[str]:
+    """Every module that loading ``module`` loads: its top-level imports, through the project's own."""
+    seen, todo = set(), [module]
+    while todo:
+        m = todo.pop()
+        if m in seen:
+            continue
+        seen.add(m)
+        parents = [".".join(m.split(".")[:i]) for i in range(1, m.count(".") + 1)]  # a package loads first
+        todo += [p for p in parents if p in MODULES]
+        if m in MODULES:
+            todo += sorted(imports(MODULES[m], top_level_only=True))
+    return seen
+
+
+@pytest.mark.parametrize(("package", "forbidden"), [("sitl", {"fc", "ground"}), ("fc", {"sitl", "ground"})])
+def test_sitl_and_fc_never_import_each_other_nor_ground(package, forbidden):
+    bad = [(name, imp) for name, path in MODULES.items() if name.split(".")[0] == package
+           for imp in imports(path, top_level_only=False) if imp.split(".")[0] in forbidden]
+    assert not bad, bad
+
+
+def test_the_pure_modules_load_no_io():
+    pure = [m for m, p in MODULES.items() if any(p.relative_to(ROOT).as_posix().startswith(x) for x in PURE)]
+    assert len(pure) >= len(PURE)  # every entry names modules that exist
+    bad = {m: sorted(x for x in loaded(m) if x.split(".")[0] in IO) for m in pure}
+    assert not {m: io for m, io in bad.items() if io}
+
+
+def test_the_rules_see_a_violation():
+    """The checks read real imports: the process modules do load I/O."""
+    assert "zenoh" in {x.split(".")[0] for x in loaded("ground.traffic.app")}
+    assert "mavsdk" in {x.split(".")[0] for x in imports(MODULES["fc.app"], top_level_only=False)}
