@@ -103,17 +103,21 @@ class MavlinkEndpoint:
     def poll(self, link: Link, t_us: int) -> None:
         """Handle everything waiting on ``link``."""
         for msg in link.receive():
-            handler = self._handlers.get(msg.get_type())
-            if handler is None:
-                continue  # HEARTBEAT, SYSTEM_TIME, ... from ground software: nothing to do
-            if not self._for_us(msg):
-                link.counters["rx_wrong_target"] += 1
-                continue
-            try:
-                handler(link, msg, t_us)
-            except Exception:  # noqa: BLE001 - one bad message must never take the vehicle down
-                link.counters["rx_handler_error"] += 1
-                log.exception("%s: error handling %s", link.name, msg.get_type())
+            self.handle(link, msg, t_us)
+
+    def handle(self, link: Link, msg, t_us: int) -> None:
+        """One message received on ``link``, by its type; counted and logged, never raised, when bad."""
+        handler = self._handlers.get(msg.get_type())
+        if handler is None:
+            return  # HEARTBEAT, SYSTEM_TIME, ... from ground software: nothing to do
+        if not self._for_us(msg):
+            link.counters["rx_wrong_target"] += 1
+            return
+        try:
+            handler(link, msg, t_us)
+        except Exception:  # noqa: BLE001 - one bad message must never take the vehicle down
+            link.counters["rx_handler_error"] += 1
+            log.exception("%s: error handling %s", link.name, msg.get_type())
 
     def _for_us(self, msg) -> bool:
         target_sys = getattr(msg, "target_system", 0)
@@ -189,7 +193,7 @@ class MavlinkEndpoint:
         mask = msg.type_mask
         try:
             if mask & THRUST_BODY_SET:
-                thrust = -_thrust_body(msg)[2]  # multicopter: thrust along body -z
+                thrust = -thrust_body(msg)[2]  # multicopter: thrust along body -z
             elif mask & M.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
                 raise SetpointError("a setpoint without thrust is not supported")
             else:
@@ -256,7 +260,7 @@ class MavlinkEndpoint:
         if msg.param_type != expected:
             self._param_error(link, msg, msg.param_id, -1, PARAM_ERROR_TYPE_MISMATCH)
             return
-        value = _decode_int(msg.param_value) if spec.type == "int" else msg.param_value
+        value = decode_param_int(msg.param_value) if spec.type == "int" else msg.param_value
         try:
             self.ap.vehicle.set_param(name, value)
         except ValueError as e:
@@ -271,7 +275,7 @@ class MavlinkEndpoint:
         name = self._param_names[index]
         value = self.ap.vehicle.params[name]
         if PARAMS[name].type == "int":
-            link.mav.param_value_send(name.encode(), _encode_int(int(value)), M.MAV_PARAM_TYPE_INT32,
+            link.mav.param_value_send(name.encode(), encode_param_int(int(value)), M.MAV_PARAM_TYPE_INT32,
                                       len(self._param_names), index)
         else:
             link.mav.param_value_send(name.encode(), value, M.MAV_PARAM_TYPE_REAL32, len(self._param_names), index)
@@ -413,7 +417,7 @@ class MavlinkEndpoint:
         return int(self.ap.vehicle.command[2] * 4000) if self.ap.armed else 0
 
 
-def _thrust_body(msg) -> tuple[float, float, float]:
+def thrust_body(msg) -> tuple[float, float, float]:
     """SET_ATTITUDE_TARGET's ``thrust_body`` extension (float[3] at payload offset 39), which
     pymavlink's dialect predates; MAVLink 2 trims trailing zero bytes, so pad before reading."""
     buf = bytes(msg.get_msgbuf())
@@ -430,12 +434,13 @@ def _param_name(param_id) -> str:
     return str(param_id).split("\x00", 1)[0]
 
 
-def _encode_int(value: int) -> float:
+def encode_param_int(value: int) -> float:
     """PX4's byte-wise encoding: the int32's bytes read as a float32."""
     return struct.unpack("<f", struct.pack("<i", value))[0]
 
 
-def _decode_int(value: float) -> int:
+def decode_param_int(value: float) -> int:
+    """The int32 that :func:`encode_param_int` sent as ``value``."""
     return struct.unpack("<i", struct.pack("<f", value))[0]
 
 

@@ -71,3 +71,14 @@ def test_the_rules_see_a_violation():
     """The checks read real imports: the process modules do load I/O."""
     assert "zenoh" in {x.split(".")[0] for x in loaded("ground.traffic.app")}
     assert "mavsdk" in {x.split(".")[0] for x in imports(MODULES["fc.app"], top_level_only=False)}
+
+
+def test_no_module_imports_another_ones_private_names():
+    files = list(MODULES.values()) + list((ROOT / "tests").rglob("*.py"))
+    bad = []
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in PACKAGES:
+                bad += [f"{path.relative_to(ROOT)}: {node.module}.{a.name}" for a in node.names
+                        if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not bad, bad

@@ -258,20 +258,21 @@ class QpSolver:
         ok = status == "solved"
         if not ok and status in ("solved inaccurate", "maximum iterations reached", "run time limit reached") \
                 and x is not None and np.all(np.isfinite(x)) and np.all(np.isfinite(y)):
-            polished = self._polished(q, lo, hi, x, y)
+            polished = self.polished(q, lo, hi, x, y)
             if polished is not None:
                 x, y = polished
                 obj = float(0.5 * x @ (self.layout.P @ x) + q @ x)
-            ok = self._residual(x, lo, hi) <= ACCEPT_RESIDUAL
+            ok = self.residual(x, lo, hi) <= ACCEPT_RESIDUAL
         elapsed = time.perf_counter() - t0
         return QpResult(status, x.copy() if ok else None, y.copy() if ok else None,
                         obj if ok else float("inf"), int(res.info.iter), elapsed)
 
-    def _residual(self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    def residual(self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+        """The largest violation of ``lo <= A x <= hi`` (0 when every row holds)."""
         az = self.layout.A @ x
         return float(max(np.max(lo - az), np.max(az - hi), 0.0))
 
-    def _polished(self, q, lo, hi, x, y) -> tuple[np.ndarray, np.ndarray] | None:
+    def polished(self, q, lo, hi, x, y) -> tuple[np.ndarray, np.ndarray] | None:
         """What OSQP's polish does, for an iterate it stopped short on (it polishes converged ones
         only): take the rows the iterate says are active (OSQP's rule: closer to the bound than
         the dual is large) as equalities and solve that QP exactly -- one sparse KKT system,
@@ -297,7 +298,7 @@ class QpSolver:
         for _ in range(POLISH_REFINE):
             sol += lu.solve(rhs - exact @ sol)
         x, mult = sol[:n], sol[n:]
-        if not np.all(np.isfinite(sol)) or self._residual(x, lo, hi) > POLISH_RESIDUAL:
+        if not np.all(np.isfinite(sol)) or self.residual(x, lo, hi) > POLISH_RESIDUAL:
             return None
         y_out = np.zeros_like(y)
         y_out[active] = mult

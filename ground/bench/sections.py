@@ -172,7 +172,7 @@ def bench_sitl(cfg: VehicleConfig, quick: bool) -> Section:
     return s
 
 
-def _encounter(n_intruders: int) -> list:
+def converging_intruders(n_intruders: int) -> list:
     """Intruders converging on the ownship's path (0,0,0) -> (2,2,0): head-on first, then crossers."""
     from fc.cmpc.predictors import Intruder
 
@@ -186,7 +186,7 @@ def _closed_loop_solve_times(controller, n_intruders: int, ticks: int) -> tuple[
     the deadline `cmpc fc` gives it (the configuration's solve budget)."""
     m = controller.model
     x = np.zeros(8)
-    intruders = _encounter(n_intruders)
+    intruders = converging_intruders(n_intruders)
     times = []
     budget_s = controller.cfg.solve_budget_ms * 1e-3
     for _ in range(ticks):
@@ -656,7 +656,7 @@ def _bench_node(s: Section, ccfg, quick: bool) -> None:
 
     sv = CmpcSolver(ccfg, horizons_for("cmpc", ("constant-velocity",), ccfg))
     sv.warm_up(1)
-    problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), tuple(_encounter(1)))
+    problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), tuple(converging_intruders(1)))
     plan = sv.solve(problem)
     tick, lay, node = sv.tick_qp(problem), sv.layout, sv.search.node
     child = plan.facets

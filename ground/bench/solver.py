@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from ground.bench.sections import Section, _encounter
+from ground.bench.sections import Section, converging_intruders
 
 CPLEX_LIMIT_S = 60.0
 
@@ -157,7 +157,7 @@ def bench_exact_loop(vcfg, quick: bool) -> Section:
             ctl = Controller(multi, "cmpc", conts, "exact")
             ctl.warm_up()
             problems, x = [], np.zeros(8)
-            intruders = _encounter(n)
+            intruders = converging_intruders(n)
             for _ in range(30 if quick else 60):
                 problems.append(Problem(x.copy(), np.array([2.0, 2.0, 0.0]), tuple(intruders)))
                 d = ctl.step(x, np.array([2.0, 2.0, 0.0]), tuple(intruders),

@@ -44,7 +44,7 @@ MAX_PLAN_POINTS = 100  # per horizon on the page (the controller's has 31)
 
 
 @dataclass
-class _Track:
+class TrafficTrack:
     state: wire.TrafficState
     pos: np.ndarray
     vel: np.ndarray
@@ -59,7 +59,7 @@ class Monitor:
         """``recording``: where traffic and plans go (see :func:`open_recording`); the MAVLink
         recording is the link's ``tlog``."""
         self.cfg, self.origin, self.link, self.bus, self.fleet_key = cfg, origin, link, bus, fleet_key
-        self.tracks: dict[str, _Track] = {}
+        self.tracks: dict[str, TrafficTrack] = {}
         self.plans: dict[str, tuple[wire.PlanMessage, float]] = {}
         self.rejected = collections.Counter()   # Zenoh payloads refused, by reason
         self.actions: collections.deque = collections.deque(maxlen=20)
@@ -73,8 +73,8 @@ class Monitor:
         if self.bus is not None:
             if start_links:
                 self.bus.open()
-            self.bus.subscribe(wire.traffic_selector(self.bus.ns), self._on_traffic)
-            self.bus.subscribe(wire.plan_selector(self.bus.ns), self._on_plan)
+            self.bus.subscribe(wire.traffic_selector(self.bus.ns), self.on_traffic)
+            self.bus.subscribe(wire.plan_selector(self.bus.ns), self.on_plan)
         return self
 
     def close(self) -> None:
@@ -93,7 +93,7 @@ class Monitor:
 
     # --- Zenoh (its threads: decode, store, record) ---------------------------------------------
 
-    def _on_traffic(self, key: str, payload: bytes) -> None:
+    def on_traffic(self, key: str, payload: bytes) -> None:
         now = time.time()
         state = wire.decode_traffic(payload, wire.id_from_key(key), self.fleet_key)
         if not state:
@@ -110,12 +110,12 @@ class Monitor:
             if previous is None and not _room(self.tracks, lambda t: t.rx, now):
                 self.rejected["traffic:too-many"] += 1
                 return
-            self.tracks[state.id] = _Track(state, pos, np.array(state.vel_ned_m_s, float), now)
+            self.tracks[state.id] = TrafficTrack(state, pos, np.array(state.vel_ned_m_s, float), now)
         if self._traffic_log is not None:
             self._traffic_log.write({"rx_us": int(now * 1e6), "key": key, "msg": state.to_dict(),
                                      "pos_ned_m": [round(float(x), 4) for x in pos]})
 
-    def _on_plan(self, key: str, payload: bytes) -> None:
+    def on_plan(self, key: str, payload: bytes) -> None:
         now = time.time()
         plan = wire.decode_plan(payload, wire.id_from_key(key, "fc"), self.fleet_key)
         if not plan:

@@ -73,7 +73,7 @@ class SitlRun:
         return self.max_tick_gap_s > STARVED_GAP_S or self.max_telemetry_age_s > STARVED_AGE_S
 
 
-class _Processes:
+class Processes:
     """Started processes, stopped in reverse order however the run ends."""
 
     def __init__(self, log_dir: Path):
@@ -179,7 +179,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     off_to, off_bind, gcs_to, gcs_bind = free_udp_ports(4)
     origin_arg = f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
     start = ",".join(repr(float(v)) for v in scn.start_ned_m)
-    procs = _Processes(logs)
+    procs = Processes(logs)
     bus = gcs = recorder = dashboard = None
     codes: dict[str, int | None] = {}
     try:
@@ -275,7 +275,7 @@ def _listening(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def _wait(predicate, timeout_s: float, what: str, procs: _Processes) -> None:
+def _wait(predicate, timeout_s: float, what: str, procs: Processes) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
         procs.check_alive()

@@ -429,7 +429,7 @@ def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
     exact = QpSolver(lay, 1e-9, 1e-9, 100_000, True, BASE.osqp_rho, BASE.osqp_rho_tolerance).solve(q, lo, hi)
     assert exact.status == "solved"
     assert cut.obj == pytest.approx(exact.obj, rel=1e-6) and cut.x == pytest.approx(exact.x, abs=1e-5)
-    assert workspace._residual(cut.x, lo, hi) <= 1e-6
+    assert workspace.residual(cut.x, lo, hi) <= 1e-6
     assert cut.y == pytest.approx(exact.y, abs=1e-3)
     # the same optimum as the condensed QP's exact solve of these facets
     assert cut.obj + lay.linear_cost(s.tick_qp(HEADON).x_ref, s.tick_qp(HEADON).u_ref)[1] == pytest.approx(
@@ -440,11 +440,11 @@ def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
     outcomes = []
     for _ in range(20):
         noise = 10 ** rng.uniform(-6, -1)
-        got = workspace._polished(q, lo, hi, exact.x + rng.normal(0, noise, exact.x.shape),
+        got = workspace.polished(q, lo, hi, exact.x + rng.normal(0, noise, exact.x.shape),
                                   exact.y + rng.normal(0, noise, exact.y.shape))
         outcomes.append(got is not None)
         if got is not None:
-            assert workspace._residual(got[0], lo, hi) <= 1e-6
+            assert workspace.residual(got[0], lo, hi) <= 1e-6
             assert 0.5 * got[0] @ (lay.P @ got[0]) + q @ got[0] == pytest.approx(exact.obj, rel=1e-6)
     assert any(outcomes) and not all(outcomes)
 

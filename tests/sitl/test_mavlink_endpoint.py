@@ -8,7 +8,7 @@ from pymavlink.generator.mavcrc import x25crc
 
 from sitl.autopilot import Autopilot, Mode
 from sitl.config import load_field_origin
-from sitl.mavlink_endpoint import THRUST_BODY_SET, MavlinkEndpoint, _thrust_body
+from sitl.mavlink_endpoint import THRUST_BODY_SET, MavlinkEndpoint, thrust_body
 from sitl.vehicle import Vehicle
 
 M = mavlink
@@ -34,10 +34,10 @@ def decode(frame: bytes):
 
 def test_thrust_body_extension_is_read_from_the_raw_payload():
     msg = decode(attitude_target_frame(THRUST_BODY_SET | 7, 0.0, (0.0, 0.0, -0.4)))
-    assert _thrust_body(msg) == pytest.approx((0.0, 0.0, -0.4))
+    assert thrust_body(msg) == pytest.approx((0.0, 0.0, -0.4))
     trimmed = decode(M.MAVLink_set_attitude_target_message(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.0)
                      .pack(M.MAVLink(None, 255, 190)))
-    assert _thrust_body(trimmed) == (0.0, 0.0, 0.0)  # trimmed trailing zeros read as zeros
+    assert thrust_body(trimmed) == (0.0, 0.0, 0.0)  # trimmed trailing zeros read as zeros
 
 
 class FakeLink:
@@ -64,9 +64,9 @@ def test_thrust_body_setpoint_is_flown_like_thrust(cfg):
     ap = Autopilot(v)
     link = FakeLink()
     ep = MavlinkEndpoint(ap, [link], load_field_origin(), 1)
-    ep._on_set_attitude_target(link, decode(attitude_target_frame(THRUST_BODY_SET | 7, 0.9, (0, 0, -0.3))), 0)
+    ep.handle(link, decode(attitude_target_frame(THRUST_BODY_SET | 7, 0.9, (0, 0, -0.3))), 0)
     assert ap.set_mode(0, 6, 0).name == "ACCEPTED" and ap.mode is Mode.OFFBOARD
     assert v.command[2] == pytest.approx(0.3)  # thrust_body wins over the thrust field
-    ep._on_set_attitude_target(link, decode(attitude_target_frame(THRUST_BODY_SET | 7, 0.0, (0, 0, 0.5))), 0)
+    ep.handle(link, decode(attitude_target_frame(THRUST_BODY_SET | 7, 0.0, (0, 0, 0.5))), 0)
     assert link.counters["rx_rejected_setpoint"] == 1  # negative thrust: refused
     assert v.command[2] == pytest.approx(0.3)

@@ -122,8 +122,8 @@ def test_the_vehicle_survives_hostile_mavlink():
 
 
 def test_int_param_encoding_round_trips():
-    from sitl.mavlink_endpoint import _decode_int, _encode_int
+    from sitl.mavlink_endpoint import decode_param_int, encode_param_int
 
     for v in (0, 1, 5, 7, -1, 2**31 - 1, -(2**31)):
-        assert _decode_int(_encode_int(v)) == v
-    assert struct.pack("<f", _encode_int(5)) == struct.pack("<i", 5)
+        assert decode_param_int(encode_param_int(v)) == v
+    assert struct.pack("<f", encode_param_int(5)) == struct.pack("<i", 5)

@@ -526,8 +526,8 @@ def test_hostile_mavlink_and_zenoh_input_never_crash_or_poison_the_picture(link)
         for f in frames:
             v.sock.sendto(f, v.dest)
             sent["n"] += 1
-        mon._on_traffic("ns/traffic/intr-1/state", payload)
-        mon._on_plan("ns/fc/ownship-0/plan", payload)
+        mon.on_traffic("ns/traffic/intr-1/state", payload)
+        mon.on_plan("ns/fc/ownship-0/plan", payload)
         json.dumps(mon.snapshot(), allow_nan=False)
 
     try:
@@ -575,10 +575,10 @@ def test_the_most_threatened_ownship_sets_the_alert_and_frozen_positions_judge_n
 
 
 def monitor_track(aircraft_id, ned, vel, now, origin):
-    from ground.monitor.app import _Track
+    from ground.monitor.app import TrafficTrack
 
     state = _traffic(aircraft_id, ned, vel, int(now * 1e6), origin)
-    return _Track(state, np.array(ned, float), np.array(vel, float), now)
+    return TrafficTrack(state, np.array(ned, float), np.array(vel, float), now)
 
 
 def test_out_of_order_reports_are_refused_until_the_track_is_stale():
@@ -587,11 +587,11 @@ def test_out_of_order_reports_are_refused_until_the_track_is_stale():
     try:
         origin, t_us = Origin.load(), int(time.time() * 1e6)
         key = "ns/traffic/i1/state"
-        mon._on_traffic(key, _traffic("i1", [1, 0, -10], [0, 0, 0], t_us, origin).encode())
-        mon._on_traffic(key, _traffic("i1", [2, 0, -10], [0, 0, 0], t_us - 1, origin).encode())
+        mon.on_traffic(key, _traffic("i1", [1, 0, -10], [0, 0, 0], t_us, origin).encode())
+        mon.on_traffic(key, _traffic("i1", [2, 0, -10], [0, 0, 0], t_us - 1, origin).encode())
         assert mon.rejected["traffic:out-of-order"] == 1 and mon.tracks["i1"].pos[0] == pytest.approx(1, abs=1e-6)
         mon.tracks["i1"].rx -= CFG.stale_s + 0.1  # the sender restarted with an earlier clock
-        mon._on_traffic(key, _traffic("i1", [3, 0, -10], [0, 0, 0], 1_000_000, origin).encode())
+        mon.on_traffic(key, _traffic("i1", [3, 0, -10], [0, 0, 0], 1_000_000, origin).encode())
         assert mon.tracks["i1"].pos[0] == pytest.approx(3, abs=1e-6)
     finally:
         mon.link.sock.close()
@@ -605,12 +605,12 @@ def test_tracks_are_bounded_and_forgotten():
     try:
         t_us, origin = int(time.time() * 1e6), Origin.load()
         for k in range(monitor_module.MAX_AIRCRAFT + 5):
-            mon._on_traffic(f"ns/traffic/i{k}/state", _traffic(f"i{k}", [k, 0, -10], [0, 0, 0], t_us, origin).encode())
+            mon.on_traffic(f"ns/traffic/i{k}/state", _traffic(f"i{k}", [k, 0, -10], [0, 0, 0], t_us, origin).encode())
         assert len(mon.tracks) == monitor_module.MAX_AIRCRAFT and mon.rejected["traffic:too-many"] == 5
         # long unheard ones make room even when nobody looks at the picture
         for tr in mon.tracks.values():
             tr.rx -= monitor_module.FORGET_S + 1
-        mon._on_traffic("ns/traffic/new/state", _traffic("new", [0, 0, -10], [0, 0, 0], t_us, origin).encode())
+        mon.on_traffic("ns/traffic/new/state", _traffic("new", [0, 0, -10], [0, 0, 0], t_us, origin).encode())
         assert list(mon.tracks) == ["new"]
         assert len(mon.snapshot(time.time() + monitor_module.FORGET_S + 1)["traffic"]) == 0 and not mon.tracks
     finally:

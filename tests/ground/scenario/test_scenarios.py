@@ -285,9 +285,9 @@ def _processes_mentioning(text: str) -> list[str]:
 def test_a_part_that_fails_stops_the_run_and_names_its_log(tmp_path):
     import time
 
-    from ground.scenario.stack import StackError, _Processes
+    from ground.scenario.stack import Processes, StackError
 
-    procs = _Processes(tmp_path)
+    procs = Processes(tmp_path)
     procs.start("traffic", "traffic", "--behavior", "line")  # no --id: exits 2 at once
     with pytest.raises(StackError, match=r"cmpc traffic exited early with code 2; see .*traffic\.log"):
         for _ in range(400):
