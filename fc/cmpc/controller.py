@@ -146,8 +146,8 @@ class Controller:
     def _mark(self, plan: Plan | None, kind: str) -> Plan:
         if plan is None:
             m = self.model
-            return Plan("fallback", self.solver_name, float("inf"), m.u_hover.copy(), 0.0, 0, None, np.zeros(8),
-                        m.u_hover.copy(), [], fallback=kind)
+            return Plan(status="fallback", mode=self.solver_name, cost=float("inf"), u0=m.u_hover.copy(), solve_ms=0.0,
+                        nodes=0, gap=None, x_ref=np.zeros(8), u_ref=m.u_hover.copy(), horizons=[], fallback=kind)
         return replace(plan, status="fallback", fallback=kind)
 
     def _clip(self, u: np.ndarray) -> np.ndarray:

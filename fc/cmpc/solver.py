@@ -70,7 +70,7 @@ class HorizonPlan:
     obstacles: list[ObstaclePlan] = field(default_factory=list)
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Plan:
     status: str                  # optimal | feasible | infeasible | unsolved | fallback
     mode: str                    # fast | exact
@@ -244,12 +244,13 @@ class CmpcSolver:
                                                           tick.radii[j], chosen, float(tick.r0[j]),
                                                           float(tick.margin[j])))
         total = float(sum(hp.weight * hp.cost for hp in horizons))
-        return Plan(status, mode, total, us[0, 0].copy(), _ms(t0), nodes, gap, x_ref, tick.u_ref, horizons,
-                    facets=facets, intruder_ids=tuple(i.id for i in problem.intruders[:tick.n_intruders]))
+        return Plan(status=status, mode=mode, cost=total, u0=us[0, 0].copy(), solve_ms=_ms(t0), nodes=nodes, gap=gap,
+                    x_ref=x_ref, u_ref=tick.u_ref, horizons=horizons, facets=facets,
+                    intruder_ids=tuple(i.id for i in problem.intruders[:tick.n_intruders]))
 
     def _empty(self, problem, tick: TickQp, status, mode, t0, nodes) -> Plan:
-        return Plan(status, mode, math.inf, tick.u_ref.copy(), _ms(t0), nodes, None,
-                    self.model.x_ref(problem.goal_ned_m), tick.u_ref, [],
+        return Plan(status=status, mode=mode, cost=math.inf, u0=tick.u_ref.copy(), solve_ms=_ms(t0), nodes=nodes,
+                    gap=None, x_ref=self.model.x_ref(problem.goal_ned_m), u_ref=tick.u_ref, horizons=[],
                     intruder_ids=tuple(i.id for i in problem.intruders[:tick.n_intruders]))
 
 

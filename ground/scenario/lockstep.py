@@ -159,6 +159,8 @@ class _Recorder:
 
     def trajectory(self) -> Trajectory:
         n = self.n
-        return Trajectory(self.t[:n], self.pos[:n], self.vel[:n], self.goal[:n], list(self.ids), self.radii,
-                          self.ipos[:n], self.ivel[:n], self.tick[:n], self.u[:n], self.solve[:n],
-                          self.status[:n], self.fallback[:n], self.mode[:n], self.gap[:n], self.nodes[:n])
+        return Trajectory(t_s=self.t[:n], own_pos=self.pos[:n], own_vel=self.vel[:n], goal=self.goal[:n],
+                          intruder_ids=list(self.ids), intruder_radius_m=self.radii, intruder_pos=self.ipos[:n],
+                          intruder_vel=self.ivel[:n], tick=self.tick[:n], u=self.u[:n], solve_ms=self.solve[:n],
+                          status=self.status[:n], fallback=self.fallback[:n], mode=self.mode[:n], gap=self.gap[:n],
+                          nodes=self.nodes[:n])

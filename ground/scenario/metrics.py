@@ -7,8 +7,8 @@ origin), the goal, and the controller's columns on the rows where it ticked (``t
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +18,7 @@ from ground.scenario.spec import GOAL_TOLERANCE_M
 AXES = ("n", "e", "d")
 
 
-@dataclass
+@dataclasses.dataclass(kw_only=True)
 class Trajectory:
     t_s: np.ndarray                # (T,) seconds since the encounter started
     own_pos: np.ndarray            # (T, 3) m NED
@@ -46,11 +46,10 @@ class Trajectory:
     def rows(self, keep: np.ndarray) -> Trajectory:
         """The samples where ``keep`` (a boolean mask) holds."""
         idx = np.flatnonzero(keep)
-        return Trajectory(self.t_s[keep], self.own_pos[keep], self.own_vel[keep], self.goal[keep], self.intruder_ids,
-                          self.intruder_radius_m, self.intruder_pos[keep], self.intruder_vel[keep], self.tick[keep],
-                          self.u[keep], self.solve_ms[keep], [self.status[i] for i in idx],
-                          [self.fallback[i] for i in idx], [self.mode[i] for i in idx], self.gap[keep],
-                          self.nodes[keep])
+        per_sample = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                      if f.name not in ("intruder_ids", "intruder_radius_m")}
+        return Trajectory(intruder_ids=self.intruder_ids, intruder_radius_m=self.intruder_radius_m,
+                          **{k: [v[i] for i in idx] if isinstance(v, list) else v[keep] for k, v in per_sample.items()})
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -94,13 +93,15 @@ class Trajectory:
                 return np.zeros((len(rows), 0, 3))
             return np.stack([col([f"{i}_{suffix(a)}" for a in AXES]) for i in ids], 1)
 
-        return cls(col(["t_s"])[:, 0], col([f"own_{a}_m" for a in AXES]), col([f"own_v{a}_m_s" for a in AXES]),
-                   col([f"goal_{a}_m" for a in AXES]), ids, np.array([radii[i] for i in ids]),
-                   per_intruder(lambda a: f"{a}_m"), per_intruder(lambda a: f"v{a}_m_s"),
-                   col(["tick"])[:, 0] > 0, col(["roll_cmd_rad", "pitch_cmd_rad", "thrust"]), col(["solve_ms"])[:, 0],
-                   [r["status"] for r in rows], [r["fallback"] for r in rows], [r["mode"] for r in rows],
-                   col(["gap"])[:, 0] if rows and "gap" in rows[0] else None,
-                   col(["nodes"])[:, 0] if rows and "nodes" in rows[0] else None)
+        return cls(t_s=col(["t_s"])[:, 0], own_pos=col([f"own_{a}_m" for a in AXES]),
+                   own_vel=col([f"own_v{a}_m_s" for a in AXES]), goal=col([f"goal_{a}_m" for a in AXES]),
+                   intruder_ids=ids, intruder_radius_m=np.array([radii[i] for i in ids]),
+                   intruder_pos=per_intruder(lambda a: f"{a}_m"), intruder_vel=per_intruder(lambda a: f"v{a}_m_s"),
+                   tick=col(["tick"])[:, 0] > 0, u=col(["roll_cmd_rad", "pitch_cmd_rad", "thrust"]),
+                   solve_ms=col(["solve_ms"])[:, 0], status=[r["status"] for r in rows],
+                   fallback=[r["fallback"] for r in rows], mode=[r["mode"] for r in rows],
+                   gap=col(["gap"])[:, 0] if rows and "gap" in rows[0] else None,
+                   nodes=col(["nodes"])[:, 0] if rows and "nodes" in rows[0] else None)
 
 
 def _fmt(v, digits: int = 4) -> list[str]:

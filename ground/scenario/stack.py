@@ -317,12 +317,14 @@ def _trajectory(ticks: list[dict], reports: list, t0_us: int, radii: dict[str, f
     def arr(key):
         return np.array([r[key] for r in ticks], float).reshape(n, 3)
 
-    return Trajectory((t_us - t0_us) * 1e-6, arr("pos_ned_m"), arr("vel_ned_m_s"), np.tile(goal_ned_m, (n, 1)),
-                      list(ids), np.array([radii[i] for i in ids]), ipos, ivel, np.ones(n, bool), arr("u0"),
-                      np.array([r["solve_ms"] for r in ticks], float), [r["status"] for r in ticks],
-                      [r["fallback"] or "" for r in ticks], [r["mode"] for r in ticks],
-                      np.array([math.nan if r["fallback"] or r["gap"] is None else r["gap"] for r in ticks], float),
-                      np.array([r["nodes"] for r in ticks], float))
+    return Trajectory(t_s=(t_us - t0_us) * 1e-6, own_pos=arr("pos_ned_m"), own_vel=arr("vel_ned_m_s"),
+                      goal=np.tile(goal_ned_m, (n, 1)), intruder_ids=list(ids),
+                      intruder_radius_m=np.array([radii[i] for i in ids]), intruder_pos=ipos, intruder_vel=ivel,
+                      tick=np.ones(n, bool), u=arr("u0"), solve_ms=np.array([r["solve_ms"] for r in ticks], float),
+                      status=[r["status"] for r in ticks], fallback=[r["fallback"] or "" for r in ticks],
+                      mode=[r["mode"] for r in ticks],
+                      gap=np.array([math.nan if r["fallback"] or r["gap"] is None else r["gap"] for r in ticks], float),
+                      nodes=np.array([r["nodes"] for r in ticks], float))
 
 
 def _cut(traj: Trajectory, end_s: float) -> Trajectory:

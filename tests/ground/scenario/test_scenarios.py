@@ -72,10 +72,11 @@ def _hand_made() -> Trajectory:
     # Ownship: (0,0,0) -> (3,0,0) -> (3,4,0) at t = 0, 1, 2; goal (3,4,0); intruder still at (3,1,0), r 0.3.
     own = np.array([[0.0, 0, 0], [3, 0, 0], [3, 4, 0]])
     intr = np.array([[[3.0, 1, 0]]] * 3)
-    return Trajectory(np.array([0.0, 1, 2]), own, np.zeros((3, 3)), np.tile([3.0, 4, 0], (3, 1)), ["x"],
-                      np.array([0.3]), intr, np.zeros((3, 1, 3)), np.array([True, False, True]),
-                      np.zeros((3, 3)), np.array([2.0, math.nan, 4.0]), ["optimal", "", "fallback"],
-                      ["", "", "hover"], ["OFFBOARD"] * 3)
+    return Trajectory(t_s=np.array([0.0, 1, 2]), own_pos=own, own_vel=np.zeros((3, 3)),
+                      goal=np.tile([3.0, 4, 0], (3, 1)), intruder_ids=["x"], intruder_radius_m=np.array([0.3]),
+                      intruder_pos=intr, intruder_vel=np.zeros((3, 1, 3)), tick=np.array([True, False, True]),
+                      u=np.zeros((3, 3)), solve_ms=np.array([2.0, math.nan, 4.0]),
+                      status=["optimal", "", "fallback"], fallback=["", "", "hover"], mode=["OFFBOARD"] * 3)
 
 
 def test_metrics_on_a_hand_made_trajectory():
