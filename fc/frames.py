@@ -92,7 +92,7 @@ def _ecef2geodetic(x: float, y: float, z: float) -> tuple[float, float, float] |
 
 
 # pymap3d's formulas on plain floats: the same numbers (to ~1e-9 m), ~20x faster than its numpy
-# path, which was a third of a lockstep run without a controller (each report is encoded, decoded).
+# path, which would be a third of a lockstep run without a controller (each report is encoded, decoded).
 def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_m: float, origin: Origin) -> np.ndarray:
     x0, y0, z0, slat, clat, slon, clon = _frame(origin)
     x, y, z = _geodetic2ecef(math.radians(lat_deg), math.radians(lon_deg), alt_m)

@@ -54,7 +54,11 @@ class Decision:
 
     u: np.ndarray
     plan: Plan
-    fallback: str | None  # None | "recovery" | "previous-contingency" | "hover"
+
+    @property
+    def fallback(self) -> str | None:
+        """None | "recovery" | "previous-contingency" | "hover" (the plan's own record of it)."""
+        return self.plan.fallback
 
 
 class Controller:
@@ -112,7 +116,7 @@ class Controller:
         plan = self.solver.solve(problem, prev, self.solver_name, deadline)
         if plan.found and self._valid(plan.u0):
             self._previous, self._since_previous = plan, 0
-            return Decision(self._clip(plan.u0), plan, None)
+            return Decision(self._clip(plan.u0), plan)
         recovery = self._recover(problem, deadline)
         if recovery is not None:  # its solve time: the failed plan's and its own
             return replace(recovery, plan=replace(recovery.plan, solve_ms=(time.perf_counter() - t0) * 1e3))
@@ -127,7 +131,7 @@ class Controller:
             return None
         self.fallbacks += 1
         self._previous, self._since_previous = plan, 0
-        return Decision(self._clip(plan.u0), replace(plan, status="fallback", fallback="recovery"), "recovery")
+        return Decision(self._clip(plan.u0), replace(plan, status="fallback", fallback="recovery"))
 
     def fallback(self, plan: Plan | None = None, count: bool = True) -> Decision:
         """The safe input when there is no new plan (infeasible, or late: then pass ``plan=None``);
@@ -139,9 +143,9 @@ class Controller:
         if prev is not None and prev.horizons and k < len(prev.horizons[self._contingency].u):
             u = prev.horizons[self._contingency].u[k]
             if self._valid(u):
-                return Decision(self._clip(u), self._mark(plan or prev, "previous-contingency"), "previous-contingency")
+                return Decision(self._clip(u), self._mark(plan or prev, "previous-contingency"))
         hover = self.model.u_hover.copy()
-        return Decision(hover, self._mark(plan or prev, "hover"), "hover")
+        return Decision(hover, self._mark(plan or prev, "hover"))
 
     def _mark(self, plan: Plan | None, kind: str) -> Plan:
         if plan is None:

@@ -87,6 +87,10 @@ class Plan:
     intruder_ids: tuple[str, ...] = ()
     intrusion_m: float = 0.0     # recovery plans: the deepest planned intrusion into an avoidance region
 
+    def __post_init__(self) -> None:
+        if (self.status == "fallback") != (self.fallback is not None):
+            raise ValueError(f"a plan is a fallback exactly when it names one: {self.status!r}, {self.fallback!r}")
+
     @property
     def found(self) -> bool:
         return self.status in ("optimal", "feasible")
