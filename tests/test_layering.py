@@ -1,6 +1,6 @@
 """The layering rules, read from the source: sitl and fc never import each other, neither imports
-ground, and the pure modules load no I/O (sockets, Zenoh, MAVSDK, processes), directly or through
-the project's modules they load."""
+ground, configschema (the loaders' shared helper) imports none of them, and the pure modules load
+no I/O (sockets, Zenoh, MAVSDK, processes), directly or through the project's modules they load."""
 
 import ast
 from pathlib import Path
@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("sitl", "fc", "ground")
+PACKAGES = ("sitl", "fc", "ground", "configschema")
 IO = {"socket", "select", "selectors", "subprocess", "zenoh", "mavsdk", "aiohttp", "http", "urllib"}
-PURE = ("fc/cmpc", "fc/core.py", "fc/frames.py", "fc/wire.py", "fc/traffic.py", "sitl/dynamics.py",
+PURE = ("configschema", "fc/cmpc", "fc/core.py", "fc/frames.py", "fc/wire.py", "fc/traffic.py", "sitl/dynamics.py",
         "sitl/vehicle.py", "sitl/autopilot.py", "ground/traffic/spec.py", "ground/traffic/sim.py",
         "ground/traffic/intruders.py", "ground/scenario/spec.py", "ground/scenario/lockstep.py",
         "ground/scenario/metrics.py")
@@ -53,7 +53,8 @@ def loaded(module: str) -> set[str]:
     return seen
 
 
-@pytest.mark.parametrize(("package", "forbidden"), [("sitl", {"fc", "ground"}), ("fc", {"sitl", "ground"})])
+@pytest.mark.parametrize(("package", "forbidden"), [("sitl", {"fc", "ground"}), ("fc", {"sitl", "ground"}),
+                                                    ("configschema", {"sitl", "fc", "ground"})])
 def test_sitl_and_fc_never_import_each_other_nor_ground(package, forbidden):
     bad = [(name, imp) for name, path in MODULES.items() if name.split(".")[0] == package
            for imp in imports(path, top_level_only=False) if imp.split(".")[0] in forbidden]

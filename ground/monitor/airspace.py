@@ -6,12 +6,12 @@ monitor's configuration (`configs/monitor.toml`) is loaded and validated here to
 
 from __future__ import annotations
 
-import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from configschema import check_document, integer, number, read_toml
 
 DEFAULT_MONITOR_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "monitor.toml"
 LEVELS = ("clear", "caution", "warning")
@@ -32,43 +32,18 @@ class MonitorConfig:
     statustext_keep: int = 50
 
 
-# section -> key -> (type, lowest, highest)
+# section -> key -> rule
 _SCHEMA = {
-    "alerts": {"caution_m": (float, 0.0, 1e5), "warning_m": (float, 0.0, 1e5),
-               "lookahead_s": (float, 0.0, 3600.0), "stale_s": (float, 0.1, 3600.0)},
-    "display": {"push_hz": (float, 10.0, 60.0), "trail_s": (float, 0.0, 600.0),
-                "statustext_keep": (int, 1, 10_000)},
+    "alerts": {"caution_m": number(0.0, 1e5), "warning_m": number(0.0, 1e5), "lookahead_s": number(0.0, 3600.0),
+               "stale_s": number(0.1, 3600.0)},
+    "display": {"push_hz": number(10.0, 60.0), "trail_s": number(0.0, 600.0), "statustext_keep": integer(1, 10_000)},
 }
 
 
 def load_monitor_config(path: str | Path | None = None) -> MonitorConfig:
     path = Path(path) if path else DEFAULT_MONITOR_CONFIG
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as e:
-        raise MonitorConfigError(f"{path}: cannot read: {e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise MonitorConfigError(f"{path}: not valid TOML: {e}") from None
-    if set(doc) != set(_SCHEMA):
-        extra, missing = sorted(set(doc) - set(_SCHEMA)), sorted(set(_SCHEMA) - set(doc))
-        raise MonitorConfigError(f"{path}: sections must be {sorted(_SCHEMA)} (unknown {extra}, missing {missing})")
-    values = {}
-    for section, keys in _SCHEMA.items():
-        table = doc[section]
-        if not isinstance(table, dict) or set(table) != set(keys):
-            got = set(table) if isinstance(table, dict) else set()
-            raise MonitorConfigError(f"{path}: [{section}] keys must be {sorted(keys)} "
-                                     f"(unknown {sorted(got - set(keys))}, missing {sorted(set(keys) - got)})")
-        for key, (kind, lo, hi) in keys.items():
-            value = table[key]
-            ok_type = (isinstance(value, int) if kind is int else isinstance(value, (int, float)))
-            if isinstance(value, bool) or not ok_type:
-                what = "an integer" if kind is int else "a number"
-                raise MonitorConfigError(f"{path}: [{section}] {key} must be {what}")
-            if not (lo <= value <= hi and math.isfinite(value)):  # range first: isfinite(10**400) overflows
-                raise MonitorConfigError(f"{path}: [{section}] {key} = {value} outside [{lo}, {hi}]")
-            values[key] = kind(value)
-    cfg = MonitorConfig(**values)
+    sections = check_document(read_toml(path, MonitorConfigError), _SCHEMA, path, MonitorConfigError)
+    cfg = MonitorConfig(**{k: v for table in sections.values() for k, v in table.items()})
     if cfg.warning_m > cfg.caution_m:
         raise MonitorConfigError(f"{path}: [alerts] warning_m ({cfg.warning_m}) must not exceed "
                                  f"caution_m ({cfg.caution_m})")

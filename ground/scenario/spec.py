@@ -10,14 +10,13 @@ Every key is checked (unknown, missing, wrong type, out of range) and an error n
 
 from __future__ import annotations
 
-import math
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from configschema import check_keys, check_table, choice, number, read_toml, text, vector
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS
 from fc.options import OptionError
@@ -101,101 +100,43 @@ def resolve(name_or_file: str) -> Path:
     return p
 
 
+# the sections' rules; [[intruders]] are the traffic's own (ground.traffic.spec). The name names
+# output directories: letters, digits, '_' and '-' only.
+_SCENARIO = {"name": text(NAME_RE.pattern), "title": text(), "paper": text(), "claim": choice(*CLAIMS),
+             "base_ned_m": vector(3), "duration_s": number(0.1, 3600.0), "stop_when_goal_held_s": number(0.1, 3600.0),
+             "figure_window_s": number(0.1, 3600.0)}
+_OWNSHIP = {"start": vector(3), "goal": vector(3)}
+_CONTROLLER = {"label": text(), "controller": choice(*CONTROLLERS), "contingency": choice(*PREDICTORS)}
+
+
 def load(name_or_file: str) -> Scenario:
     path = resolve(name_or_file)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ScenarioError(f"{path}: {e}") from None
-    _keys(doc, path, "", {"scenario", "ownship", "controllers", "intruders"}, {"scenario", "ownship", "controllers",
-                                                                              "intruders"})
-    s = _table(doc, "scenario", path)
-    _keys(s, path, "scenario.", {"name", "title", "paper", "claim", "base_ned_m", "duration_s",
-                                 "stop_when_goal_held_s", "figure_window_s"},
-          {"name", "title", "paper", "claim", "base_ned_m", "duration_s", "figure_window_s"})
-    name = _str(s, "name", path, "scenario.")
-    if not NAME_RE.fullmatch(name):  # it names output directories
-        raise ScenarioError(f"{path}: scenario.name: expected letters, digits, '_' or '-', got {name!r}")
-    claim = _str(s, "claim", path, "scenario.")
-    if claim not in CLAIMS:
-        raise ScenarioError(f"{path}: scenario.claim: expected one of {', '.join(CLAIMS)}, got {claim!r}")
-    base = _vec(s, "base_ned_m", path, "scenario.")
-    duration = _number(s, "duration_s", path, "scenario.", 0.1, 3600.0)
-    held = _number(s, "stop_when_goal_held_s", path, "scenario.", 0.1, 3600.0) if "stop_when_goal_held_s" in s else None
-    own = _table(doc, "ownship", path)
-    _keys(own, path, "ownship.", {"start", "goal"}, {"start", "goal"})
-    variants = []
+    doc = read_toml(path, ScenarioError)
+    check_keys(doc, {"scenario", "ownship", "controllers", "intruders"}, path, "", ScenarioError, kind="section")
+    s = check_table(doc["scenario"], _SCENARIO, path, "scenario", ScenarioError,
+                    optional=frozenset({"stop_when_goal_held_s"}))
+    own = check_table(doc["ownship"], _OWNSHIP, path, "ownship", ScenarioError)
     entries = doc["controllers"]
     if not isinstance(entries, list) or not entries:
         raise ScenarioError(f"{path}: controllers: expected one or more [[controllers]] tables")
-    for i, c in enumerate(entries):
-        where = f"controllers[{i}]."
-        if not isinstance(c, dict):
-            raise ScenarioError(f"{path}: {where[:-1]}: expected a table")
-        _keys(c, path, where, {"label", "controller", "contingency"}, {"label", "controller", "contingency"})
-        v = Variant(*(_str(c, key, path, where) for key in ("label", "controller", "contingency")))
-        if v.controller not in CONTROLLERS:
-            raise ScenarioError(f"{path}: {where}controller: expected one of {', '.join(CONTROLLERS)}, "
-                                f"got {v.controller!r}")
-        if v.contingency not in PREDICTORS:
-            raise ScenarioError(f"{path}: {where}contingency: expected one of {', '.join(PREDICTORS)}, "
-                                f"got {v.contingency!r}")
-        variants.append(v)
+    variants = [Variant(**check_table(c, _CONTROLLER, path, f"controllers[{i}]", ScenarioError))
+                for i, c in enumerate(entries)]
     if len({v.slug for v in variants}) != len(variants):
         raise ScenarioError(f"{path}: controllers: two entries with the same controller and contingency")
-    if claim == "loops" and [v.contingency for v in variants] != ["constant-velocity", "ballistic"]:
+    if s["claim"] == "loops" and [v.contingency for v in variants] != ["constant-velocity", "ballistic"]:
         raise ScenarioError(f"{path}: controllers: claim 'loops' compares a constant-velocity contingency "
                             "(first) with a ballistic one (second)")
-    scn = Scenario(path, name, _str(s, "title", path, "scenario."), _str(s, "paper", path, "scenario."), claim,
-                   base, base + _vec(own, "start", path, "ownship."), base + _vec(own, "goal", path, "ownship."),
-                   duration, held, _number(s, "figure_window_s", path, "scenario.", 0.1, 3600.0), tuple(variants), doc)
+    base = np.array(s["base_ned_m"])
+    scn = Scenario(path, s["name"], s["title"], s["paper"], s["claim"], base, base + np.array(own["start"]),
+                   base + np.array(own["goal"]), s["duration_s"], s.get("stop_when_goal_held_s"),
+                   s["figure_window_s"], tuple(variants), doc)
     ground = load_vehicle_config().simulation.ground_down_m
     for key, point in (("start", scn.start_ned_m), ("goal", scn.goal_ned_m)):
         if point[2] >= ground:
-            raise ScenarioError(f"{path}: ownship.{key}: must be in the air (base_ned_m + {key} has down "
+            raise ScenarioError(f"{path}: [ownship] {key}: must be in the air (base_ned_m + {key} has down "
                                 f"{point[2]:g} m; the ground is at {ground:g} m)")
     for a in scn.aircraft():  # validates the intruders now, with their file and key
         if a.intruder.id in RESERVED_IDS:
             raise ScenarioError(f"{path}: intruder id {a.intruder.id!r} is reserved (the ownship, or a "
                                 "trajectory.csv column prefix)")
     return scn
-
-
-def _keys(table: dict, path: Path, prefix: str, allowed: set, required: set) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ScenarioError(f"{path}: {prefix}{unknown[0]}: unknown key (expected {', '.join(sorted(allowed))})")
-    missing = sorted(required - set(table))
-    if missing:
-        raise ScenarioError(f"{path}: {prefix}{missing[0]}: missing")
-
-
-def _table(doc: dict, key: str, path: Path) -> dict:
-    value = doc[key]
-    if not isinstance(value, dict):
-        raise ScenarioError(f"{path}: {key}: expected a table [{key}]")
-    return value
-
-
-def _str(table: dict, key: str, path: Path, prefix: str) -> str:
-    value = table[key]
-    if not isinstance(value, str) or not value.strip():
-        raise ScenarioError(f"{path}: {prefix}{key}: expected a non-empty string, got {value!r}")
-    return value
-
-
-def _number(table: dict, key: str, path: Path, prefix: str, lo: float, hi: float) -> float:
-    value = table[key]
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
-            or not lo <= value <= hi:
-        raise ScenarioError(f"{path}: {prefix}{key}: expected a number within [{lo:g}, {hi:g}], got {value!r}")
-    return float(value)
-
-
-def _vec(table: dict, key: str, path: Path, prefix: str) -> np.ndarray:
-    value = table[key]
-    ok = isinstance(value, list) and len(value) == 3 and all(
-        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value)
-    if not ok:
-        raise ScenarioError(f"{path}: {prefix}{key}: expected [N, E, D] in metres, got {value!r}")
-    return np.array(value, float)

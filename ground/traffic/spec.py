@@ -5,13 +5,12 @@ scenario's own files."""
 from __future__ import annotations
 
 import json
-import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from configschema import integer, number, read_toml
 from fc import wire
 from fc.options import OptionError
 from ground.traffic.intruders import Broadcast, Divert, Hold, Intruder, Line, Pursuit, Replay, Shaping, Waypoints
@@ -56,12 +55,12 @@ def _ned(value, where: str) -> np.ndarray:
     return vec
 
 
-def _num(spec: dict, key: str, default, lo: float, hi: float, where: str) -> float:
-    value = spec.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
-            or not lo <= value <= hi:
-        raise _Field(key, f"expected a number within [{lo}, {hi}], got {value!r}")
-    return float(value)
+def _num(spec: dict, key: str, default, lo: float, hi: float) -> float:
+    """The number at ``key`` (``default`` when absent), within [lo, hi]."""
+    try:
+        return number(lo, hi).parse(spec.get(key, default))
+    except ValueError as e:
+        raise _Field(key, str(e)) from None
 
 
 def intruder_from_spec(spec: dict, where: str, base_dir: Path | None = None, names=None,
@@ -69,13 +68,14 @@ def intruder_from_spec(spec: dict, where: str, base_dir: Path | None = None, nam
     """One aircraft from a flat table (scenario entry or command-line options).
 
     ``names`` maps a key to how the user wrote it (``--speed`` for ``speed_m_s`` on the command
-    line); by default errors say ``<where>.<key>``. Every position of the spec (and of its
-    waypoint or replay file) is taken relative to ``offset_ned_m``.
+    line); by default errors say ``<where> <key>`` (``where``: e.g. ``<file>: [intruders[0]]``).
+    Every position of the spec (and of its waypoint or replay file) is taken relative to
+    ``offset_ned_m``.
     """
     try:
-        return _from_spec(spec, where, base_dir, np.asarray(offset_ned_m, float))
+        return _from_spec(spec, base_dir, np.asarray(offset_ned_m, float))
     except _Field as e:
-        label = names.get(e.key, e.key) if names else f"{where}.{e.key}"
+        label = names.get(e.key, e.key) if names else f"{where} {e.key}"
         raise TrafficError(f"{label}: {e.message}") from None
 
 
@@ -84,7 +84,7 @@ class _Field(Exception):  # noqa: N818 - internal: carries the key, becomes a Tr
         self.key, self.message = key, message
 
 
-def _from_spec(spec: dict, where: str, base_dir: Path | None, offset: np.ndarray) -> Aircraft:
+def _from_spec(spec: dict, base_dir: Path | None, offset: np.ndarray) -> Aircraft:
     behavior = spec.get("behavior")
     if behavior not in BEHAVIORS:
         raise _Field("behavior", f"expected one of {', '.join(BEHAVIORS)}, got {behavior!r}")
@@ -99,8 +99,8 @@ def _from_spec(spec: dict, where: str, base_dir: Path | None, offset: np.ndarray
     missing = required - set(spec)
     if missing:
         raise _Field(sorted(missing)[0], f"required by behavior {behavior!r}")
-    max_speed = _num(spec, "max_speed_m_s", 2.0, 0.01, 100.0, where)
-    speed = _num(spec, "speed_m_s", max_speed, 0.01, 100.0, where) if "speed_m_s" in spec else max_speed
+    max_speed = _num(spec, "max_speed_m_s", 2.0, 0.01, 100.0)
+    speed = _num(spec, "speed_m_s", max_speed, 0.01, 100.0) if "speed_m_s" in spec else max_speed
     max_speed = max(max_speed, speed)
 
     def pos(key: str) -> np.ndarray:
@@ -108,12 +108,12 @@ def _from_spec(spec: dict, where: str, base_dir: Path | None, offset: np.ndarray
 
     if behavior == "line":
         b = Line(pos("from"), pos("to"), speed,
-                 _num(spec, "start_delay_s", 0.0, 0.0, 3600.0, where))
+                 _num(spec, "start_delay_s", 0.0, 0.0, 3600.0))
         start = b.start
     elif behavior == "divert":
         b = Divert(pos("from"), pos("to"), speed,
-                   _num(spec, "divert_at_s", 0.0, 0.0, 3600.0, where), pos("divert_to"),
-                   _num(spec, "start_delay_s", 0.0, 0.0, 3600.0, where))
+                   _num(spec, "divert_at_s", 0.0, 0.0, 3600.0), pos("divert_to"),
+                   _num(spec, "start_delay_s", 0.0, 0.0, 3600.0))
         start = b.start
     elif behavior == "pursuit":
         try:
@@ -131,16 +131,17 @@ def _from_spec(spec: dict, where: str, base_dir: Path | None, offset: np.ndarray
     else:
         b = Replay([(t, p + offset, v) for t, p, v in _read_replay(_path(spec["file"], base_dir))])
         start = b.pos[0]
-    shaping = Shaping(_num(spec, "pos_noise_m", 0.0, 0.0, 100.0, where),
-                      _num(spec, "vel_noise_m_s", 0.0, 0.0, 100.0, where),
-                      _num(spec, "latency_s", 0.0, 0.0, 10.0, where),
-                      _num(spec, "drop_probability", 0.0, 0.0, 1.0, where))
-    seed = spec.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise _Field("seed", f"expected a non-negative integer, got {seed!r}")
-    intruder = Intruder(aircraft_id, b, np.array(start, float), _num(spec, "radius_m", 0.3, 0.0, 1000.0, where),
-                        max_speed, _num(spec, "max_accel_m_s2", 3.0, 0.01, 100.0, where))
-    return Aircraft(intruder, Broadcast(shaping, seed), _num(spec, "rate_hz", 10.0, 0.1, 200.0, where))
+    shaping = Shaping(_num(spec, "pos_noise_m", 0.0, 0.0, 100.0),
+                      _num(spec, "vel_noise_m_s", 0.0, 0.0, 100.0),
+                      _num(spec, "latency_s", 0.0, 0.0, 10.0),
+                      _num(spec, "drop_probability", 0.0, 0.0, 1.0))
+    try:
+        seed = integer(0).parse(spec.get("seed", 0))
+    except ValueError as e:
+        raise _Field("seed", str(e)) from None
+    intruder = Intruder(aircraft_id, b, np.array(start, float), _num(spec, "radius_m", 0.3, 0.0, 1000.0),
+                        max_speed, _num(spec, "max_accel_m_s2", 3.0, 0.01, 100.0))
+    return Aircraft(intruder, Broadcast(shaping, seed), _num(spec, "rate_hz", 10.0, 0.1, 200.0))
 
 
 def _path(value, base_dir: Path | None) -> Path:
@@ -181,10 +182,7 @@ def aircraft_from_scenario(path: str | Path, doc: dict | None = None) -> list[Ai
     when the file has one (a scenario of `cmpc scenario`), else to the field origin."""
     path = Path(path)
     if doc is None:
-        try:
-            doc = tomllib.loads(path.read_text())
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise TrafficError(f"{path}: {e}") from None
+        doc = read_toml(path, TrafficError)
     entries = doc.get("intruders")
     if not isinstance(entries, list) or not entries:
         raise TrafficError(f"{path}: expected one or more [[intruders]] tables")
@@ -193,8 +191,8 @@ def aircraft_from_scenario(path: str | Path, doc: dict | None = None) -> list[Ai
     try:
         offset = _ned(base, "base_ned_m")
     except _Field as e:
-        raise TrafficError(f"{path}: scenario.base_ned_m: {e.message}") from None
-    out = [intruder_from_spec(e, f"{path}: intruders[{i}]", path.parent, offset_ned_m=offset)
+        raise TrafficError(f"{path}: [scenario] base_ned_m: {e.message}") from None
+    out = [intruder_from_spec(e, f"{path}: [intruders[{i}]]", path.parent, offset_ned_m=offset)
            for i, e in enumerate(entries)]
     ids = [a.intruder.id for a in out]
     if len(set(ids)) != len(ids):

@@ -56,7 +56,7 @@ def test_bad_vehicle_file_is_a_clear_error(tmp_path):
     bad.write_text("[airframe]\n")
     r = run("identify", "--vehicle", str(bad))
     assert r.returncode == 2
-    assert str(bad) in r.stderr and "unknown key" not in r.stderr and "missing key" in r.stderr
+    assert str(bad) in r.stderr and "unknown" not in r.stderr and "missing section" in r.stderr
     assert "Traceback" not in r.stderr
 
 

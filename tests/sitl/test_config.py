@@ -49,9 +49,9 @@ def test_config_is_frozen(cfg):
          r"linear_drag_kg_s: expected a list of 3"),
         ("physics_rate_hz = 400", "physics_rate_hz = 400.5", r"physics_rate_hz: expected an integer"),
         ("time_constant_s = 0.02", "time_constant_ms = 20", r"time_constant_ms: unknown key \(wrong unit"),
-        ("MC_ROLL_P = 6.5", "MC_ROLL_P = 60.0", r"\[px4\] MC_ROLL_P \(1/s\): must be <= 12.0"),
+        ("MC_ROLL_P = 6.5", "MC_ROLL_P = 60.0", r"\[px4\] MC_ROLL_P \(1/s\): must be within \[.*, 12.0\]"),
         ("MC_ROLL_P = 6.5", "MC_ROLL_Q = 6.5", r"\[px4\] MC_ROLL_Q: unknown key"),
-        ("[noise]", "[noize]", r"noize: unknown key"),
+        ("[noise]", "[noize]", r"noize: unknown section"),
     ],
 )
 def test_bad_files_name_file_section_and_key(tmp_path, old, new, message):

@@ -65,12 +65,12 @@ def test_px4_mode_names():
 
 
 @pytest.mark.parametrize("edit, words", [
-    (lambda s: s.replace("caution_m = 2.0", "caution_m = 2.0\nbogus = 1"), "unknown ['bogus']"),
+    (lambda s: s.replace("caution_m = 2.0", "caution_m = 2.0\nbogus = 1"), "[alerts] bogus: unknown key"),
     (lambda s: s.replace("warning_m = 1.0", "warning_m = 3.0"), "must not exceed"),
-    (lambda s: s.replace("push_hz = 20.0", 'push_hz = "fast"'), "push_hz must be a number"),
-    (lambda s: s.replace("push_hz = 20.0", "push_hz = 2.0"), "push_hz = 2.0 outside"),
-    (lambda s: s.replace("statustext_keep = 50", "statustext_keep = 5.5"), "must be an integer"),
-    (lambda s: s.replace("[display]", "[displya]"), "sections must be"),
+    (lambda s: s.replace("push_hz = 20.0", 'push_hz = "fast"'), "[display] push_hz: expected a number"),
+    (lambda s: s.replace("push_hz = 20.0", "push_hz = 2.0"), "push_hz: must be within [10.0, 60.0], got 2.0"),
+    (lambda s: s.replace("statustext_keep = 50", "statustext_keep = 5.5"), "statustext_keep: expected an integer"),
+    (lambda s: s.replace("[display]", "[displya]"), "displya: unknown section"),
     (lambda s: s + "\n[[", "not valid TOML"),
 ])
 def test_monitor_config_rejects_bad_files(tmp_path, edit, words):

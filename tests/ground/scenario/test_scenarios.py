@@ -105,16 +105,16 @@ def test_trajectory_csv_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda d: d.replace('duration_s = 10.0', 'duration_s = "ten"'), "scenario.duration_s"),
-    (lambda d: d.replace('[ownship]', '[ownship]\nspeed = 3'), "ownship.speed: unknown key"),
-    (lambda d: d.replace('goal = [2.0, 2.0, 0.0]', 'goal = [2.0, 2.0]'), "ownship.goal"),
-    (lambda d: d.replace('controller = "mpc"', 'controller = "pid"'), "controllers[0].controller"),
-    (lambda d: d.replace('speed_m_s = 1.0 ', 'speed_m_s = -1.0 '), "intruders[0].speed_m_s"),
-    (lambda d: d.replace('claim = "less-perturbed"', 'claim = "better"'), "scenario.claim"),
-    (lambda d: d.replace('name = "headon"', 'name = "../elsewhere"'), "scenario.name"),
+    (lambda d: d.replace('duration_s = 10.0', 'duration_s = "ten"'), "[scenario] duration_s: expected a number"),
+    (lambda d: d.replace('[ownship]', '[ownship]\nspeed = 3'), "[ownship] speed: unknown key"),
+    (lambda d: d.replace('goal = [2.0, 2.0, 0.0]', 'goal = [2.0, 2.0]'), "[ownship] goal: expected a list of 3"),
+    (lambda d: d.replace('controller = "mpc"', 'controller = "pid"'), "[controllers[0]] controller: expected one of"),
+    (lambda d: d.replace('speed_m_s = 1.0 ', 'speed_m_s = -1.0 '), "[intruders[0]] speed_m_s: must be within"),
+    (lambda d: d.replace('claim = "less-perturbed"', 'claim = "better"'), "[scenario] claim: expected one of"),
+    (lambda d: d.replace('name = "headon"', 'name = "../elsewhere"'), "[scenario] name: expected a string matching"),
     (lambda d: d.replace('id = "intruder-1"', 'id = "ownship-0"'), "intruder id 'ownship-0' is reserved"),
     (lambda d: d.replace('base_ned_m = [0.0, 0.0, -10.0]', 'base_ned_m = [0.0, 0.0, 1.0]'),
-     "ownship.start: must be in the air"),
+     "[ownship] start: must be in the air"),
 ])
 def test_bad_scenario_files_are_refused_naming_the_key(tmp_path, edit, message):
     text = edit(scenario.resolve("headon").read_text())

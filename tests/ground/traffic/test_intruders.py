@@ -88,12 +88,12 @@ def test_broadcast_shaping_is_seeded_and_off_by_default():
 
 
 def test_specs_are_validated_with_the_field_named(tmp_path):
-    with pytest.raises(TrafficError, match=r"x\.to: required by behavior 'line'"):
+    with pytest.raises(TrafficError, match=r"x to: required by behavior 'line'"):
         intruder_from_spec({"id": "a", "behavior": "line", "from": [0, 0, 0], "speed_m_s": 1}, "x")
-    with pytest.raises(TrafficError, match=r"x\.at: not an option of behavior 'line'"):
+    with pytest.raises(TrafficError, match=r"x at: not an option of behavior 'line'"):
         intruder_from_spec({"id": "a", "behavior": "line", "from": [0, 0, 0], "to": [1, 0, 0], "speed_m_s": 1,
                             "at": [0, 0, 0]}, "x")
-    with pytest.raises(TrafficError, match=r"x\.drop_probability: expected a number within"):
+    with pytest.raises(TrafficError, match=r"x drop_probability: must be within \[0.0, 1.0\], got 2"):
         intruder_from_spec({"id": "a", "behavior": "hold", "at": [0, 0, 0], "drop_probability": 2}, "x")
     scenario = tmp_path / "s.toml"
     wp = tmp_path / "wp.json"
