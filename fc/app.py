@@ -43,7 +43,7 @@ from fc.options import (
     origin_from_args,
     parse_ned,
 )
-from fc.traffic import TrackTable
+from fc.tracks import TrackTable
 
 log = logging.getLogger("cmpc.fc")
 

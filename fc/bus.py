@@ -1,7 +1,7 @@
 """The Zenoh bus of one process: a session, publishers declared once, subscribers with callbacks.
 
 Zenoh 1.x has no asyncio API: subscriber callbacks run on Zenoh's own threads, so they must only
-hand data over (e.g. to :class:`fc.traffic.TrackTable`, which locks). Multicast scouting is forced
+hand data over (e.g. to :class:`fc.tracks.TrackTable`, which locks). Multicast scouting is forced
 off whatever the configuration file says.
 """
 

@@ -75,7 +75,7 @@ class ControlCore:
 
     def tick(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0, at_us: int | None = None) -> Tick:
         """Plan from ``measured`` (pos NED, vel NED, roll, pitch) as it will be ``delay_s`` later
-        under the input in force, avoiding ``tracks`` (:class:`fc.traffic.Track`) as they will be
+        under the input in force, avoiding ``tracks`` (:class:`fc.tracks.Track`) as they will be
         then: each moved at its reported velocity from its reception to ``at_us`` (the same
         instant, on the tracks' clock; None: as reported). So a report's age does not matter: a
         tick that just missed a 50 Hz report sees the same intruder as one that just got it."""

@@ -325,7 +325,7 @@ def bench_traffic(cfg: VehicleConfig, quick: bool) -> Section:
     from fc import wire
     from fc.bus import ZenohBus
     from fc.frames import Origin, ned_to_geodetic
-    from fc.traffic import TrackTable
+    from fc.tracks import TrackTable
 
     s = Section("traffic: Zenoh publish -> track table, two peers that met through `cmpc router`; decode throughput")
     origin = Origin.load()

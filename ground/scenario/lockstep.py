@@ -23,7 +23,7 @@ import numpy as np
 from fc.cmpc.config import CmpcConfig, load_cmpc_config
 from fc.core import ControlCore, attitude_command
 from fc.frames import Origin, euler_to_quat
-from fc.traffic import TrackTable
+from fc.tracks import TrackTable
 from ground.scenario.metrics import Trajectory, goal_held_since
 from ground.scenario.spec import OWN_ID, Scenario, ScenarioError, Variant
 from ground.traffic.sim import LEAD_IN_S, STEP_S, TrafficSim, encode_report

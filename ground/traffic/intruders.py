@@ -136,7 +136,7 @@ class Replay:
 
 
 @dataclass
-class Intruder:
+class SimulatedIntruder:
     """One simulated aircraft: its behaviour and kinematic state."""
 
     id: str

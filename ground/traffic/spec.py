@@ -13,7 +13,17 @@ import numpy as np
 from configschema import integer, number, read_toml
 from fc import wire
 from fc.options import OptionError
-from ground.traffic.intruders import Broadcast, Divert, Hold, Intruder, Line, Pursuit, Replay, Shaping, Waypoints
+from ground.traffic.intruders import (
+    Broadcast,
+    Divert,
+    Hold,
+    Line,
+    Pursuit,
+    Replay,
+    Shaping,
+    SimulatedIntruder,
+    Waypoints,
+)
 
 
 class TrafficError(OptionError):
@@ -22,7 +32,7 @@ class TrafficError(OptionError):
 
 @dataclass
 class Aircraft:
-    intruder: Intruder
+    intruder: SimulatedIntruder
     broadcast: Broadcast
     rate_hz: float
     seq: int = 0
@@ -139,7 +149,7 @@ def _from_spec(spec: dict, base_dir: Path | None, offset: np.ndarray) -> Aircraf
         seed = integer(0).parse(spec.get("seed", 0))
     except ValueError as e:
         raise _Field("seed", str(e)) from None
-    intruder = Intruder(aircraft_id, b, np.array(start, float), _num(spec, "radius_m", 0.3, 0.0, 1000.0),
+    intruder = SimulatedIntruder(aircraft_id, b, np.array(start, float), _num(spec, "radius_m", 0.3, 0.0, 1000.0),
                         max_speed, _num(spec, "max_accel_m_s2", 3.0, 0.01, 100.0))
     return Aircraft(intruder, Broadcast(shaping, seed), _num(spec, "rate_hz", 10.0, 0.1, 200.0))
 

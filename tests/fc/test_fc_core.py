@@ -5,7 +5,7 @@ import pytest
 
 from fc.cmpc.config import load_cmpc_config
 from fc.core import MAX_TRACK_PREDICTION_S, ControlCore
-from fc.traffic import Track
+from fc.tracks import Track
 
 HOVER = np.zeros(8)
 GOAL = np.array([2.0, 0.0, 0.0])

@@ -6,7 +6,7 @@ import pytest
 
 from fc import wire
 from fc.frames import Origin, ned_to_geodetic
-from fc.traffic import TrackTable
+from fc.tracks import TrackTable
 
 ORIGIN = Origin(47.397742, 8.545594, 488.0)
 NOW = 1_700_000_000_000_000

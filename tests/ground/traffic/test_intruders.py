@@ -5,7 +5,17 @@ import json
 import numpy as np
 import pytest
 
-from ground.traffic.intruders import Broadcast, Divert, Hold, Intruder, Line, Pursuit, Replay, Shaping, Waypoints
+from ground.traffic.intruders import (
+    Broadcast,
+    Divert,
+    Hold,
+    Line,
+    Pursuit,
+    Replay,
+    Shaping,
+    SimulatedIntruder,
+    Waypoints,
+)
 from ground.traffic.spec import TrafficError, aircraft_from_scenario, intruder_from_spec
 
 DT = 0.02
@@ -23,7 +33,7 @@ def fly(intruder, seconds, target=None, t0=0.0):
 
 
 def test_line_respects_speed_and_acceleration_and_stops_at_the_end():
-    i = Intruder("i", Line([2, 2, 0], [0, 0, 0], 1.0), np.array([2.0, 2.0, 0.0]), max_speed_m_s=2.0,
+    i = SimulatedIntruder("i", Line([2, 2, 0], [0, 0, 0], 1.0), np.array([2.0, 2.0, 0.0]), max_speed_m_s=2.0,
                  max_accel_m_s2=3.0)
     speeds, accels = fly(i, 6.0)
     assert speeds.max() <= 1.0 + 1e-9 and accels.max() <= 3.0 + 1e-9
@@ -32,13 +42,13 @@ def test_line_respects_speed_and_acceleration_and_stops_at_the_end():
 
 
 def test_start_delay_holds_at_the_start():
-    i = Intruder("i", Line([1, 0, 0], [0, 0, 0], 1.0, start_delay_s=1.0), np.array([1.0, 0.0, 0.0]))
+    i = SimulatedIntruder("i", Line([1, 0, 0], [0, 0, 0], 1.0, start_delay_s=1.0), np.array([1.0, 0.0, 0.0]))
     fly(i, 0.9)
     assert i.pos == pytest.approx([1, 0, 0])
 
 
 def test_divert_changes_target_at_its_time():
-    i = Intruder("i", Divert([2, 2, 0], [0, 0, 0], 1.0, 1.0, [0, 0, -1]), np.array([2.0, 2.0, 0.0]))
+    i = SimulatedIntruder("i", Divert([2, 2, 0], [0, 0, 0], 1.0, 1.0, [0, 0, -1]), np.array([2.0, 2.0, 0.0]))
     fly(i, 1.0)
     before = i.pos.copy()
     fly(i, 8.0, t0=1.0)
@@ -46,7 +56,7 @@ def test_divert_changes_target_at_its_time():
 
 
 def test_pursuit_turns_toward_a_moving_target_and_holds_before_the_first_report():
-    i = Intruder("p", Pursuit("own", [0, 0, 0], 2.0), np.zeros(3), max_speed_m_s=2.0)
+    i = SimulatedIntruder("p", Pursuit("own", [0, 0, 0], 2.0), np.zeros(3), max_speed_m_s=2.0)
     fly(i, 1.0)
     assert i.pos == pytest.approx([0, 0, 0])
     fly(i, 1.0, target=np.array([10.0, 0.0, 0.0]))
@@ -56,13 +66,13 @@ def test_pursuit_turns_toward_a_moving_target_and_holds_before_the_first_report(
 
 
 def test_hold_waypoints_and_replay():
-    i = Intruder("h", Hold([1, 1, 1]), np.zeros(3))
+    i = SimulatedIntruder("h", Hold([1, 1, 1]), np.zeros(3))
     fly(i, 4.0)
     assert i.pos == pytest.approx([1, 1, 1], abs=0.02)
-    w = Intruder("w", Waypoints([([1, 0, 0], 1.0), ([1, 1, 0], 1.0)]), np.zeros(3))
+    w = SimulatedIntruder("w", Waypoints([([1, 0, 0], 1.0), ([1, 1, 0], 1.0)]), np.zeros(3))
     fly(w, 5.0)
     assert w.pos == pytest.approx([1, 1, 0], abs=0.03)
-    r = Intruder("r", Replay([(0.0, np.zeros(3), np.array([1.0, 0, 0])), (2.0, np.array([2.0, 0, 0]),
+    r = SimulatedIntruder("r", Replay([(0.0, np.zeros(3), np.array([1.0, 0, 0])), (2.0, np.array([2.0, 0, 0]),
                                                                           np.array([1.0, 0, 0]))]), np.zeros(3))
     fly(r, 1.0)
     assert r.pos == pytest.approx([1.0, 0, 0]) and r.vel == pytest.approx([1.0, 0, 0])

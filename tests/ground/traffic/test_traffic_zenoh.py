@@ -9,7 +9,7 @@ import pytest
 from fc import wire
 from fc.bus import OwnshipBroadcaster, ZenohBus
 from fc.frames import Origin, geodetic_to_ned
-from fc.traffic import TrackTable
+from fc.tracks import TrackTable
 from tests.zenoh_procs import process, router, unique_ns, wait_for
 
 pytestmark = pytest.mark.integration  # real processes, sockets or a browser
