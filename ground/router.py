@@ -24,15 +24,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     listen = args.listen or ["tcp/127.0.0.1:7447"]
+    # before the session opens: peers can use the port while zenoh.open is still returning, and a
+    # signal then must stop the router cleanly too
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         bus = ZenohBus("cmpc", mode="router", connect=[], listen=listen, config_path=args.zenoh_config)
         bus.open()
     except (ValueError, OSError) as e:
         log.error("%s", e)
         return 1
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     log.info("Zenoh router listening on %s (multicast scouting off)", ", ".join(listen))
     try:
         stop.wait()

@@ -142,14 +142,14 @@ def main(args: argparse.Namespace) -> int:
     origin = origin_from_args(args)
     fleet_key = fleet_key_from_args(args)
     bus = bus_from_args(args)
+    proc = TrafficProcess(aircraft, bus, origin, args.duration, fleet_key, args.start_at)
+    signal.signal(signal.SIGINT, proc.stop)  # before the session opens: a signal meanwhile stops it too
+    signal.signal(signal.SIGTERM, proc.stop)
     try:
         bus.open()
     except OSError as e:
         log.error("%s", e)
         return 1
-    proc = TrafficProcess(aircraft, bus, origin, args.duration, fleet_key, args.start_at)
-    signal.signal(signal.SIGINT, proc.stop)
-    signal.signal(signal.SIGTERM, proc.stop)
     log.info("flying %s on %s/traffic/*/state", ", ".join(f"{a.intruder.id} ({a.intruder.behavior.name})"
                                                           for a in aircraft), bus.ns)
     try:

@@ -230,3 +230,15 @@ def test_bad_options_are_clear_errors():
         with process("router", "--listen", f"tcp/127.0.0.1:{holder.getsockname()[1]}") as p:
             p.wait(20)
     assert p.returncode == 1 and "Traceback" not in p.stderr_text and "router" in p.stderr_text
+
+
+def test_a_router_signalled_as_soon_as_it_listens_stops_cleanly():
+    """Peers can use the router's port while its session is still opening: a signal then must stop
+    it as cleanly as later (exit 0, not an interrupted start)."""
+    import signal
+
+    for _ in range(3):
+        with router() as (_, rproc):  # returns the moment the port accepts a connection
+            rproc.send_signal(signal.SIGINT)
+            rproc.wait(5)
+            assert rproc.returncode == 0, rproc.stderr.read() if rproc.stderr else ""
