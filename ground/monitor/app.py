@@ -324,15 +324,15 @@ def build(args) -> Monitor:
 def main(args) -> int:
     http = None if args.once else parse_http(args.http)
     monitor = build(args)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())  # before the links open: a signal meanwhile stops it too
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         monitor.open()
     except OSError as e:  # e.g. the Zenoh session cannot open
         monitor.close()
         print(f"cmpc monitor: {e}", file=sys.stderr)
         return 1
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         if args.once:
             return _once(monitor, args.timeout, stop)
