@@ -205,10 +205,9 @@ def test_router_and_traffic_stop_cleanly_on_sigint():
             finally:
                 bus.close()
             for p in (tproc, rproc):
-                t0 = time.monotonic()
                 p.send_signal(signal.SIGINT)
-                p.wait(5)
-                assert time.monotonic() - t0 < 5 and p.returncode == 0
+                p.wait(5)  # within 5 s, or TimeoutExpired
+                assert p.returncode == 0
     assert "Traceback" not in tproc.stderr_text + rproc.stderr_text
 
 
