@@ -347,15 +347,16 @@ class FlightController:
     def _publish_plan(self, now_us: int, decision, nearest) -> None:
         plan = decision.plan
         horizons = tuple((h.name, tuple(tuple(float(v) for v in p) for p in h.x[:, :3])) for h in plan.horizons)
-        msg = wire.PlanMessage(self.opts.id, now_us, plan.status, decision.fallback, float(plan.solve_ms),
+        msg = wire.PlanMessage(self.opts.id, now_us, plan.status, decision.fallback, float(plan.stats.solve_ms),
                                tuple(float(v) for v in decision.u), tuple(float(v) for v in self.goal), nearest,
-                               horizons, plan.mode, plan.gap, int(plan.nodes))
+                               horizons, plan.stats.solver, plan.stats.gap, int(plan.stats.nodes))
         self.bus.put(wire.plan_key(self.opts.ns, self.opts.id), msg.encode(self.opts.fleet_key))
 
     def _log_tick(self, now_us: int, result, stages: dict, age_s: float) -> None:
         if self._log_file is None:
             return
         tel, x0, decision = self.telemetry, result.x0, result.decision
+        stats = decision.plan.stats
         line = {"t_us": now_us, "vehicle_time_us": tel.vehicle_time_us, "tick": self.core.ticks,
                 "mode": tel.flight_mode, "pos_ned_m": tel.pos_ned_m.tolist(), "planned_from_ned_m": x0[:3].tolist(),
                 "vel_ned_m_s": tel.vel_ned_m_s.tolist(), "roll_rad": float(x0[6]), "pitch_rad": float(x0[7]),
@@ -363,8 +364,8 @@ class FlightController:
                 "intruders": [{"id": i.id, "pos_ned_m": i.pos_ned_m.tolist(), "vel_ned_m_s": i.vel_ned_m_s.tolist(),
                                "radius_m": i.radius_m} for i in result.intruders],
                 "u0": decision.u.tolist(), "status": decision.plan.status, "fallback": decision.fallback,
-                "solver": decision.plan.mode, "gap": decision.plan.gap, "nodes": decision.plan.nodes,
-                "solve_ms": decision.plan.solve_ms, "overrun": result.overrun, "stages_ms": stages,
+                "solver": stats.solver, "gap": stats.gap, "nodes": stats.nodes, "solve_ms": stats.solve_ms,
+                "overrun": result.overrun, "stages_ms": stages,
                 "telemetry_age_ms": age_s * 1e3, "nearest_intruder_m": result.nearest_m}
         self._log_file.write(json.dumps(line) + "\n")
 

@@ -90,7 +90,7 @@ class ControlCore:
         if overrun:  # fly the next input of the last plan (made this tick, but late), counted once
             self.overruns += 1
             decision = self.controller.fallback(count=decision.fallback is None)
-        self.solve_ms.append(decision.plan.solve_ms)
+        self.solve_ms.append(decision.plan.stats.solve_ms)
         self.u_applied = decision.u
         self.ticks += 1
         nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)

@@ -25,7 +25,7 @@ import numpy as np
 from fc.cmpc.config import CmpcConfig
 from fc.cmpc.model import NU
 from fc.cmpc.predictors import PREDICTORS, Intruder
-from fc.cmpc.solver import SOLVERS, CmpcSolver, HorizonSpec, Plan, Problem
+from fc.cmpc.solver import SOLVERS, CmpcSolver, HorizonSpec, Plan, Problem, SolveStats
 
 CONTROLLERS = ("none", "mpc", "cmpc")
 
@@ -119,7 +119,8 @@ class Controller:
             return Decision(self._clip(plan.u0), plan)
         recovery = self._recover(problem, deadline)
         if recovery is not None:  # its solve time: the failed plan's and its own
-            return replace(recovery, plan=replace(recovery.plan, solve_ms=(time.perf_counter() - t0) * 1e3))
+            stats = replace(recovery.plan.stats, solve_ms=(time.perf_counter() - t0) * 1e3)
+            return replace(recovery, plan=replace(recovery.plan, stats=stats))
         return self.fallback(plan)
 
     def _recover(self, problem: Problem, deadline: float | None = None) -> Decision | None:
@@ -150,8 +151,9 @@ class Controller:
     def _mark(self, plan: Plan | None, kind: str) -> Plan:
         if plan is None:
             m = self.model
-            return Plan(status="fallback", mode=self.solver_name, cost=float("inf"), u0=m.u_hover.copy(), solve_ms=0.0,
-                        nodes=0, gap=None, x_ref=np.zeros(8), u_ref=m.u_hover.copy(), horizons=[], fallback=kind)
+            return Plan(status="fallback", cost=float("inf"), u0=m.u_hover.copy(), x_ref=np.zeros(8),
+                        u_ref=m.u_hover.copy(), horizons=[], fallback=kind,
+                        stats=SolveStats(solver=self.solver_name, solve_ms=0.0, nodes=0, gap=None))
         return replace(plan, status="fallback", fallback=kind)
 
     def _clip(self, u: np.ndarray) -> np.ndarray:

@@ -116,9 +116,9 @@ def model_json(cfg: CmpcConfig, model: LinearModel, reach_margin_m: float = 0.0)
 
 def plan_json(plan: Plan) -> dict:
     return {
-        "status": plan.status, "mode": plan.mode,
+        "status": plan.status, "mode": plan.stats.solver,
         "cost": plan.cost if math.isfinite(plan.cost) else None,
-        "u0": plan.u0.tolist(), "solve_ms": plan.solve_ms, "nodes": plan.nodes, "gap": plan.gap,
+        "u0": plan.u0.tolist(), "solve_ms": plan.stats.solve_ms, "nodes": plan.stats.nodes, "gap": plan.stats.gap,
         "x_ref": plan.x_ref.tolist(), "u_ref": plan.u_ref.tolist(),
         "fallback": plan.fallback,
         "horizons": [{

@@ -19,8 +19,8 @@ The outside of the L1 ball ``||p - o||_1 >= R`` is the union of the 8 half-space
 facet per (h, j, t). Opposite facets share a row: a step has 4 rows ``a . p`` (a = +-1 with a first
 component of +1), facet ``a`` their lower bound ``a . o + R``, facet ``-a`` their upper bound
 ``a . o - R``. Every row exists from the start and facets are switched on and off through the bounds
-only, so the matrix -- and OSQP's KKT factorization -- never changes. (Fewer rows, cheaper OSQP
-iterations: 8 rows a step cost ~7 % more per iteration than 4.)
+only, so the matrix -- and OSQP's KKT factorization -- never changes; fewer rows make cheaper OSQP
+iterations (docs/decisions.md).
 
 Cost: sum_h w_h [ sum_{t=1..N} |x_{h,t} - x_ref|_Q^2 + sum_{t=0..N-1} |u_{h,t} - u_ref|_R^2 ].
 """
@@ -224,11 +224,9 @@ class QpLayout:
 class QpSolver:
     """One OSQP workspace for one layout: ``setup`` once, then vectors only.
 
-    Every solve starts at the configured ``rho``. OSQP keeps the step size it adapted to in its
-    last solve, and that one is often a bad start for the next QP (another facet set, another
-    tick): on recorded sequences of the paper's scenarios, starting each QP at ``rho`` took up to
-    30 % fewer iterations, and QPs that had stalled at the iteration cap converged.
-    Resetting costs one refactorization, done only after a solve that moved ``rho``.
+    Every solve starts at the configured ``rho``: OSQP keeps the step size it adapted to in its
+    last solve, often a bad start for the next QP (another facet set, another tick; the evidence is
+    in docs/decisions.md). Resetting costs one refactorization, done only after a solve that moved it.
     """
 
     def __init__(self, layout: QpLayout, eps_abs: float, eps_rel: float, max_iter: int, polish: bool,

@@ -70,21 +70,41 @@ class HorizonPlan:
     obstacles: list[ObstaclePlan] = field(default_factory=list)
 
 
-@dataclass(kw_only=True)
-class Plan:
-    status: str                  # optimal | feasible | infeasible | unsolved | fallback
-    mode: str                    # fast | exact
-    cost: float                  # sum of weight x horizon cost
-    u0: np.ndarray
+@dataclass(frozen=True, kw_only=True)
+class SolveStats:
+    """How a plan was found, for logs, the dashboard and metrics."""
+
+    solver: str                  # fast | exact
     solve_ms: float
     nodes: int                   # QPs solved
-    gap: float | None            # proven relative optimality gap; None without a plan
+    gap: float | None            # proven relative optimality gap; None without a plan or a bound
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """What the next tick's search starts from: the facets a plan chose, for these intruders."""
+
+    intruder_ids: tuple[str, ...]
+    facets: np.ndarray           # (K_obs, n, N) facet indices
+
+    def shifted(self) -> np.ndarray:
+        """The facets a step on: the next tick's horizon starts one step later; its last step repeats."""
+        return np.concatenate([self.facets[:, :, 1:], self.facets[:, :, -1:]], axis=2)
+
+
+@dataclass(kw_only=True)
+class Plan:
+    """One tick's plan: the solution, how it was found (``stats``) and what the next tick starts from."""
+
+    status: str                  # optimal | feasible | infeasible | unsolved | fallback
+    cost: float                  # sum of weight x horizon cost
+    u0: np.ndarray
     x_ref: np.ndarray
     u_ref: np.ndarray
     horizons: list[HorizonPlan]
+    stats: SolveStats
+    warm_start: WarmStart | None = None
     fallback: str | None = None  # "recovery" | "previous-contingency" | "hover" when status is fallback
-    facets: np.ndarray | None = None  # (K_obs, n, N) facet indices chosen
-    intruder_ids: tuple[str, ...] = ()
     intrusion_m: float = 0.0     # recovery plans: the deepest planned intrusion into an avoidance region
 
     def __post_init__(self) -> None:
@@ -190,10 +210,9 @@ class CmpcSolver:
         if k_obs == 0 or n == 0:
             return out
         ids = tuple(i.id for i in problem.intruders[:n])
-        if previous is not None and previous.found and previous.facets is not None \
-                and previous.facets.shape == (k_obs, n, N) and previous.intruder_ids == ids:
-            out.append((np.concatenate([previous.facets[:, :, 1:], previous.facets[:, :, -1:]], axis=2),
-                        self.cfg.settle_rounds))
+        warm = previous.warm_start if previous is not None and previous.found else None
+        if warm is not None and warm.facets.shape == (k_obs, n, N) and warm.intruder_ids == ids:
+            out.append((warm.shifted(), self.cfg.settle_rounds))
         offset = tick.p_star.reshape(k_obs, 1, N, 3) - tick.predictions[:, :, 1:]
         signs = np.where(offset < 0, -1.0, 1.0)  # (K_obs, n, N, 3)
         out.append((facet_of(signs), ALTERNATIVE_ROUNDS))
@@ -248,18 +267,20 @@ class CmpcSolver:
                                                           tick.radii[j], chosen, float(tick.r0[j]),
                                                           float(tick.margin[j])))
         total = float(sum(hp.weight * hp.cost for hp in horizons))
-        return Plan(status=status, mode=mode, cost=total, u0=us[0, 0].copy(), solve_ms=_ms(t0), nodes=nodes, gap=gap,
-                    x_ref=x_ref, u_ref=tick.u_ref, horizons=horizons, facets=facets,
-                    intruder_ids=tuple(i.id for i in problem.intruders[:tick.n_intruders]))
+        ids = tuple(i.id for i in problem.intruders[:tick.n_intruders])
+        return Plan(status=status, cost=total, u0=us[0, 0].copy(), x_ref=x_ref, u_ref=tick.u_ref, horizons=horizons,
+                    stats=SolveStats(solver=mode, solve_ms=_ms(t0), nodes=nodes, gap=gap),
+                    warm_start=WarmStart(ids, facets) if facets is not None and facets.size else None)
 
     def _empty(self, problem, tick: TickQp, status, mode, t0, nodes) -> Plan:
-        return Plan(status=status, mode=mode, cost=math.inf, u0=tick.u_ref.copy(), solve_ms=_ms(t0), nodes=nodes,
-                    gap=None, x_ref=self.model.x_ref(problem.goal_ned_m), u_ref=tick.u_ref, horizons=[],
-                    intruder_ids=tuple(i.id for i in problem.intruders[:tick.n_intruders]))
+        return Plan(status=status, cost=math.inf, u0=tick.u_ref.copy(), x_ref=self.model.x_ref(problem.goal_ned_m),
+                    u_ref=tick.u_ref, horizons=[],
+                    stats=SolveStats(solver=mode, solve_ms=_ms(t0), nodes=nodes, gap=None))
 
 
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-__all__ = ["CmpcSolver", "HorizonSpec", "Problem", "Plan", "HorizonPlan", "ObstaclePlan", "SOLVERS", "Budget"]
+__all__ = ["CmpcSolver", "HorizonSpec", "Problem", "Plan", "SolveStats", "WarmStart",
+           "HorizonPlan", "ObstaclePlan", "SOLVERS", "Budget"]

@@ -191,7 +191,7 @@ def _closed_loop_solve_times(controller, n_intruders: int, ticks: int) -> tuple[
     budget_s = controller.cfg.solve_budget_ms * 1e-3
     for _ in range(ticks):
         d = controller.step(x, np.array([2.0, 2.0, 0.0]), tuple(intruders), time.perf_counter() + budget_s)
-        times.append(d.plan.solve_ms)
+        times.append(d.plan.stats.solve_ms)
         x = m.step(x, d.u)
         intruders = [type(i)(i.id, i.pos_ned_m + 0.1 * i.vel_ned_m_s, i.vel_ned_m_s, i.radius_m, i.max_speed_m_s)
                      for i in intruders]
@@ -240,7 +240,7 @@ def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
             t0 = time.perf_counter()
             exact = ctl.solver.solve(problem)
             ours_t.append(time.perf_counter() - t0)
-            ours_nodes.append(exact.nodes)
+            ours_nodes.append(exact.stats.nodes)
             gaps.append((fast.cost - exact.cost) / exact.cost if fast.found else float("nan"))
             t0 = time.perf_counter()
             scip_value, scip_status = scip_optimum(ctl.solver, problem, scip_limit)
@@ -659,7 +659,7 @@ def _bench_node(s: Section, ccfg, quick: bool) -> None:
     problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), tuple(converging_intruders(1)))
     plan = sv.solve(problem)
     tick, lay, node = sv.tick_qp(problem), sv.layout, sv.search.node
-    child = plan.facets
+    child = plan.warm_start.facets
     parent = child.copy()
     path = np.stack([plan.horizons[h].x[1:, :3] - tick.origin for h in sv.obstacle_horizons])
     parent.ravel()[int(np.argmin(tick.margins(path, child)))] = -1  # free the most binding step

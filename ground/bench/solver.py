@@ -50,7 +50,7 @@ def _replay(solver, problems, mode: str, deadline_ms: float | None = None, chain
         t0 = time.perf_counter()
         plan = solver.solve(p, previous if chained else None, mode,
                             None if deadline_ms is None else t0 + deadline_ms * 1e-3)
-        out.append(((time.perf_counter() - t0) * 1e3, plan.nodes, plan.status, plan.cost))
+        out.append(((time.perf_counter() - t0) * 1e3, plan.stats.nodes, plan.status, plan.cost))
         previous = plan if plan.found else None
     return out
 

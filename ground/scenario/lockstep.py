@@ -147,11 +147,11 @@ class _Recorder:
             self.ipos[k, m], self.ivel[k, m] = p, v
         if tick is not None:
             self.tick[k] = True
-            plan = tick.decision.plan
-            self.solve[k] = plan.solve_ms
-            self.nodes[k] = plan.nodes
-            if tick.decision.fallback is None and plan.gap is not None:
-                self.gap[k] = plan.gap
+            stats = tick.decision.plan.stats
+            self.solve[k] = stats.solve_ms
+            self.nodes[k] = stats.nodes
+            if tick.decision.fallback is None and stats.gap is not None:
+                self.gap[k] = stats.gap
         self.status.append(tick.decision.plan.status if tick else "")
         self.fallback.append((tick.decision.fallback or "") if tick else "")
         self.mode.append(mode)

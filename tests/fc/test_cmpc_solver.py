@@ -77,7 +77,7 @@ def test_radii_are_r0_gamma_t_plus_s_and_guarantee_euclidean_clearance():
 def test_no_intruder_tracks_the_goal_and_is_certified():
     s = solver("none")
     plan = s.solve(Problem(np.zeros(8), np.array([1.0, 0.0, 0.0])), solver="fast")
-    assert plan.status == "optimal" and plan.gap == 0.0 and plan.u0[1] < 0  # pitch down to go north
+    assert plan.status == "optimal" and plan.stats.gap == 0.0 and plan.u0[1] < 0  # pitch down to go north
     check_plan(s, plan)
 
 
@@ -120,7 +120,7 @@ def test_fast_never_returns_a_plan_that_violates_its_own_obstacle_rows(problem, 
     plan = s.solve(problem, solver="fast")
     if plan.found:
         check_plan(s, plan)
-        assert plan.gap is not None and plan.gap >= 0.0
+        assert plan.stats.gap is not None and plan.stats.gap >= 0.0
     else:
         assert plan.status in ("infeasible", "unsolved")
 
@@ -164,7 +164,7 @@ def test_exact_equals_an_independent_miqp_optimum_and_every_cut_search_bounds_it
                                                                                        problem, request):
     s = solver(controller, horizon_steps=n_steps)
     plan = s.solve(problem)
-    assert plan.status == "optimal" and plan.gap <= 1e-4
+    assert plan.status == "optimal" and plan.stats.gap <= 1e-4
     check_plan(s, plan)
     optimum = reference_optimum(s, problem, request.node.callspec.id)
     assert plan.cost == pytest.approx(optimum, rel=1e-4)
@@ -199,11 +199,11 @@ def test_exact_is_never_worse_than_fast_even_when_its_deadline_has_passed():
         problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), intruders)
         fast = s.solve(problem, solver="fast")
         late = s.solve(problem, solver="exact", deadline=time.perf_counter() - 1.0)
-        assert late.nodes >= fast.nodes
+        assert late.stats.nodes >= fast.stats.nodes
         if fast.found:
             assert late.found and late.cost <= fast.cost * (1 + 1e-12)
-            assert late.gap is not None or fast.gap is None
-            assert fast.gap is None or late.gap <= fast.gap + 1e-12
+            assert late.stats.gap is not None or fast.stats.gap is None
+            assert fast.stats.gap is None or late.stats.gap <= fast.stats.gap + 1e-12
 
 
 def test_a_deadline_in_the_middle_of_a_search_still_flies_a_safe_input():
@@ -220,11 +220,11 @@ def test_a_deadline_in_the_middle_of_a_search_still_flies_a_safe_input():
     d = ctl.step(np.zeros(8), np.array([2.0, 2.0, 0.0]), intruders, deadline=t0 + 0.002)
     assert np.all(np.isfinite(d.u)) and np.all(d.u >= ctl.model.u_min) and np.all(d.u <= ctl.model.u_max)
     if d.fallback is None:
-        assert d.plan.status in ("optimal", "feasible") and d.plan.gap is not None
+        assert d.plan.status in ("optimal", "feasible") and d.plan.stats.gap is not None
         check_plan(ctl.solver, d.plan)
     unlimited = Controller(cfg, "cmpc", ("constant-velocity", "ballistic")).step(
         np.zeros(8), np.array([2.0, 2.0, 0.0]), intruders)
-    assert unlimited.plan.status == "optimal" and unlimited.plan.nodes > d.plan.nodes
+    assert unlimited.plan.status == "optimal" and unlimited.plan.stats.nodes > d.plan.stats.nodes
 
 
 def test_infeasible_instance_falls_back_safely():
@@ -297,7 +297,7 @@ def test_the_starts_pass_a_level_head_on_intruder_over_and_under_first():
     tick = s.tick_qp(HEADON)
     previous = s.solve(HEADON)
     starts = [f for f, _ in s.starts(tick, HEADON, previous)]
-    shifted = np.concatenate([previous.facets[:, :, 1:], previous.facets[:, :, -1:]], axis=2)
+    shifted = np.concatenate([previous.warm_start.facets[:, :, 1:], previous.warm_start.facets[:, :, -1:]], axis=2)
     assert np.array_equal(starts[0], shifted)
     base, first, second = starts[1:4]
 
@@ -373,7 +373,7 @@ def test_an_encounter_solves_the_same_wherever_it_happens():
                  (Intruder("i1", np.array([2.0, 1.7, -10.2]), np.array([-0.7, -0.6, 0.05]), 0.3, 2.0),))
     a, b = here.solve(up), there.solve(moved(up))  # 10 m up: the floor (0.5 m) far below in both
     for _ in range(6):  # a few ticks, each from the last plan
-        assert a.status == b.status == "optimal" and a.nodes == b.nodes
+        assert a.status == b.status == "optimal" and a.stats.nodes == b.stats.nodes
         assert a.u0 == pytest.approx(b.u0, abs=1e-9) and a.cost == pytest.approx(b.cost, rel=1e-9)
         for ha, hb in zip(a.horizons, b.horizons, strict=True):
             assert hb.x[:, :3] - offset == pytest.approx(ha.x[:, :3], abs=1e-8)
@@ -404,10 +404,10 @@ def test_a_qp_solves_the_same_whatever_the_workspace_solved_before():
     again, so a QP takes the same iterations in a used workspace as in a fresh one."""
     s = solver("cmpc")
     plan = s.solve(HEADON)
-    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.facets)
+    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.warm_start.facets)
     inside = Problem(np.zeros(8), np.array([1.0, 0.0, 0.0]),
                      (Intruder("on-top", np.array([0.1, 0.0, 0.0]), np.zeros(3), 0.3, 2.0),))
-    _, q_in, lo_in, hi_in = _sparse_qp(s, inside, plan.facets)
+    _, q_in, lo_in, hi_in = _sparse_qp(s, inside, plan.warm_start.facets)
     used = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
     fresh = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
     used.solve(q_in, lo_in, hi_in)  # infeasible: its last iterations move rho far from the configured one
@@ -421,7 +421,7 @@ def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
     wrong guess of the active rows is refused rather than returned."""
     s = solver("cmpc")
     plan = s.solve(HEADON)
-    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.facets)
+    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.warm_start.facets)
     workspace = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho,
                          BASE.osqp_rho_tolerance)
     cut = workspace.solve(q, lo, hi, max_iter=50)
@@ -460,9 +460,9 @@ def test_a_tree_that_outgrows_its_storage_grows_and_finds_the_same_optimum():
     s.search = Search(s.layout, s.cfg.exact_gap, tree_nodes=8)
     cramped = s.solve(problem)
     small = s.search.tree((len(s.obstacle_horizons), 2, s.layout.N))
-    assert small.parent.shape[0] > 8 and cramped.nodes == roomy.nodes > 8
+    assert small.parent.shape[0] > 8 and cramped.stats.nodes == roomy.stats.nodes > 8
     assert cramped.status == roomy.status == "optimal" and cramped.cost == pytest.approx(roomy.cost, rel=1e-12)
-    assert np.array_equal(cramped.facets, roomy.facets) and tick.n_intruders == 2
+    assert np.array_equal(cramped.warm_start.facets, roomy.warm_start.facets) and tick.n_intruders == 2
 
 
 def test_a_search_paused_anywhere_is_the_same_search():
@@ -491,9 +491,9 @@ def test_a_search_cut_before_its_root_has_a_plan_but_no_gap():
 
     s = solver("cmpc", fast_max_nodes=2)
     plan = s.solve(HEADON, solver="fast")
-    assert plan.found and plan.status == "feasible" and plan.gap is None
-    msg = wire.PlanMessage("own", 1, plan.status, None, plan.solve_ms, (0.0, 0.0, 0.25), (2.0, 2.0, 0.0), None,
-                           (), plan.mode, plan.gap, plan.nodes)
+    assert plan.found and plan.status == "feasible" and plan.stats.gap is None
+    msg = wire.PlanMessage("own", 1, plan.status, None, plan.stats.solve_ms, (0.0, 0.0, 0.25), (2.0, 2.0, 0.0), None,
+                           (), plan.stats.solver, plan.stats.gap, plan.stats.nodes)
     assert wire.decode_plan(msg.encode()).gap is None
 
 
@@ -509,6 +509,6 @@ def test_inputs_that_are_not_numbers_never_reach_the_solver():
     assert d.fallback is not None and np.all(np.isfinite(d.u))
     ghost = Intruder("ghost", np.array([1.0, math.nan, 0.0]), np.zeros(3), 0.3, 2.0)
     d = ctl.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders + (ghost,))
-    assert d.fallback is None and d.plan.intruder_ids == ("i1",)
+    assert d.fallback is None and d.plan.warm_start.intruder_ids == ("i1",)
     assert ctl.rejected == {"state": 1, "goal": 1, "intruder": 1}
     assert np.isfinite(d.plan.cost) and all(np.all(np.isfinite(h.x)) for h in d.plan.horizons)
