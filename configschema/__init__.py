@@ -121,6 +121,42 @@ def read_toml(path: Path, error: type[Exception]) -> dict:
         raise error(f"{path}: not valid TOML: {e}") from None
 
 
+def parse_assignment(text: str, where: str, error: type[Exception]) -> tuple[str, object]:
+    """``KEY=VALUE`` from a command line: (KEY, VALUE read as a TOML value). A VALUE that is not
+    TOML (``steps``, ``l1``) is the string itself, so strings need no quotes."""
+    key, sep, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key or not raw:
+        raise error(f"{where}: expected KEY=VALUE, got {text!r}")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def to_toml(sections: Mapping[str, Mapping[str, object]]) -> str:
+    """A document of ``sections`` (section -> key -> value) that :func:`read_toml` reads back as given."""
+    out = []
+    for section, table in sections.items():
+        out.append(f"[{section}]")
+        out.extend(f"{key} = {_toml_value(value)}" for key, value in table.items())
+        out.append("")
+    return "\n".join(out)
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML form for {value!r}")
+
+
 def where(path: Path | str, section: str = "", key: str = "") -> str:
     """``<file>: [<section>] <key>`` (the parts that are given)."""
     return f"{path}: [{section}] {key}".rstrip() if section else f"{path}: {key}".rstrip(": ")

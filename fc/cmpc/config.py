@@ -11,7 +11,19 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from configschema import Rule, check_document, choice, flag, integer, number, read_toml, vector, where
+from configschema import (
+    Rule,
+    check_document,
+    choice,
+    flag,
+    integer,
+    number,
+    parse_assignment,
+    read_toml,
+    to_toml,
+    vector,
+    where,
+)
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 DEFAULT_CMPC_CONFIG = CONFIG_DIR / "cmpc.toml"
@@ -75,6 +87,26 @@ class CmpcConfig:
                 raise ConfigError(f"{where}: {key}: unknown key")
             values[key] = value
         return _validated(values, where)
+
+    def to_toml(self) -> str:
+        """This configuration as a file :func:`load_cmpc_config` reads back to it."""
+        values = dataclasses.asdict(self)
+        return to_toml({section: {key: values[key] for key in rules} for section, rules in SCHEMA.items()})
+
+
+def parse_overrides(assignments: list[str], where: str = "--set") -> dict[str, object]:
+    """``KEY=VALUE`` assignments (a key of configs/cmpc.toml, bare or as ``section.key``) as overrides
+    for :meth:`CmpcConfig.replace`; the values are checked there."""
+    out: dict[str, object] = {}
+    for text in assignments:
+        key, value = parse_assignment(text, where, ConfigError)
+        section, _, name = key.rpartition(".")
+        if name not in _SECTION_OF:
+            raise ConfigError(f"{where} {key}: unknown key (the keys of configs/cmpc.toml)")
+        if section and section != _SECTION_OF[name]:
+            raise ConfigError(f"{where} {key}: {name} is in [{_SECTION_OF[name]}], not [{section}]")
+        out[name] = value
+    return out
 
 
 # section -> key -> rule: the file's layout and every key's type and range.

@@ -16,11 +16,12 @@ import sys
 import time
 from pathlib import Path
 
-from fc.cmpc.config import load_cmpc_config
+from fc.cmpc.config import CmpcConfig, load_cmpc_config, parse_overrides
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS
 from fc.cmpc.solver import SOLVERS
-from ground.scenario import figures, metrics
+from ground.progress import Progress
+from ground.scenario import claims, figures, metrics
 from ground.scenario import spec as scenarios
 from ground.scenario.spec import Scenario, ScenarioError, Variant
 from ground.signals import unwind_on_sigterm
@@ -30,47 +31,17 @@ TABLE_KEYS = (("collided", "collided"), ("min_separation_m", "min sep. m"), ("ti
               ("mean_goal_deviation_m", "mean dev. m"), ("max_goal_deviation_m", "max dev. m"),
               ("path_length_m", "path m"), ("solve_ms_p50", "solve p50 ms"), ("solve_ms_p99", "solve p99 ms"),
               ("certified_fraction", "certified"), ("fallbacks", "fallbacks"))
-SETTLED_SPEED_M_S = 0.05  # "stationary": mean speed over the second half of the run below this
-LOOPING_SPEED_M_S = 0.1   # "loops": faster than this over the second half, and twice the other's
-
-
-CLAIM_TEXT = {"less-perturbed": "the CMPC is less perturbed and earlier to the goal than the MPC",
-              "smaller-goal-deviation": "the CMPC keeps a smaller mean deviation from its hold point than the MPC",
-              "loops": "with a ballistic contingency the vehicle keeps looping; with a constant-velocity one it "
-                       "comes to rest"}
-
-
-class Progress:
-    """A one-line progress bar on a terminal, a line per quarter otherwise (logs, CI)."""
-
-    def __init__(self, label: str, stream=sys.stderr):
-        self.label, self.stream, self.tty = label, stream, stream.isatty()
-        self._quarter = -1
-
-    def __call__(self, fraction: float) -> None:
-        fraction = min(max(fraction, 0.0), 1.0)
-        if self.tty:
-            bar = "#" * int(fraction * 30)
-            self.stream.write(f"\r{self.label} [{bar:<30}] {fraction * 100:3.0f}%")
-            self.stream.flush()
-        elif int(fraction * 4) > self._quarter:
-            self._quarter = int(fraction * 4)
-            self.stream.write(f"{self.label}: {fraction * 100:.0f}%\n")
-
-    def done(self, text: str = "") -> None:
-        if self.tty:
-            self.stream.write(f"\r{self.label} [{'#' * 30}] done {text}\n")
-        else:
-            self.stream.write(f"{self.label}: done {text}\n")
-        self.stream.flush()
 
 
 def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0, progress=None,
-            monitor_http: tuple[str, int] | None = None, solver: str | None = None) -> dict:
-    """Fly one run and write its outputs; returns the metrics."""
+            monitor_http: tuple[str, int] | None = None, solver: str | None = None,
+            cfg: CmpcConfig | None = None) -> dict:
+    """Fly one run with the controller configuration ``cfg`` (default configs/cmpc.toml) and write its
+    outputs, the configuration flown among them (cmpc.toml); returns the metrics."""
     out.mkdir(parents=True, exist_ok=True)
-    cfg = load_cmpc_config()
+    cfg = cfg or load_cmpc_config()
     solver = solver or cfg.solver
+    (out / "cmpc.toml").write_text(cfg.to_toml())
     extra = {}
     if mode == "fast":
         from ground.scenario.lockstep import run_fast
@@ -81,7 +52,8 @@ def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0
     else:
         from ground.scenario.stack import run_sitl
 
-        run = run_sitl(scn, variant, out, progress=progress, monitor_http=monitor_http, solver=solver)
+        run = run_sitl(scn, variant, out, progress=progress, monitor_http=monitor_http, solver=solver,
+                       config_file=out / "cmpc.toml")
         traj = run.trajectory
         extra = {"tlog": run.tlog.name, "start_skew_s": run.start_skew_s, "max_tick_gap_s": run.max_tick_gap_s,
                  "max_telemetry_age_s": run.max_telemetry_age_s, "starved": run.starved, "overruns": run.overruns}
@@ -116,45 +88,17 @@ def _cell(v) -> str:
     return str(v)
 
 
-def verdict(scn: Scenario, first: dict, second: dict) -> tuple[str, str]:
-    """("supported" | "partly supported" | "not supported", why) for the paper's claim on ``scn``;
-    ``second`` is the run the paper says does better."""
-    a, b = first, second
-    if scn.claim == "less-perturbed":
-        ta, tb = a["time_to_goal_s"], b["time_to_goal_s"]
-        parts = (tb is not None and (ta is None or tb < ta), b["path_length_m"] < a["path_length_m"])
-        why = (f"time to goal {_cell(tb)} s vs {_cell(ta)} s ({'earlier' if parts[0] else 'not earlier'}); "
-               f"path {b['path_length_m']:.2f} m vs {a['path_length_m']:.2f} m "
-               f"({'less' if parts[1] else 'not less'} perturbed)")
-    elif scn.claim == "smaller-goal-deviation":
-        parts = (b["mean_goal_deviation_m"] < a["mean_goal_deviation_m"],)
-        why = (f"mean goal deviation {b['mean_goal_deviation_m']:.3f} m vs {a['mean_goal_deviation_m']:.3f} m; "
-               f"returns to within 0.1 m of the goal {b['goal_crossings']} vs {a['goal_crossings']} times")
-    else:
-        va, vb = a["mean_speed_second_half_m_s"], b["mean_speed_second_half_m_s"]
-        parts = (vb > LOOPING_SPEED_M_S and vb > 2 * va, va <= SETTLED_SPEED_M_S)
-        why = (f"mean speed over the second half: ballistic contingency {vb:.3f} m/s "
-               f"({'keeps moving' if parts[0] else 'does not keep moving'}), constant-velocity contingency "
-               f"{va:.3f} m/s ({'comes to rest' if parts[1] else 'does not come to rest'}; rest means below "
-               f"{SETTLED_SPEED_M_S} m/s)")
-    if b["collided"]:
-        return "not supported", why + "; and it collided"
-    return ("supported" if all(parts) else "partly supported" if any(parts) else "not supported"), why
-
-
 def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None,
-          solver: str | None = None) -> tuple[Path, list[dict]]:
+          solver: str | None = None, cfg: CmpcConfig | None = None) -> tuple[Path, list[dict]]:
     out.mkdir(parents=True, exist_ok=True)
-    scns = [scenarios.load(n) for n in (names or [p.stem for p in scenarios.available()])]
-    order = {"headon": 0, "headon-divert": 1, "hold-pass": 2, "hold-ballistic": 3, "hold-line": 4}
-    scns.sort(key=lambda s: order.get(s.name, 99))
+    scns = scenarios.load_many(names)
     runs = [(s, v) for s in scns for v in s.variants]
     rows: list[dict] = []
     sections = []
     t0 = time.monotonic()
     for k, (scn, variant) in enumerate(runs, 1):
         bar = Progress(f"[{k}/{len(runs)}] {scn.name} {variant.slug}")
-        m = run_one(scn, variant, mode, out / scn.name / variant.slug, seed, bar, solver=solver)
+        m = run_one(scn, variant, mode, out / scn.name / variant.slug, seed, bar, solver=solver, cfg=cfg)
         bar.done(f"min sep {_cell(m['min_separation_m'])} m, to goal {_cell(m['time_to_goal_s'])} s")
         rows.append(m)
     for scn in scns:
@@ -165,9 +109,10 @@ def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None,
             d = out / scn.name / v.slug
             trajs.append((v.label, metrics.Trajectory.read_csv(d / "trajectory.csv", radii)))
         figures.pair_png(out / f"{scn.name}.png", trajs, scn.base_ned_m, scn.figure_window_s)
-        status, why = verdict(scn, pair[0], pair[-1]) if len(pair) > 1 else ("not checked", "one controller only")
+        status, why = claims.verdict(scn.claim, pair[0], pair[-1]) if len(pair) > 1 else \
+            ("not checked", "one controller only")
         sections.append(f"### {scn.title} ({scn.paper}: `{scn.name}`)\n\n"
-                        f"Claim ({CLAIM_TEXT[scn.claim]}): **{status}** by this run: {why}.\n\n"
+                        f"Claim ({claims.CLAIM_TEXT[scn.claim]}): **{status}** by this run: {why}.\n\n"
                         f"![{scn.name}]({scn.name}.png)\n\n"
                         f"Top: {scn.variants[0].label}; bottom: {scn.variants[-1].label}. "
                         f"The figure shows the first {scn.figure_window_s:g} s; a dot every 0.1 s.\n")
@@ -204,6 +149,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                    "checked against our runs.")
     q.add_argument("--only", metavar="NAME", action="append", help="only this scenario (repeatable)")
     _common(q, "runs/paper-<mode>")
+    from ground.scenario import study
+
+    why = "; ".join(f"{k} ({'/'.join(study._text(v) for v in vs)}): {study.AXIS_WHY[k]}"
+                    for k, vs in study.DEFAULT_AXES.items())
+    st = sub.add_parser(
+        "study", help="which claims hold: the scenarios x profiles (readings of the paper) x seeds",
+        description="Fly the paper's scenarios with the controllers each compares, under every profile (one "
+                    "combination of the axes' values) and N seeds of measurement noise (seed 0: none), in lockstep "
+                    "over a process pool; judge each claim per profile and seed as `cmpc scenario paper` does; "
+                    "write study.json and study.md into --out. Ctrl-C stops and keeps what finished; --resume "
+                    f"continues. The default axes are readings the paper leaves open -- {why}. The profile "
+                    f"`paper` ({', '.join(f'{k}={study._text(v)}' for k, v in study.PAPER_PROFILE.items())}) is the "
+                    "paper's formulation as literally as we read it; `ours` is the base configuration.")
+    st.add_argument("--scenarios", metavar="A,B", help="comma-separated scenario names (default: all five)")
+    st.add_argument("--axis", metavar="KEY=V1,V2", action="append",
+                    help="an axis: a key of configs/cmpc.toml and its values (repeatable; replaces the default "
+                         "axes: " + ", ".join(study.DEFAULT_AXES) + ")")
+    st.add_argument("--seeds", type=int, metavar="N", help="seeds 0..N-1 (default 8)")
+    st.add_argument("--workers", type=int, metavar="W",
+                    help="processes flying runs side by side (default: one a core)")
+    st.add_argument("--out", metavar="DIR", default="runs/study", help="output directory (default runs/study)")
+    st.add_argument("--resume", action="store_true",
+                    help="continue the study in --out: fly only the runs it does not hold yet (with every run "
+                         "there, only rewrite study.json and study.md)")
+    st.add_argument("--readme", metavar="FILE",
+                    help="also replace the study section of FILE (between <!-- study:begin --> and "
+                         "<!-- study:end -->), e.g. README.md")
+    _config_options(st)
 
 
 def _common(p: argparse.ArgumentParser, default_out: str) -> None:
@@ -215,6 +188,20 @@ def _common(p: argparse.ArgumentParser, default_out: str) -> None:
                    help="exact: the certified optimum every tick, the paper's method (in fast mode without a "
                         "time limit; over the processes the best found by each tick's budget, its gap said); "
                         "fast: the same search cut at a fixed number of QPs (default: configs/cmpc.toml, exact)")
+    _config_options(p)
+
+
+def _config_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="controller TOML (default configs/cmpc.toml)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override one key of the controller TOML, checked as the file is (repeatable; e.g. "
+                        "--set gamma_time=steps --set safety_margin_m=0)")
+
+
+def controller_config(args: argparse.Namespace) -> CmpcConfig:
+    """The controller configuration of --config and --set."""
+    cfg = load_cmpc_config(args.config)
+    return cfg.replace(parse_overrides(args.overrides), "--set") if args.overrides else cfg
 
 
 def main(args: argparse.Namespace) -> int:
@@ -241,14 +228,66 @@ def main(args: argparse.Namespace) -> int:
             http = parse_http(args.monitor, "--monitor")
             print(f"dashboard: http://{http[0]}:{http[1]}/ (from when the vehicle is up)")
         bar = Progress(f"{scn.name} {variant.slug} ({args.mode})")
-        m = run_one(scn, variant, args.mode, out, args.seed, bar, http, args.solver)
+        m = run_one(scn, variant, args.mode, out, args.seed, bar, http, args.solver, controller_config(args))
         bar.done()
         print(table([m]))
         print(f"report: {out / 'report.md'} (metrics.json, trajectory.csv, trajectory.png"
               + (", flight.tlog, logs/" if args.mode == "sitl" else "") + ")")
         return 0
+    if args.action == "study":
+        return run_study(args)
     out = Path(args.out or f"runs/paper-{args.mode}")
-    report, rows = paper(out, args.mode, args.seed, args.only, args.solver)
+    report, rows = paper(out, args.mode, args.seed, args.only, args.solver, controller_config(args))
     print(table(rows))
     print(f"report: {report}")
     return 0
+
+
+def run_study(args: argparse.Namespace) -> int:
+    import os
+
+    from ground.scenario import study
+
+    out = Path(args.out)
+    given = args.scenarios or args.axis or args.seeds is not None or args.config or args.overrides
+    defined = None
+    if given or not args.resume:
+        names = [n.strip() for n in args.scenarios.split(",")] if args.scenarios else None
+        defined = study.study_from_options(names, args.axis, args.seeds, controller_config(args))
+    plan, command = study.prepare(out, defined, args.resume,
+                                  study.command_line(["scenario", "study", *study_argv(args)]))
+    workers = args.workers if args.workers is not None else os.cpu_count() or 1
+    if not 1 <= workers <= 256:
+        raise ScenarioError(f"--workers must be within [1, 256], got {workers}")
+    readme = Path(args.readme) if args.readme else None
+    if readme is not None and not readme.is_file():
+        raise ScenarioError(f"--readme {readme}: no such file")
+    before = study.previous_elapsed(out)
+    bar = study.StudyProgress()
+    t0 = time.monotonic()
+    records, failures, interrupted = study.run(plan, out, workers, bar)
+    elapsed = before + time.monotonic() - t0
+    total = len(plan.tasks(scenarios.load_many(list(plan.scenarios))))
+    bar.done(f"{len(records)} of {total} runs")
+    report = study.write_outputs(plan, out, records, elapsed, workers, command, readme)
+    print(f"report: {report} (study.json, runs.jsonl, figures/)")
+    if failures:
+        print(f"{len(failures)} runs failed (see the log above); --resume flies them again", file=sys.stderr)
+    if interrupted:
+        print(f"interrupted: {len(records)} of {total} runs kept; `cmpc scenario study --resume --out {out}` "
+              "continues", file=sys.stderr)
+        return 130
+    return 1 if failures else 0
+
+
+def study_argv(args: argparse.Namespace) -> list[str]:
+    """The options that define the study, as given (for the report's command line)."""
+    out = []
+    for flag, value in (("--scenarios", args.scenarios), ("--seeds", args.seeds), ("--config", args.config)):
+        if value is not None:
+            out += [flag, str(value)]
+    for item in args.axis or ():
+        out += ["--axis", item]
+    for item in args.overrides:
+        out += ["--set", item]
+    return out + ["--out", args.out]

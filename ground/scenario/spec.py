@@ -86,6 +86,16 @@ def available() -> list[Path]:
     return sorted(SCENARIO_DIR.glob("*.toml"))
 
 
+PAPER_ORDER = ("headon", "headon-divert", "hold-pass", "hold-ballistic", "hold-line")  # as the paper's section IV
+
+
+def load_many(names: list[str] | None = None) -> list[Scenario]:
+    """The named scenarios (default: every one of configs/scenarios/) in the paper's order."""
+    scns = [load(n) for n in (names or [p.stem for p in available()])]
+    order = {name: k for k, name in enumerate(PAPER_ORDER)}
+    return sorted(scns, key=lambda s: order.get(s.name, len(order)))
+
+
 def resolve(name_or_file: str) -> Path:
     """A scenario by name (`configs/scenarios/NAME.toml`) or by path."""
     p = Path(name_or_file)

@@ -160,10 +160,12 @@ class _TrafficRecorder:
 
 
 def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin | None = None,
-             progress=None, monitor_http: tuple[str, int] | None = None, solver: str | None = None) -> SitlRun:
+             progress=None, monitor_http: tuple[str, int] | None = None, solver: str | None = None,
+             config_file: Path | None = None) -> SitlRun:
     """Fly ``scn`` over the real process stack; raises :class:`StackError` if any part fails.
     ``monitor_http``: also serve the monitor's live dashboard there while it flies. ``solver``:
-    the controller's (exact or fast; default: the configuration's)."""
+    the controller's (exact or fast; default: the configuration's). ``config_file``: the
+    controller's TOML (default configs/cmpc.toml)."""
     origin = origin or Origin.load()
     logs = out_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -197,7 +199,8 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         procs.start("fc", "fc", "--mavlink", f"udpin://127.0.0.1:{off_to}", "--goal", start,
                     "--controller", variant.controller, "--contingency", variant.contingency, "--id", OWN_ID,
                     "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg, "--log", str(fc_log),
-                    *(("--solver", solver) if solver else ()))
+                    *(("--solver", solver) if solver else ()),
+                    *(("--config", str(config_file)) if config_file else ()))
         _wait(lambda: any(r["mode"] == "OFFBOARD" for r in _read_ticks(fc_log)), START_TIMEOUT_S,
               "cmpc fc to fly the vehicle in OFFBOARD", procs)
         # t = 0: a tick of the controller a few seconds ahead (its ticks are 0.1 s apart); the

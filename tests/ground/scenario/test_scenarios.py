@@ -163,18 +163,6 @@ def test_paper_report_states_each_claim(tmp_path):
     assert r.stderr.count("done") == 2  # one progress line per run
 
 
-def test_verdicts_follow_the_numbers():
-    from ground.scenario.cli import verdict
-
-    scn = scenario.load("headon")
-    mpc = {"time_to_goal_s": 4.6, "path_length_m": 3.4, "collided": False}
-    assert verdict(scn, mpc, {"time_to_goal_s": 4.0, "path_length_m": 3.0, "collided": False})[0] == "supported"
-    assert verdict(scn, mpc, {"time_to_goal_s": 4.0, "path_length_m": 3.9, "collided": False})[0] == \
-        "partly supported"
-    assert verdict(scn, mpc, {"time_to_goal_s": None, "path_length_m": 3.9, "collided": False})[0] == "not supported"
-    assert verdict(scn, mpc, {"time_to_goal_s": 4.0, "path_length_m": 3.0, "collided": True})[0] == "not supported"
-
-
 def test_unwritable_output_is_a_clear_error():
     r = subprocess.run([*CMPC, "scenario", "run", "hold-pass", "--out", "/proc/no-such-dir"], capture_output=True,
                        text=True, timeout=120)

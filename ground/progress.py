@@ -1,0 +1,49 @@
+"""A progress bar for long ground work: one redrawn line on a terminal, a line per step otherwise."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+
+class Progress:
+    """``progress(fraction)`` as work goes on, ``done(text)`` at the end. On a terminal one line is
+    redrawn; elsewhere (logs, CI) a line is written each time another ``1 / lines`` is done. With
+    ``eta``, the time left is estimated from the rate so far."""
+
+    def __init__(self, label: str, stream=None, *, lines: int = 4, eta: bool = False):
+        self.label, self.stream = label, stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self.lines, self.eta = lines, eta
+        self._step, self._t0, self.note = -1, time.monotonic(), ""
+
+    def __call__(self, fraction: float, note: str = "") -> None:
+        fraction = min(max(fraction, 0.0), 1.0)
+        self.note = note
+        if self.tty:
+            bar = "#" * int(fraction * 30)
+            self.stream.write(f"\r{self.label} [{bar:<30}] {fraction * 100:3.0f}%{self._eta(fraction)} {note}\033[K")
+            self.stream.flush()
+        elif int(fraction * self.lines) > self._step:
+            self._step = int(fraction * self.lines)
+            self.stream.write(f"{self.label}: {fraction * 100:.0f}%{self._eta(fraction)} {note}".rstrip() + "\n")
+            self.stream.flush()
+
+    def done(self, text: str = "") -> None:
+        took = f" in {_duration(time.monotonic() - self._t0)}" if self.eta else ""
+        if self.tty:
+            self.stream.write(f"\r{self.label} [{'#' * 30}] done{took} {text}\033[K\n")
+        else:
+            self.stream.write(f"{self.label}: done{took} {text}".rstrip() + "\n")
+        self.stream.flush()
+
+    def _eta(self, fraction: float) -> str:
+        if not self.eta or fraction <= 0.0:
+            return ""
+        elapsed = time.monotonic() - self._t0
+        return f", {_duration(elapsed * (1 - fraction) / fraction)} left"
+
+
+def _duration(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s" if s >= 60 else f"{s}s"
