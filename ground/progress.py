@@ -29,21 +29,22 @@ class Progress:
             self.stream.write(f"{self.label}: {fraction * 100:.0f}%{self._eta(fraction)} {note}".rstrip() + "\n")
             self.stream.flush()
 
-    def done(self, text: str = "") -> None:
-        took = f" in {_duration(time.monotonic() - self._t0)}" if self.eta else ""
+    def done(self, text: str = "", word: str = "done") -> None:
+        took = f" in {duration_text(time.monotonic() - self._t0)}" if self.eta else ""
         if self.tty:
-            self.stream.write(f"\r{self.label} [{'#' * 30}] done{took} {text}\033[K\n")
+            self.stream.write(f"\r{self.label} [{'#' * 30}] {word}{took} {text}\033[K\n")
         else:
-            self.stream.write(f"{self.label}: done{took} {text}".rstrip() + "\n")
+            self.stream.write(f"{self.label}: {word}{took} {text}".rstrip() + "\n")
         self.stream.flush()
 
     def _eta(self, fraction: float) -> str:
         if not self.eta or fraction <= 0.0:
             return ""
         elapsed = time.monotonic() - self._t0
-        return f", {_duration(elapsed * (1 - fraction) / fraction)} left"
+        return f", {duration_text(elapsed * (1 - fraction) / fraction)} left"
 
 
-def _duration(s: float) -> str:
+def duration_text(s: float) -> str:
+    """12s, 3m05s, 1h02m."""
     s = int(round(s))
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s" if s >= 60 else f"{s}s"

@@ -151,7 +151,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     _common(q, "runs/paper-<mode>")
     from ground.scenario import study
 
-    why = "; ".join(f"{k} ({'/'.join(study._text(v) for v in vs)}): {study.AXIS_WHY[k]}"
+    paper_profile = ", ".join(f"{k}={study.value_text(v)}" for k, v in study.PAPER_PROFILE.items())
+    why = "; ".join(f"{k} ({'/'.join(study.value_text(v) for v in vs)}): {study.AXIS_WHY[k]}"
                     for k, vs in study.DEFAULT_AXES.items())
     st = sub.add_parser(
         "study", help="which claims hold: the scenarios x profiles (readings of the paper) x seeds",
@@ -160,7 +161,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     "over a process pool; judge each claim per profile and seed as `cmpc scenario paper` does; "
                     "write study.json and study.md into --out. Ctrl-C stops and keeps what finished; --resume "
                     f"continues. The default axes are readings the paper leaves open -- {why}. The profile "
-                    f"`paper` ({', '.join(f'{k}={study._text(v)}' for k, v in study.PAPER_PROFILE.items())}) is the "
+                    f"`paper` ({paper_profile}) is the "
                     "paper's formulation as literally as we read it; `ours` is the base configuration.")
     st.add_argument("--scenarios", metavar="A,B", help="comma-separated scenario names (default: all five)")
     st.add_argument("--axis", metavar="KEY=V1,V2", action="append",
@@ -247,37 +248,41 @@ def run_study(args: argparse.Namespace) -> int:
     import os
 
     from ground.scenario import study
+    from ground.signals import Terminated
 
     out = Path(args.out)
-    given = args.scenarios or args.axis or args.seeds is not None or args.config or args.overrides
-    defined = None
-    if given or not args.resume:
-        names = [n.strip() for n in args.scenarios.split(",")] if args.scenarios else None
-        defined = study.study_from_options(names, args.axis, args.seeds, controller_config(args))
-    plan, command = study.prepare(out, defined, args.resume,
-                                  study.command_line(["scenario", "study", *study_argv(args)]))
     workers = args.workers if args.workers is not None else os.cpu_count() or 1
     if not 1 <= workers <= 256:
         raise ScenarioError(f"--workers must be within [1, 256], got {workers}")
     readme = Path(args.readme) if args.readme else None
     if readme is not None and not readme.is_file():
         raise ScenarioError(f"--readme {readme}: no such file")
-    before = study.previous_elapsed(out)
+    given = args.scenarios or args.axis or args.seeds is not None or args.config or args.overrides
+    defined = None
+    if given or not args.resume:
+        names = study.scenario_names(args.scenarios) if args.scenarios is not None else None
+        defined = study.study_from_options(names, args.axis, args.seeds, controller_config(args))
+    plan, command = study.prepare(out, defined, args.resume,
+                                  study.command_line(["scenario", "study", *study_argv(args)]))
     bar = study.StudyProgress()
     t0 = time.monotonic()
-    records, failures, interrupted = study.run(plan, out, workers, bar)
+    before = study.previous_elapsed(out) if args.resume else 0.0
+    outcome = study.run(plan, out, workers, bar)
     elapsed = before + time.monotonic() - t0
     total = len(plan.tasks(scenarios.load_many(list(plan.scenarios))))
-    bar.done(f"{len(records)} of {total} runs")
-    report = study.write_outputs(plan, out, records, elapsed, workers, command, readme)
-    print(f"report: {report} (study.json, runs.jsonl, figures/)")
-    if failures:
-        print(f"{len(failures)} runs failed (see the log above); --resume flies them again", file=sys.stderr)
-    if interrupted:
-        print(f"interrupted: {len(records)} of {total} runs kept; `cmpc scenario study --resume --out {out}` "
-              "continues", file=sys.stderr)
+    bar.done(f"{len(outcome.records)} of {total} runs", stopped=bool(outcome.stopped))
+    report = study.write_outputs(plan, out, outcome.records, elapsed, workers, command, readme)
+    print(f"report: {report} (study.json, runs.jsonl{', figures/' if (out / 'figures').is_dir() else ''})")
+    if outcome.failures:
+        print(f"{len(outcome.failures)} runs failed (their tracebacks: {out / study.FAILURES_FILE}); --resume "
+              "flies them again", file=sys.stderr)
+    if outcome.stopped:
+        print(f"{outcome.stopped}: {len(outcome.records)} of {total} runs kept; `cmpc scenario study --resume "
+              f"--out {out}` continues", file=sys.stderr)
+        if outcome.stopped == "terminated":
+            raise Terminated
         return 130
-    return 1 if failures else 0
+    return 1 if outcome.failures else 0
 
 
 def study_argv(args: argparse.Namespace) -> list[str]:

@@ -15,11 +15,14 @@ only, so any number of workers gives the same records, and ``--resume`` flies on
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
 import json
 import logging
 import math
 import multiprocessing
+import os
+import queue
 import shlex
 import signal
 import statistics
@@ -28,10 +31,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fc.cmpc.config import CmpcConfig, ConfigError, parse_overrides
-from ground.progress import Progress
+from fc.frames import DEFAULT_FIELD_CONFIG
+from ground.progress import Progress, duration_text
 from ground.scenario import claims
 from ground.scenario import spec as scenarios
 from ground.scenario.spec import Scenario, ScenarioError
+from ground.signals import Terminated
+from sitl.config import DEFAULT_VEHICLE_CONFIG
 
 log = logging.getLogger("cmpc.scenario.study")
 
@@ -59,6 +65,7 @@ PAPER_PROFILE = {"gamma_time": "steps", "clearance": "l1", "safety_margin_m": 0.
 NOISE = (0.002, 0.005)  # seed > 0: 1-sigma position (m) and velocity (m/s) noise of the measured state
 TIMING_KEYS = ("solve_ms_p50", "solve_ms_p99", "real_time_factor")  # wall-clock metrics: vary run to run
 STUDY_FILE, RUNS_FILE, REPORT_FILE, PLAN_FILE = "study.json", "runs.jsonl", "study.md", "plan.json"
+FAILURES_FILE = "failures.jsonl"
 FIGURE_PROFILES = ("paper", "ours")
 README_BEGIN, README_END = "<!-- study:begin -->", "<!-- study:end -->"
 
@@ -79,21 +86,21 @@ class Study:
 
     @property
     def profiles(self) -> dict[str, dict]:
-        """name -> {axis: value}, every combination of the axes; the one that is the paper's
-        formulation is named ``paper``, the one that is the base configuration ``ours``."""
+        """name -> {axis: value}, every combination of the axes. The one combination that is the
+        paper's formulation is named ``paper``, the one that is the base configuration ``ours``; the
+        others by their values."""
         keys = list(self.axes)
-        out = {}
-        for values in itertools.product(*(self.axes[k] for k in keys)):
-            setting = dict(zip(keys, values, strict=True))
-            effective = self.base | setting
-            if all(effective[k] == v for k, v in PAPER_PROFILE.items()):
-                name = "paper"
-            elif all(self.base[k] == v for k, v in setting.items()):
-                name = "ours"
-            else:
-                name = "-".join(_text(v) for v in values) or "base"
-            out[name] = setting
-        return out
+        settings = [dict(zip(keys, values, strict=True)) for values in itertools.product(*self.axes.values())]
+        paper = [k for k, st in enumerate(settings) if all((self.base | st)[a] == v for a, v in PAPER_PROFILE.items())]
+        ours = [k for k, st in enumerate(settings) if all(self.base[a] == v for a, v in st.items())]
+        names = ["-".join(value_text(v) for v in st.values()) or "base" for st in settings]
+        if len(set(names)) < len(names):  # values that print alike (0.1000001, 0.1000002)
+            names = ["-".join(repr(v) for v in st.values()) for st in settings]
+        if len(ours) == 1:
+            names[ours[0]] = "ours"
+        if len(paper) == 1:
+            names[paper[0]] = "paper"
+        return dict(zip(names, settings, strict=True))
 
     def config(self, profile: str) -> CmpcConfig:
         return CmpcConfig(**self.base).replace(self.profiles[profile], f"profile {profile}")
@@ -108,9 +115,18 @@ class Study:
 
     @classmethod
     def from_json(cls, doc: dict) -> Study:
-        base = CmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in doc["base"].items()})
-        return cls(tuple(doc["scenarios"]), {k: tuple(v) for k, v in doc["axes"].items()}, int(doc["seeds"]),
-                   dataclasses.asdict(base), tuple(doc["noise"]))
+        """A study from plan.json, every value checked again; ValueError if it is not one."""
+        base = CmpcConfig().replace({k: tuple(v) if isinstance(v, list) else v for k, v in doc["base"].items()},
+                                    "base")
+        axes = {k: tuple(v) for k, v in doc["axes"].items()}
+        check_axes(axes, base)
+        seeds = doc["seeds"]
+        if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
+            raise ValueError(f"seeds: expected an integer within [1, {MAX_SEEDS}], got {seeds!r}")
+        noise = tuple(float(v) for v in doc["noise"])
+        if len(noise) != 2 or not all(0.0 <= v < 1.0 for v in noise):
+            raise ValueError(f"noise: expected [position_m, velocity_m_s], got {doc['noise']!r}")
+        return cls(tuple(str(n) for n in doc["scenarios"]), axes, seeds, dataclasses.asdict(base), noise)
 
 
 @dataclass(frozen=True)
@@ -126,6 +142,9 @@ class Task:
         return (self.scenario, self.controller, self.contingency, self.profile, self.seed)
 
 
+MAX_SEEDS = 10_000
+
+
 def parse_axes(items: list[str], base: CmpcConfig) -> dict[str, tuple]:
     """``KEY=V1,V2`` options as axes, each value checked as the configuration file's would be."""
     axes: dict[str, tuple] = {}
@@ -136,13 +155,32 @@ def parse_axes(items: list[str], base: CmpcConfig) -> dict[str, tuple]:
             raise StudyError(f"--axis {item!r}: expected KEY=V1,V2,... (a key of configs/cmpc.toml)")
         parsed = [next(iter(parse_overrides([f"{key}={v}"], "--axis").items())) for v in parts]
         name = parsed[0][0]
+        if isinstance(getattr(base, name), tuple):
+            raise StudyError(f"--axis {name}: a list-valued key cannot be an axis (fly one study per value "
+                             "with --set)")
         if name in axes:
             raise StudyError(f"--axis {name}: given twice")
-        checked = tuple(getattr(base.replace({name: v}, f"--axis {name}={v}"), name) for _, v in parsed)
+        axes[name] = tuple(v for _, v in parsed)
+    return check_axes(axes, base, "--axis")
+
+
+def check_axes(axes: dict[str, tuple], base: CmpcConfig, where: str = "axes") -> dict[str, tuple]:
+    """``axes`` with each value as the configuration reads it; StudyError for an unknown key, a
+    value out of range or a value given twice."""
+    out = {}
+    for name, values in axes.items():
+        if not values:
+            raise StudyError(f"{where} {name}: no values")
+        try:
+            checked = tuple(getattr(base.replace({name: v}, f"{where} {name}={value_text(v)}"), name) for v in values)
+        except ConfigError as e:
+            raise StudyError(str(e)) from None
+        if isinstance(checked[0], tuple):
+            raise StudyError(f"{where} {name}: a list-valued key cannot be an axis")
         if len(set(checked)) != len(checked):
-            raise StudyError(f"--axis {name}: a value given twice")
-        axes[name] = checked
-    return axes
+            raise StudyError(f"{where} {name}: a value given twice")
+        out[name] = checked
+    return out
 
 
 def default_axes(base: CmpcConfig) -> dict[str, tuple]:
@@ -156,9 +194,11 @@ def fly(study_doc: dict, task: Task, out: str) -> dict:
     try:
         return _fly(Study.from_json(study_doc), task, Path(out))
     except Exception as e:  # a failed run is reported and flown again by --resume; the others go on
-        log.debug("run %s failed", task, exc_info=True)
-        return {"task": dataclasses.astuple(task), "error": f"{type(e).__name__}: {e}",
-                "where": traceback.format_exc(limit=-3)}
+        return _failure(task, f"{type(e).__name__}: {e}", traceback.format_exc())
+
+
+def _failure(task: Task, error: str, where: str = "") -> dict:
+    return {"task": dataclasses.asdict(task), "error": error, "where": where}
 
 
 def _fly(study: Study, task: Task, out: Path) -> dict:
@@ -180,33 +220,47 @@ def _fly(study: Study, task: Task, out: Path) -> dict:
     if task.seed == 0:  # the trajectories of the clean runs, for figures
         d = out / "runs" / task.profile / scn.name / variant.slug
         d.mkdir(parents=True, exist_ok=True)
-        run.trajectory.write_csv(d / "trajectory.csv")
+        tmp = d / f"trajectory.csv.{os.getpid()}"
+        run.trajectory.write_csv(tmp)
+        tmp.replace(d / "trajectory.csv")  # whole or not at all, if the worker is stopped meanwhile
     return {"scenario": task.scenario, "controller": task.controller, "contingency": task.contingency,
             "profile": task.profile, "seed": task.seed, "metrics": m}
 
 
 def _record_task(rec: dict) -> Task:
-    return Task(rec["scenario"], rec["controller"], rec["contingency"], rec["profile"], rec["seed"])
+    task = Task(rec["scenario"], rec["controller"], rec["contingency"], rec["profile"], rec["seed"])
+    if not isinstance(rec["metrics"], dict):
+        raise TypeError("metrics is not a mapping")
+    return task
 
 
 def read_runs(path: Path) -> list[dict]:
-    """The records in runs.jsonl; a line cut short (the process killed while writing it) is skipped."""
+    """The records in runs.jsonl; a line that is not a whole record (the process killed while
+    writing it, say) is skipped, so its run is flown again."""
     out = []
     if not path.exists():
         return out
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(path.read_bytes().splitlines(), 1):
         try:
-            rec = json.loads(line)
+            rec = json.loads(line.decode())
             _record_task(rec)
             out.append(rec)
-        except (json.JSONDecodeError, KeyError, TypeError):
+        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
             log.warning("%s:%d: not a complete record; that run is flown again", path, n)
     return out
 
 
+def input_digests(names: tuple[str, ...]) -> dict[str, str]:
+    """SHA-256 of the files a run reads besides the plan (the vehicle, the field, the scenarios)."""
+    paths = [DEFAULT_VEHICLE_CONFIG, DEFAULT_FIELD_CONFIG, *(scenarios.resolve(n) for n in names)]
+    return {p.name if p.parent.name == "configs" else f"scenarios/{p.name}": hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in paths}
+
+
 def prepare(out: Path, study: Study | None, resume: bool, command: str = "") -> tuple[Study, str]:
     """(the study to fly into ``out``, the command that defined it): a new one (``out`` must not
-    hold another), or with ``resume`` the one ``out`` holds (``study``, if given, must be the same)."""
+    hold another), or with ``resume`` the one ``out`` holds (``study``, if given, must be the same,
+    and so must the vehicle, field and scenario files it was begun with)."""
     plan = out / PLAN_FILE
     if resume:
         if not plan.exists():
@@ -214,18 +268,24 @@ def prepare(out: Path, study: Study | None, resume: bool, command: str = "") -> 
         try:
             doc = json.loads(plan.read_text())
             held = Study.from_json(doc)
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
             raise StudyError(f"--resume: {plan}: not a study plan ({e})") from None
         if study is not None and study != held:
-            raise StudyError(f"--resume: {out} holds another study (its {PLAN_FILE}); resume it without "
-                             "--scenarios/--axis/--seeds/--config/--set, or choose another --out")
+            differ = [f.name for f in dataclasses.fields(Study) if getattr(study, f.name) != getattr(held, f.name)]
+            raise StudyError(f"--resume: {out} holds another study (its {', '.join(differ)} differ); resume it "
+                             "without --scenarios/--axis/--seeds/--config/--set, or choose another --out")
+        changed = [k for k, v in input_digests(held.scenarios).items() if doc.get("inputs", {}).get(k) != v]
+        if changed:
+            raise StudyError(f"--resume: {', '.join(changed)} changed since the study in {out} began: its runs would "
+                             "mix two setups; begin a new study (another --out)")
         return held, doc.get("command", "")
     if study is None:
         raise StudyError("no study to fly")
     if plan.exists() or (out / RUNS_FILE).exists():
         raise StudyError(f"{out} already holds a study: --resume continues it, or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
-    plan.write_text(json.dumps(study.to_json() | {"command": command}, indent=2) + "\n")
+    doc = study.to_json() | {"command": command, "inputs": input_digests(study.scenarios)}
+    plan.write_text(json.dumps(doc, indent=2) + "\n")
     return study, command
 
 
@@ -237,63 +297,119 @@ def previous_elapsed(out: Path) -> float:
         return 0.0
 
 
-def run(study: Study, out: Path, workers: int = 1, progress=None) -> tuple[list[dict], list[dict], bool]:
+@dataclass
+class Outcome:
+    records: list[dict]          # in task order
+    failures: list[dict]
+    stopped: str = ""            # "" | "interrupted" (Ctrl-C) | "terminated" (SIGTERM)
+
+
+def run(study: Study, out: Path, workers: int = 1, progress=None) -> Outcome:
     """Fly every task of ``study`` that ``out/runs.jsonl`` does not hold yet, appending each record
-    as it ends. Returns (records in task order, failures, interrupted). Ctrl-C (or SIGTERM) stops
-    the workers; what finished is kept."""
-    scns = scenarios.load_many(list(study.scenarios))
-    tasks = study.tasks(scns)
+    as it ends (failures to failures.jsonl). Ctrl-C or SIGTERM stops the workers; what finished is
+    kept."""
+    tasks = study.tasks(scenarios.load_many(list(study.scenarios)))
     index = {t.key: k for k, t in enumerate(tasks)}
     done = {}
-    for rec in read_runs(out / RUNS_FILE):
+    runs_path = out / RUNS_FILE
+    for rec in read_runs(runs_path):
         if _record_task(rec).key in index:
             done[_record_task(rec).key] = rec
     todo = [t for t in tasks if t.key not in done]
-    failures: list[dict] = []
-    interrupted = False
+    outcome = Outcome([], [])
     doc = study.to_json()
     if progress is not None:
         progress.begin(len(tasks), len(done))
-    with (out / RUNS_FILE).open("a") as runs_file:
+    ends_cut = runs_path.exists() and runs_path.stat().st_size and not runs_path.read_bytes().endswith(b"\n")
+    with runs_path.open("a") as runs_file, (out / FAILURES_FILE).open("a") as failures_file:
+        if ends_cut:
+            runs_file.write("\n")  # the next record starts on a line of its own
+
         def keep(rec: dict) -> None:
             if "error" in rec:
-                failures.append(rec)
-                log.error("run %s failed: %s", "/".join(map(str, rec["task"])), rec["error"])
+                outcome.failures.append(rec)
+                failures_file.write(json.dumps(rec) + "\n")
+                failures_file.flush()
+                t = rec["task"]
+                log.error("run %s/%s-%s/%s/seed %s failed: %s (the traceback: %s)", t["scenario"], t["controller"],
+                          t["contingency"], t["profile"], t["seed"], rec["error"], out / FAILURES_FILE)
             else:
                 runs_file.write(json.dumps(rec) + "\n")
                 runs_file.flush()
                 done[_record_task(rec).key] = rec
             if progress is not None:
-                progress.step(len(done) + len(failures))
+                progress.step(len(done) + len(outcome.failures))
 
         try:
             if workers <= 1 or len(todo) <= 1:
                 for t in todo:
                     keep(fly(doc, t, str(out)))
             else:
-                ctx = multiprocessing.get_context("spawn")
-                pool = ctx.Pool(min(workers, len(todo)), initializer=_worker_init)
-                try:
-                    for rec in pool.imap_unordered(_fly_star, [(doc, t, str(out)) for t in todo]):
-                        keep(rec)
-                    pool.close()
-                except BaseException:
-                    pool.terminate()
-                    raise
-                finally:
-                    pool.join()
-        except KeyboardInterrupt:
-            interrupted = True
-    records = sorted(done.values(), key=lambda r: index[_record_task(r).key])
-    return records, failures, interrupted
+                for rec in _pool(doc, todo, str(out), workers):
+                    keep(rec)
+        except KeyboardInterrupt as e:
+            outcome.stopped = "terminated" if isinstance(e, Terminated) else "interrupted"
+    outcome.records = sorted(done.values(), key=lambda r: index[_record_task(r).key])
+    return outcome
 
 
-def _worker_init() -> None:
+def _pool(doc: dict, todo: list[Task], out: str, workers: int):
+    """The records of ``todo`` as ``workers`` processes fly them, in the order they end. A worker
+    that dies fails the run it held (a replacement takes its place); leaving early stops them all."""
+    ctx = multiprocessing.get_context("spawn")
+    tasks, results = ctx.Queue(), ctx.Queue()
+    for k, t in enumerate(todo):
+        tasks.put((k, t))
+    procs: dict[int, multiprocessing.Process] = {}
+    holding: dict[int, int] = {}  # worker pid -> the task it flies
+    ended: set[int] = set()
+
+    def start() -> None:
+        tasks.put(None)  # its stop, after every task
+        p = ctx.Process(target=_worker, args=(doc, out, tasks, results), daemon=True)
+        p.start()
+        procs[p.pid] = p
+
+    for _ in range(min(workers, len(todo))):
+        start()
+    try:
+        while len(ended) < len(todo):
+            try:
+                kind, pid, k, rec = results.get(timeout=0.5)
+            except queue.Empty:
+                for pid, p in list(procs.items()):
+                    if p.is_alive():
+                        continue
+                    del procs[pid]
+                    if pid in holding:
+                        k = holding.pop(pid)
+                        ended.add(k)
+                        yield _failure(todo[k], f"its worker died (exit code {p.exitcode})")
+                        start()
+                if not procs:  # every worker gone and tasks unaccounted for: taken by one that died at once
+                    for k in sorted(set(range(len(todo))) - ended):
+                        ended.add(k)
+                        yield _failure(todo[k], "lost by a worker that died")
+                continue
+            if kind == "start":
+                holding[pid] = k
+            else:
+                holding.pop(pid, None)
+                ended.add(k)
+                yield rec
+    finally:
+        for p in procs.values():
+            p.terminate()
+        for p in procs.values():
+            p.join(timeout=10)
+
+
+def _worker(doc: dict, out: str, tasks, results) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent decides
-
-
-def _fly_star(args: tuple) -> dict:
-    return fly(*args)
+    while (item := tasks.get()) is not None:
+        k, task = item
+        results.put(("start", os.getpid(), k, None))
+        results.put(("done", os.getpid(), k, fly(doc, task, out)))
 
 
 class StudyProgress:
@@ -311,9 +427,9 @@ class StudyProgress:
         left = self.total - self.start
         self.bar((done - self.start) / left if left else 1.0, f"{done}/{self.total} runs")
 
-    def done(self, text: str) -> None:
+    def done(self, text: str, stopped: bool = False) -> None:
         if self.bar is not None:
-            self.bar.done(text)
+            self.bar.done(text, "stopped" if stopped else "done")
 
 
 # --- judging ---------------------------------------------------------------------------------
@@ -329,7 +445,7 @@ def verdicts(study: Study, records: list[dict]) -> list[dict]:
         first, second = scn.variants[0], scn.variants[-1]
         for profile in study.profiles:
             counts = dict.fromkeys(claims.VERDICTS, 0)
-            evidence = []
+            evidence, collided = [], [0, 0]
             for seed in range(study.seeds):
                 a = by.get((scn.name, first.controller, first.contingency, profile, seed))
                 b = by.get((scn.name, second.controller, second.contingency, profile, seed))
@@ -337,9 +453,12 @@ def verdicts(study: Study, records: list[dict]) -> list[dict]:
                     continue
                 counts[claims.verdict(scn.claim, a, b)[0]] += 1
                 evidence.append(claims.evidence(scn.claim, a, b))
+                collided[0] += bool(a["collided"])
+                collided[1] += bool(b["collided"])
             out.append({"scenario": scn.name, "claim": scn.claim, "profile": profile,
                         "supported": counts[claims.SUPPORTED], "partly": counts[claims.PARTLY],
                         "not_supported": counts[claims.NOT_SUPPORTED], "n": sum(counts.values()),
+                        "collided_first": collided[0], "collided_second": collided[1],
                         "evidence": {k: _spread([e[k] for e in evidence]) for k, _ in claims.EVIDENCE[scn.claim]}})
     return out
 
@@ -356,32 +475,60 @@ def _score(v: dict) -> float:
 
 
 def depends(study: Study, rows: list[dict]) -> str:
-    """What one claim's verdict (its rows, one per profile) depends on, in a sentence."""
+    """What one claim's verdict (its rows, one per profile) depends on, in a sentence: the readings
+    its best profiles share (and how it fares with and without them), the axes that change no
+    verdict, and where a run collided."""
     rows = [r for r in rows if r["n"]]
     if not rows:
         return "no runs yet"
-    total = sum(r["n"] for r in rows)
-    score = sum(_score(r) * r["n"] for r in rows) / total
-    if all(r["supported"] == r["n"] for r in rows):
-        return "holds in every profile and seed"
-    if all(r["not_supported"] == r["n"] for r in rows):
-        return "holds in no profile and no seed"
     profiles = study.profiles
-    parts = []
-    for axis, values in study.axes.items():
-        means = []
-        for v in values:
-            sel = [r for r in rows if profiles[r["profile"]][axis] == v]
-            n = sum(r["n"] for r in sel)
-            means.append((v, sum(_score(r) * r["n"] for r in sel) / n if n else math.nan))
-        known = [s for _, s in means if not math.isnan(s)]
-        if known and max(known) - min(known) >= 0.5:
-            parts.append(f"`{axis}` (support " + ", ".join(f"{_pct(s)} with {_text(v)}" for v, s in means) + ")")
-    if parts:
-        return "depends on " + " and ".join(parts)
-    if all(r["supported"] in (0, r["n"]) and r["partly"] in (0, r["n"]) for r in rows):
-        return f"support {_pct(score)} overall; no one axis decides it"
-    return f"support {_pct(score)} overall; it moves with the seed more than with any one axis"
+    if all(r["supported"] == r["n"] for r in rows):
+        text = "holds in every profile and seed"
+    elif all(r["not_supported"] == r["n"] for r in rows):
+        text = "holds in no profile and no seed"
+    else:
+        best = max(_score(r) for r in rows)
+        top = [r for r in rows if _score(r) >= best - 0.125]
+        shared = {a: profiles[top[0]["profile"]][a] for a in study.axes
+                  if len({profiles[r["profile"]][a] for r in top}) == 1}
+        inside = [r for r in rows if all(profiles[r["profile"]][a] == v for a, v in shared.items())]
+        outside = [r for r in rows if r not in inside]
+        if shared and outside:
+            readings = ", ".join(f"{a}={value_text(v)}" for a, v in shared.items())
+            text = f"best with {readings} ({_support(inside)}); elsewhere {_support(outside)}"
+        else:
+            text = f"{_support(rows)}; no one reading decides it"
+    same = [a for a in study.axes if _changes_nothing(study, rows, a)]
+    if same and "every" not in text and " no profile" not in text:
+        text += f"; {' and '.join(f'`{a}`' for a in same)} change{'s' if len(same) == 1 else ''} no verdict"
+    crashed = [r for r in rows if r["collided_second"] or r["collided_first"]]
+    if crashed:
+        runs = sum(r["collided_second"] + r["collided_first"] for r in crashed)
+        shared = {a: profiles[crashed[0]["profile"]][a] for a in study.axes
+                  if len({profiles[r["profile"]][a] for r in crashed}) == 1}
+        readings = ", ".join(f"{a}={value_text(v)}" for a, v in shared.items())
+        every = [r for r in rows if all(profiles[r["profile"]][a] == v for a, v in shared.items())]
+        where = (f"in profile {crashed[0]['profile']}" if len(crashed) == 1 else
+                 f"in every profile with {readings}" if shared and len(every) == len(crashed) else
+                 f"in {len(crashed)} profiles, all with {readings}" if shared else f"in {len(crashed)} profiles")
+        text += f"; {runs} runs collided, {where}"
+    return text
+
+
+def _changes_nothing(study: Study, rows: list[dict], axis: str) -> bool:
+    """Whether profiles that differ in ``axis`` alone always have the same verdict counts."""
+    profiles = study.profiles
+    groups: dict[tuple, list] = {}
+    for r in rows:
+        rest = tuple(v for a, v in profiles[r["profile"]].items() if a != axis)
+        groups.setdefault(rest, []).append((r["supported"], r["partly"], r["not_supported"]))
+    return any(len(g) > 1 for g in groups.values()) and all(len(set(g)) == 1 for g in groups.values())
+
+
+def _support(rows: list[dict]) -> str:
+    n = sum(r["n"] for r in rows)
+    s, p = sum(r["supported"] for r in rows), sum(r["partly"] for r in rows)
+    return f"supported in {s} of {n}" + (f", partly in {p}" if p else "")
 
 
 # --- reporting -------------------------------------------------------------------------------
@@ -415,7 +562,7 @@ def report(study: Study, records: list[dict], rows: list[dict], elapsed_s: float
         f"controllers each compares x "
         f"{len(profiles)} profiles x {study.seeds} seeds (seed 0 without noise, the others with "
         f"{study.noise[0] * 1e3:g} mm / {study.noise[1] * 1e3:g} mm/s of measurement noise), "
-        f"{_duration(elapsed_s)} of flying on {workers} worker{'s' if workers != 1 else ''}. Made by:",
+        f"{duration_text(elapsed_s)} of flying on {workers} worker{'s' if workers != 1 else ''}. Made by:",
         "",
         f"    {command}",
         "",
@@ -428,7 +575,7 @@ def report(study: Study, records: list[dict], rows: list[dict], elapsed_s: float
         "|---|" + "---|" * len(axes),
     ]
     for name, setting in profiles.items():
-        lines.append(f"| {name} | " + " | ".join(_text(setting[a]) for a in axes) + " |")
+        lines.append(f"| {name} | " + " | ".join(value_text(setting[a]) for a in axes) + " |")
     lines += ["", "`paper`: the paper's formulation as literally as we read it; `ours`: the base configuration "
               "(configs/cmpc.toml unless --config/--set said otherwise). Why each is an axis:", ""]
     lines += [f"* `{a}`: {AXIS_WHY.get(a, 'given with --axis')}." for a in axes]
@@ -449,14 +596,17 @@ def report(study: Study, records: list[dict], rows: list[dict], elapsed_s: float
         lines += ["", f"## {scn.title} ({scn.paper}: `{scn.name}`)", "",
                   f"Claim: {claims.CLAIM_TEXT[scn.claim]}. First {scn.variants[0].label}, then "
                   f"{scn.variants[-1].label}. **{depends(study, mine)}.**", "",
-                  "| profile | supported | partly | not supported | " + " | ".join(h for _, h in ev) + " |",
-                  "|---|---|---|---|" + "---|" * len(ev)]
+                  "| profile | supported | partly | not supported | collided (first, second) | "
+                  + " | ".join(h for _, h in ev) + " |",
+                  "|---|---|---|---|---|" + "---|" * len(ev)]
         for r in mine:
-            cells = [_spread_text(r["evidence"][k]) for k, _ in ev]
+            cells = [_spread_text(r["evidence"][k], "_diff_" in k) for k, _ in ev]
             lines.append(f"| {r['profile']} | {r['supported']} of {r['n']} | {r['partly']} of {r['n']} | "
-                         f"{r['not_supported']} of {r['n']} | " + " | ".join(cells) + " |")
+                         f"{r['not_supported']} of {r['n']} | {r['collided_first']}, {r['collided_second']} | "
+                         + " | ".join(cells) + " |")
         lines.append("")
-        lines.append("Spreads: median [min, max] over the seeds.")
+        lines.append("Spreads: median [min, max] over the seeds; \"never\": a run that did not reach its goal "
+                     "within the scenario's time, so the difference has no value.")
         for profile in FIGURE_PROFILES:
             if (scn.name, profile) in figures:
                 lines += ["", f"![{scn.name}, {profile}]({figures[scn.name, profile]})", "",
@@ -524,28 +674,36 @@ def _counts(rows: list[dict], profile: str | None = None) -> str:
     return f"{s} of {n}" + (f" (partly {p})" if p else "")
 
 
-def _spread_text(s: dict) -> str:
+def _spread_text(s: dict, signed: bool) -> str:
     if s["median"] is None:
-        return "never" if s["undefined"] else "-"
-    text = f"{s['median']:+.3f} [{s['min']:+.3f}, {s['max']:+.3f}]"
-    return text + (f"; {s['undefined']} never" if s["undefined"] else "")
+        return f"never ({s['undefined']} of {s['undefined']})" if s["undefined"] else "-"
+    f = "{:+.3f}" if signed else "{:.3f}"
+    text = f"{f.format(s['median'])} [{f.format(s['min'])}, {f.format(s['max'])}]"
+    return text + (f"; never in {s['undefined']} of {s['n'] + s['undefined']}" if s["undefined"] else "")
 
 
-def _pct(score: float) -> str:
-    return "-" if math.isnan(score) else f"{score * 100:.0f} %"
 
-
-def _text(v) -> str:
+def value_text(v) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
-def _duration(s: float) -> str:
-    s = int(round(s))
-    return f"{s // 3600} h {s % 3600 // 60} min" if s >= 3600 else f"{s // 60} min {s % 60} s" if s >= 60 else f"{s} s"
 
 
 def command_line(argv: list[str]) -> str:
     return "cmpc " + " ".join(shlex.quote(a) for a in argv)
+
+
+def scenario_names(text: str) -> list[str]:
+    """``--scenarios A,B``: names of configs/scenarios/ (a study re-reads its scenarios by name), each once."""
+    names = [n.strip() for n in text.split(",")]
+    if not all(names):
+        raise StudyError(f"--scenarios {text!r}: an empty name")
+    known = {p.stem for p in scenarios.available()}
+    for n in names:
+        if n not in known:
+            raise StudyError(f"--scenarios: {n!r} is not a scenario of configs/scenarios/ (known: "
+                             f"{', '.join(sorted(known))}); a study flies those by name")
+    return list(dict.fromkeys(names))
 
 
 def study_from_options(names: list[str] | None, axes: list[str] | None, seeds: int | None,

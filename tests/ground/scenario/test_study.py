@@ -40,6 +40,20 @@ def test_set_and_axis_values_are_checked_as_the_file_is():
         study.parse_axes(["gamma=1.1", "gamma=1.2"], BASE)
 
 
+def test_profile_names_are_unique_and_scenarios_are_named_once():
+    close = Study(("headon",), {"safety_margin_m": (0.1000001, 0.1000002)}, 1, dataclasses.asdict(BASE))
+    assert len(close.profiles) == 2  # values that print alike get their exact names
+    paper_base = dataclasses.asdict(BASE.replace(study.PAPER_PROFILE))
+    alike = Study(("headon",), {"gamma": (1.1, 1.2)}, 1, paper_base)
+    assert len(alike.profiles) == 2 and "paper" not in alike.profiles  # both read the paper: neither is "the" one
+    assert study.scenario_names("headon, hold-line,headon") == ["headon", "hold-line"]
+    for bad, says in (("headon,", "an empty name"), ("/tmp/mine.toml", "not a scenario of configs/scenarios/")):
+        with pytest.raises(StudyError, match=says):
+            study.scenario_names(bad)
+    with pytest.raises(StudyError, match="list-valued key"):
+        study.parse_axes(["state_weights=1,2"], BASE)
+
+
 def test_profiles_are_every_combination_with_the_paper_and_ours_named():
     s = Study(("headon",), study.default_axes(BASE), 1, dataclasses.asdict(BASE))
     profiles = s.profiles
@@ -71,9 +85,17 @@ def test_verdicts_count_seeds_and_say_what_a_claim_depends_on():
     assert (rows["ours"]["not_supported"], rows["ours"]["n"]) == (3, 3)
     assert rows["fast"]["evidence"]["time_to_goal_diff_s"]["median"] == pytest.approx(-0.495)
     assert rows["ours"]["evidence"]["time_to_goal_diff_s"]["max"] == pytest.approx(0.52)
-    said = study.depends(s, list(rows.values()))
-    assert said.startswith("depends on `solver`") and "100 % with fast" in said and "0 % with exact" in said
+    assert study.depends(s, list(rows.values())) == \
+        "best with solver=fast (supported in 2 of 2); elsewhere supported in 0 of 3"
     assert study.depends(s, [rows["ours"]]) == "holds in no profile and no seed"
+    two = Study(("headon",), {"solver": ("fast", "exact"), "gamma": (1.1, 1.2)}, 1, dataclasses.asdict(BASE))
+    row = {"scenario": "headon", "claim": "less-perturbed", "n": 1, "collided_first": 0, "collided_second": 0}
+    verdict_of = {"fast-1.1": (1, 0, 0), "fast-1.2": (0, 0, 1), "ours": (1, 0, 0), "exact-1.2": (0, 0, 1)}
+    rows2 = [row | {"profile": p, "supported": a, "partly": b, "not_supported": c}
+             for p, (a, b, c) in verdict_of.items()]
+    rows2[1]["collided_second"] = 1
+    assert study.depends(two, rows2) == ("best with gamma=1.1 (supported in 2 of 2); elsewhere supported in 0 of 2; "
+                                         "`solver` changes no verdict; 1 runs collided, in profile fast-1.2")
 
 
 def test_a_study_section_replaces_only_its_own_part_of_a_readme(tmp_path):
@@ -93,8 +115,16 @@ def test_an_output_directory_holds_one_study(tmp_path):
     with pytest.raises(StudyError, match="already holds a study"):
         study.prepare(tmp_path / "a", s, resume=False)
     assert study.prepare(tmp_path / "a", None, resume=True) == (s, "cmpc scenario study")
-    with pytest.raises(StudyError, match="holds another study"):
+    with pytest.raises(StudyError, match=r"holds another study \(its seeds differ\)"):
         study.prepare(tmp_path / "a", small_study(seeds=3), resume=True)
+    plan = json.loads((tmp_path / "a" / study.PLAN_FILE).read_text())
+    (tmp_path / "a" / study.PLAN_FILE).write_text(json.dumps(plan | {"inputs": plan["inputs"] | {"vehicle.toml": "0"}}))
+    with pytest.raises(StudyError, match="vehicle.toml changed since the study"):
+        study.prepare(tmp_path / "a", None, resume=True)
+    (tmp_path / "a" / study.PLAN_FILE).write_text(json.dumps(plan | {"base": plan["base"] | {"gamma": "x"}}))
+    with pytest.raises(StudyError, match="not a study plan"):
+        study.prepare(tmp_path / "a", None, resume=True)
+    (tmp_path / "a" / study.PLAN_FILE).write_text(json.dumps(plan))
     with pytest.raises(StudyError, match="holds no study"):
         study.prepare(tmp_path / "b", None, resume=True)
     runs = tmp_path / "a" / study.RUNS_FILE
@@ -102,6 +132,28 @@ def test_an_output_directory_holds_one_study(tmp_path):
             "seed": 0, "metrics": {}}
     runs.write_text(json.dumps(good) + "\n" + json.dumps(good)[:40])  # killed while writing the second
     assert study.read_runs(runs) == [good]
+    runs.write_bytes(runs.read_bytes() + b"\n\xff\xfe\n" + json.dumps(good | {"metrics": None}).encode() + b"\n")
+    assert study.read_runs(runs) == [good]  # not UTF-8, or no metrics: not a record
+
+
+def test_a_resumed_study_appends_after_a_line_cut_short(tmp_path, monkeypatch):
+    s = small_study(seeds=1, axes={"solver": ("fast",)})
+    study.prepare(tmp_path, s, resume=False)
+    first = {"scenario": "headon", "controller": "mpc", "contingency": "constant-velocity", "profile": "fast",
+             "seed": 0, "metrics": {"x": 1}}
+    (tmp_path / study.RUNS_FILE).write_text(json.dumps(first) + "\n" + json.dumps(first)[:30])
+    flown = []
+
+    def fake_fly(doc, task, out):  # the code around the flying: what is kept, appended and resumed
+        flown.append(task)
+        return {"scenario": task.scenario, "controller": task.controller, "contingency": task.contingency,
+                "profile": task.profile, "seed": task.seed, "metrics": {"x": 2}}
+
+    monkeypatch.setattr(study, "fly", fake_fly)
+    outcome = study.run(s, tmp_path, workers=1)
+    assert [t.controller for t in flown] == ["cmpc"]  # the MPC's run is there already
+    assert study.read_runs(tmp_path / study.RUNS_FILE) == outcome.records  # the new record on a line of its own
+    assert [r["metrics"]["x"] for r in outcome.records] == [1, 2]
 
 
 def _records(out):
@@ -159,3 +211,23 @@ def test_a_study_resumes_after_ctrl_c_and_gives_the_same_records_with_one_worker
 
     r = subprocess.run([*CMPC, *args, "--out", str(b)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "already holds a study" in r.stderr  # nothing of it overwritten
+
+
+@pytest.mark.integration
+def test_scenario_run_flies_the_configuration_of_config_and_set(tmp_path):
+    own = tmp_path / "mine.toml"
+    own.write_text(BASE.replace({"gamma": 1.2}).to_toml())
+    r = subprocess.run([*CMPC, "scenario", "run", "headon", "--config", str(own), "--set", "gamma_time=steps",
+                        "--set", "obstacles.safety_margin_m=0", "--out", str(tmp_path / "run")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    flown = load_cmpc_config(tmp_path / "run" / "cmpc.toml")
+    assert (flown.gamma, flown.gamma_time, flown.safety_margin_m) == (1.2, "steps", 0.0)
+    assert flown == BASE.replace({"gamma": 1.2, "gamma_time": "steps", "safety_margin_m": 0.0})
+    for bad, says in ((["--set", "gamma=7"], "--set: [obstacles] gamma: must be within [1.0, 2.0]"),
+                      (["--set", "gama=1.1"], "--set gama: unknown key"),
+                      (["--config", str(tmp_path / "none.toml")], "none.toml: no such file")):
+        r = subprocess.run([*CMPC, "scenario", "paper", *bad, "--out", str(tmp_path / "bad")], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 2 and says in r.stderr, r.stderr
+        assert not (tmp_path / "bad").exists()  # refused before anything flew
