@@ -154,6 +154,13 @@ def _monitor_args(p) -> None:
     p.set_defaults(func=monitor.main)
 
 
+def _campaign_args(p) -> None:
+    from ground.campaign import cli as campaign_cli
+
+    campaign_cli.add_arguments(p)
+    p.set_defaults(func=campaign_cli.main)
+
+
 def _scenario_args(p) -> None:
     from ground.scenario import cli as scenario_cli
 
@@ -206,6 +213,10 @@ COMMANDS = {
     "scenario": ("the paper's experiments: list, run one, or run them all into a report",
                  "Scripted encounters from configs/scenarios/ (the paper's section IV), flown in lockstep faster "
                  "than real time (--mode fast) or over the real processes (--mode sitl).", _scenario_args),
+    "campaign": ("encounter Monte Carlo: NMAC and LoWC rates and risk ratios over sampled encounters",
+                 "Sample encounters from a parametric small-UAS encounter model (configs/encounters.toml), fly each "
+                 "with no avoidance, the MPC and the CMPC in lockstep (on a process pool or a Ray cluster), and "
+                 "report P(NMAC), P(LoWC) and risk ratios with 95 % intervals.", _campaign_args),
     "model": ("print the controller's model, weights and bounds",
               "The controller's linear model x+ = A x + B u + c at dt, with names, cost weights, bounds, tau, "
               "gamma, r0 and how x_ref/u_ref are formed.", _model_args),

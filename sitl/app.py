@@ -9,6 +9,7 @@ everything the vehicle reports (``time_boot_ms``) and every timeout the autopilo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import select
@@ -18,10 +19,11 @@ from collections import Counter
 from dataclasses import dataclass
 
 from sitl.autopilot import Autopilot
-from sitl.config import ConfigError, FieldOrigin, load_field_origin, load_vehicle_config, parse_origin
+from sitl.config import ConfigError, FieldOrigin, Wind, load_field_origin, load_vehicle_config, parse_origin
 from sitl.mavlink_endpoint import GCS_RATES_HZ, OFFBOARD_RATES_HZ, MavlinkEndpoint
 from sitl.mavlink_link import Link, read_signing_key
 from sitl.vehicle import Vehicle
+from sitl.wind import INTENSITY_W20_M_S
 
 log = logging.getLogger("cmpc.sitl")
 
@@ -44,6 +46,7 @@ class SitlOptions:
     gcs_port: int = 14550
     signing_key_file: str | None = None
     duration_s: float | None = None
+    wind: Wind | None = None  # replaces the vehicle file's [wind]
 
     @property
     def system_id(self) -> int:
@@ -56,6 +59,8 @@ class Sitl:
     def __init__(self, opts: SitlOptions):
         self.opts = opts
         cfg = load_vehicle_config(opts.vehicle_file)
+        if opts.wind is not None:
+            cfg = dataclasses.replace(cfg, wind=opts.wind)
         origin = opts.origin or load_field_origin()
         key = read_signing_key(opts.signing_key_file) if opts.signing_key_file else None
         i = opts.instance
@@ -160,6 +165,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MAVLink 2 signing key: 64 hex digits, or a passphrase (SHA-256, as MAVProxy); "
                         "unsigned commands and setpoints are then rejected")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds (default: run)")
+    p.add_argument("--wind", metavar="SPEED,FROM[,TURB]",
+                   help="wind: mean speed (m/s), the direction it blows from (deg, clockwise from north) and, "
+                        "optionally, Dryden turbulence: light, moderate, severe or its W20 in m/s (e.g. 3,270,light); "
+                        "the controller does not know it (default: the vehicle file's [wind], off)")
+    p.add_argument("--wind-seed", type=int, default=0, metavar="N", help="seed of the turbulence (default 0)")
 
 
 def options_from_args(args: argparse.Namespace) -> SitlOptions:
@@ -182,7 +192,25 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         speed=args.speed, origin=parse_origin(args.origin) if args.origin else None,
         offboard_bind_port=args.offboard_bind_port, offboard_remote_port=args.offboard_port,
         gcs_bind_port=args.gcs_bind_port, gcs_port=args.gcs_port, signing_key_file=args.signing_key,
-        duration_s=args.duration)
+        duration_s=args.duration, wind=parse_wind(args.wind, args.wind_seed) if args.wind else None)
+
+
+def parse_wind(text: str, seed: int = 0) -> Wind:
+    """``--wind SPEED,FROM[,TURB]`` (TURB: light | moderate | severe | W20 in m/s)."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        if len(parts) not in (2, 3):
+            raise ValueError
+        speed, from_deg = float(parts[0]), float(parts[1])
+        w20 = 0.0 if len(parts) == 2 else INTENSITY_W20_M_S.get(parts[2]) or float(parts[2])
+    except ValueError:
+        raise ConfigError(f"--wind: expected SPEED,FROM[,TURB] (m/s, deg, light|moderate|severe|W20 m/s), "
+                          f"got {text!r}") from None
+    if not 0.0 <= seed < 2**63:
+        raise ConfigError(f"--wind-seed must be an integer >= 0, got {seed}")
+    values = {"speed_m_s": speed, "direction_deg": from_deg, "turbulence_w20_m_s": w20, "seed": seed}
+    rules = {f.name: f.metadata["rule"] for f in dataclasses.fields(Wind)}
+    return Wind(**{k: rules[k].check(v, f"--wind: {k}", ConfigError) for k, v in values.items()})
 
 
 def parse_ned(text: str, option: str) -> tuple[float, float, float]:

@@ -70,6 +70,20 @@ class Noise:
 
 
 @dataclass(frozen=True)
+class Wind:
+    """The air the vehicle flies in: a mean wind and Dryden turbulence (sitl/wind.py); off by default."""
+
+    speed_m_s: float = field(default=0.0, metadata=_rule(number(0.0, 50.0)))
+    direction_deg: float = field(default=0.0, metadata=_rule(number(-360.0, 360.0)))  # where it blows from
+    turbulence_w20_m_s: float = field(default=0.0, metadata=_rule(number(0.0, 50.0)))  # 0: none
+    seed: int = field(default=0, metadata=_rule(integer(0)))
+
+    @property
+    def on(self) -> bool:
+        return self.speed_m_s > 0.0 or self.turbulence_w20_m_s > 0.0
+
+
+@dataclass(frozen=True)
 class VehicleConfig:
     """The whole vehicle configuration; derived quantities are properties, not stored twice."""
 
@@ -79,6 +93,7 @@ class VehicleConfig:
     noise: Noise
     px4: Mapping[str, float]
     source: str = "<defaults>"
+    wind: Wind = Wind()
 
     @property
     def weight_n(self) -> float:
@@ -147,10 +162,11 @@ def load_vehicle_config(path: str | Path | None = None) -> VehicleConfig:
     """
     path = Path(path) if path is not None else DEFAULT_VEHICLE_CONFIG
     doc = read_toml(path, ConfigError)
-    check_keys(doc, set(_SECTIONS) | {"px4"}, path, "", ConfigError, kind="section")
+    check_keys(doc, set(_SECTIONS) | {"px4"}, path, "", ConfigError, kind="section", optional=frozenset({"wind"}))
     sections = {name: _build(cls, doc[name], path, name) for name, cls in _SECTIONS.items()}
     px4 = _read_px4(doc["px4"], path)
-    return VehicleConfig(**sections, px4=types.MappingProxyType(px4), source=str(path))
+    wind = _build(Wind, doc["wind"], path, "wind") if "wind" in doc else Wind()
+    return VehicleConfig(**sections, px4=types.MappingProxyType(px4), source=str(path), wind=wind)
 
 
 def _build(cls: type, table: object, path: Path, section: str):

@@ -11,7 +11,8 @@ State ``x`` (length 17)::
 Rotors (PX4 "Quadrotor X"): 1 front right CCW, 2 rear left CCW, 3 front left CW, 4 rear right CW.
 Each rotor makes thrust ``k w^2`` along body -z and a reaction torque ``s (b w^2 + I_r dw/dt)``
 about body z, with ``s = +1`` for a CCW rotor (seen from above). Motors follow their command
-with a first-order lag. Translational drag is linear, ``-A v`` (Luukkonen 2011, eq. 12).
+with a first-order lag. Translational drag is linear in the airspeed, ``-A (v - wind)`` (Luukkonen
+2011, eq. 12; the wind is a parameter the caller updates, see :mod:`sitl.wind`).
 
 Pure: arrays in, arrays out; no clocks, no I/O. Compiled with numba.
 """
@@ -37,8 +38,8 @@ ROTOR_SPIN = np.array([1.0, 1.0, -1.0, -1.0])
 
 # Layout of the flat parameter vector the kernels take.
 (P_MASS, P_G, P_K, P_B, P_IXX, P_IYY, P_IZZ, P_IR, P_AX, P_AY, P_AZ, P_TAU_MOTOR, P_W_MIN, P_W_MAX,
- P_GROUND, P_LEVER) = range(16)
-PARAM_SIZE = 16
+ P_GROUND, P_LEVER, P_WIND_N, P_WIND_E, P_WIND_D) = range(19)
+PARAM_SIZE = 19
 
 
 def param_vector(cfg: VehicleConfig) -> np.ndarray:
@@ -94,9 +95,9 @@ def derivative(x, w_cmd, p):
     dx[POS:POS + 3] = v
     bz = quat.dcm_z(q)
     m = p[P_MASS]
-    dx[VEL] = -bz[0] * thrust / m - p[P_AX] * v[0] / m
-    dx[VEL + 1] = -bz[1] * thrust / m - p[P_AY] * v[1] / m
-    dx[VEL + 2] = -bz[2] * thrust / m - p[P_AZ] * v[2] / m + p[P_G]
+    dx[VEL] = -bz[0] * thrust / m - p[P_AX] * (v[0] - p[P_WIND_N]) / m
+    dx[VEL + 1] = -bz[1] * thrust / m - p[P_AY] * (v[1] - p[P_WIND_E]) / m
+    dx[VEL + 2] = -bz[2] * thrust / m - p[P_AZ] * (v[2] - p[P_WIND_D]) / m + p[P_G]
 
     # Quaternion kinematics: q_dot = 0.5 q * (0, omega)
     dx[QUAT:QUAT + 4] = 0.5 * quat.mul(q, np.array([0.0, om[0], om[1], om[2]]))

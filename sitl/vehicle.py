@@ -24,8 +24,10 @@ from sitl.dynamics import POS, QUAT, RATE, ROTOR, VEL
 from sitl.inner_loop import run
 from sitl.params import PARAMS
 from sitl.position_control import PositionControl
+from sitl.wind import Wind
 
 POSITION_CONTROL_DIVIDER = 4  # hold controller at physics_rate / 4 (100 Hz at 400 Hz physics)
+WIND_DIVIDER = 8              # the wind changes at physics_rate / 8 (50 Hz): turbulence is far slower
 QUAT_NORM_TOLERANCE = 1e-2
 
 
@@ -98,6 +100,7 @@ class Vehicle:
         if not airborne:
             spawn[2] = ground
         self._x = dynamics.initial_state(spawn, yaw_rad, hover_w if airborne else 0.0)
+        self._wind = Wind(cfg.wind, ground - spawn[2], cfg.physics_dt_s * WIND_DIVIDER) if cfg.wind.on else None
         self.landed = not airborne
         self.armed = airborne
         # Active command. "position" runs the hold controller, "attitude"/"rates" the inner loop only.
@@ -168,18 +171,23 @@ class Vehicle:
     def step(self, n: int = 1) -> None:
         """Advance the simulation by ``n`` physics steps (1 / physics_rate_hz each)."""
         dt = self.cfg.physics_dt_s
-        if self._mode != "position":
-            self._advance(n, dt, self._q_sp, self._mode == "attitude", self._thrust)
-            return
+        position = self._mode == "position"
         done = 0
         while done < n:
-            # The hold controller runs on its own fixed period, aligned to the clock.
-            chunk = min(n - done, POSITION_CONTROL_DIVIDER - self.clock.steps % POSITION_CONTROL_DIVIDER)
-            if self.clock.steps % POSITION_CONTROL_DIVIDER == 0:
-                self._q_sp, self._thrust = self._pos_ctl.update(
-                    self._x[POS:POS + 3], self._x[VEL:VEL + 3], self._pos_sp, self._vel_sp,
-                    self._yaw_sp, dt * POSITION_CONTROL_DIVIDER)
-            self._advance(chunk, dt, self._q_sp, True, self._thrust)
+            # The hold controller and the wind change on their own fixed periods, aligned to the
+            # clock, so the flight is the same however the steps are asked for.
+            steps, chunk = self.clock.steps, n - done
+            if position:
+                chunk = min(chunk, POSITION_CONTROL_DIVIDER - steps % POSITION_CONTROL_DIVIDER)
+                if steps % POSITION_CONTROL_DIVIDER == 0:
+                    self._q_sp, self._thrust = self._pos_ctl.update(
+                        self._x[POS:POS + 3], self._x[VEL:VEL + 3], self._pos_sp, self._vel_sp,
+                        self._yaw_sp, dt * POSITION_CONTROL_DIVIDER)
+            if self._wind is not None:
+                chunk = min(chunk, WIND_DIVIDER - steps % WIND_DIVIDER)
+                if steps % WIND_DIVIDER == 0:
+                    self._p[dynamics.P_WIND_N:dynamics.P_WIND_D + 1] = self._wind.step()
+            self._advance(chunk, dt, self._q_sp, position or self._mode == "attitude", self._thrust)
             done += chunk
 
     def _advance(self, n: int, dt: float, q_sp, use_attitude: bool, thrust: float) -> None:
@@ -196,6 +204,11 @@ class Vehicle:
     @property
     def velocity(self) -> np.ndarray:
         return self._x[VEL:VEL + 3].copy()
+
+    @property
+    def wind(self) -> np.ndarray:
+        """The air's velocity (NED) at the vehicle now."""
+        return self._p[dynamics.P_WIND_N:dynamics.P_WIND_D + 1].copy()
 
     @property
     def attitude(self) -> np.ndarray:

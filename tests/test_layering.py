@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("sitl", "fc", "ground", "configschema")
 IO = {"socket", "select", "selectors", "subprocess", "zenoh", "mavsdk", "aiohttp", "http", "urllib"}
 PURE = ("configschema", "fc/cmpc", "fc/core.py", "fc/frames.py", "fc/wire.py", "fc/tracks.py", "sitl/dynamics.py",
-        "sitl/vehicle.py", "sitl/autopilot.py", "ground/traffic/spec.py", "ground/traffic/sim.py",
+        "sitl/vehicle.py", "sitl/wind.py", "sitl/autopilot.py", "ground/traffic/spec.py", "ground/traffic/sim.py",
         "ground/traffic/intruders.py", "ground/scenario/spec.py", "ground/scenario/lockstep.py",
         "ground/scenario/metrics.py", "ground/scenario/claims.py")
 

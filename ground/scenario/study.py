@@ -20,11 +20,8 @@ import itertools
 import json
 import logging
 import math
-import multiprocessing
 import os
-import queue
 import shlex
-import signal
 import statistics
 import traceback
 from dataclasses import dataclass
@@ -32,6 +29,7 @@ from pathlib import Path
 
 from fc.cmpc.config import CmpcConfig, ConfigError, parse_overrides
 from fc.frames import DEFAULT_FIELD_CONFIG
+from ground import pool
 from ground.progress import Progress, duration_text
 from ground.scenario import claims
 from ground.scenario import spec as scenarios
@@ -341,75 +339,17 @@ def run(study: Study, out: Path, workers: int = 1, progress=None) -> Outcome:
                 progress.step(len(done) + len(outcome.failures))
 
         try:
-            if workers <= 1 or len(todo) <= 1:
-                for t in todo:
-                    keep(fly(doc, t, str(out)))
-            else:
-                for rec in _pool(doc, todo, str(out), workers):
-                    keep(rec)
+            for k, rec in pool.imap(_fly_item, [(doc, t, str(out)) for t in todo], workers):
+                keep(_failure(todo[k], f"its worker died (exit code {rec.exitcode})")
+                     if isinstance(rec, pool.WorkerDied) else rec)
         except KeyboardInterrupt as e:
             outcome.stopped = "terminated" if isinstance(e, Terminated) else "interrupted"
     outcome.records = sorted(done.values(), key=lambda r: index[_record_task(r).key])
     return outcome
 
 
-def _pool(doc: dict, todo: list[Task], out: str, workers: int):
-    """The records of ``todo`` as ``workers`` processes fly them, in the order they end. A worker
-    that dies fails the run it held (a replacement takes its place); leaving early stops them all."""
-    ctx = multiprocessing.get_context("spawn")
-    tasks, results = ctx.Queue(), ctx.Queue()
-    for k, t in enumerate(todo):
-        tasks.put((k, t))
-    procs: dict[int, multiprocessing.Process] = {}
-    holding: dict[int, int] = {}  # worker pid -> the task it flies
-    ended: set[int] = set()
-
-    def start() -> None:
-        tasks.put(None)  # its stop, after every task
-        p = ctx.Process(target=_worker, args=(doc, out, tasks, results), daemon=True)
-        p.start()
-        procs[p.pid] = p
-
-    for _ in range(min(workers, len(todo))):
-        start()
-    try:
-        while len(ended) < len(todo):
-            try:
-                kind, pid, k, rec = results.get(timeout=0.5)
-            except queue.Empty:
-                for pid, p in list(procs.items()):
-                    if p.is_alive():
-                        continue
-                    del procs[pid]
-                    if pid in holding:
-                        k = holding.pop(pid)
-                        ended.add(k)
-                        yield _failure(todo[k], f"its worker died (exit code {p.exitcode})")
-                        start()
-                if not procs:  # every worker gone and tasks unaccounted for: taken by one that died at once
-                    for k in sorted(set(range(len(todo))) - ended):
-                        ended.add(k)
-                        yield _failure(todo[k], "lost by a worker that died")
-                continue
-            if kind == "start":
-                holding[pid] = k
-            else:
-                holding.pop(pid, None)
-                ended.add(k)
-                yield rec
-    finally:
-        for p in procs.values():
-            p.terminate()
-        for p in procs.values():
-            p.join(timeout=10)
-
-
-def _worker(doc: dict, out: str, tasks, results) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent decides
-    while (item := tasks.get()) is not None:
-        k, task = item
-        results.put(("start", os.getpid(), k, None))
-        results.put(("done", os.getpid(), k, fly(doc, task, out)))
+def _fly_item(item: tuple) -> dict:
+    return fly(*item)
 
 
 class StudyProgress:

@@ -1,0 +1,199 @@
+"""`cmpc campaign run | report | records | replay`: encounter Monte Carlo with risk ratios."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from ground.campaign import run as campaign
+from ground.campaign.model import load_model, sample
+from ground.campaign.run import CONTROLLERS, CampaignError
+from ground.progress import Progress
+from ground.signals import Terminated, unwind_on_sigterm
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    r = sub.add_parser(
+        "run", help="fly N sampled encounters with each controller",
+        description="Sample encounters 0..N-1 from the encounter model (configs/encounters.toml) with the seed and "
+                    "fly each with every controller (the same encounter for each: paired), in lockstep, on a local "
+                    "process pool or a Ray cluster. Each record is appended to DIR/runs.jsonl as it ends; Ctrl-C "
+                    "or SIGTERM keeps what finished and --resume flies only what is missing. Then writes the report.")
+    r.add_argument("--encounters", type=int, metavar="N", help="how many encounters (default 100)")
+    r.add_argument("--seed", type=int, metavar="S", help="the campaign's seed (default 0)")
+    r.add_argument("--controllers", metavar="LIST", help=f"comma-separated, of {','.join(CONTROLLERS)} (default all)")
+    r.add_argument("--contingency", metavar="NAME",
+                   help="the intruder hypothesis of mpc and of cmpc's contingency horizon (default constant-velocity)")
+    r.add_argument("--model", metavar="FILE", help="encounter model (default configs/encounters.toml)")
+    r.add_argument("--config", metavar="FILE", help="controller TOML (default configs/cmpc.toml)")
+    r.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override one key of the controller TOML (repeatable)")
+    where = r.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, metavar="W", help="local worker processes (default: one a core)")
+    where.add_argument("--ray", metavar="auto|local|ADDRESS",
+                       help="run on Ray: auto joins the cluster of this machine (or starts one), local starts one "
+                            "here, ADDRESS (host:port of a head node) submits to it; pip install '.[cluster]'")
+    r.add_argument("--batch", type=int, default=8, metavar="K", help="runs per Ray task (default 8)")
+    r.add_argument("--out", metavar="DIR", required=True, help="output directory")
+    r.add_argument("--resume", action="store_true", help="continue the campaign in --out")
+    rep = sub.add_parser("report", help="summary.json, report.md and miss_cdf.png of a campaign",
+                         description="Per controller P(NMAC) and P(LoWC) with 95 % Wilson intervals, risk ratios "
+                                     "with paired-bootstrap 95 % intervals, the NMACs per bin of each sampled "
+                                     "parameter, the closest encounters and the throughput.")
+    rep.add_argument("dir", metavar="DIR")
+    rec = sub.add_parser("records", help="print a campaign's records as JSON lines")
+    rec.add_argument("dir", metavar="DIR")
+    rp = sub.add_parser("replay", help="fly one encounter of a campaign again, with its figure",
+                        description="Fly encounter INDEX of the campaign in DIR with each of its controllers, compare "
+                                    "with the recorded runs and write trajectories and a figure.")
+    rp.add_argument("dir", metavar="DIR")
+    rp.add_argument("index", type=int, metavar="INDEX")
+    rp.add_argument("--out", metavar="DIR", help="where to write (default DIR/replay-INDEX)")
+
+
+def main(args: argparse.Namespace) -> int:
+    unwind_on_sigterm()
+    if args.action == "run":
+        return _run(args)
+    out = Path(args.dir)
+    held = campaign.prepare(out, None, resume=True)
+    records = campaign.read_runs(out / campaign.RUNS_FILE)
+    order = {t: k for k, t in enumerate(held.tasks())}
+    records = sorted((r for r in records if campaign.key(r) in order), key=lambda r: order[campaign.key(r)])
+    if args.action == "records":
+        for r in records:
+            sys.stdout.write(json.dumps(r) + "\n")
+        return 0
+    if args.action == "report":
+        from ground.campaign import report
+
+        path = report.write(out, records, held.controllers, held.to_json(), _elapsed(out), _command(out))
+        print(f"report: {path} (summary.json, miss_cdf.png)")
+        return 0
+    return _replay(out, held, records, args.index, Path(args.out) if args.out else out / f"replay-{args.index}")
+
+
+def _run(args: argparse.Namespace) -> int:
+    from fc.cmpc.config import load_cmpc_config, parse_overrides
+
+    out = Path(args.out)
+    workers = args.workers if args.workers is not None else os.cpu_count() or 1
+    if not 1 <= workers <= 256:
+        raise CampaignError(f"--workers must be within [1, 256], got {workers}")
+    if not 1 <= args.batch <= 10_000:
+        raise CampaignError(f"--batch must be within [1, 10000], got {args.batch}")
+    given = any(v is not None for v in (args.encounters, args.seed, args.controllers, args.contingency, args.model,
+                                        args.config)) or args.overrides
+    defined = None
+    if given or not args.resume:
+        cfg = load_cmpc_config(args.config)
+        if args.overrides:
+            cfg = cfg.replace(parse_overrides(args.overrides), "--set")
+        controllers = tuple(c.strip() for c in args.controllers.split(",")) if args.controllers else CONTROLLERS
+        defined = campaign.new_campaign(args.model, 0 if args.seed is None else args.seed,
+                                        100 if args.encounters is None else args.encounters, controllers,
+                                        args.contingency or "constant-velocity", cfg)
+    held = campaign.prepare(out, defined, args.resume)
+    if not args.resume:
+        (out / "command.txt").write_text(_command_line(args) + "\n")
+    bar = _Bar()
+    t0 = time.monotonic()
+    before = _elapsed(out) or 0.0
+    outcome = campaign.run(held, out, workers, args.ray, bar, args.batch)
+    elapsed = before + time.monotonic() - t0
+    (out / "elapsed.json").write_text(json.dumps({"elapsed_s": elapsed}) + "\n")
+    total = len(held.tasks())
+    bar.done(f"{len(outcome.records)} of {total} runs", outcome.stopped)
+    from ground.campaign import report
+
+    path = report.write(out, outcome.records, held.controllers, held.to_json(), elapsed, _command(out))
+    print(f"report: {path} (summary.json, runs.jsonl, miss_cdf.png)")
+    if outcome.failures:
+        print(f"{len(outcome.failures)} runs failed (tracebacks: {out / campaign.FAILURES_FILE}); --resume flies "
+              "them again", file=sys.stderr)
+    if outcome.stopped:
+        print(f"{outcome.stopped}: {len(outcome.records)} of {total} runs kept; `cmpc campaign run --resume --out "
+              f"{out}` continues", file=sys.stderr)
+        if outcome.stopped == "terminated":
+            raise Terminated
+        return 130
+    return 1 if outcome.failures else 0
+
+
+def _replay(out: Path, held, records: list[dict], index: int, dest: Path) -> int:
+    from ground.scenario import figures
+
+    if not 0 <= index < held.encounters:
+        raise CampaignError(f"INDEX must be within [0, {held.encounters - 1}], got {index}")
+    dest.mkdir(parents=True, exist_ok=True)
+    recorded = {r["controller"]: r for r in records if r["encounter"] == index}
+    trajs = []
+    for controller in held.controllers:
+        rec, traj = campaign.replay(held, index, controller)
+        traj.write_csv(dest / f"{controller}.csv")
+        trajs.append((f"{controller}: min sep {rec['min_separation_m']:.3f} m"
+                      + (" NMAC" if rec["nmac"] else ""), traj))
+        same = recorded.get(controller)
+        agree = "not recorded" if same is None else "same as recorded" if all(
+            same[k] == rec[k] for k in rec if k not in campaign.TIMING_KEYS) else "DIFFERS from the record"
+        print(f"{controller:5s} min separation {rec['min_separation_m']:.3f} m, NMAC {rec['nmac']}, LoWC "
+              f"{rec['lowc']}, fallbacks {rec['fallbacks']}: {agree}")
+    enc = sample(load_model(held.model_file), held.seed, index)
+    figures.pair_png(dest / "encounter.png", trajs, enc.start_ned_m, enc.duration_s)
+    (dest / "encounter.json").write_text(json.dumps({"encounter": index, "seed": held.seed, "params": enc.params,
+                                                     "intruders": enc.intruders, "wind": enc.wind}, indent=1) + "\n")
+    print(f"figure: {dest / 'encounter.png'} (trajectories {', '.join(f'{c}.csv' for c in held.controllers)}, "
+          "encounter.json)")
+    return 0
+
+
+class _Bar:
+    def __init__(self):
+        self.total = self.start = 0
+        self.bar: Progress | None = None
+        self._t0 = time.monotonic()
+
+    def begin(self, total: int, start: int) -> None:
+        self.total, self.start = total, start
+        self.bar = Progress("campaign", lines=20, eta=True)
+
+    def step(self, done: int) -> None:
+        left = self.total - self.start
+        rate = (done - self.start) / max(time.monotonic() - self._t0, 1e-9)
+        self.bar((done - self.start) / left if left else 1.0, f"{done}/{self.total} runs, {rate:.1f}/s")
+
+    def done(self, text: str, stopped: str = "") -> None:
+        if self.bar is not None:
+            self.bar.done(text, "stopped" if stopped else "done")
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    """The options that define the campaign, as given."""
+    parts = ["cmpc", "campaign", "run"]
+    for flag, value in (("--encounters", args.encounters), ("--seed", args.seed), ("--controllers", args.controllers),
+                        ("--contingency", args.contingency), ("--model", args.model), ("--config", args.config)):
+        if value is not None:
+            parts += [flag, str(value)]
+    for item in args.overrides:
+        parts += ["--set", item]
+    return " ".join(shlex.quote(p) for p in [*parts, "--out", args.out])
+
+
+def _elapsed(out: Path) -> float | None:
+    try:
+        return float(json.loads((out / "elapsed.json").read_text())["elapsed_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _command(out: Path) -> str:
+    try:
+        return (out / "command.txt").read_text().strip()
+    except OSError:
+        return f"cmpc campaign run --out {out}"

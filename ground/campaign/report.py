@@ -1,0 +1,236 @@
+"""`cmpc campaign report`: rates, risk ratios and where the avoidance fails (pure but for the figure).
+
+    records -> per controller P(NMAC), P(LoWC) with 95 % Wilson intervals
+            -> risk ratios (cmpc/none, mpc/none, cmpc/mpc) with 95 % intervals: a paired bootstrap over
+               encounters (each resample keeps an encounter's controllers together)
+            -> the risk ratio per bin of each sampled parameter, the worst encounters, throughput
+            -> summary.json, report.md, miss_cdf.png
+
+A risk ratio is P(event | A) / P(event | B) over the same encounters. With no event under B it is
+undefined (null, with a note). With none under A the bootstrap collapses to [0, 0], so the upper
+bound then is the ratio of A's Wilson upper bound to B's rate: conservative, and stated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+Z95 = 1.959963984540054
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 20261218
+RATIOS = (("cmpc", "none"), ("mpc", "none"), ("cmpc", "mpc"))
+WORST = 10
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion k / n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def risk_ratio(a: np.ndarray, b: np.ndarray, rng: np.random.Generator,
+               resamples: int = BOOTSTRAP_RESAMPLES) -> dict:
+    """The risk ratio mean(a) / mean(b) of paired 0/1 outcomes (one pair per encounter) and its
+    95 % interval from a paired bootstrap."""
+    n = len(a)
+    ka, kb = int(a.sum()), int(b.sum())
+    if n == 0 or kb == 0:
+        return {"ratio": None, "ci95": [None, None], "events": [ka, kb],
+                "note": "no event without it: the ratio is undefined"}
+    ratio = ka / kb
+    idx = rng.integers(0, n, size=(resamples, n))
+    num, den = a[idx].sum(axis=1), b[idx].sum(axis=1)
+    ok = den > 0
+    boot = num[ok] / den[ok]
+    if ka == 0:
+        hi = wilson(0, n)[1] / (kb / n)
+        return {"ratio": 0.0, "ci95": [0.0, hi], "events": [ka, kb],
+                "note": "no event with it: the upper bound is its Wilson upper bound over the other's rate"}
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return {"ratio": ratio, "ci95": [float(lo), float(hi)], "events": [ka, kb], "note": ""}
+
+
+def paired(records: list[dict], controllers: tuple[str, ...]) -> dict[int, dict[str, dict]]:
+    """encounter -> controller -> record, for the encounters flown with every one of ``controllers``."""
+    by: dict[int, dict[str, dict]] = {}
+    for r in records:
+        by.setdefault(int(r["encounter"]), {})[r["controller"]] = r
+    return {k: v for k, v in sorted(by.items()) if all(c in v for c in controllers)}
+
+
+def summarize(records: list[dict], controllers: tuple[str, ...]) -> dict:
+    """summary.json (the output contract)."""
+    pairs = paired(records, controllers)
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    out: dict = {"encounters": len(pairs), "controllers": {}, "risk_ratios": {}, "encounters_per_core_hour": {},
+                 "notes": []}
+    for c in controllers:
+        rows = [p[c] for p in pairs.values()]
+        n = len(rows)
+        nmac, lowc = sum(r["nmac"] for r in rows), sum(r["lowc"] for r in rows)
+        out["controllers"][c] = {"n": n, "nmac": nmac, "p_nmac": nmac / n if n else None,
+                                 "p_nmac_ci95": list(wilson(nmac, n)), "lowc": lowc,
+                                 "p_lowc": lowc / n if n else None, "p_lowc_ci95": list(wilson(lowc, n))}
+        wall = sum(r["wall_s"] for r in rows)
+        out["encounters_per_core_hour"][c] = n / (wall / 3600.0) if wall > 0 else None
+    for a, b in RATIOS:
+        if a not in controllers or b not in controllers:
+            continue
+        ev = {}
+        for event in ("nmac", "lowc"):
+            xa = np.array([p[a][event] for p in pairs.values()], float)
+            xb = np.array([p[b][event] for p in pairs.values()], float)
+            ev[event] = risk_ratio(xa, xb, rng)
+        out["risk_ratios"][f"{a}/{b}"] = {"nmac": ev["nmac"]["ratio"], "nmac_ci95": ev["nmac"]["ci95"],
+                                          "lowc": ev["lowc"]["ratio"], "lowc_ci95": ev["lowc"]["ci95"],
+                                          "events": {k: v["events"] for k, v in ev.items()}}
+        for event, v in ev.items():
+            if v["note"]:
+                out["notes"].append(f"{a}/{b} {event}: {v['note']}")
+    return out
+
+
+def by_parameter(records: list[dict], controllers: tuple[str, ...], a: str = "cmpc", b: str = "none",
+                 bins: int = 4) -> list[dict]:
+    """Per sampled parameter, per bin (quartiles of a number, or each value): encounters, the NMACs of
+    ``a`` and ``b`` and their ratio."""
+    pairs = paired(records, controllers)
+    if a not in controllers or b not in controllers or not pairs:
+        return []
+    names = sorted({k for p in pairs.values() for k in p[a]["params"]})
+    out = []
+    for name in names:
+        values = [p[a]["params"].get(name) for p in pairs.values()]
+        known = [v for v in values if v is not None]
+        if len(set(map(str, known))) <= 1:
+            continue  # constant: nothing to bin
+        if all(isinstance(v, int | float) and not isinstance(v, bool) for v in known) and len(set(known)) > bins:
+            edges = np.quantile(np.array(known, float), np.linspace(0, 1, bins + 1))
+            labels = [f"[{edges[i]:.3g}, {edges[i + 1]:.3g}{']' if i == bins - 1 else ')'}" for i in range(bins)]
+
+            def bin_of(v, edges=edges):
+                return None if v is None else min(int(np.searchsorted(edges, v, side="right")) - 1, bins - 1)
+        else:
+            labels = sorted({str(v) for v in known})
+
+            def bin_of(v, labels=labels):
+                return None if v is None else labels.index(str(v))
+        for i, label in enumerate(labels):
+            sel = [p for p, v in zip(pairs.values(), values, strict=True) if bin_of(v) == i]
+            ka, kb = sum(p[a]["nmac"] for p in sel), sum(p[b]["nmac"] for p in sel)
+            out.append({"parameter": name, "bin": label, "n": len(sel), f"nmac_{a}": ka, f"nmac_{b}": kb,
+                        "ratio": ka / kb if kb else None})
+    return out
+
+
+def worst(records: list[dict], controller: str = "cmpc", count: int = WORST) -> list[dict]:
+    """The ``controller``'s encounters that came closest (NMACs first, then by clearance)."""
+    rows = [r for r in records if r["controller"] == controller and r["min_clearance_m"] is not None]
+    return sorted(rows, key=lambda r: (not r["nmac"], r["min_clearance_m"]))[:count]
+
+
+def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign: dict, elapsed_s: float | None,
+          command: str) -> Path:
+    """summary.json, report.md and miss_cdf.png into ``out``."""
+    summary = summarize(records, controllers)
+    summary["campaign"] = campaign | ({"elapsed_s": elapsed_s} if elapsed_s is not None else {})
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    cdf = _cdf_png(out / "miss_cdf.png", records, controllers)
+    bins = by_parameter(records, controllers)
+    lines = [f"# Encounter campaign: {summary['encounters']} encounters x {', '.join(controllers)}", "",
+             f"Made by `{command}` (model `{campaign['model_file']}`, seed {campaign['seed']}, contingency "
+             f"`{campaign['contingency']}`)" + (f"; {_duration(elapsed_s)} of flying." if elapsed_s else "."), "",
+             "NMAC: centre distance below the two radii summed. LoWC (loss of well clear): within "
+             "2 m horizontally and 1 m vertically at once. Intervals: 95 %, Wilson for rates, a paired "
+             "bootstrap over encounters for risk ratios.", "",
+             "| controller | encounters | NMAC | P(NMAC) [95 %] | LoWC | P(LoWC) [95 %] | encounters per core-hour |",
+             "|---|---|---|---|---|---|---|"]
+    for c, s in summary["controllers"].items():
+        rate = summary["encounters_per_core_hour"][c]
+        lines.append(f"| {c} | {s['n']} | {s['nmac']} | {_p(s['p_nmac'], s['p_nmac_ci95'])} | {s['lowc']} | "
+                     f"{_p(s['p_lowc'], s['p_lowc_ci95'])} | {'-' if rate is None else f'{rate:,.0f}'} |")
+    lines += ["", "## Risk ratios", "", "| ratio | NMAC [95 %] | LoWC [95 %] |", "|---|---|---|"]
+    for name, r in summary["risk_ratios"].items():
+        lines.append(f"| {name} | {_ratio(r['nmac'], r['nmac_ci95'])} | {_ratio(r['lowc'], r['lowc_ci95'])} |")
+    lines += [f"* {n}" for n in summary["notes"]]
+    if cdf:
+        lines += ["", "## Miss distances", "", "![miss distance CDF](miss_cdf.png)", "",
+                  "The closest centre distance of each encounter, per controller (the NMAC line at the radii "
+                  "summed)."]
+    if bins:
+        lines += ["", "## Where the CMPC fails: NMACs per bin of each sampled parameter", "",
+                  "| parameter | bin | encounters | NMAC cmpc | NMAC none | ratio |", "|---|---|---|---|---|---|"]
+        lines += [f"| {b['parameter']} | {b['bin']} | {b['n']} | {b['nmac_cmpc']} | {b['nmac_none']} | "
+                  f"{_number(b['ratio'])} |" for b in bins]
+    bad = worst(records, "cmpc" if "cmpc" in controllers else controllers[-1])
+    if bad:
+        lines += ["", f"## The closest encounters of `{bad[0]['controller']}`", "",
+                  "| encounter | NMAC | min separation m | clearance m | intruders | task | replay |",
+                  "|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['encounter']} | {'**yes**' if r['nmac'] else 'no'} | {r['min_separation_m']:.3f} | "
+                  f"{r['min_clearance_m']:+.3f} | {r['params']['intruders']} | {r['params']['task']} | "
+                  f"`cmpc campaign replay {out} {r['encounter']}` |" for r in bad]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return out / "report.md"
+
+
+def _cdf_png(path: Path, records: list[dict], controllers: tuple[str, ...]) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    drawn = False
+    for c in controllers:
+        seps = np.sort([r["min_separation_m"] for r in records if r["controller"] == c and
+                        r["min_separation_m"] is not None])
+        if seps.size:
+            ax.step(seps, np.arange(1, seps.size + 1) / seps.size, where="post", label=c)
+            drawn = True
+    if not drawn:
+        plt.close(fig)
+        return False
+    radii = [r["min_separation_m"] - r["min_clearance_m"] for r in records if r["min_clearance_m"] is not None]
+    if radii:
+        ax.axvline(min(radii), color="k", ls="--", lw=0.8, label="NMAC")
+    ax.set_xlabel("closest centre distance (m)")
+    ax.set_ylabel("share of encounters")
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def _number(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def _p(p, ci) -> str:
+    return "-" if p is None else f"{p:.4f} [{ci[0]:.4f}, {ci[1]:.4f}]"
+
+
+def _ratio(r, ci) -> str:
+    if r is None:
+        return "undefined"
+    return f"{r:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
+
+
+def _duration(s: float) -> str:
+    from ground.progress import duration_text
+
+    return duration_text(s)
+
+
+__all__ = ["wilson", "risk_ratio", "summarize", "by_parameter", "worst", "write"]

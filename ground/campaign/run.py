@@ -1,0 +1,304 @@
+"""`cmpc campaign run`: every sampled encounter flown with every controller, in lockstep.
+
+    (model, seed) -> encounters 0..N-1 (ground.campaign.model.sample) -> for each controller the same
+    encounter (paired) -> one record per (encounter, controller), appended to runs.jsonl as it ends
+
+The runs are spread over a local process pool (ground.pool) or a Ray cluster (batches of
+encounters as Ray tasks, results streamed back as they finish). A record is a function of (model,
+seed, encounter, controller) only, so 1 worker, 2 workers and Ray give the same records (but for
+the wall-clock fields of :data:`TIMING_KEYS`), and ``--resume`` flies only what is missing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fc.cmpc.config import CmpcConfig
+from fc.options import OptionError
+from ground import pool
+from ground.campaign.model import Encounter, load_model, sample
+
+log = logging.getLogger("cmpc.campaign")
+CONTROLLERS = ("none", "mpc", "cmpc")
+RUNS_FILE, PLAN_FILE, FAILURES_FILE = "runs.jsonl", "plan.json", "failures.jsonl"
+TIMING_KEYS = ("wall_s", "solve_ms_p99")  # wall-clock fields: they vary from run to run
+LOWC_HORIZONTAL_M, LOWC_VERTICAL_M = 2.0, 1.0  # the well-clear volume, scaled to small UAS
+
+
+class CampaignError(OptionError):
+    """A bad campaign option or output directory; the message says which."""
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """What a campaign flies (plan.json), so ``--resume`` continues the same one."""
+
+    model_file: str
+    model_sha256: str
+    seed: int
+    encounters: int
+    controllers: tuple[str, ...]
+    contingency: str
+    cmpc: dict  # the controller configuration (CmpcConfig's fields)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self) | {"controllers": list(self.controllers)}
+
+    @classmethod
+    def from_json(cls, doc: dict) -> Campaign:
+        cfg = CmpcConfig().replace({k: tuple(v) if isinstance(v, list) else v for k, v in doc["cmpc"].items()},
+                                   "cmpc")
+        out = cls(str(doc["model_file"]), str(doc["model_sha256"]), int(doc["seed"]), int(doc["encounters"]),
+                  tuple(doc["controllers"]), str(doc["contingency"]), dataclasses.asdict(cfg))
+        check(out)
+        return out
+
+    def tasks(self) -> list[tuple[int, str]]:
+        return [(k, c) for k in range(self.encounters) for c in self.controllers]
+
+
+def check(c: Campaign) -> None:
+    from fc.cmpc.predictors import PREDICTORS
+
+    if not 1 <= c.encounters <= 10_000_000:
+        raise CampaignError(f"--encounters must be within [1, 10000000], got {c.encounters}")
+    if not 0 <= c.seed < 2**63:
+        raise CampaignError(f"--seed must be an integer >= 0, got {c.seed}")
+    bad = [x for x in c.controllers if x not in CONTROLLERS]
+    if bad or not c.controllers or len(set(c.controllers)) != len(c.controllers):
+        raise CampaignError(f"--controllers: expected some of {','.join(CONTROLLERS)}, each once, got "
+                            f"{','.join(c.controllers)}")
+    if c.contingency not in PREDICTORS:
+        raise CampaignError(f"--contingency: expected one of {', '.join(sorted(PREDICTORS))}, got {c.contingency!r}")
+
+
+def new_campaign(model_file: str | None, seed: int, encounters: int, controllers: tuple[str, ...],
+                 contingency: str, cfg: CmpcConfig) -> Campaign:
+    model = load_model(model_file)  # checked now, with its file and key
+    c = Campaign(str(model.path), sha256(model.path), seed, encounters, controllers, contingency,
+                 dataclasses.asdict(cfg))
+    check(c)
+    return c
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# --- flying ----------------------------------------------------------------------------------
+
+def scenario_of(enc: Encounter, model_file: str, controller: str, contingency: str):
+    """The encounter as a scenario the lockstep runner flies, and the variant of ``controller``."""
+    from ground.scenario.spec import Scenario, Variant
+
+    variant = Variant(controller, controller, contingency)
+    scn = Scenario(Path(model_file), f"encounter-{enc.index}", f"encounter {enc.index} (seed {enc.seed})", "", "loops",
+                   enc.start_ned_m, enc.start_ned_m, enc.goal_ned_m, enc.duration_s, None, enc.duration_s,
+                   (variant,), {"intruders": enc.intruders})
+    return scn, variant
+
+
+def fly(item: tuple) -> dict:
+    """One (encounter, controller) in a worker: its record, or ``{"error": ...}``."""
+    doc, index, controller = item
+    try:
+        return _fly(Campaign.from_json(doc), index, controller)[0]
+    except Exception as e:  # reported and flown again by --resume; the others go on
+        return {"encounter": index, "controller": controller, "error": f"{type(e).__name__}: {e}",
+                "where": traceback.format_exc()}
+
+
+def fly_batch(items: list[tuple]) -> list[dict]:
+    """A batch of (doc, encounter, controller) items: the unit of work of a Ray task."""
+    return [fly(item) for item in items]
+
+
+def replay(c: Campaign, index: int, controller: str):
+    """Fly one (encounter, controller) of ``c`` here: (its record, its trajectory)."""
+    return _fly(c, index, controller)
+
+
+def _fly(c: Campaign, index: int, controller: str):
+    import time
+
+    from ground.scenario import metrics
+    from ground.scenario.lockstep import run_fast
+    from sitl.config import Wind, load_vehicle_config
+
+    model = load_model(c.model_file)
+    enc = sample(model, c.seed, index)
+    scn, variant = scenario_of(enc, c.model_file, controller, c.contingency)
+    cfg = CmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.cmpc.items()})
+    vcfg = load_vehicle_config()
+    w = enc.wind
+    vcfg = dataclasses.replace(vcfg, wind=Wind(w["speed_m_s"], w["direction_deg"], w["turbulence_w20_m_s"], w["seed"]))
+    t0 = time.perf_counter()
+    run = run_fast(scn, variant, vehicle_cfg=vcfg, cmpc_cfg=cfg, solver=cfg.solver)
+    wall = time.perf_counter() - t0
+    traj = run.trajectory
+    m = metrics.compute(traj, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode="fast",
+                        solver=cfg.solver)
+    return record(c, enc, controller, traj, m, cfg.ownship_radius_m, wall), traj
+
+
+def record(c: Campaign, enc: Encounter, controller: str, traj, m: dict, own_radius_m: float, wall_s: float) -> dict:
+    """The output contract's record of one flown (encounter, controller)."""
+    rel = traj.intruder_pos - traj.own_pos[:, None, :]
+    horizontal = np.linalg.norm(rel[..., :2], axis=2)
+    vertical = np.abs(rel[..., 2])
+    known = ~np.isnan(horizontal)
+    lowc = bool(np.any((horizontal < LOWC_HORIZONTAL_M) & (vertical < LOWC_VERTICAL_M) & known))
+    sep = traj.separations()
+    combined = own_radius_m + traj.intruder_radius_m
+    closest = np.where(known, sep - combined[None, :], np.inf)
+    return {"encounter": enc.index, "controller": controller, "seed": c.seed, "params": enc.params,
+            "min_separation_m": m["min_separation_m"],
+            "min_clearance_m": None if not known.any() else float(closest.min()),
+            "nmac": bool(m["collided"]), "lowc": lowc,
+            "time_to_goal_s": m["time_to_goal_s"] if enc.params["task"] == "transit" else None,
+            "mean_goal_deviation_m": m["mean_goal_deviation_m"], "fallbacks": m["fallbacks"],
+            "solve_ms_p99": m["solve_ms_p99"], "wall_s": wall_s}
+
+
+def key(rec: dict) -> tuple[int, str]:
+    return int(rec["encounter"]), str(rec["controller"])
+
+
+def read_runs(path: Path) -> list[dict]:
+    """runs.jsonl's whole records (a line cut short, e.g. by a kill mid-write, is skipped)."""
+    out = []
+    if not path.exists():
+        return out
+    for n, line in enumerate(path.read_bytes().splitlines(), 1):
+        try:
+            rec = json.loads(line.decode())
+            key(rec)
+            if not isinstance(rec.get("params"), dict):
+                raise TypeError
+            out.append(rec)
+        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError):
+            log.warning("%s:%d: not a complete record; that run is flown again", path, n)
+    return out
+
+
+def prepare(out: Path, campaign: Campaign | None, resume: bool) -> Campaign:
+    """The campaign to fly into ``out``: a new one, or with ``resume`` the one it holds (which
+    ``campaign``, if given, must equal, and whose model file must be unchanged)."""
+    plan = out / PLAN_FILE
+    if resume:
+        if not plan.exists():
+            raise CampaignError(f"--resume: {out} holds no campaign ({PLAN_FILE} missing)")
+        try:
+            held = Campaign.from_json(json.loads(plan.read_text()))
+        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            raise CampaignError(f"--resume: {plan}: not a campaign plan ({e})") from None
+        if campaign is not None and campaign != held:
+            differ = [f.name for f in dataclasses.fields(Campaign)
+                      if getattr(campaign, f.name) != getattr(held, f.name)]
+            raise CampaignError(f"--resume: {out} holds another campaign (its {', '.join(differ)} differ)")
+        if not Path(held.model_file).is_file() or sha256(Path(held.model_file)) != held.model_sha256:
+            raise CampaignError(f"--resume: the encounter model {held.model_file} changed since the campaign "
+                                "began: its encounters would differ; begin a new campaign")
+        return held
+    if campaign is None:
+        raise CampaignError("no campaign to fly")
+    if plan.exists() or (out / RUNS_FILE).exists():
+        raise CampaignError(f"{out} already holds a campaign: --resume continues it, or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    plan.write_text(json.dumps(campaign.to_json(), indent=2) + "\n")
+    return campaign
+
+
+@dataclass
+class Outcome:
+    records: list[dict]
+    failures: list[dict]
+    stopped: str = ""  # "" | "interrupted" | "terminated"
+
+
+def run(c: Campaign, out: Path, workers: int = 1, ray_address: str | None = None, progress=None,
+        batch: int = 8) -> Outcome:
+    """Fly what ``out/runs.jsonl`` does not hold yet; each record appended as it ends."""
+    from ground.signals import Terminated
+
+    tasks = c.tasks()
+    order = {t: k for k, t in enumerate(tasks)}
+    runs_path = out / RUNS_FILE
+    done = {key(r): r for r in read_runs(runs_path) if key(r) in order}
+    todo = [t for t in tasks if t not in done]
+    outcome = Outcome([], [])
+    doc = c.to_json()
+    if progress is not None:
+        progress.begin(len(tasks), len(done))
+    ends_cut = runs_path.exists() and runs_path.stat().st_size and not runs_path.read_bytes().endswith(b"\n")
+    with runs_path.open("a") as runs_file, (out / FAILURES_FILE).open("a") as failures_file:
+        if ends_cut:
+            runs_file.write("\n")
+
+        def keep(rec: dict) -> None:
+            if "error" in rec:
+                outcome.failures.append(rec)
+                failures_file.write(json.dumps(rec) + "\n")
+                failures_file.flush()
+                log.error("encounter %s, %s failed: %s (traceback in %s)", rec["encounter"], rec["controller"],
+                          rec["error"], out / FAILURES_FILE)
+            else:
+                runs_file.write(json.dumps(rec) + "\n")
+                runs_file.flush()
+                done[key(rec)] = rec
+            if progress is not None:
+                progress.step(len(done) + len(outcome.failures))
+
+        items = [(doc, k, ctl) for k, ctl in todo]
+        try:
+            if ray_address is not None:
+                for rec in _ray(items, ray_address, batch):
+                    keep(rec)
+            else:
+                for k, rec in pool.imap(fly, items, workers):
+                    if isinstance(rec, pool.WorkerDied):
+                        rec = {"encounter": items[k][1], "controller": items[k][2],
+                               "error": f"its worker died (exit code {rec.exitcode})", "where": ""}
+                    keep(rec)
+        except KeyboardInterrupt as e:
+            outcome.stopped = "terminated" if isinstance(e, Terminated) else "interrupted"
+    outcome.records = sorted(done.values(), key=lambda r: order[key(r)])
+    return outcome
+
+
+def _ray(items: list[tuple], address: str, batch: int):
+    """The records of ``items`` flown as Ray tasks of ``batch`` items each, as they finish."""
+    try:
+        import ray
+    except ImportError:
+        raise CampaignError("--ray needs Ray: pip install '.[cluster]'") from None
+    if not ray.is_initialized():
+        if address == "auto":
+            try:
+                ray.init(address="auto", log_to_driver=False)
+            except ConnectionError:
+                ray.init(log_to_driver=False, include_dashboard=False)  # no cluster to join: start one here
+        elif address == "local":
+            ray.init(log_to_driver=False, include_dashboard=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    remote = ray.remote(fly_batch)
+    pending = [remote.remote(items[i:i + batch]) for i in range(0, len(items), batch)]
+    try:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            yield from ray.get(ready[0])
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+
+
+__all__ = ["Campaign", "CONTROLLERS", "TIMING_KEYS", "run", "prepare", "new_campaign", "read_runs", "fly", "replay"]
