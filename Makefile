@@ -13,7 +13,7 @@ $(PY):
 # Reinstall only when the project's metadata changes; then compile the solver's kernels into
 # numba's cache once (about a minute), so that no test or process start pays for it.
 $(STAMP): pyproject.toml | $(PY)
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,cluster]'
 	$(PY) -m ground.precompile
 	touch $(STAMP)
 

@@ -1,0 +1,178 @@
+"""`cmpc campaign`: the encounter model and its sampler, the intervals, and campaigns that give the
+same records on one worker, two, or Ray, and after a SIGTERM and --resume."""
+
+import json
+import math
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from ground.campaign import report
+from ground.campaign.model import ModelError, load_model, sample
+from ground.campaign.run import TIMING_KEYS
+from tests.zenoh_procs import CMPC
+
+MODEL = load_model()
+
+
+def test_an_encounter_is_a_function_of_model_seed_and_index():
+    a, b = sample(MODEL, 7, 42), sample(MODEL, 7, 42)
+    assert a.params == b.params and a.intruders == b.intruders and a.wind == b.wind
+    assert np.array_equal(a.goal_ned_m, b.goal_ned_m)
+    assert sample(MODEL, 7, 43).params != a.params and sample(MODEL, 8, 42).params != a.params
+    for _ in range(5):  # what was drawn before does not matter
+        sample(MODEL, 7, 1)
+    assert sample(MODEL, 7, 42).params == a.params
+
+
+def test_the_sampler_matches_its_distributions():
+    draws = [sample(MODEL, 3, k) for k in range(3000)]
+    count = np.array([e.params["intruders"] for e in draws])
+    expected = np.array([0.6, 0.25, 0.1, 0.05]) * len(draws)
+    observed = np.array([(count == c).sum() for c in (1, 2, 3, 4)])
+    assert stats.chisquare(observed, expected).pvalue > 1e-3
+    task = np.array([e.params["task"] == "transit" for e in draws])
+    assert abs(task.mean() - 0.7) < 4 * math.sqrt(0.21 / len(draws))
+    speed = [e.params["i1_speed_m_s"] for e in draws]
+    assert stats.kstest(speed, stats.uniform(loc=0.5, scale=1.5).cdf).pvalue > 1e-3
+    hmd = [e.params["i1_hmd_m"] for e in draws]
+    assert stats.kstest(hmd, stats.uniform(loc=0.0, scale=1.5).cdf).pvalue > 1e-3
+    vmd = np.array([e.params["i1_vmd_m"] for e in draws])  # normal(0, 0.3) truncated to [-1, 1]
+    truncated = stats.truncnorm(-1 / 0.3, 1 / 0.3, loc=0.0, scale=0.3)
+    assert vmd.min() >= -1 and vmd.max() <= 1 and stats.kstest(vmd, truncated.cdf).pvalue > 1e-3
+    behaviors = [e.params["i1_behavior"] for e in draws]
+    observed = np.array([behaviors.count(b) for b in ("line", "divert", "pursuit")])
+    assert stats.chisquare(observed, np.array([0.65, 0.25, 0.1]) * len(draws)).pvalue > 1e-3
+    wind = [e.wind["speed_m_s"] for e in draws]
+    assert stats.kstest(wind, stats.uniform(loc=0.0, scale=3.0).cdf).pvalue > 1e-3
+
+
+def test_the_geometry_meets_its_miss_distances_on_the_nominal_paths():
+    for k in range(200):
+        e = sample(MODEL, 11, k)
+        p = e.params
+        if p["task"] != "hold":  # a holding ownship: its nominal path is its point
+            continue
+        for j, intr in enumerate(e.intruders, 1):
+            if intr["behavior"] == "pursuit":
+                continue
+            start, to = np.array(intr["from"]), np.array(intr["to"])
+            v = (to - start) / np.linalg.norm(to - start) * intr["speed_m_s"]
+            at = start + v * p[f"i{j}_time_to_cpa_s"] - e.start_ned_m
+            assert math.hypot(at[0], at[1]) == pytest.approx(p[f"i{j}_hmd_m"], abs=1e-9)
+            assert -at[2] == pytest.approx(p[f"i{j}_vmd_m"], abs=1e-9)
+
+
+def test_a_bad_model_is_refused_with_its_file_section_and_key(tmp_path):
+    text = MODEL.path.read_text()
+    for old, new, says in (
+            ('hmd_m = {dist = "uniform", lo = 0.0, hi = 1.5}', 'hmd_m = {dist = "uniform", lo = 2.0, hi = 1.5}',
+             "[intruders] hmd_m: lo must be below hi"),
+            ('hmd_m = {dist = "uniform", lo = 0.0, hi = 1.5}', 'hmd_m = {dist = "gamma", k = 2}',
+             "[intruders] hmd_m: dist: expected one of"),
+            ('hmd_m = {dist = "uniform", lo = 0.0, hi = 1.5}', 'hmd = {dist = "uniform", lo = 0.0, hi = 1.5}',
+             "[intruders] hmd: unknown key"),
+            ('values = [1, 2, 3, 4]', 'values = [1, 2, 3, 9]', "[intruders] count: values must be within [1, 4]"),
+            ('values = ["line", "divert", "pursuit"]', 'values = ["line", "spiral", "pursuit"]',
+             "[intruders] behavior: values must be among"),
+            ("duration_s = 15.0", "duration_s = -1.0", "[encounter] duration_s")):
+        assert old in text
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text.replace(old, new, 1))
+        with pytest.raises(ModelError) as e:
+            load_model(bad)
+        assert str(bad) in str(e.value) and says in str(e.value), str(e.value)
+
+
+def test_the_intervals_cover_a_known_rate_and_a_known_ratio():
+    rng = np.random.default_rng(5)
+    n, p, hits = 300, 0.05, 0
+    for _ in range(2000):
+        lo, hi = report.wilson(int(rng.binomial(n, p)), n)
+        hits += lo <= p <= hi
+    assert 0.93 <= hits / 2000 <= 0.97
+    true_ratio, hits, reps = 0.4, 0, 200  # paired: an event with the logic only where there is one without it
+    for _ in range(reps):
+        b = rng.uniform(size=400) < 0.3
+        a = b & (rng.uniform(size=400) < true_ratio)
+        r = report.risk_ratio(a.astype(float), b.astype(float), rng, resamples=1000)
+        hits += r["ci95"][0] <= true_ratio <= r["ci95"][1]
+    assert hits / reps >= 0.9
+    none = report.risk_ratio(np.zeros(50), np.zeros(50), rng)
+    assert none["ratio"] is None and "undefined" in none["note"]
+    zero = report.risk_ratio(np.zeros(100), (np.arange(100) < 20).astype(float), rng)
+    assert zero["ratio"] == 0.0 and zero["ci95"][1] == pytest.approx(report.wilson(0, 100)[1] / 0.2)
+
+
+def _records(out):
+    recs = []
+    for line in (out / "runs.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        for k in TIMING_KEYS:
+            r.pop(k)
+        recs.append(r)
+    return sorted(recs, key=lambda r: (r["encounter"], r["controller"]))
+
+
+def _campaign(out, *extra, timeout=600):
+    return subprocess.run([*CMPC, "campaign", "run", "--encounters", "4", "--controllers", "none,cmpc", "--seed", "3",
+                           "--out", str(out), *extra], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.integration
+def test_a_campaign_gives_the_same_records_on_one_worker_two_and_after_a_sigterm(tmp_path):
+    one = _campaign(tmp_path / "one", "--workers", "1")
+    assert one.returncode == 0, one.stderr
+    summary = json.loads((tmp_path / "one" / "summary.json").read_text())
+    assert summary["encounters"] == 4 and set(summary["controllers"]) == {"none", "cmpc"}
+    assert set(summary["risk_ratios"]) == {"cmpc/none"} and summary["encounters_per_core_hour"]["cmpc"] > 0
+    assert (tmp_path / "one" / "report.md").read_text().startswith("# Encounter campaign: 4 encounters")
+
+    args = [*CMPC, "campaign", "run", "--encounters", "4", "--controllers", "none,cmpc", "--seed", "3",
+            "--workers", "2", "--out", str(tmp_path / "two")]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    runs = tmp_path / "two" / "runs.jsonl"
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            if runs.exists() and len(runs.read_text().splitlines()) >= 2:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 143, err
+    kept = runs.read_text().splitlines()
+    assert 2 <= len(kept) < 8 and "--resume" in err
+    again = subprocess.run([*CMPC, "campaign", "run", "--resume", "--workers", "2", "--out", str(tmp_path / "two")],
+                           capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert runs.read_text().splitlines()[:len(kept)] == kept  # nothing flown twice
+    assert _records(tmp_path / "one") == _records(tmp_path / "two")
+
+    printed = subprocess.run([*CMPC, "campaign", "records", str(tmp_path / "two")], capture_output=True, text=True,
+                             timeout=60)
+    assert printed.returncode == 0 and len(printed.stdout.splitlines()) == 8
+    assert [(json.loads(x)["encounter"], json.loads(x)["controller"]) for x in printed.stdout.splitlines()][:2] == \
+        [(0, "none"), (0, "cmpc")]
+    replay = subprocess.run([*CMPC, "campaign", "replay", str(tmp_path / "one"), "2"], capture_output=True,
+                            text=True, timeout=300)
+    assert replay.returncode == 0, replay.stderr
+    assert replay.stdout.count("same as recorded") == 2
+    assert (tmp_path / "one" / "replay-2" / "encounter.png").stat().st_size > 10_000
+
+
+@pytest.mark.integration
+def test_a_campaign_on_a_local_ray_cluster_gives_the_same_records(tmp_path):
+    pytest.importorskip("ray", reason="Ray is not installed (pip install '.[cluster]')")
+    one = _campaign(tmp_path / "one", "--workers", "1")
+    ray = _campaign(tmp_path / "ray", "--ray", "local", "--batch", "3")
+    assert one.returncode == 0 and ray.returncode == 0, ray.stderr
+    assert _records(tmp_path / "one") == _records(tmp_path / "ray")
