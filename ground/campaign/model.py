@@ -27,6 +27,7 @@ optional weights that need not sum to 1).
 from __future__ import annotations
 
 import math
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -118,7 +119,19 @@ class EncounterModel:
 def load_model(path: str | Path | None = None) -> EncounterModel:
     """Read and check an encounter model (default ``configs/encounters.toml``)."""
     path = Path(path) if path is not None else DEFAULT_MODEL
-    doc = read_toml(path, ModelError)
+    return model_from_doc(read_toml(path, ModelError), path)
+
+
+def model_from_text(text: str, path: str | Path) -> EncounterModel:
+    """A model from its file's text (as a campaign carries it to its workers); ``path`` names it in errors."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ModelError(f"{path}: not valid TOML: {e}") from None
+    return model_from_doc(doc, Path(path))
+
+
+def model_from_doc(doc: dict, path: Path) -> EncounterModel:
     check_keys(doc, {"encounter", *PARAMETERS}, path, "", ModelError, kind="section")
     enc = doc["encounter"]
     check_keys(enc, {"duration_s", "base_ned_m"}, path, "encounter", ModelError)

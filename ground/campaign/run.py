@@ -24,7 +24,7 @@ import numpy as np
 from fc.cmpc.config import CmpcConfig
 from fc.options import OptionError
 from ground import pool
-from ground.campaign.model import Encounter, load_model, sample
+from ground.campaign.model import Encounter, load_model, model_from_text, sample
 
 log = logging.getLogger("cmpc.campaign")
 CONTROLLERS = ("none", "mpc", "cmpc")
@@ -43,6 +43,7 @@ class Campaign:
 
     model_file: str
     model_sha256: str
+    model_text: str  # the model travels with the tasks: a worker on another machine needs no copy of the file
     seed: int
     encounters: int
     controllers: tuple[str, ...]
@@ -56,10 +57,16 @@ class Campaign:
     def from_json(cls, doc: dict) -> Campaign:
         cfg = CmpcConfig().replace({k: tuple(v) if isinstance(v, list) else v for k, v in doc["cmpc"].items()},
                                    "cmpc")
-        out = cls(str(doc["model_file"]), str(doc["model_sha256"]), int(doc["seed"]), int(doc["encounters"]),
-                  tuple(doc["controllers"]), str(doc["contingency"]), dataclasses.asdict(cfg))
+        out = cls(str(doc["model_file"]), str(doc["model_sha256"]), str(doc["model_text"]), int(doc["seed"]),
+                  int(doc["encounters"]), tuple(doc["controllers"]), str(doc["contingency"]), dataclasses.asdict(cfg))
+        if hashlib.sha256(out.model_text.encode()).hexdigest() != out.model_sha256:
+            raise ValueError("model_text does not match model_sha256")
         check(out)
         return out
+
+    @property
+    def model(self):
+        return model_from_text(self.model_text, self.model_file)
 
     def tasks(self) -> list[tuple[int, str]]:
         return [(k, c) for k in range(self.encounters) for c in self.controllers]
@@ -83,14 +90,11 @@ def check(c: Campaign) -> None:
 def new_campaign(model_file: str | None, seed: int, encounters: int, controllers: tuple[str, ...],
                  contingency: str, cfg: CmpcConfig) -> Campaign:
     model = load_model(model_file)  # checked now, with its file and key
-    c = Campaign(str(model.path), sha256(model.path), seed, encounters, controllers, contingency,
-                 dataclasses.asdict(cfg))
+    text = model.path.read_text()
+    c = Campaign(str(model.path), hashlib.sha256(text.encode()).hexdigest(), text, seed, encounters, controllers,
+                 contingency, dataclasses.asdict(cfg))
     check(c)
     return c
-
-
-def sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 # --- flying ----------------------------------------------------------------------------------
@@ -133,8 +137,7 @@ def _fly(c: Campaign, index: int, controller: str):
     from ground.scenario.lockstep import run_fast
     from sitl.config import Wind, load_vehicle_config
 
-    model = load_model(c.model_file)
-    enc = sample(model, c.seed, index)
+    enc = sample(c.model, c.seed, index)
     scn, variant = scenario_of(enc, c.model_file, controller, c.contingency)
     cfg = CmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.cmpc.items()})
     vcfg = load_vehicle_config()
@@ -191,7 +194,7 @@ def read_runs(path: Path) -> list[dict]:
 
 def prepare(out: Path, campaign: Campaign | None, resume: bool) -> Campaign:
     """The campaign to fly into ``out``: a new one, or with ``resume`` the one it holds (which
-    ``campaign``, if given, must equal, and whose model file must be unchanged)."""
+    ``campaign``, if given, must equal)."""
     plan = out / PLAN_FILE
     if resume:
         if not plan.exists():
@@ -204,10 +207,7 @@ def prepare(out: Path, campaign: Campaign | None, resume: bool) -> Campaign:
             differ = [f.name for f in dataclasses.fields(Campaign)
                       if getattr(campaign, f.name) != getattr(held, f.name)]
             raise CampaignError(f"--resume: {out} holds another campaign (its {', '.join(differ)} differ)")
-        if not Path(held.model_file).is_file() or sha256(Path(held.model_file)) != held.model_sha256:
-            raise CampaignError(f"--resume: the encounter model {held.model_file} changed since the campaign "
-                                "began: its encounters would differ; begin a new campaign")
-        return held
+        return held  # it carries its model: the file may have changed since
     if campaign is None:
         raise CampaignError("no campaign to fly")
     if plan.exists() or (out / RUNS_FILE).exists():
