@@ -10,12 +10,17 @@ workers, so neither fits a batch that must stop on Ctrl-C and survive a crash.
 
 from __future__ import annotations
 
+import json
+import logging
 import multiprocessing
 import os
 import queue
 import signal
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger("cmpc.pool")
 
 
 @dataclass(frozen=True)
@@ -86,3 +91,69 @@ def _worker(func: Callable, tasks, results) -> None:
         k, arg = item
         results.put(("start", os.getpid(), k, None))
         results.put(("done", os.getpid(), k, func(arg)))
+
+
+class RunLog:
+    """A batch's records on disk: ``runs.jsonl`` (one JSON record a line, appended as each run ends,
+    so a stopped batch keeps what finished) and ``failures.jsonl`` (failed runs, with tracebacks).
+
+    ``valid(rec)`` raises KeyError, TypeError or ValueError for what is not a whole record."""
+
+    def __init__(self, out: Path, valid: Callable[[dict], object], runs: str = "runs.jsonl",
+                 failures: str = "failures.jsonl"):
+        self.runs_path, self.failures_path, self.valid = out / runs, out / failures, valid
+        self._runs = self._failures = None
+
+    def read(self) -> list[dict]:
+        """The whole records; a line that is not one (cut short by a kill mid-write, say) is skipped,
+        so its run is flown again."""
+        out = []
+        if not self.runs_path.exists():
+            return out
+        for n, line in enumerate(self.runs_path.read_bytes().splitlines(), 1):
+            try:
+                rec = json.loads(line.decode())
+                self.valid(rec)
+                out.append(rec)
+            except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError):
+                log.warning("%s:%d: not a complete record; that run is flown again", self.runs_path, n)
+        return out
+
+    def __enter__(self) -> RunLog:
+        cut = self.runs_path.exists() and self.runs_path.stat().st_size and \
+            not self.runs_path.read_bytes().endswith(b"\n")
+        self._runs = self.runs_path.open("a")
+        self._failures = self.failures_path.open("a")
+        if cut:
+            self._runs.write("\n")  # the next record starts on a line of its own
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._runs.close()
+        self._failures.close()
+
+    def add(self, rec: dict) -> None:
+        self._runs.write(json.dumps(rec) + "\n")
+        self._runs.flush()
+
+    def fail(self, rec: dict) -> None:
+        self._failures.write(json.dumps(rec) + "\n")
+        self._failures.flush()
+
+
+def finish(stopped: str, failures: int, kept: int, total: int, failures_path: Path, resume: str) -> int:
+    """Say how a batch ended and give its exit code: 0, 1 with failed runs, 130 when Ctrl-C stopped it;
+    SIGTERM re-raises :class:`ground.signals.Terminated` (exit 143)."""
+    import sys
+
+    from ground.signals import Terminated
+
+    if failures:
+        print(f"{failures} runs failed (their tracebacks: {failures_path}); --resume flies them again",
+              file=sys.stderr)
+    if stopped:
+        print(f"{stopped}: {kept} of {total} runs kept; `{resume}` continues", file=sys.stderr)
+        if stopped == "terminated":
+            raise Terminated
+        return 130
+    return 1 if failures else 0

@@ -15,7 +15,7 @@ class Progress:
         self.label, self.stream = label, stream or sys.stderr
         self.tty = self.stream.isatty()
         self.lines, self.eta = lines, eta
-        self._step, self._t0, self.note = -1, time.monotonic(), ""
+        self._step, self.started, self.note = -1, time.monotonic(), ""
 
     def __call__(self, fraction: float, note: str = "") -> None:
         fraction = min(max(fraction, 0.0), 1.0)
@@ -30,7 +30,7 @@ class Progress:
             self.stream.flush()
 
     def done(self, text: str = "", word: str = "done") -> None:
-        took = f" in {duration_text(time.monotonic() - self._t0)}" if self.eta else ""
+        took = f" in {duration_text(time.monotonic() - self.started)}" if self.eta else ""
         if self.tty:
             self.stream.write(f"\r{self.label} [{'#' * 30}] {word}{took} {text}\033[K\n")
         else:
@@ -40,7 +40,7 @@ class Progress:
     def _eta(self, fraction: float) -> str:
         if not self.eta or fraction <= 0.0:
             return ""
-        elapsed = time.monotonic() - self._t0
+        elapsed = time.monotonic() - self.started
         return f", {duration_text(elapsed * (1 - fraction) / fraction)} left"
 
 
@@ -48,3 +48,25 @@ def duration_text(s: float) -> str:
     """12s, 3m05s, 1h02m."""
     s = int(round(s))
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s" if s >= 60 else f"{s}s"
+
+
+class BatchProgress:
+    """The bar of a batch of runs (a study, a campaign): runs done of all, their rate, the time left."""
+
+    def __init__(self, label: str):
+        self.label, self.total, self.start = label, 0, 0
+        self.bar: Progress | None = None
+
+    def begin(self, total: int, start: int) -> None:
+        """``total`` runs, ``start`` of them done before (a resumed batch)."""
+        self.total, self.start = total, start
+        self.bar = Progress(self.label, lines=20, eta=True)
+
+    def step(self, done: int) -> None:
+        left = self.total - self.start
+        rate = (done - self.start) / max(time.monotonic() - self.bar.started, 1e-9)
+        self.bar((done - self.start) / left if left else 1.0, f"{done}/{self.total} runs, {rate:.1f}/s")
+
+    def done(self, text: str, stopped: bool = False) -> None:
+        if self.bar is not None:
+            self.bar.done(text, "stopped" if stopped else "done")

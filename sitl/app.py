@@ -103,10 +103,13 @@ class Sitl:
     def _announce(self) -> None:
         o, lk = self.opts, self.links
         state = "airborne in Hold" if o.airborne else "landed, disarmed"
-        log.info("vehicle sysid %d %s at N,E,D %s; offboard udp %s:%d -> %d, GCS udp %s:%d -> %d; speed %gx%s",
+        w = self.vehicle.cfg.wind
+        wind = (f"; wind {w.speed_m_s:g} m/s from {w.direction_deg:g} deg, turbulence W20 {w.turbulence_w20_m_s:g} m/s"
+                if w.on else "")
+        log.info("vehicle sysid %d %s at N,E,D %s; offboard udp %s:%d -> %d, GCS udp %s:%d -> %d; speed %gx%s%s",
                  o.system_id, state, ",".join(f"{x:g}" for x in o.spawn_ned_m), HOST, lk[0].bind[1],
                  lk[0].remote[1], HOST, lk[1].bind[1], lk[1].remote[1], o.speed,
-                 "; MAVLink 2 signing on" if o.signing_key_file else "")
+                 "; MAVLink 2 signing on" if o.signing_key_file else "", wind)
 
     def _loop(self) -> None:
         clock, rate = self.vehicle.clock, self.vehicle.cfg.simulation.physics_rate_hz

@@ -13,7 +13,8 @@ IO = {"socket", "select", "selectors", "subprocess", "zenoh", "mavsdk", "aiohttp
 PURE = ("configschema", "fc/cmpc", "fc/core.py", "fc/frames.py", "fc/wire.py", "fc/tracks.py", "sitl/dynamics.py",
         "sitl/vehicle.py", "sitl/wind.py", "sitl/autopilot.py", "ground/traffic/spec.py", "ground/traffic/sim.py",
         "ground/traffic/intruders.py", "ground/scenario/spec.py", "ground/scenario/lockstep.py",
-        "ground/scenario/metrics.py", "ground/scenario/claims.py")
+        "ground/scenario/metrics.py", "ground/scenario/claims.py",
+        "ground/campaign/model.py")
 
 
 def module_name(path: Path) -> str:

@@ -1,4 +1,5 @@
-"""Real `cmpc router` / `cmpc traffic` processes on loopback, each test with its own port and namespace."""
+"""Real `cmpc` processes for tests: router and traffic on loopback (each test with its own port and
+namespace), and batches (studies, campaigns) stopped by a signal."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import subprocess
 import sys
 import time
 import uuid
+from pathlib import Path
 
 from ground.ports import free_tcp_port
 
@@ -59,3 +61,22 @@ def wait_for(predicate, timeout_s: float, what: str, period_s: float = 0.05):
             return value
         time.sleep(period_s)
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def stop_batch_after(args: list[str], runs: Path, records: int, sig: int, timeout_s: float = 240.0):
+    """Run ``cmpc *args`` (a study or a campaign), send ``sig`` once ``runs`` holds ``records``
+    lines, and return (exit code, stderr)."""
+    proc = subprocess.Popen([*CMPC, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and proc.poll() is None:
+            if runs.exists() and len(runs.read_text().splitlines()) >= records:
+                break
+            time.sleep(0.05)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    return proc.returncode, err

@@ -10,11 +10,12 @@ import sys
 import time
 from pathlib import Path
 
+from ground import pool
 from ground.campaign import run as campaign
 from ground.campaign.model import sample
 from ground.campaign.run import CONTROLLERS, CampaignError
-from ground.progress import Progress
-from ground.signals import Terminated, unwind_on_sigterm
+from ground.progress import BatchProgress
+from ground.signals import unwind_on_sigterm
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -102,28 +103,20 @@ def _run(args: argparse.Namespace) -> int:
     held = campaign.prepare(out, defined, args.resume)
     if not args.resume:
         (out / "command.txt").write_text(_command_line(args) + "\n")
-    bar = _Bar()
+    bar = BatchProgress("campaign")
     t0 = time.monotonic()
     before = _elapsed(out) or 0.0
     outcome = campaign.run(held, out, workers, args.ray, bar, args.batch)
     elapsed = before + time.monotonic() - t0
     (out / "elapsed.json").write_text(json.dumps({"elapsed_s": elapsed}) + "\n")
     total = len(held.tasks())
-    bar.done(f"{len(outcome.records)} of {total} runs", outcome.stopped)
+    bar.done(f"{len(outcome.records)} of {total} runs", bool(outcome.stopped))
     from ground.campaign import report
 
     path = report.write(out, outcome.records, held.controllers, held.to_json(), elapsed, _command(out))
     print(f"report: {path} (summary.json, runs.jsonl, miss_cdf.png)")
-    if outcome.failures:
-        print(f"{len(outcome.failures)} runs failed (tracebacks: {out / campaign.FAILURES_FILE}); --resume flies "
-              "them again", file=sys.stderr)
-    if outcome.stopped:
-        print(f"{outcome.stopped}: {len(outcome.records)} of {total} runs kept; `cmpc campaign run --resume --out "
-              f"{out}` continues", file=sys.stderr)
-        if outcome.stopped == "terminated":
-            raise Terminated
-        return 130
-    return 1 if outcome.failures else 0
+    return pool.finish(outcome.stopped, len(outcome.failures), len(outcome.records), total,
+                       out / campaign.FAILURES_FILE, f"cmpc campaign run --resume --out {out}")
 
 
 def _replay(out: Path, held, records: list[dict], index: int, dest: Path) -> int:
@@ -151,26 +144,6 @@ def _replay(out: Path, held, records: list[dict], index: int, dest: Path) -> int
     print(f"figure: {dest / 'encounter.png'} (trajectories {', '.join(f'{c}.csv' for c in held.controllers)}, "
           "encounter.json)")
     return 0
-
-
-class _Bar:
-    def __init__(self):
-        self.total = self.start = 0
-        self.bar: Progress | None = None
-        self._t0 = time.monotonic()
-
-    def begin(self, total: int, start: int) -> None:
-        self.total, self.start = total, start
-        self.bar = Progress("campaign", lines=20, eta=True)
-
-    def step(self, done: int) -> None:
-        left = self.total - self.start
-        rate = (done - self.start) / max(time.monotonic() - self._t0, 1e-9)
-        self.bar((done - self.start) / left if left else 1.0, f"{done}/{self.total} runs, {rate:.1f}/s")
-
-    def done(self, text: str, stopped: str = "") -> None:
-        if self.bar is not None:
-            self.bar.done(text, "stopped" if stopped else "done")
 
 
 def _command_line(args: argparse.Namespace) -> str:

@@ -175,21 +175,15 @@ def key(rec: dict) -> tuple[int, str]:
     return int(rec["encounter"]), str(rec["controller"])
 
 
+def _valid(rec: dict) -> None:
+    key(rec)
+    if not isinstance(rec["params"], dict):
+        raise TypeError("params is not a mapping")
+
+
 def read_runs(path: Path) -> list[dict]:
-    """runs.jsonl's whole records (a line cut short, e.g. by a kill mid-write, is skipped)."""
-    out = []
-    if not path.exists():
-        return out
-    for n, line in enumerate(path.read_bytes().splitlines(), 1):
-        try:
-            rec = json.loads(line.decode())
-            key(rec)
-            if not isinstance(rec.get("params"), dict):
-                raise TypeError
-            out.append(rec)
-        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError):
-            log.warning("%s:%d: not a complete record; that run is flown again", path, n)
-    return out
+    """The whole records of runs.jsonl (see :class:`ground.pool.RunLog`)."""
+    return pool.RunLog(path.parent, _valid, runs=path.name).read()
 
 
 def prepare(out: Path, campaign: Campaign | None, resume: bool) -> Campaign:
@@ -238,21 +232,15 @@ def run(c: Campaign, out: Path, workers: int = 1, ray_address: str | None = None
     doc = c.to_json()
     if progress is not None:
         progress.begin(len(tasks), len(done))
-    ends_cut = runs_path.exists() and runs_path.stat().st_size and not runs_path.read_bytes().endswith(b"\n")
-    with runs_path.open("a") as runs_file, (out / FAILURES_FILE).open("a") as failures_file:
-        if ends_cut:
-            runs_file.write("\n")
-
+    with pool.RunLog(out, _valid, RUNS_FILE, FAILURES_FILE) as runs_log:
         def keep(rec: dict) -> None:
             if "error" in rec:
                 outcome.failures.append(rec)
-                failures_file.write(json.dumps(rec) + "\n")
-                failures_file.flush()
+                runs_log.fail(rec)
                 log.error("encounter %s, %s failed: %s (traceback in %s)", rec["encounter"], rec["controller"],
                           rec["error"], out / FAILURES_FILE)
             else:
-                runs_file.write(json.dumps(rec) + "\n")
-                runs_file.flush()
+                runs_log.add(rec)
                 done[key(rec)] = rec
             if progress is not None:
                 progress.step(len(done) + len(outcome.failures))

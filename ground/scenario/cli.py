@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 
@@ -20,7 +19,8 @@ from fc.cmpc.config import CmpcConfig, load_cmpc_config, parse_overrides
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS
 from fc.cmpc.solver import SOLVERS
-from ground.progress import Progress
+from ground import pool
+from ground.progress import BatchProgress, Progress
 from ground.scenario import claims, figures, metrics
 from ground.scenario import spec as scenarios
 from ground.scenario.spec import Scenario, ScenarioError, Variant
@@ -248,8 +248,6 @@ def run_study(args: argparse.Namespace) -> int:
     import os
 
     from ground.scenario import study
-    from ground.signals import Terminated
-
     out = Path(args.out)
     workers = args.workers if args.workers is not None else os.cpu_count() or 1
     if not 1 <= workers <= 256:
@@ -264,7 +262,7 @@ def run_study(args: argparse.Namespace) -> int:
         defined = study.study_from_options(names, args.axis, args.seeds, controller_config(args))
     plan, command = study.prepare(out, defined, args.resume,
                                   study.command_line(["scenario", "study", *study_argv(args)]))
-    bar = study.StudyProgress()
+    bar = BatchProgress("study")
     t0 = time.monotonic()
     before = study.previous_elapsed(out) if args.resume else 0.0
     outcome = study.run(plan, out, workers, bar)
@@ -273,16 +271,8 @@ def run_study(args: argparse.Namespace) -> int:
     bar.done(f"{len(outcome.records)} of {total} runs", stopped=bool(outcome.stopped))
     report = study.write_outputs(plan, out, outcome.records, elapsed, workers, command, readme)
     print(f"report: {report} (study.json, runs.jsonl{', figures/' if (out / 'figures').is_dir() else ''})")
-    if outcome.failures:
-        print(f"{len(outcome.failures)} runs failed (their tracebacks: {out / study.FAILURES_FILE}); --resume "
-              "flies them again", file=sys.stderr)
-    if outcome.stopped:
-        print(f"{outcome.stopped}: {len(outcome.records)} of {total} runs kept; `cmpc scenario study --resume "
-              f"--out {out}` continues", file=sys.stderr)
-        if outcome.stopped == "terminated":
-            raise Terminated
-        return 130
-    return 1 if outcome.failures else 0
+    return pool.finish(outcome.stopped, len(outcome.failures), len(outcome.records), total, out / study.FAILURES_FILE,
+                       f"cmpc scenario study --resume --out {out}")
 
 
 def study_argv(args: argparse.Namespace) -> list[str]:

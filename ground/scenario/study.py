@@ -30,7 +30,7 @@ from pathlib import Path
 from fc.cmpc.config import CmpcConfig, ConfigError, parse_overrides
 from fc.frames import DEFAULT_FIELD_CONFIG
 from ground import pool
-from ground.progress import Progress, duration_text
+from ground.progress import duration_text
 from ground.scenario import claims
 from ground.scenario import spec as scenarios
 from ground.scenario.spec import Scenario, ScenarioError
@@ -233,19 +233,8 @@ def _record_task(rec: dict) -> Task:
 
 
 def read_runs(path: Path) -> list[dict]:
-    """The records in runs.jsonl; a line that is not a whole record (the process killed while
-    writing it, say) is skipped, so its run is flown again."""
-    out = []
-    if not path.exists():
-        return out
-    for n, line in enumerate(path.read_bytes().splitlines(), 1):
-        try:
-            rec = json.loads(line.decode())
-            _record_task(rec)
-            out.append(rec)
-        except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
-            log.warning("%s:%d: not a complete record; that run is flown again", path, n)
-    return out
+    """The whole records of runs.jsonl (see :class:`ground.pool.RunLog`)."""
+    return pool.RunLog(path.parent, _record_task, runs=path.name).read()
 
 
 def input_digests(names: tuple[str, ...]) -> dict[str, str]:
@@ -318,22 +307,16 @@ def run(study: Study, out: Path, workers: int = 1, progress=None) -> Outcome:
     doc = study.to_json()
     if progress is not None:
         progress.begin(len(tasks), len(done))
-    ends_cut = runs_path.exists() and runs_path.stat().st_size and not runs_path.read_bytes().endswith(b"\n")
-    with runs_path.open("a") as runs_file, (out / FAILURES_FILE).open("a") as failures_file:
-        if ends_cut:
-            runs_file.write("\n")  # the next record starts on a line of its own
-
+    with pool.RunLog(out, _record_task, RUNS_FILE, FAILURES_FILE) as runs_log:
         def keep(rec: dict) -> None:
             if "error" in rec:
                 outcome.failures.append(rec)
-                failures_file.write(json.dumps(rec) + "\n")
-                failures_file.flush()
+                runs_log.fail(rec)
                 t = rec["task"]
                 log.error("run %s/%s-%s/%s/seed %s failed: %s (the traceback: %s)", t["scenario"], t["controller"],
                           t["contingency"], t["profile"], t["seed"], rec["error"], out / FAILURES_FILE)
             else:
-                runs_file.write(json.dumps(rec) + "\n")
-                runs_file.flush()
+                runs_log.add(rec)
                 done[_record_task(rec).key] = rec
             if progress is not None:
                 progress.step(len(done) + len(outcome.failures))
@@ -350,26 +333,6 @@ def run(study: Study, out: Path, workers: int = 1, progress=None) -> Outcome:
 
 def _fly_item(item: tuple) -> dict:
     return fly(*item)
-
-
-class StudyProgress:
-    """The study's progress bar: runs done of all, the time left at the rate so far."""
-
-    def __init__(self):
-        self.total = self.start = 0
-        self.bar: Progress | None = None
-
-    def begin(self, total: int, start: int) -> None:
-        self.total, self.start = total, start
-        self.bar = Progress("study", lines=20, eta=True)
-
-    def step(self, done: int) -> None:
-        left = self.total - self.start
-        self.bar((done - self.start) / left if left else 1.0, f"{done}/{self.total} runs")
-
-    def done(self, text: str, stopped: bool = False) -> None:
-        if self.bar is not None:
-            self.bar.done(text, "stopped" if stopped else "done")
 
 
 # --- judging ---------------------------------------------------------------------------------

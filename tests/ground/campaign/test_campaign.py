@@ -5,7 +5,6 @@ import json
 import math
 import signal
 import subprocess
-import time
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ from scipy import stats
 from ground.campaign import report
 from ground.campaign.model import ModelError, load_model, sample
 from ground.campaign.run import TIMING_KEYS
-from tests.zenoh_procs import CMPC
+from tests.zenoh_procs import CMPC, stop_batch_after
 
 MODEL = load_model()
 
@@ -132,23 +131,11 @@ def test_a_campaign_gives_the_same_records_on_one_worker_two_and_after_a_sigterm
     assert set(summary["risk_ratios"]) == {"cmpc/none"} and summary["encounters_per_core_hour"]["cmpc"] > 0
     assert (tmp_path / "one" / "report.md").read_text().startswith("# Encounter campaign: 4 encounters")
 
-    args = [*CMPC, "campaign", "run", "--encounters", "4", "--controllers", "none,cmpc", "--seed", "3",
-            "--workers", "2", "--out", str(tmp_path / "two")]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    args = ["campaign", "run", "--encounters", "4", "--controllers", "none,cmpc", "--seed", "3", "--workers", "2",
+            "--out", str(tmp_path / "two")]
     runs = tmp_path / "two" / "runs.jsonl"
-    try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and proc.poll() is None:
-            if runs.exists() and len(runs.read_text().splitlines()) >= 2:
-                break
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
-    assert proc.returncode == 143, err
+    code, err = stop_batch_after(args, runs, 2, signal.SIGTERM)
+    assert code == 143, err
     kept = runs.read_text().splitlines()
     assert 2 <= len(kept) < 8 and "--resume" in err
     again = subprocess.run([*CMPC, "campaign", "run", "--resume", "--workers", "2", "--out", str(tmp_path / "two")],

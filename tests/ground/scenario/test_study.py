@@ -5,14 +5,13 @@ import dataclasses
 import json
 import signal
 import subprocess
-import time
 
 import pytest
 
 from fc.cmpc.config import ConfigError, load_cmpc_config, parse_overrides
 from ground.scenario import spec, study
 from ground.scenario.study import Study, StudyError
-from tests.zenoh_procs import CMPC
+from tests.zenoh_procs import CMPC, stop_batch_after
 
 BASE = load_cmpc_config()
 
@@ -169,22 +168,9 @@ def _records(out):
 def test_a_study_resumes_after_ctrl_c_and_gives_the_same_records_with_one_worker_or_two(tmp_path):
     args = ["scenario", "study", "--scenarios", "headon", "--axis", "solver=fast,exact", "--seeds", "2"]
     a, b = tmp_path / "two", tmp_path / "one"
-    proc = subprocess.Popen([*CMPC, *args, "--workers", "2", "--out", str(a)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        runs = a / study.RUNS_FILE
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and proc.poll() is None:
-            if runs.exists() and len(runs.read_text().splitlines()) >= 2:
-                break
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
-    assert proc.returncode == 130, err
+    runs = a / study.RUNS_FILE
+    code, err = stop_batch_after([*args, "--workers", "2", "--out", str(a)], runs, 2, signal.SIGINT)
+    assert code == 130, err
     assert "--resume" in err and "runs kept" in err
     kept = runs.read_text().splitlines()
     assert 2 <= len(kept) < 8
