@@ -100,12 +100,13 @@ def summarize(records: list[dict], controllers: tuple[str, ...]) -> dict:
 
 def by_parameter(records: list[dict], controllers: tuple[str, ...], a: str = "cmpc", b: str = "none",
                  bins: int = 4) -> list[dict]:
-    """Per sampled parameter, per bin (quartiles of a number, or each value): encounters, the NMACs of
-    ``a`` and ``b`` and their ratio."""
+    """Per sampled parameter (the encounter's, and its first intruder's), per bin (quartiles of a
+    number, or each value): encounters, the NMACs of ``a`` and ``b`` and their ratio."""
     pairs = paired(records, controllers)
     if a not in controllers or b not in controllers or not pairs:
         return []
-    names = sorted({k for p in pairs.values() for k in p[a]["params"]})
+    names = sorted({k for p in pairs.values() for k in p[a]["params"]
+                    if not (k[0] == "i" and k[1:2].isdigit() and not k.startswith("i1_"))})  # the first intruder's
     out = []
     for name in names:
         values = [p[a]["params"].get(name) for p in pairs.values()]
