@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 import types
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -161,7 +162,19 @@ def load_vehicle_config(path: str | Path | None = None) -> VehicleConfig:
         ConfigError: naming the file, section and key of the first problem found.
     """
     path = Path(path) if path is not None else DEFAULT_VEHICLE_CONFIG
-    doc = read_toml(path, ConfigError)
+    return vehicle_config_from_doc(read_toml(path, ConfigError), path)
+
+
+def vehicle_config_from_text(text: str, source: str | Path) -> VehicleConfig:
+    """A vehicle configuration from a file's text (as a campaign carries it to its workers)."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source}: not valid TOML: {e}") from None
+    return vehicle_config_from_doc(doc, Path(source))
+
+
+def vehicle_config_from_doc(doc: dict, path: Path) -> VehicleConfig:
     check_keys(doc, set(_SECTIONS) | {"px4"}, path, "", ConfigError, kind="section", optional=frozenset({"wind"}))
     sections = {name: _build(cls, doc[name], path, name) for name, cls in _SECTIONS.items()}
     px4 = _read_px4(doc["px4"], path)

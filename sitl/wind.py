@@ -9,8 +9,11 @@ intensities of MIL-HDBK-1797 (altitude h in feet, W20 the wind speed at 20 ft):
 
 u is along the mean wind, v across it (horizontal), w down. V, the airspeed that turns the
 length scales into time scales, is taken as the mean wind speed (a hovering vehicle's airspeed),
-at least 1 m/s, so the filters are stationary. Each filter is discretized exactly for its step
-(zero-order hold on white noise) and scaled so its output has the standard deviation above.
+at least 1 m/s, so the filters are stationary, and each starts in its stationary distribution (the
+along-wind time scale, 20-70 s, is longer than a short flight: started at rest, the turbulence would
+not reach its intensity within it). The first-order filter is discretized exactly; the second-order
+one holds the noise over each step (dt / T < 0.01 here), and each is scaled so that its output has
+the standard deviation above.
 The wind acts on the vehicle through its drag, ``-A (v - wind)``; the controller does not know it.
 """
 
@@ -53,10 +56,10 @@ class Wind:
         self._rng = np.random.default_rng(cfg.seed)
         airspeed = max(cfg.speed_m_s, MIN_AIRSPEED_M_S)
         l_uv, l_w, s_uv, s_w = dryden_scales(altitude_m, cfg.turbulence_w20_m_s)
-        self._u = _FirstOrder(l_uv / airspeed, s_uv, dt_s)
-        self._v = _SecondOrder(l_uv / airspeed, s_uv, dt_s)
-        self._w = _SecondOrder(l_w / airspeed, s_w, dt_s)
-        self.turbulence = np.zeros(3)  # u, v, w
+        self._u = _FirstOrder(l_uv / airspeed, s_uv, dt_s, self._rng)
+        self._v = _SecondOrder(l_uv / airspeed, s_uv, dt_s, self._rng)
+        self._w = _SecondOrder(l_w / airspeed, s_w, dt_s, self._rng)
+        self.turbulence = np.array([self._u.y, self._v.output(), self._w.output()])  # u, v, w
 
     def step(self) -> np.ndarray:
         """Advance one ``dt_s``; the air's velocity (NED, m/s) over the next step."""
@@ -69,10 +72,10 @@ class Wind:
 class _FirstOrder:
     """sigma / (1 + T s), sampled every dt: an Ornstein-Uhlenbeck process of standard deviation sigma."""
 
-    def __init__(self, t_s: float, sigma: float, dt_s: float):
+    def __init__(self, t_s: float, sigma: float, dt_s: float, rng: np.random.Generator):
         self.a = math.exp(-dt_s / t_s)
         self.gain = sigma * math.sqrt(1.0 - self.a * self.a)
-        self.y = 0.0
+        self.y = sigma * float(rng.standard_normal())  # stationary from the start
 
     def step(self, n: float) -> float:
         self.y = self.a * self.y + self.gain * n
@@ -83,7 +86,7 @@ class _SecondOrder:
     """(1 + sqrt(3) T s) / (1 + T s)^2 as two equal lags (z1, z2), y = z2 + sqrt(3) (z1 - z2),
     held-input discretization, scaled to standard deviation sigma by its stationary covariance."""
 
-    def __init__(self, t_s: float, sigma: float, dt_s: float):
+    def __init__(self, t_s: float, sigma: float, dt_s: float, rng: np.random.Generator):
         a = math.exp(-dt_s / t_s)
         b = dt_s / t_s * a
         self.A = np.array([[a, 0.0], [b, a]])
@@ -93,8 +96,11 @@ class _SecondOrder:
         kron = np.eye(4) - np.kron(self.A, self.A)
         P = np.linalg.solve(kron, np.outer(self.B, self.B).ravel()).reshape(2, 2)
         self.scale = sigma / math.sqrt(float(self.C @ P @ self.C)) if sigma > 0 else 0.0
-        self.x = np.zeros(2)
+        self.x = np.linalg.cholesky(P) @ rng.standard_normal(2)  # stationary from the start
 
     def step(self, n: float) -> float:
         self.x = self.A @ self.x + self.B * n
+        return self.output()
+
+    def output(self) -> float:
         return self.scale * float(self.C @ self.x)

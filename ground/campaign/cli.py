@@ -12,7 +12,6 @@ from pathlib import Path
 
 from ground import pool
 from ground.campaign import run as campaign
-from ground.campaign.model import sample
 from ground.campaign.run import CONTROLLERS, CampaignError
 from ground.progress import BatchProgress
 from ground.signals import unwind_on_sigterm
@@ -137,7 +136,7 @@ def _replay(out: Path, held, records: list[dict], index: int, dest: Path) -> int
             same[k] == rec[k] for k in rec if k not in campaign.TIMING_KEYS) else "DIFFERS from the record"
         print(f"{controller:5s} min separation {rec['min_separation_m']:.3f} m, NMAC {rec['nmac']}, LoWC "
               f"{rec['lowc']}, fallbacks {rec['fallbacks']}: {agree}")
-    enc = sample(held.model, held.seed, index)
+    enc = campaign.encounter(held, index)
     figures.pair_png(dest / "encounter.png", trajs, enc.start_ned_m, enc.duration_s)
     (dest / "encounter.json").write_text(json.dumps({"encounter": index, "seed": held.seed, "params": enc.params,
                                                      "intruders": enc.intruders, "wind": enc.wind}, indent=1) + "\n")

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -112,7 +113,7 @@ class EncounterModel:
     params: dict[str, dict[str, Dist]]  # section -> key -> distribution
 
     def describe(self) -> list[tuple[str, str]]:
-        """(``section.key``, its distribution) for every parameter, in the file's order."""
+        """(``section.key``, its distribution) for every parameter, section by section."""
         return [(f"{s}.{k}", d.describe()) for s, table in self.params.items() for k, d in table.items()]
 
 
@@ -179,17 +180,23 @@ def _dist(table: object, allowed: tuple, at: str) -> Dist:
             raise ModelError(f"{at}: values must be within [{lo:g}, {hi:g}], got {numbers!r}")
         if kind == "uniform" and not params["lo"] < params["hi"]:
             raise ModelError(f"{at}: lo must be below hi")
-        if kind == "normal" and not (isinstance(params["sd"], int | float) and params["sd"] > 0):
-            raise ModelError(f"{at}: sd must be a number above 0")
         if kind == "normal":
+            sd = params["sd"]
+            if isinstance(sd, bool) or not isinstance(sd, int | float) or not math.isfinite(sd) or sd <= 0:
+                raise ModelError(f"{at}: sd must be a finite number above 0, got {sd!r}")
             params.setdefault("lo", lo)
             params.setdefault("hi", hi)
-            if params["lo"] > params["mean"] + 3 * params["sd"] or params["hi"] < params["mean"] - 3 * params["sd"]:
-                raise ModelError(f"{at}: the truncation [lo, hi] leaves almost nothing of the distribution")
+            if not params["lo"] < params["hi"]:
+                raise ModelError(f"{at}: lo must be below hi")
+            mass = 0.5 * (math.erf((params["hi"] - params["mean"]) / (sd * math.sqrt(2)))
+                          - math.erf((params["lo"] - params["mean"]) / (sd * math.sqrt(2))))
+            if mass < 0.01:
+                raise ModelError(f"{at}: the truncation [lo, hi] keeps {mass:.2g} of the distribution (at least 0.01)")
     if kind == "choice":
         w = params.get("weights")
         if w is not None and (not isinstance(w, list) or len(w) != len(params["values"]) or any(
-                isinstance(x, bool) or not isinstance(x, int | float) or x < 0 for x in w) or sum(w) <= 0):
+                isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x) or x < 0 for x in w)
+                or sum(w) <= 0):
             raise ModelError(f"{at}: weights must be one number >= 0 per value, not all 0")
     return Dist(kind, params)
 
@@ -210,8 +217,41 @@ class Encounter:
     wind: dict                   # speed_m_s, direction_deg, turbulence_w20_m_s, seed
 
 
-def sample(model: EncounterModel, seed: int, index: int) -> Encounter:
-    """Encounter ``index`` of the campaign with ``seed``."""
+@dataclass(frozen=True)
+class OwnPath:
+    """The ownship's unmitigated path: NED positions at times ``t_s`` (from t = 0, increasing)."""
+
+    t_s: np.ndarray
+    pos: np.ndarray  # (T, 3)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(position, velocity) at ``t``, linear between samples; after the last, at rest there."""
+        if t >= self.t_s[-1]:
+            return self.pos[-1].copy(), np.zeros(3)
+        k = max(int(np.searchsorted(self.t_s, t, side="right")) - 1, 0)
+        dt = self.t_s[k + 1] - self.t_s[k]
+        vel = (self.pos[k + 1] - self.pos[k]) / dt
+        return self.pos[k] + vel * (t - self.t_s[k]), vel
+
+
+def straight_path(start: np.ndarray, goal: np.ndarray, speed_m_s: float, duration_s: float,
+                  dt_s: float = 0.05) -> OwnPath:
+    """Straight from ``start`` to ``goal`` at ``speed_m_s``, then at rest: the default nominal path."""
+    t = np.arange(0.0, duration_s + dt_s / 2, dt_s)
+    offset = goal - start
+    dist = float(np.linalg.norm(offset))
+    share = np.minimum(t * speed_m_s / dist, 1.0) if dist > 0 else np.zeros_like(t)
+    return OwnPath(t, start + share[:, None] * offset)
+
+
+def sample(model: EncounterModel, seed: int, index: int,
+           path_of: Callable[[np.ndarray, np.ndarray], OwnPath] | None = None) -> Encounter:
+    """Encounter ``index`` of the campaign with ``seed``. ``path_of(start, goal)`` gives the path the
+    ownship flies without avoidance (the campaign runner flies it: windless, no intruders); by default
+    a straight line at ``nominal_speed_m_s``. Each intruder's CPA geometry is set against that path;
+    ``i<j>_nominal_min_m`` and ``_t_s`` record the closest approach of the two nominal paths over
+    the whole flight (an intruder may pass closer before or after its CPA time, e.g. once the ownship
+    stops at its goal)."""
     rng = np.random.default_rng([seed, index])
     P = model.params
     own, intr, surv, wind = P["ownship"], P["intruders"], P["surveillance"], P["wind"]
@@ -220,12 +260,12 @@ def sample(model: EncounterModel, seed: int, index: int) -> Encounter:
     heading = math.radians(own["transit_heading_deg"].sample(rng))
     distance = own["transit_distance_m"].sample(rng)
     speed_own = own["nominal_speed_m_s"].sample(rng)
-    direction = np.array([math.cos(heading), math.sin(heading), 0.0])
-    goal = base + direction * distance if task == "transit" else base.copy()
-    own_vel = direction * speed_own if task == "transit" else np.zeros(3)
-    travel_s = distance / speed_own if task == "transit" else math.inf
-    params = {"task": task, "transit_distance_m": distance if task == "transit" else 0.0,
-              "transit_heading_deg": math.degrees(heading)}
+    transit = task == "transit"
+    direction = np.array([math.cos(heading), math.sin(heading), 0.0]) if transit else np.array([1.0, 0.0, 0.0])
+    goal = base + direction * distance if transit else base.copy()
+    path = (path_of or (lambda a, b: straight_path(a, b, speed_own, model.duration_s)))(base.copy(), goal.copy())
+    params = {"task": task, "transit_distance_m": distance if transit else None,
+              "transit_heading_deg": math.degrees(heading) if transit else None}
     report = {k: surv[k].sample(rng) for k in surv}
     params |= {f"surveillance_{k}": v for k, v in report.items()}
     air = {k: wind[k].sample(rng) for k in wind}
@@ -236,18 +276,16 @@ def sample(model: EncounterModel, seed: int, index: int) -> Encounter:
     for j in range(count):
         d = {k: intr[k].sample(rng) for k in intr if k != "count"}  # the same draws whatever the behaviour
         t_cpa = d["time_to_cpa_s"]
-        own_at = base + own_vel * min(t_cpa, travel_s)
-        own_v_at = own_vel if t_cpa < travel_s else np.zeros(3)
-        ref = direction if task == "transit" else np.array([1.0, 0.0, 0.0])
-        bearing = math.atan2(ref[1], ref[0]) + math.radians(d["approach_bearing_deg"])
-        # it comes from the bearing: flies toward the opposite direction
+        own_at, own_v_at = path.at(t_cpa)
+        # approach_bearing_deg: where the intruder comes from, relative to the ownship's heading (north
+        # for a hold): its course is that bearing reversed, whatever the ownship's own motion
+        bearing = math.atan2(direction[1], direction[0]) + math.radians(d["approach_bearing_deg"])
         v_h = -np.array([math.cos(bearing), math.sin(bearing), 0.0]) * d["speed_m_s"]
         v = v_h + np.array([0.0, 0.0, -d["climb_rate_m_s"]])  # climb is up: NED down negative
-        rel = v - own_v_at
-        rel_h = np.array([rel[0], rel[1], 0.0])
-        perp = np.array([-rel_h[1], rel_h[0], 0.0]) / max(float(np.linalg.norm(rel_h)), 1e-9)
-        if np.linalg.norm(rel_h) < 1e-9:
-            perp = np.array([-ref[1], ref[0], 0.0])
+        rel_h = (v - own_v_at) * np.array([1.0, 1.0, 0.0])
+        norm = float(np.linalg.norm(rel_h))
+        perp = np.array([-rel_h[1], rel_h[0], 0.0]) / norm if norm > 1e-9 else np.array([-direction[1],
+                                                                                         direction[0], 0.0])
         side = 1.0 if rng.uniform() < 0.5 else -1.0
         at_cpa = own_at + side * d["hmd_m"] * perp + np.array([0.0, 0.0, -d["vmd_m"]])
         start = at_cpa - v * t_cpa
@@ -257,6 +295,7 @@ def sample(model: EncounterModel, seed: int, index: int) -> Encounter:
                  "max_accel_m_s2": d["max_accel_m_s2"], "pos_noise_m": report["position_noise_m"],
                  "vel_noise_m_s": report["velocity_noise_m_s"], "latency_s": report["latency_s"],
                  "drop_probability": report["drop_probability"], "seed": int(rng.integers(2**31))}
+        line = start + v * path.t_s[:, None]
         if d["behavior"] == "pursuit":
             entry |= {"target": OWN_ID, "from": start.tolist(), "max_speed_m_s": d["speed_m_s"]}
         else:
@@ -268,7 +307,20 @@ def sample(model: EncounterModel, seed: int, index: int) -> Encounter:
             new_v = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
             to = at + new_v * (model.duration_s + 10.0)
             entry |= {"divert_at_s": d["divert_delay_s"], "divert_to": to.tolist()}
+            after = path.t_s >= d["divert_delay_s"]
+            line[after] = at + new_v * (path.t_s[after, None] - d["divert_delay_s"])
         entries.append(entry)
-        params |= {f"i{j + 1}_{k}": v for k, v in d.items()} | {f"i{j + 1}_side": side}
+        drawn = {f"i{j + 1}_{k}": v for k, v in d.items()} | {f"i{j + 1}_side": side}
+        if d["behavior"] == "pursuit":  # it chases: no planned geometry
+            for k in ("hmd_m", "vmd_m", "time_to_cpa_s", "approach_bearing_deg", "side"):
+                drawn[f"i{j + 1}_{k}"] = None
+            drawn |= {f"i{j + 1}_nominal_min_m": None, f"i{j + 1}_nominal_min_t_s": None}
+        else:
+            gap = np.linalg.norm(line - path.pos, axis=1)
+            k = int(np.argmin(gap))
+            drawn |= {f"i{j + 1}_nominal_min_m": float(gap[k]), f"i{j + 1}_nominal_min_t_s": float(path.t_s[k])}
+        if d["behavior"] != "divert":
+            drawn[f"i{j + 1}_divert_delay_s"] = drawn[f"i{j + 1}_divert_angle_deg"] = None
+        params |= drawn
     air_seed = int(rng.integers(2**31))
     return Encounter(index, seed, params, base.copy(), goal, model.duration_s, entries, air | {"seed": air_seed})

@@ -8,7 +8,7 @@
 
 A risk ratio is P(event | A) / P(event | B) over the same encounters. With no event under B it is
 undefined (null, with a note). With none under A the bootstrap collapses to [0, 0], so the upper
-bound then is the ratio of A's Wilson upper bound to B's rate: conservative, and stated.
+bound then is A's Wilson upper bound over B's Wilson lower bound: conservative, and stated.
 """
 
 from __future__ import annotations
@@ -46,16 +46,18 @@ def risk_ratio(a: np.ndarray, b: np.ndarray, rng: np.random.Generator,
         return {"ratio": None, "ci95": [None, None], "events": [ka, kb],
                 "note": "no event without it: the ratio is undefined"}
     ratio = ka / kb
+    if ka == 0:  # the bootstrap collapses to [0, 0]; both Wilson bounds at their worst instead
+        hi = wilson(0, n)[1] / wilson(kb, n)[0]
+        return {"ratio": 0.0, "ci95": [0.0, hi], "events": [ka, kb],
+                "note": "no event with it: the upper bound is its Wilson upper bound over the other's Wilson "
+                        "lower bound"}
     idx = rng.integers(0, n, size=(resamples, n))
     num, den = a[idx].sum(axis=1), b[idx].sum(axis=1)
     ok = den > 0
-    boot = num[ok] / den[ok]
-    if ka == 0:
-        hi = wilson(0, n)[1] / (kb / n)
-        return {"ratio": 0.0, "ci95": [0.0, hi], "events": [ka, kb],
-                "note": "no event with it: the upper bound is its Wilson upper bound over the other's rate"}
-    lo, hi = np.percentile(boot, [2.5, 97.5])
-    return {"ratio": ratio, "ci95": [float(lo), float(hi)], "events": [ka, kb], "note": ""}
+    lo, hi = np.percentile(num[ok] / den[ok], [2.5, 97.5])
+    dropped = resamples - int(ok.sum())
+    note = f"{dropped} of {resamples} resamples without an event in the denominator left out" if dropped else ""
+    return {"ratio": ratio, "ci95": [float(lo), float(hi)], "events": [ka, kb], "note": note}
 
 
 def paired(records: list[dict], controllers: tuple[str, ...]) -> dict[int, dict[str, dict]]:
@@ -69,7 +71,6 @@ def paired(records: list[dict], controllers: tuple[str, ...]) -> dict[int, dict[
 def summarize(records: list[dict], controllers: tuple[str, ...]) -> dict:
     """summary.json (the output contract)."""
     pairs = paired(records, controllers)
-    rng = np.random.default_rng(BOOTSTRAP_SEED)
     out: dict = {"encounters": len(pairs), "controllers": {}, "risk_ratios": {}, "encounters_per_core_hour": {},
                  "notes": []}
     for c in controllers:
@@ -81,11 +82,12 @@ def summarize(records: list[dict], controllers: tuple[str, ...]) -> dict:
                                  "p_lowc": lowc / n if n else None, "p_lowc_ci95": list(wilson(lowc, n))}
         wall = sum(r["wall_s"] for r in rows)
         out["encounters_per_core_hour"][c] = n / (wall / 3600.0) if wall > 0 else None
-    for a, b in RATIOS:
+    for r, (a, b) in enumerate(RATIOS):
         if a not in controllers or b not in controllers:
             continue
         ev = {}
-        for event in ("nmac", "lowc"):
+        for e, event in enumerate(("nmac", "lowc")):
+            rng = np.random.default_rng([BOOTSTRAP_SEED, r, e])  # each interval its own stream
             xa = np.array([p[a][event] for p in pairs.values()], float)
             xb = np.array([p[b][event] for p in pairs.values()], float)
             ev[event] = risk_ratio(xa, xb, rng)

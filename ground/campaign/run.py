@@ -12,6 +12,7 @@ the wall-clock fields of :data:`TIMING_KEYS`), and ``--resume`` flies only what 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -24,13 +25,15 @@ import numpy as np
 from fc.cmpc.config import CmpcConfig
 from fc.options import OptionError
 from ground import pool
-from ground.campaign.model import Encounter, load_model, model_from_text, sample
+from ground.campaign.model import Encounter, OwnPath, load_model, model_from_text, sample
+from sitl.config import DEFAULT_VEHICLE_CONFIG, vehicle_config_from_text
 
 log = logging.getLogger("cmpc.campaign")
 CONTROLLERS = ("none", "mpc", "cmpc")
 RUNS_FILE, PLAN_FILE, FAILURES_FILE = "runs.jsonl", "plan.json", "failures.jsonl"
 TIMING_KEYS = ("wall_s", "solve_ms_p99")  # wall-clock fields: they vary from run to run
 LOWC_HORIZONTAL_M, LOWC_VERTICAL_M = 2.0, 1.0  # the well-clear volume, scaled to small UAS
+GOAL_TOLERANCE_M = 0.5  # "at the goal" in a campaign: wind holds the vehicle up to ~0.5 m downwind of it
 
 
 class CampaignError(OptionError):
@@ -49,6 +52,7 @@ class Campaign:
     controllers: tuple[str, ...]
     contingency: str
     cmpc: dict  # the controller configuration (CmpcConfig's fields)
+    vehicle_text: str = ""  # configs/vehicle.toml as the campaign began: every worker flies this vehicle
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self) | {"controllers": list(self.controllers)}
@@ -58,7 +62,9 @@ class Campaign:
         cfg = CmpcConfig().replace({k: tuple(v) if isinstance(v, list) else v for k, v in doc["cmpc"].items()},
                                    "cmpc")
         out = cls(str(doc["model_file"]), str(doc["model_sha256"]), str(doc["model_text"]), int(doc["seed"]),
-                  int(doc["encounters"]), tuple(doc["controllers"]), str(doc["contingency"]), dataclasses.asdict(cfg))
+                  int(doc["encounters"]), tuple(doc["controllers"]), str(doc["contingency"]), dataclasses.asdict(cfg),
+                  str(doc["vehicle_text"]))
+        vehicle_config_from_text(out.vehicle_text, "plan.json vehicle_text")  # checked as the file was
         if hashlib.sha256(out.model_text.encode()).hexdigest() != out.model_sha256:
             raise ValueError("model_text does not match model_sha256")
         check(out)
@@ -67,6 +73,18 @@ class Campaign:
     @property
     def model(self):
         return model_from_text(self.model_text, self.model_file)
+
+    @property
+    def vehicle(self):
+        return vehicle_config_from_text(self.vehicle_text, "plan.json vehicle_text")
+
+    @property
+    def cmpc_json(self) -> str:
+        return json.dumps(self.cmpc, sort_keys=True)
+
+    @property
+    def controller_config(self) -> CmpcConfig:
+        return CmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.cmpc.items()})
 
     def tasks(self) -> list[tuple[int, str]]:
         return [(k, c) for k in range(self.encounters) for c in self.controllers]
@@ -92,7 +110,7 @@ def new_campaign(model_file: str | None, seed: int, encounters: int, controllers
     model = load_model(model_file)  # checked now, with its file and key
     text = model.path.read_text()
     c = Campaign(str(model.path), hashlib.sha256(text.encode()).hexdigest(), text, seed, encounters, controllers,
-                 contingency, dataclasses.asdict(cfg))
+                 contingency, dataclasses.asdict(cfg), DEFAULT_VEHICLE_CONFIG.read_text())
     check(c)
     return c
 
@@ -110,19 +128,31 @@ def scenario_of(enc: Encounter, model_file: str, controller: str, contingency: s
     return scn, variant
 
 
-def fly(item: tuple) -> dict:
-    """One (encounter, controller) in a worker: its record, or ``{"error": ...}``."""
-    doc, index, controller = item
+def fly(item: tuple) -> list[dict]:
+    """One encounter with the given controllers, in a worker: a record (or ``{"error": ...}``) each."""
+    doc, index, controllers = item
     try:
-        return _fly(Campaign.from_json(doc), index, controller)[0]
-    except Exception as e:  # reported and flown again by --resume; the others go on
-        return {"encounter": index, "controller": controller, "error": f"{type(e).__name__}: {e}",
-                "where": traceback.format_exc()}
+        c = Campaign.from_json(doc)
+    except Exception as e:
+        return [_failure(index, ctl, e) for ctl in controllers]
+    out = []
+    for controller in controllers:
+        try:
+            out.append(_fly(c, index, controller)[0])
+        except Exception as e:  # reported and flown again by --resume; the others go on
+            out.append(_failure(index, controller, e))
+    return out
+
+
+def _failure(index: int, controller: str, e: BaseException | str) -> dict:
+    error = e if isinstance(e, str) else f"{type(e).__name__}: {e}"
+    return {"encounter": index, "controller": controller, "error": error,
+            "where": "" if isinstance(e, str) else traceback.format_exc()}
 
 
 def fly_batch(items: list[tuple]) -> list[dict]:
-    """A batch of (doc, encounter, controller) items: the unit of work of a Ray task."""
-    return [fly(item) for item in items]
+    """Encounters (doc, index, controllers): the unit of work of a Ray task."""
+    return [rec for item in items for rec in fly(item)]
 
 
 def replay(c: Campaign, index: int, controller: str):
@@ -130,26 +160,63 @@ def replay(c: Campaign, index: int, controller: str):
     return _fly(c, index, controller)
 
 
+def encounter(c: Campaign, index: int):
+    """Encounter ``index`` of ``c``, its geometry set against the ownship's unmitigated path."""
+    return sample(c.model, c.seed, index, lambda start, goal: _own_path(c.vehicle_text, c.model.duration_s,
+                                                                        tuple(start), tuple(goal), c.cmpc_json))
+
+
+@functools.lru_cache(maxsize=64)
+def _own_path(vehicle_text: str, duration_s: float, start: tuple, goal: tuple, cmpc_json: str) -> OwnPath:
+    """The ownship flown without avoidance, wind or intruders (a far, still aircraft stands in for the
+    traffic the runner needs): deterministic, so it is the same in every worker."""
+    from ground.scenario.lockstep import run_fast
+    from ground.scenario.spec import Scenario, Variant
+
+    far = (np.array(start) + [1000.0, 0.0, 0.0]).tolist()
+    variant = Variant("none", "none", "constant-velocity")
+    scn = Scenario(Path("own-path"), "own-path", "own path", "", "loops", np.array(start), np.array(start),
+                   np.array(goal), duration_s, None, duration_s, (variant,),
+                   {"intruders": [{"id": "far", "behavior": "hold", "at": far, "radius_m": 0.3}]})
+    cfg = CmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(cmpc_json).items()})
+    traj = run_fast(scn, variant, vehicle_cfg=vehicle_config_from_text(vehicle_text, "vehicle"), cmpc_cfg=cfg,
+                    solver=cfg.solver).trajectory
+    return OwnPath(traj.t_s.copy(), traj.own_pos.copy())
+
+
 def _fly(c: Campaign, index: int, controller: str):
     import time
 
     from ground.scenario import metrics
     from ground.scenario.lockstep import run_fast
-    from sitl.config import Wind, load_vehicle_config
+    from sitl.config import Wind
 
-    enc = sample(c.model, c.seed, index)
+    enc = encounter(c, index)
     scn, variant = scenario_of(enc, c.model_file, controller, c.contingency)
-    cfg = CmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.cmpc.items()})
-    vcfg = load_vehicle_config()
+    cfg = c.controller_config
     w = enc.wind
-    vcfg = dataclasses.replace(vcfg, wind=Wind(w["speed_m_s"], w["direction_deg"], w["turbulence_w20_m_s"], w["seed"]))
+    vcfg = dataclasses.replace(c.vehicle, wind=Wind(w["speed_m_s"], w["direction_deg"], w["turbulence_w20_m_s"],
+                                                    w["seed"]))
     t0 = time.perf_counter()
     run = run_fast(scn, variant, vehicle_cfg=vcfg, cmpc_cfg=cfg, solver=cfg.solver)
     wall = time.perf_counter() - t0
     traj = run.trajectory
-    m = metrics.compute(traj, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode="fast",
-                        solver=cfg.solver)
-    return record(c, enc, controller, traj, m, cfg.ownship_radius_m, wall), traj
+    m = metrics.compute(traj, vcfg.airframe.collision_radius_m, scenario=scn.name, controller=variant.slug,
+                        mode="fast", solver=cfg.solver)
+    return record(c, enc, controller, traj, m, vcfg.airframe.collision_radius_m, wall), traj
+
+
+def closest_approach(rel: np.ndarray) -> np.ndarray:
+    """Per intruder, the least distance of relative positions ``rel`` (T, M, 3) between samples too
+    (the relative motion taken as straight within a step); NaN where never known."""
+    a, b = rel[:-1], rel[1:]
+    d = b - a
+    dd = np.einsum("tmk,tmk->tm", d, d)
+    s = np.clip(-np.einsum("tmk,tmk->tm", a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    gaps = np.linalg.norm(a + s[..., None] * d, axis=2)
+    gaps = np.concatenate([gaps, np.linalg.norm(rel[-1:], axis=2)], axis=0)
+    never = np.all(np.isnan(gaps), axis=0)
+    return np.where(never, np.nan, np.where(np.isnan(gaps), np.inf, gaps).min(axis=0))
 
 
 def record(c: Campaign, enc: Encounter, controller: str, traj, m: dict, own_radius_m: float, wall_s: float) -> dict:
@@ -159,16 +226,25 @@ def record(c: Campaign, enc: Encounter, controller: str, traj, m: dict, own_radi
     vertical = np.abs(rel[..., 2])
     known = ~np.isnan(horizontal)
     lowc = bool(np.any((horizontal < LOWC_HORIZONTAL_M) & (vertical < LOWC_VERTICAL_M) & known))
-    sep = traj.separations()
+    closest = closest_approach(rel)
     combined = own_radius_m + traj.intruder_radius_m
-    closest = np.where(known, sep - combined[None, :], np.inf)
+    seen = ~np.isnan(closest)
+    to_goal = np.linalg.norm(traj.own_pos - traj.goal, axis=1)
+    transit = enc.params["task"] == "transit"
     return {"encounter": enc.index, "controller": controller, "seed": c.seed, "params": enc.params,
-            "min_separation_m": m["min_separation_m"],
-            "min_clearance_m": None if not known.any() else float(closest.min()),
-            "nmac": bool(m["collided"]), "lowc": lowc,
-            "time_to_goal_s": m["time_to_goal_s"] if enc.params["task"] == "transit" else None,
+            "min_separation_m": float(np.min(closest[seen])) if seen.any() else None,
+            "min_clearance_m": float(np.min((closest - combined)[seen])) if seen.any() else None,
+            "nmac": bool(np.any(closest[seen] < combined[seen])), "lowc": lowc,
+            "time_to_goal_s": metrics_time_to_goal(traj) if transit else None,
+            "goal_closest_m": float(to_goal.min()) if transit else None,
             "mean_goal_deviation_m": m["mean_goal_deviation_m"], "fallbacks": m["fallbacks"],
             "solve_ms_p99": m["solve_ms_p99"], "wall_s": wall_s}
+
+
+def metrics_time_to_goal(traj) -> float | None:
+    from ground.scenario.metrics import time_to_goal
+
+    return time_to_goal(traj, GOAL_TOLERANCE_M)
 
 
 def key(rec: dict) -> tuple[int, str]:
@@ -177,8 +253,8 @@ def key(rec: dict) -> tuple[int, str]:
 
 def _valid(rec: dict) -> None:
     key(rec)
-    if not isinstance(rec["params"], dict):
-        raise TypeError("params is not a mapping")
+    if not isinstance(rec["params"], dict) or not isinstance(rec["nmac"], bool) or not isinstance(rec["lowc"], bool):
+        raise TypeError("not a record")
 
 
 def read_runs(path: Path) -> list[dict]:
@@ -245,17 +321,21 @@ def run(c: Campaign, out: Path, workers: int = 1, ray_address: str | None = None
             if progress is not None:
                 progress.step(len(done) + len(outcome.failures))
 
-        items = [(doc, k, ctl) for k, ctl in todo]
+        by_encounter: dict[int, list[str]] = {}
+        for k, ctl in todo:
+            by_encounter.setdefault(k, []).append(ctl)
+        items = [(doc, k, tuple(ctls)) for k, ctls in by_encounter.items()]
         try:
             if ray_address is not None:
                 for rec in _ray(items, ray_address, batch):
                     keep(rec)
             else:
-                for k, rec in pool.imap(fly, items, workers):
-                    if isinstance(rec, pool.WorkerDied):
-                        rec = {"encounter": items[k][1], "controller": items[k][2],
-                               "error": f"its worker died (exit code {rec.exitcode})", "where": ""}
-                    keep(rec)
+                for n, recs in pool.imap(fly, items, workers):
+                    if isinstance(recs, pool.WorkerDied):
+                        recs = [_failure(items[n][1], ctl, f"its worker died (exit code {recs.exitcode})")
+                                for ctl in items[n][2]]
+                    for rec in recs:
+                        keep(rec)
         except KeyboardInterrupt as e:
             outcome.stopped = "terminated" if isinstance(e, Terminated) else "interrupted"
     outcome.records = sorted(done.values(), key=lambda r: order[key(r)])
@@ -279,11 +359,18 @@ def _ray(items: list[tuple], address: str, batch: int):
         else:
             ray.init(address=address, log_to_driver=False)
     remote = ray.remote(fly_batch)
-    pending = [remote.remote(items[i:i + batch]) for i in range(0, len(items), batch)]
+    batches = {}
+    for i in range(0, len(items), batch):
+        batches[remote.remote(items[i:i + batch])] = items[i:i + batch]
+    pending = list(batches)
     try:
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
-            yield from ray.get(ready[0])
+            try:
+                yield from ray.get(ready[0])
+            except (ray.exceptions.RayError, OSError) as e:  # a node or worker lost: those runs fail, others go on
+                yield from (_failure(k, ctl, f"its Ray task failed: {type(e).__name__}")
+                            for _, k, ctls in batches[ready[0]] for ctl in ctls)
     finally:
         for ref in pending:
             ray.cancel(ref, force=True)

@@ -11,7 +11,7 @@ import pytest
 from scipy import stats
 
 from ground.campaign import report
-from ground.campaign.model import ModelError, load_model, sample
+from ground.campaign.model import ModelError, load_model, sample, straight_path
 from ground.campaign.run import TIMING_KEYS
 from tests.zenoh_procs import CMPC, stop_batch_after
 
@@ -38,9 +38,9 @@ def test_the_sampler_matches_its_distributions():
     assert abs(task.mean() - 0.7) < 4 * math.sqrt(0.21 / len(draws))
     speed = [e.params["i1_speed_m_s"] for e in draws]
     assert stats.kstest(speed, stats.uniform(loc=0.5, scale=1.5).cdf).pvalue > 1e-3
-    hmd = [e.params["i1_hmd_m"] for e in draws]
+    hmd = [e.params["i1_hmd_m"] for e in draws if e.params["i1_hmd_m"] is not None]  # pursuers have none
     assert stats.kstest(hmd, stats.uniform(loc=0.0, scale=1.5).cdf).pvalue > 1e-3
-    vmd = np.array([e.params["i1_vmd_m"] for e in draws])  # normal(0, 0.3) truncated to [-1, 1]
+    vmd = np.array([e.params["i1_vmd_m"] for e in draws if e.params["i1_vmd_m"] is not None])  # N(0, 0.3) in [-1, 1]
     truncated = stats.truncnorm(-1 / 0.3, 1 / 0.3, loc=0.0, scale=0.3)
     assert vmd.min() >= -1 and vmd.max() <= 1 and stats.kstest(vmd, truncated.cdf).pvalue > 1e-3
     behaviors = [e.params["i1_behavior"] for e in draws]
@@ -52,18 +52,31 @@ def test_the_sampler_matches_its_distributions():
 
 def test_the_geometry_meets_its_miss_distances_on_the_nominal_paths():
     for k in range(200):
-        e = sample(MODEL, 11, k)
+        e = sample(MODEL, 11, k)  # the default nominal path: straight at nominal_speed_m_s, then at rest
         p = e.params
-        if p["task"] != "hold":  # a holding ownship: its nominal path is its point
-            continue
+        path = straight_path(e.start_ned_m, e.goal_ned_m, 1.0, e.duration_s)
         for j, intr in enumerate(e.intruders, 1):
             if intr["behavior"] == "pursuit":
+                assert p[f"i{j}_hmd_m"] is None and p[f"i{j}_nominal_min_m"] is None
                 continue
             start, to = np.array(intr["from"]), np.array(intr["to"])
             v = (to - start) / np.linalg.norm(to - start) * intr["speed_m_s"]
-            at = start + v * p[f"i{j}_time_to_cpa_s"] - e.start_ned_m
+            t = p[f"i{j}_time_to_cpa_s"]
+            at = start + v * t - path.at(t)[0]
             assert math.hypot(at[0], at[1]) == pytest.approx(p[f"i{j}_hmd_m"], abs=1e-9)
             assert -at[2] == pytest.approx(p[f"i{j}_vmd_m"], abs=1e-9)
+            if intr["behavior"] == "line":  # the closest approach over the flight is at most the CPA's
+                assert p[f"i{j}_nominal_min_m"] <= math.hypot(p[f"i{j}_hmd_m"], p[f"i{j}_vmd_m"]) + 0.06
+        if p["task"] == "hold":
+            assert p["transit_distance_m"] is None and np.array_equal(e.goal_ned_m, e.start_ned_m)
+
+
+def test_a_closest_approach_between_samples_counts():
+    from ground.campaign.run import closest_approach
+
+    rel = np.array([[[-1.0, 0.1, 0.0]], [[1.0, 0.1, 0.0]], [[np.nan, np.nan, np.nan]]])  # passes 0.1 m off
+    assert closest_approach(rel)[0] == pytest.approx(0.1)
+    assert np.isnan(closest_approach(np.full((3, 1, 3), np.nan))[0])
 
 
 def test_a_bad_model_is_refused_with_its_file_section_and_key(tmp_path):
@@ -104,7 +117,8 @@ def test_the_intervals_cover_a_known_rate_and_a_known_ratio():
     none = report.risk_ratio(np.zeros(50), np.zeros(50), rng)
     assert none["ratio"] is None and "undefined" in none["note"]
     zero = report.risk_ratio(np.zeros(100), (np.arange(100) < 20).astype(float), rng)
-    assert zero["ratio"] == 0.0 and zero["ci95"][1] == pytest.approx(report.wilson(0, 100)[1] / 0.2)
+    bound = report.wilson(0, 100)[1] / report.wilson(20, 100)[0]
+    assert zero["ratio"] == 0.0 and zero["ci95"][1] == pytest.approx(bound)
 
 
 def _records(out):
