@@ -5,12 +5,12 @@ a named distribution. One encounter is a function of (model, seed, index) only -
 stream is ``numpy.random.default_rng([seed, index])`` and the draws are taken in a fixed order --
 so any encounter of a campaign can be flown again alone.
 
-The geometry is set at the closest point of approach (CPA) of the *nominal* paths: the ownship
-flying straight to its goal at ``nominal_speed_m_s`` (or holding its point), each intruder flying
-straight at its speed and climb rate. At ``time_to_cpa_s`` an intruder is ``hmd_m`` from the
-ownship horizontally (perpendicular to their relative velocity) and ``vmd_m`` vertically; its
-start is that point flown back. The vehicles accelerate and the controllers avoid, so the flown
-miss distances differ: these are the unmitigated intent.
+The geometry is set at the closest point of approach (CPA) against the ownship's unmitigated path
+(what the campaign runner flies without avoidance; by default a straight line at
+``nominal_speed_m_s``), each intruder flying straight at its speed and climb rate: at
+``time_to_cpa_s`` an intruder is ``hmd_m`` from the ownship horizontally (perpendicular to their
+relative velocity) and ``vmd_m`` vertically, and its start is that point flown back. Wind and the
+controllers then change the flown miss distances: these are the unmitigated intent.
 
     [encounter]     duration_s, base_ned_m
     [ownship]       task, transit_distance_m, transit_heading_deg, nominal_speed_m_s
