@@ -39,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     where.add_argument("--ray", metavar="auto|local|ADDRESS",
                        help="run on Ray: auto joins the cluster of this machine (or starts one), local starts one "
                             "here, ADDRESS (host:port of a head node) submits to it; pip install '.[cluster]'")
-    r.add_argument("--batch", type=int, default=8, metavar="K", help="runs per Ray task (default 8)")
+    r.add_argument("--batch", type=int, default=8, metavar="K",
+                   help="encounters per Ray task, each flown with every controller (default 8)")
     r.add_argument("--out", metavar="DIR", required=True, help="output directory")
     r.add_argument("--resume", action="store_true", help="continue the campaign in --out")
     rep = sub.add_parser("report", help="summary.json, report.md and miss_cdf.png of a campaign",

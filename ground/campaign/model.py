@@ -61,7 +61,7 @@ class Dist:
             return float(rng.uniform(p["lo"], p["hi"]))
         if self.kind == "normal":
             lo, hi = p.get("lo", -math.inf), p.get("hi", math.inf)
-            for _ in range(1000):
+            for _ in range(100_000):
                 v = float(rng.normal(p["mean"], p["sd"]))
                 if lo <= v <= hi:
                     return v
@@ -190,8 +190,8 @@ def _dist(table: object, allowed: tuple, at: str) -> Dist:
                 raise ModelError(f"{at}: lo must be below hi")
             mass = 0.5 * (math.erf((params["hi"] - params["mean"]) / (sd * math.sqrt(2)))
                           - math.erf((params["lo"] - params["mean"]) / (sd * math.sqrt(2))))
-            if mass < 0.01:
-                raise ModelError(f"{at}: the truncation [lo, hi] keeps {mass:.2g} of the distribution (at least 0.01)")
+            if mass < 0.1:  # drawn by redrawing: with 10 % kept, 100,000 tries never all miss
+                raise ModelError(f"{at}: the truncation [lo, hi] keeps {mass:.2g} of the distribution (at least 0.1)")
     if kind == "choice":
         w = params.get("weights")
         if w is not None and (not isinstance(w, list) or len(w) != len(params["values"]) or any(
@@ -295,7 +295,6 @@ def sample(model: EncounterModel, seed: int, index: int,
                  "max_accel_m_s2": d["max_accel_m_s2"], "pos_noise_m": report["position_noise_m"],
                  "vel_noise_m_s": report["velocity_noise_m_s"], "latency_s": report["latency_s"],
                  "drop_probability": report["drop_probability"], "seed": int(rng.integers(2**31))}
-        line = start + v * path.t_s[:, None]
         if d["behavior"] == "pursuit":
             entry |= {"target": OWN_ID, "from": start.tolist(), "max_speed_m_s": d["speed_m_s"]}
         else:
@@ -307,8 +306,16 @@ def sample(model: EncounterModel, seed: int, index: int,
             new_v = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
             to = at + new_v * (model.duration_s + 10.0)
             entry |= {"divert_at_s": d["divert_delay_s"], "divert_to": to.tolist()}
-            after = path.t_s >= d["divert_delay_s"]
-            line[after] = at + new_v * (path.t_s[after, None] - d["divert_delay_s"])
+        if d["behavior"] != "pursuit":
+            # The simulated intruder starts at rest and accelerates (and turns) within max_accel_m_s2:
+            # fly it, and move its whole path so that it is at the CPA point at the CPA time (its
+            # motion does not depend on where it is, so the move is exact).
+            line = _flown(entry, path.t_s)
+            shift = at_cpa - np.array([np.interp(t_cpa, path.t_s, line[:, i]) for i in range(3)])
+            line = line + shift
+            for k in ("from", "to", "divert_to"):
+                if k in entry:
+                    entry[k] = (np.asarray(entry[k]) + shift).tolist()
         entries.append(entry)
         drawn = {f"i{j + 1}_{k}": v for k, v in d.items()} | {f"i{j + 1}_side": side}
         if d["behavior"] == "pursuit":  # it chases: no planned geometry
@@ -316,11 +323,42 @@ def sample(model: EncounterModel, seed: int, index: int,
                 drawn[f"i{j + 1}_{k}"] = None
             drawn |= {f"i{j + 1}_nominal_min_m": None, f"i{j + 1}_nominal_min_t_s": None}
         else:
-            gap = np.linalg.norm(line - path.pos, axis=1)
-            k = int(np.argmin(gap))
-            drawn |= {f"i{j + 1}_nominal_min_m": float(gap[k]), f"i{j + 1}_nominal_min_t_s": float(path.t_s[k])}
+            gap, at_s = _closest(line - path.pos, path.t_s)
+            drawn |= {f"i{j + 1}_nominal_min_m": gap, f"i{j + 1}_nominal_min_t_s": at_s}
         if d["behavior"] != "divert":
             drawn[f"i{j + 1}_divert_delay_s"] = drawn[f"i{j + 1}_divert_angle_deg"] = None
         params |= drawn
     air_seed = int(rng.integers(2**31))
     return Encounter(index, seed, params, base.copy(), goal, model.duration_s, entries, air | {"seed": air_seed})
+
+
+def _flown(entry: dict, t_s: np.ndarray) -> np.ndarray:
+    """Positions (at ``t_s``) of the line or divert intruder of ``entry`` as the traffic simulation
+    flies it: stepped until its speed and heading settle (it accelerates from rest, and turns when
+    it diverts, within max_accel_m_s2), straight on from there."""
+    from ground.traffic.sim import STEP_S
+    from ground.traffic.spec import intruder_from_spec
+
+    intruder = intruder_from_spec(entry, "encounter").intruder
+    settle_s = entry.get("divert_at_s", 0.0) + 2.0 * entry["speed_m_s"] / entry["max_accel_m_s2"] + 4 * STEP_S
+    steps = min(int(math.ceil(settle_s / STEP_S)), int(round(t_s[-1] / STEP_S)) + 1)
+    pos = np.empty((steps + 1, 3))
+    pos[0] = intruder.pos
+    for k in range(steps):
+        intruder.step(k * STEP_S, STEP_S)
+        pos[k + 1] = intruder.pos
+    grid = np.arange(steps + 1) * STEP_S
+    late = t_s > grid[-1]
+    out = np.stack([np.interp(t_s, grid, pos[:, i]) for i in range(3)], axis=1)
+    out[late] = pos[-1] + intruder.vel * (t_s[late, None] - grid[-1])
+    return out
+
+
+def _closest(rel: np.ndarray, t_s: np.ndarray) -> tuple[float, float]:
+    """(least distance, its time) of relative positions ``rel`` (T, 3), between samples too."""
+    a, d = rel[:-1], np.diff(rel, axis=0)
+    dd = np.einsum("tk,tk->t", d, d)
+    s = np.clip(-np.einsum("tk,tk->t", a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    gaps = np.linalg.norm(a + s[:, None] * d, axis=1)
+    k = int(np.argmin(gaps))
+    return float(gaps[k]), float(t_s[k] + s[k] * (t_s[k + 1] - t_s[k]))

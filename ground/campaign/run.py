@@ -26,7 +26,7 @@ from fc.cmpc.config import CmpcConfig
 from fc.options import OptionError
 from ground import pool
 from ground.campaign.model import Encounter, OwnPath, load_model, model_from_text, sample
-from sitl.config import DEFAULT_VEHICLE_CONFIG, vehicle_config_from_text
+from sitl.config import DEFAULT_VEHICLE_CONFIG, Wind, vehicle_config_from_text
 
 log = logging.getLogger("cmpc.campaign")
 CONTROLLERS = ("none", "mpc", "cmpc")
@@ -179,25 +179,32 @@ def _own_path(vehicle_text: str, duration_s: float, start: tuple, goal: tuple, c
                    np.array(goal), duration_s, None, duration_s, (variant,),
                    {"intruders": [{"id": "far", "behavior": "hold", "at": far, "radius_m": 0.3}]})
     cfg = CmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(cmpc_json).items()})
-    traj = run_fast(scn, variant, vehicle_cfg=vehicle_config_from_text(vehicle_text, "vehicle"), cmpc_cfg=cfg,
-                    solver=cfg.solver).trajectory
+    calm = dataclasses.replace(vehicle_config_from_text(vehicle_text, "vehicle"), wind=Wind())
+    traj = run_fast(scn, variant, vehicle_cfg=calm, cmpc_cfg=cfg, solver=cfg.solver).trajectory
     return OwnPath(traj.t_s.copy(), traj.own_pos.copy())
 
 
 def _fly(c: Campaign, index: int, controller: str):
     import time
 
+    t0 = time.perf_counter()
+    enc = encounter(c, index)  # its first run also flies the ownship's unmitigated path: counted in wall_s
+    return fly_encounter(c, enc, controller, t0)
+
+
+def fly_encounter(c: Campaign, enc: Encounter, controller: str, t0: float | None = None):
+    """Fly ``enc`` with ``controller``: (its record, its trajectory)."""
+    import time
+
     from ground.scenario import metrics
     from ground.scenario.lockstep import run_fast
-    from sitl.config import Wind
 
-    enc = encounter(c, index)
+    t0 = time.perf_counter() if t0 is None else t0
     scn, variant = scenario_of(enc, c.model_file, controller, c.contingency)
     cfg = c.controller_config
     w = enc.wind
     vcfg = dataclasses.replace(c.vehicle, wind=Wind(w["speed_m_s"], w["direction_deg"], w["turbulence_w20_m_s"],
                                                     w["seed"]))
-    t0 = time.perf_counter()
     run = run_fast(scn, variant, vehicle_cfg=vcfg, cmpc_cfg=cfg, solver=cfg.solver)
     wall = time.perf_counter() - t0
     traj = run.trajectory
@@ -215,6 +222,7 @@ def closest_approach(rel: np.ndarray) -> np.ndarray:
     s = np.clip(-np.einsum("tmk,tmk->tm", a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
     gaps = np.linalg.norm(a + s[..., None] * d, axis=2)
     gaps = np.concatenate([gaps, np.linalg.norm(rel[-1:], axis=2)], axis=0)
+    gaps = np.fmin(gaps, np.linalg.norm(rel, axis=2))  # a sample known alone counts too
     never = np.all(np.isnan(gaps), axis=0)
     return np.where(never, np.nan, np.where(np.isnan(gaps), np.inf, gaps).min(axis=0))
 

@@ -1,6 +1,7 @@
 """`cmpc campaign`: the encounter model and its sampler, the intervals, and campaigns that give the
 same records on one worker, two, or Ray, and after a SIGTERM and --resume."""
 
+import dataclasses
 import json
 import math
 import signal
@@ -50,8 +51,22 @@ def test_the_sampler_matches_its_distributions():
     assert stats.kstest(wind, stats.uniform(loc=0.0, scale=3.0).cdf).pvalue > 1e-3
 
 
+def _flown_at(entry: dict, t: float) -> np.ndarray:
+    """Where the traffic simulation has the intruder of ``entry`` at ``t`` (it starts at rest)."""
+    from ground.traffic.sim import STEP_S
+    from ground.traffic.spec import intruder_from_spec
+
+    intruder = intruder_from_spec(entry, "test").intruder
+    steps = int(round(t / STEP_S))
+    for k in range(steps):
+        intruder.step(k * STEP_S, STEP_S)
+    before = intruder.pos.copy()
+    intruder.step(steps * STEP_S, STEP_S)
+    return before + (intruder.pos - before) * (t - steps * STEP_S) / STEP_S
+
+
 def test_the_geometry_meets_its_miss_distances_on_the_nominal_paths():
-    for k in range(200):
+    for k in range(120):
         e = sample(MODEL, 11, k)  # the default nominal path: straight at nominal_speed_m_s, then at rest
         p = e.params
         path = straight_path(e.start_ned_m, e.goal_ned_m, 1.0, e.duration_s)
@@ -59,16 +74,37 @@ def test_the_geometry_meets_its_miss_distances_on_the_nominal_paths():
             if intr["behavior"] == "pursuit":
                 assert p[f"i{j}_hmd_m"] is None and p[f"i{j}_nominal_min_m"] is None
                 continue
-            start, to = np.array(intr["from"]), np.array(intr["to"])
-            v = (to - start) / np.linalg.norm(to - start) * intr["speed_m_s"]
             t = p[f"i{j}_time_to_cpa_s"]
-            at = start + v * t - path.at(t)[0]
-            assert math.hypot(at[0], at[1]) == pytest.approx(p[f"i{j}_hmd_m"], abs=1e-9)
-            assert -at[2] == pytest.approx(p[f"i{j}_vmd_m"], abs=1e-9)
+            at = _flown_at(intr, t) - path.at(t)[0]  # as the simulated intruder flies, accelerating
+            assert math.hypot(at[0], at[1]) == pytest.approx(p[f"i{j}_hmd_m"], abs=1e-6)
+            assert -at[2] == pytest.approx(p[f"i{j}_vmd_m"], abs=1e-6)
             if intr["behavior"] == "line":  # the closest approach over the flight is at most the CPA's
-                assert p[f"i{j}_nominal_min_m"] <= math.hypot(p[f"i{j}_hmd_m"], p[f"i{j}_vmd_m"]) + 0.06
+                assert p[f"i{j}_nominal_min_m"] <= math.hypot(p[f"i{j}_hmd_m"], p[f"i{j}_vmd_m"]) + 1e-6
         if p["task"] == "hold":
             assert p["transit_distance_m"] is None and np.array_equal(e.goal_ned_m, e.start_ned_m)
+
+
+@pytest.mark.integration
+def test_a_flown_unmitigated_encounter_meets_its_nominal_closest_approach():
+    from fc.cmpc.config import load_cmpc_config
+    from ground.campaign import run as campaign
+
+    c = campaign.new_campaign(None, 4, 10, ("none",), "constant-velocity", load_cmpc_config())
+    checked = 0
+    for k in range(10):
+        enc = campaign.encounter(c, k)
+        if enc.params["wind_speed_m_s"] > 0 or enc.params["wind_turbulence_w20_m_s"] > 0:
+            enc = dataclasses.replace(enc, wind={"speed_m_s": 0.0, "direction_deg": 0.0, "turbulence_w20_m_s": 0.0,
+                                                 "seed": 0})
+        lines = [j for j, i in enumerate(enc.intruders, 1) if i["behavior"] == "line"]
+        if not lines:
+            continue
+        rec, traj = campaign.fly_encounter(c, enc, "none")
+        seps = traj.separations()
+        for j in lines:
+            assert np.nanmin(seps[:, j - 1]) == pytest.approx(enc.params[f"i{j}_nominal_min_m"], abs=0.03)
+        checked += 1
+    assert checked >= 3
 
 
 def test_a_closest_approach_between_samples_counts():
