@@ -121,6 +121,15 @@ def read_toml(path: Path, error: type[Exception]) -> dict:
         raise error(f"{path}: not valid TOML: {e}") from None
 
 
+def parse_toml(text: str, source: Path | str, error: type[Exception]) -> dict:
+    """The document in ``text`` (a file's contents carried elsewhere); invalid TOML is an ``error``
+    naming ``source``."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise error(f"{source}: not valid TOML: {e}") from None
+
+
 def parse_assignment(text: str, where: str, error: type[Exception]) -> tuple[str, object]:
     """``KEY=VALUE`` from a command line: (KEY, VALUE read as a TOML value). A VALUE that is not
     TOML (``steps``, ``l1``) is the string itself, so strings need no quotes."""

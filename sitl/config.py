@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import types
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from configschema import Rule, check_keys, check_table, integer, number, read_toml, vector
+from configschema import Rule, check_keys, check_table, integer, number, parse_toml, read_toml, vector
 from configschema import where as _where
 from sitl.params import PARAMS
 
@@ -167,11 +166,7 @@ def load_vehicle_config(path: str | Path | None = None) -> VehicleConfig:
 
 def vehicle_config_from_text(text: str, source: str | Path) -> VehicleConfig:
     """A vehicle configuration from a file's text (as a campaign carries it to its workers)."""
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{source}: not valid TOML: {e}") from None
-    return vehicle_config_from_doc(doc, Path(source))
+    return vehicle_config_from_doc(parse_toml(text, source, ConfigError), Path(source))
 
 
 def vehicle_config_from_doc(doc: dict, path: Path) -> VehicleConfig:

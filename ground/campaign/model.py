@@ -27,14 +27,13 @@ optional weights that need not sum to 1).
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from configschema import check_keys, read_toml, vector, where
+from configschema import check_keys, parse_toml, read_toml, vector, where
 from fc.options import OptionError
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "configs" / "encounters.toml"
@@ -125,11 +124,7 @@ def load_model(path: str | Path | None = None) -> EncounterModel:
 
 def model_from_text(text: str, path: str | Path) -> EncounterModel:
     """A model from its file's text (as a campaign carries it to its workers); ``path`` names it in errors."""
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ModelError(f"{path}: not valid TOML: {e}") from None
-    return model_from_doc(doc, Path(path))
+    return model_from_doc(parse_toml(text, path, ModelError), Path(path))
 
 
 def model_from_doc(doc: dict, path: Path) -> EncounterModel:
