@@ -159,7 +159,8 @@ def test_link_tells_vehicles_apart_counts_garbage_and_sends_gcs_heartbeats(link,
 
         def both():
             vs = {v["system_id"]: v for v in link.snapshot()[0]}
-            return vs if len(vs) == 2 and vs[1]["pos_ned_m"] and vs[2]["pos_ned_m"] and vs[1]["statustexts"] else None
+            done = len(vs) == 2 and vs[1]["pos_ned_m"] and vs[2]["pos_ned_m"] and vs[1]["statustexts"]
+            return vs if done and vs[1]["battery_pct"] is not None else None  # SYS_STATUS is sent last
 
         vs = wait_for(both, 3.0, "two vehicles")
         assert vs[1]["mode"] == "Hold" and vs[1]["armed"] and vs[1]["pos_ned_m"] == pytest.approx([1, 2, -3])
