@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ground.progress import duration_text
+
 Z95 = 1.959963984540054
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 20261218
@@ -150,7 +152,7 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
     bins = by_parameter(records, controllers)
     lines = [f"# Encounter campaign: {summary['encounters']} encounters x {', '.join(controllers)}", "",
              f"Made by `{command}` (model `{campaign['model_file']}`, seed {campaign['seed']}, contingency "
-             f"`{campaign['contingency']}`)" + (f"; {_duration(elapsed_s)} of flying." if elapsed_s else "."), "",
+             f"`{campaign['contingency']}`)" + (f"; {duration_text(elapsed_s)} of flying." if elapsed_s else "."), "",
              "NMAC: centre distance below the two radii summed. LoWC (loss of well clear): within "
              "2 m horizontally and 1 m vertically at once. Intervals: 95 %, Wilson for rates, a paired "
              "bootstrap over encounters for risk ratios.", "",
@@ -228,12 +230,6 @@ def _ratio(r, ci) -> str:
     if r is None:
         return "undefined"
     return f"{r:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
-
-
-def _duration(s: float) -> str:
-    from ground.progress import duration_text
-
-    return duration_text(s)
 
 
 __all__ = ["wilson", "risk_ratio", "summarize", "by_parameter", "worst", "write"]

@@ -59,8 +59,7 @@ class Campaign:
 
     @classmethod
     def from_json(cls, doc: dict) -> Campaign:
-        cfg = CmpcConfig().replace({k: tuple(v) if isinstance(v, list) else v for k, v in doc["cmpc"].items()},
-                                   "cmpc")
+        cfg = CmpcConfig().replace(doc["cmpc"], "plan.json cmpc")  # checked; lists read as vectors
         out = cls(str(doc["model_file"]), str(doc["model_sha256"]), str(doc["model_text"]), int(doc["seed"]),
                   int(doc["encounters"]), tuple(doc["controllers"]), str(doc["contingency"]), dataclasses.asdict(cfg),
                   str(doc["vehicle_text"]))
@@ -84,7 +83,7 @@ class Campaign:
 
     @property
     def controller_config(self) -> CmpcConfig:
-        return CmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.cmpc.items()})
+        return CmpcConfig().replace(self.cmpc, "plan.json cmpc")
 
     def tasks(self) -> list[tuple[int, str]]:
         return [(k, c) for k in range(self.encounters) for c in self.controllers]
@@ -178,7 +177,7 @@ def _own_path(vehicle_text: str, duration_s: float, start: tuple, goal: tuple, c
     scn = Scenario(Path("own-path"), "own-path", "own path", "", "loops", np.array(start), np.array(start),
                    np.array(goal), duration_s, None, duration_s, (variant,),
                    {"intruders": [{"id": "far", "behavior": "hold", "at": far, "radius_m": 0.3}]})
-    cfg = CmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(cmpc_json).items()})
+    cfg = CmpcConfig().replace(json.loads(cmpc_json), "plan.json cmpc")
     calm = dataclasses.replace(vehicle_config_from_text(vehicle_text, "vehicle"), wind=Wind())
     traj = run_fast(scn, variant, vehicle_cfg=calm, cmpc_cfg=cfg, solver=cfg.solver).trajectory
     return OwnPath(traj.t_s.copy(), traj.own_pos.copy())

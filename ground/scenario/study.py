@@ -114,8 +114,7 @@ class Study:
     @classmethod
     def from_json(cls, doc: dict) -> Study:
         """A study from plan.json, every value checked again; ValueError if it is not one."""
-        base = CmpcConfig().replace({k: tuple(v) if isinstance(v, list) else v for k, v in doc["base"].items()},
-                                    "base")
+        base = CmpcConfig().replace(doc["base"], "base")  # checked; lists read as vectors
         axes = {k: tuple(v) for k, v in doc["axes"].items()}
         check_axes(axes, base)
         seeds = doc["seeds"]
