@@ -27,8 +27,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fc import wire
-from fc.bus import OwnshipBroadcaster, ZenohBus
+from broadcast import wire
+from broadcast.bus import ZenohBus
+from fc.broadcaster import OwnshipBroadcaster
 from fc.cmpc.config import ConfigError, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from fc import wire
+from broadcast import wire
 from fc.frames import Origin
 
 
@@ -35,9 +35,9 @@ def add_origin_argument(p: argparse.ArgumentParser) -> None:
 
 
 def bus_from_args(args, mode: str = "peer"):
-    """The :class:`fc.bus.ZenohBus` the options ask for (imported here: the modules that only need
+    """The :class:`broadcast.bus.ZenohBus` the options ask for (imported here: the modules that only need
     this file's option parsing stay free of Zenoh)."""
-    from fc.bus import ZenohBus
+    from broadcast.bus import ZenohBus
 
     try:
         return ZenohBus(args.ns, mode, args.zenoh_connect, args.zenoh_listen, args.zenoh_config)

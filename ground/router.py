@@ -11,7 +11,7 @@ import logging
 import signal
 import threading
 
-from fc.bus import ZenohBus
+from broadcast.bus import ZenohBus
 
 log = logging.getLogger("cmpc.router")
 

@@ -8,9 +8,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("sitl", "fc", "ground", "configschema")
+PACKAGES = ("sitl", "fc", "ground", "configschema", "broadcast")
 IO = {"socket", "select", "selectors", "subprocess", "zenoh", "mavsdk", "aiohttp", "http", "urllib"}
-PURE = ("configschema", "fc/cmpc", "fc/core.py", "fc/frames.py", "fc/wire.py", "fc/tracks.py", "sitl/dynamics.py",
+PURE = ("configschema", "broadcast/wire.py", "broadcast/adsb.py", "broadcast/reports.py", "fc/cmpc", "fc/core.py",
+        "fc/frames.py", "fc/tracks.py", "sitl/dynamics.py",
         "sitl/vehicle.py", "sitl/wind.py", "sitl/autopilot.py", "ground/traffic/spec.py", "ground/traffic/sim.py",
         "ground/traffic/intruders.py", "ground/scenario/spec.py", "ground/scenario/lockstep.py",
         "ground/scenario/metrics.py", "ground/scenario/claims.py",
@@ -55,7 +56,8 @@ def loaded(module: str) -> set[str]:
 
 
 @pytest.mark.parametrize(("package", "forbidden"), [("sitl", {"fc", "ground"}), ("fc", {"sitl", "ground"}),
-                                                    ("configschema", {"sitl", "fc", "ground"})])
+                                                    ("configschema", {"sitl", "fc", "ground"}),
+                                                    ("broadcast", {"sitl", "fc", "ground"})])
 def test_sitl_and_fc_never_import_each_other_nor_ground(package, forbidden):
     bad = [(name, imp) for name, path in MODULES.items() if name.split(".")[0] == package
            for imp in imports(path, top_level_only=False) if imp.split(".")[0] in forbidden]

@@ -322,8 +322,8 @@ def bench_traffic(cfg: VehicleConfig, quick: bool) -> Section:
     """Traffic reports over Zenoh: publish -> track table latency through a router, decode throughput."""
     import uuid
 
-    from fc import wire
-    from fc.bus import ZenohBus
+    from broadcast import wire
+    from broadcast.bus import ZenohBus
     from fc.frames import Origin, ned_to_geodetic
     from fc.tracks import TrackTable
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fc import wire
+from broadcast import wire
 from fc.frames import Origin, geodetic_to_ned
 from fc.options import (
     OptionError,

@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fc import wire
-from fc.bus import ZenohBus
+from broadcast import wire
+from broadcast.bus import ZenohBus
 from fc.frames import Origin, geodetic_to_ned
 from ground.monitor.gcs_link import GcsLink
 from ground.monitor.recording import TlogWriter

@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
-from fc import wire
-from fc.bus import ZenohBus
+from broadcast import wire
+from broadcast.bus import ZenohBus
 from fc.frames import Origin, geodetic_to_ned
 from fc.options import (
     add_origin_argument,

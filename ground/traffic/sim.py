@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from fc import wire
+from broadcast import wire
 from fc.frames import Origin, ned_to_geodetic
 from ground.traffic.intruders import Pursuit
 from ground.traffic.spec import Aircraft

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from broadcast import wire
 from configschema import integer, number, read_toml
-from fc import wire
 from fc.options import OptionError
 from ground.traffic.intruders import (
     Broadcast,

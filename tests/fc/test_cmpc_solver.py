@@ -487,7 +487,7 @@ def test_a_search_paused_anywhere_is_the_same_search():
 def test_a_search_cut_before_its_root_has_a_plan_but_no_gap():
     """Settling the starts can use a small budget up: the plan is flown, its gap unknown (None, not
     infinite), and the plan message that carries it encodes."""
-    from fc import wire
+    from broadcast import wire
 
     s = solver("cmpc", fast_max_nodes=2)
     plan = s.solve(HEADON, solver="fast")

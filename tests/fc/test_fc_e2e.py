@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 
-from fc import wire
-from fc.bus import ZenohBus
+from broadcast import wire
+from broadcast.bus import ZenohBus
 from tests.gcs import GroundStation
 from tests.sitl_process import sitl_process
 from tests.zenoh_procs import CMPC, process, router, unique_ns, wait_for

@@ -4,7 +4,7 @@ import threading
 
 import pytest
 
-from fc import wire
+from broadcast import wire
 from fc.frames import Origin, ned_to_geodetic
 from fc.tracks import TrackTable
 
@@ -41,8 +41,8 @@ def test_refusals_are_counted_by_reason():
     assert table.offer(*report("i2"), NOW)
     assert not table.offer(*report("i4"), NOW)                           # full of live tracks
     c = table.counters()
-    assert c["accepted"] == 2 and table.ignored_own == 1
-    assert {k: v for k, v in c.items() if k != "accepted"} == {
+    assert c.pop("accepted") == 2 and c.pop("accepted_zenoh") == 2 and table.ignored_own == 1
+    assert c == {
         "rejected_duplicate": 1, "rejected_out-of-order": 1, "rejected_future": 1,
         "rejected_not-json": 1, "rejected_id-mismatch": 1, "rejected_bad-key": 1, "rejected_capacity": 1}
 
@@ -61,7 +61,7 @@ def test_with_a_fleet_key_only_signed_reports_count():
     assert not table.offer(*report(), NOW)
     assert not table.offer(*report(t_us=NOW + 1, key=b"wrong-key-wrong-key"), NOW)
     assert table.offer(*report(t_us=NOW + 2, key=KEY), NOW)
-    assert table.counters() == {"accepted": 1, "rejected_unsigned": 1, "rejected_bad-signature": 1}
+    assert table.counters() == {"accepted": 1, "accepted_zenoh": 1, "rejected_unsigned": 1, "rejected_bad-signature": 1}
 
 
 def test_offers_from_many_threads_at_once():

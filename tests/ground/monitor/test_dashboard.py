@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from fc import wire
-from fc.bus import ZenohBus
+from broadcast import wire
+from broadcast.bus import ZenohBus
 from ground.ports import free_tcp_port
 from tests.browser import ARTIFACTS, launch
 from tests.sitl_process import sitl_process

@@ -21,8 +21,8 @@ from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from fc import wire
-from fc.bus import ZenohBus
+from broadcast import wire
+from broadcast.bus import ZenohBus
 from fc.frames import Origin, ned_to_geodetic
 from ground.monitor.airspace import MonitorConfig, MonitorConfigError, encounter, load_monitor_config, px4_mode_name
 from ground.monitor.app import Monitor, open_recording, status_table

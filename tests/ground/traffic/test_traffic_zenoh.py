@@ -6,8 +6,9 @@ import time
 import numpy as np
 import pytest
 
-from fc import wire
-from fc.bus import OwnshipBroadcaster, ZenohBus
+from broadcast import wire
+from broadcast.bus import ZenohBus
+from fc.broadcaster import OwnshipBroadcaster
 from fc.frames import Origin, geodetic_to_ned
 from fc.tracks import TrackTable
 from tests.zenoh_procs import process, router, unique_ns, wait_for

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fc import wire
+from broadcast import wire
 
 STATE = wire.TrafficState("intruder-1", 1_700_000_000_000_000, 47.397742, 8.545594, 498.0, (-0.7, -0.7, 0.0),
                           0.3, 0.5, 0.8, 0.2, 7)
