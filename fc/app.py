@@ -29,6 +29,7 @@ import numpy as np
 
 from broadcast import wire
 from broadcast.bus import ZenohBus
+from broadcast.options import add_zenoh_arguments, fleet_key_from_args
 from fc.broadcaster import OwnshipBroadcaster
 from fc.cmpc.config import ConfigError, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
@@ -36,14 +37,7 @@ from fc.cmpc.predictors import PREDICTORS
 from fc.cmpc.solver import SOLVERS
 from fc.core import ControlCore, attitude_command
 from fc.frames import Origin
-from fc.options import (
-    OptionError,
-    add_origin_argument,
-    add_zenoh_arguments,
-    fleet_key_from_args,
-    origin_from_args,
-    parse_ned,
-)
+from fc.options import OptionError, add_origin_argument, origin_from_args, parse_ned
 from fc.tracks import TrackTable
 
 log = logging.getLogger("cmpc.fc")

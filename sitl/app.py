@@ -18,6 +18,9 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
+from broadcast import wire
+from broadcast.options import add_zenoh_arguments, fleet_key_from_args
+from sitl.adsb_receiver import AdsbOptions, AdsbReceiver
 from sitl.autopilot import Autopilot
 from sitl.config import ConfigError, FieldOrigin, Wind, load_field_origin, load_vehicle_config, parse_origin
 from sitl.mavlink_endpoint import GCS_RATES_HZ, OFFBOARD_RATES_HZ, MavlinkEndpoint
@@ -30,6 +33,7 @@ log = logging.getLogger("cmpc.sitl")
 HOST = "127.0.0.1"
 COMMANDER_PERIOD_US = 20_000   # autopilot update at 50 Hz of simulated time
 MAX_LAG_S = 0.25               # behind wall time by more than this, the simulation slows down instead
+ADSB_POLL_S = 0.005            # how often the ADS-B receiver is asked what to send (wall time)
 
 
 @dataclass(frozen=True)
@@ -47,10 +51,21 @@ class SitlOptions:
     signing_key_file: str | None = None
     duration_s: float | None = None
     wind: Wind | None = None  # replaces the vehicle file's [wind]
+    adsb: AdsbOptions | None = None  # the simulated ADS-B receiver, off when None
+    aircraft_id: str | None = None   # our id on Zenoh, whose reports the receiver ignores
+    ns: str = "cmpc"
+    zenoh_connect: list[str] | None = None
+    zenoh_listen: list[str] | None = None
+    zenoh_config: str | None = None
+    fleet_key: bytes | None = None
 
     @property
     def system_id(self) -> int:
         return 1 + self.instance
+
+    @property
+    def id(self) -> str:
+        return self.aircraft_id or f"ownship-{self.instance}"
 
 
 class Sitl:
@@ -73,7 +88,13 @@ class Sitl:
             Link("gcs", (HOST, _port(opts.gcs_bind_port, 18570 + i)), (HOST, opts.gcs_port), sysid, 1,
                  GCS_RATES_HZ, key),
         ]
-        self.endpoint = MavlinkEndpoint(self.autopilot, self.links, origin, sysid)
+        self.adsb = AdsbReceiver(opts.id, origin, opts.adsb, opts.fleet_key) if opts.adsb else None
+        self.endpoint = MavlinkEndpoint(self.autopilot, self.links, origin, sysid, self.adsb)
+        self._bus = None
+        if self.adsb:
+            from broadcast.bus import ZenohBus  # Zenoh only with a receiver
+
+            self._bus = ZenohBus(opts.ns, "peer", opts.zenoh_connect, opts.zenoh_listen, opts.zenoh_config)
         self.vehicle.warm_up()  # before the clock starts, so pacing starts on time
         self.lag_events = 0
         self._stop = False
@@ -86,9 +107,15 @@ class Sitl:
         try:
             for link in self.links:
                 link.open()
+            if self._bus is not None:
+                self._bus.open()
+                self._bus.subscribe(wire.traffic_selector(self.opts.ns),
+                                    lambda key, payload: self.adsb.on_sample(key, payload, int(time.time() * 1e6)))
             self._announce()
             self._loop()
         finally:
+            if self._bus is not None:
+                self._bus.close()
             for link in self.links:
                 link.close()
         return self.counters()
@@ -98,6 +125,9 @@ class Sitl:
         for link in self.links:
             total.update({f"{link.name}.{k}": v for k, v in link.counters.items()})
         total["lag_events"] = self.lag_events
+        if self.adsb is not None:
+            total.update({f"adsb.{k}": v for k, v in self.adsb.counters.items()})
+            total.update({f"adsb.{k}": v for k, v in self.adsb.table.counters().items()})
         return total
 
     def _announce(self) -> None:
@@ -106,10 +136,14 @@ class Sitl:
         w = self.vehicle.cfg.wind
         wind = (f"; wind {w.speed_m_s:g} m/s from {w.direction_deg:g} deg, turbulence W20 {w.turbulence_w20_m_s:g} m/s"
                 if w.on else "")
-        log.info("vehicle sysid %d %s at N,E,D %s; offboard udp %s:%d -> %d, GCS udp %s:%d -> %d; speed %gx%s%s",
+        a = o.adsb
+        adsb = (f"; ADS-B receiver on Zenoh {o.ns}: {a.rate_hz:g} Hz per aircraft, range {a.range_m:g} m"
+                f"{f', latency {a.latency_s:g} s' if a.latency_s else ''}"
+                f"{f', drops {a.drop_probability:g}' if a.drop_probability else ''}" if a else "")
+        log.info("vehicle sysid %d %s at N,E,D %s; offboard udp %s:%d -> %d, GCS udp %s:%d -> %d; speed %gx%s%s%s",
                  o.system_id, state, ",".join(f"{x:g}" for x in o.spawn_ned_m), HOST, lk[0].bind[1],
                  lk[0].remote[1], HOST, lk[1].bind[1], lk[1].remote[1], o.speed,
-                 "; MAVLink 2 signing on" if o.signing_key_file else "", wind)
+                 "; MAVLink 2 signing on" if o.signing_key_file else "", wind, adsb)
 
     def _loop(self) -> None:
         clock, rate = self.vehicle.clock, self.vehicle.cfg.simulation.physics_rate_hz
@@ -117,8 +151,12 @@ class Sitl:
         end_steps = math.inf if self.opts.duration_s is None else self.opts.duration_s * rate
         wall0 = time.monotonic()
         next_commander_us = 0
+        next_adsb_s = 0.0
         socks = {link.sock: link for link in self.links}
         while not self._stop and clock.steps < end_steps:
+            if self.adsb is not None and time.monotonic() >= next_adsb_s:
+                next_adsb_s = time.monotonic() + ADSB_POLL_S
+                self._send_adsb()
             target = min(int((time.monotonic() - wall0) * steps_per_s), end_steps)
             if target - clock.steps > MAX_LAG_S * steps_per_s:
                 # Too far behind (a stall, an overloaded machine): slow down rather than jump.
@@ -138,6 +176,13 @@ class Sitl:
             readable, _, _ = select.select(list(socks), [], [], max(0.0, min(wait, 0.05)))
             for sock in readable:
                 self.endpoint.poll(socks[sock], clock.t_us)
+
+
+    def _send_adsb(self) -> None:
+        now_us, pos = int(time.time() * 1e6), self.vehicle.position
+        for link in self.links:
+            for fields in self.adsb.due(link.name, now_us, pos):
+                link.mav.adsb_vehicle_send(**fields)
 
 
 def _port(value: int | None, default: int) -> int:
@@ -173,6 +218,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "optionally, Dryden turbulence: light, moderate, severe or its W20 in m/s (e.g. 3,270,light); "
                         "the controller does not know it (default: the vehicle file's [wind], off)")
     p.add_argument("--wind-seed", type=int, default=0, metavar="N", help="seed of the turbulence (default 0)")
+    g = p.add_argument_group("simulated ADS-B receiver", "hears the traffic on Zenoh and sends ADSB_VEHICLE on both "
+                             "links, as a pingRX on an autopilot does")
+    g.add_argument("--adsb", action="store_true", help="turn the receiver on (default off)")
+    g.add_argument("--adsb-rate", type=float, default=2.0, metavar="HZ",
+                   help="messages per aircraft per second, 1 to 10 (default 2)")
+    g.add_argument("--adsb-range", type=float, default=10_000.0, metavar="M",
+                   help="aircraft further than this are not heard (default 10000 m)")
+    g.add_argument("--adsb-latency", type=float, default=0.0, metavar="S",
+                   help="each report is passed on this late (default 0 s)")
+    g.add_argument("--adsb-drop", type=float, default=0.0, metavar="P",
+                   help="probability that a message is lost, seeded by --adsb-seed (default 0)")
+    g.add_argument("--adsb-seed", type=int, default=0, metavar="N", help="seed of the losses (default 0)")
+    g.add_argument("--id", metavar="ID", help="our aircraft id on Zenoh, not reported back (default ownship-I)")
+    add_zenoh_arguments(g)
 
 
 def options_from_args(args: argparse.Namespace) -> SitlOptions:
@@ -195,7 +254,20 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         speed=args.speed, origin=parse_origin(args.origin) if args.origin else None,
         offboard_bind_port=args.offboard_bind_port, offboard_remote_port=args.offboard_port,
         gcs_bind_port=args.gcs_bind_port, gcs_port=args.gcs_port, signing_key_file=args.signing_key,
-        duration_s=args.duration, wind=parse_wind(args.wind, args.wind_seed) if args.wind else None)
+        duration_s=args.duration, wind=parse_wind(args.wind, args.wind_seed) if args.wind else None,
+        adsb=parse_adsb(args) if args.adsb else None, aircraft_id=args.id, ns=args.ns,
+        zenoh_connect=args.zenoh_connect, zenoh_listen=args.zenoh_listen, zenoh_config=args.zenoh_config,
+        fleet_key=fleet_key_from_args(args))
+
+
+def parse_adsb(args: argparse.Namespace) -> AdsbOptions:
+    try:
+        if args.id is not None:
+            wire.check_id(args.id)
+        wire.check_ns(args.ns)
+        return AdsbOptions(args.adsb_rate, args.adsb_range, args.adsb_latency, args.adsb_drop, args.adsb_seed)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
 
 
 def parse_wind(text: str, seed: int = 0) -> Wind:

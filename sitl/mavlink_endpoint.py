@@ -20,6 +20,7 @@ import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl import quat
+from sitl.adsb_receiver import AdsbReceiver
 from sitl.autopilot import FORCE_MAGIC, Autopilot, Event, Mode, Result, Severity
 from sitl.config import FieldOrigin
 from sitl.mavlink_link import Link
@@ -73,10 +74,13 @@ class MavlinkEndpoint:
         links: the links to serve (typically offboard and GCS), already configured.
         origin: the field origin, for geodetic telemetry.
         system_id: our system id (targets other than it and 0 are ignored).
+        adsb: the simulated ADS-B receiver, if any: SET_MESSAGE_INTERVAL of ADSB_VEHICLE sets its rate.
     """
 
-    def __init__(self, autopilot: Autopilot, links: list[Link], origin: FieldOrigin, system_id: int):
+    def __init__(self, autopilot: Autopilot, links: list[Link], origin: FieldOrigin, system_id: int,
+                 adsb: AdsbReceiver | None = None):
         self.ap = autopilot
+        self.adsb = adsb
         self.links = links
         self.origin = origin
         self.system_id = system_id
@@ -167,12 +171,18 @@ class MavlinkEndpoint:
         return Result.UNSUPPORTED
 
     def _set_interval(self, link: Link, msg_id: float, interval: float) -> Result:
-        if not (math.isfinite(msg_id) and math.isfinite(interval)) or int(msg_id) not in STREAMS:
+        if not (math.isfinite(msg_id) and math.isfinite(interval)):
+            return Result.DENIED
+        adsb = self.adsb is not None and int(msg_id) == M.MAVLINK_MSG_ID_ADSB_VEHICLE
+        if int(msg_id) not in STREAMS and not adsb:
             return Result.DENIED
         interval = int(interval)
         if interval not in (-1, 0) and not MIN_INTERVAL_US <= interval <= MAX_INTERVAL_US:
             return Result.DENIED
-        link.set_interval(int(msg_id), interval)
+        if adsb:
+            self.adsb.set_interval(link.name, interval)
+        else:
+            link.set_interval(int(msg_id), interval)
         return Result.ACCEPTED
 
     def _request_message(self, link: Link, msg_id: float, t_us: int) -> Result:

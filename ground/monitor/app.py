@@ -22,15 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from broadcast import wire
+from broadcast.options import add_zenoh_arguments, bus_from_args, fleet_key_from_args
 from fc.frames import Origin, geodetic_to_ned
-from fc.options import (
-    OptionError,
-    add_origin_argument,
-    add_zenoh_arguments,
-    bus_from_args,
-    fleet_key_from_args,
-    origin_from_args,
-)
+from fc.options import OptionError, add_origin_argument, origin_from_args
 from ground.monitor.airspace import LEVELS, MonitorConfig, MonitorConfigError, encounter, load_monitor_config
 from ground.monitor.gcs_link import GcsLink, parse_url
 from ground.monitor.recording import JsonlWriter, TlogWriter

@@ -17,14 +17,9 @@ import numpy as np
 
 from broadcast import wire
 from broadcast.bus import ZenohBus
+from broadcast.options import add_zenoh_arguments, bus_from_args, fleet_key_from_args
 from fc.frames import Origin, geodetic_to_ned
-from fc.options import (
-    add_origin_argument,
-    add_zenoh_arguments,
-    bus_from_args,
-    fleet_key_from_args,
-    origin_from_args,
-)
+from fc.options import add_origin_argument, origin_from_args
 from ground.traffic.sim import LEAD_IN_S, STEP_S, TrafficSim, encode_report
 from ground.traffic.spec import BEHAVIORS, Aircraft, TrafficError, aircraft_from_scenario, intruder_from_spec
 
