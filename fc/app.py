@@ -8,6 +8,10 @@ clock (ODOMETRY.time_usec; wall time if the vehicle sends none), one visible ord
     read telemetry -> track table -> CMPC (predict, fill QP, solve) -> plan or fallback
     -> attitude setpoint -> broadcast our state -> publish the plan -> log the tick
 
+Traffic (``--traffic-source``): the Zenoh broadcasts (default), the vehicle's ADS-B receiver
+through MAVSDK's Transponder plugin (``mavlink``, as a companion computer hears traffic), or both,
+one track per aircraft; the rules are the report table's (:mod:`broadcast.reports`).
+
 Link health: telemetry older than 0.5 s is not trusted; the controller stops the setpoint stream
 (so the vehicle's offboard-loss failsafe acts, as it would if this computer died) and restarts
 offboard when telemetry returns. SIGINT/SIGTERM command Hold, then exit 0 with a summary.
@@ -27,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from broadcast import wire
+from broadcast import adsb, wire
 from broadcast.bus import ZenohBus
 from broadcast.options import add_zenoh_arguments, fleet_key_from_args
 from fc.broadcaster import OwnshipBroadcaster
@@ -43,6 +47,8 @@ from fc.tracks import TrackTable
 log = logging.getLogger("cmpc.fc")
 
 PERIOD_S = 0.1
+TRAFFIC_SOURCES = ("zenoh", "mavlink", "both")
+ADSB_RATE_HZ = 10.0        # asked of the vehicle (SET_MESSAGE_INTERVAL of ADSB_VEHICLE)
 TELEMETRY_STALE_S = 0.5
 CONNECT_TIMEOUT_S = 30.0
 
@@ -66,6 +72,9 @@ class FcOptions:
     duration_s: float | None = None
     connect_timeout_s: float = CONNECT_TIMEOUT_S
     solver: str | None = None  # exact | fast; None: the configuration's
+    traffic_source: str = "zenoh"
+    adsb_radius_m: float = 0.3          # ADS-B carries no size
+    traffic_max_speed_m_s: float = 30.0  # an ADS-B report faster than this is refused
 
     @property
     def url(self) -> str:
@@ -100,7 +109,8 @@ class FlightController:
         self.core = ControlCore(self.cfg, opts.controller, (opts.contingency,), solver=opts.solver)
         self.controller = self.core.controller
         self.origin = opts.origin or Origin.load()
-        self.tracks = TrackTable(self.origin, own_id=opts.id, fleet_key=opts.fleet_key)
+        self.tracks = TrackTable(self.origin, own_id=opts.id, fleet_key=opts.fleet_key,
+                                 adsb_radius_m=opts.adsb_radius_m, max_speed_m_s=opts.traffic_max_speed_m_s)
         self.bus = ZenohBus(opts.ns, "peer", opts.zenoh_connect, opts.zenoh_listen, opts.zenoh_config)
         self.telemetry = Telemetry()
         self.goal = np.asarray(opts.goal_ned_m, float) if opts.goal_ned_m is not None else None
@@ -124,7 +134,8 @@ class FlightController:
 
         self.controller.warm_up()
         self.bus.open()
-        self.bus.subscribe(wire.traffic_selector(self.opts.ns), self._on_traffic)
+        if self.opts.traffic_source != "mavlink":
+            self.bus.subscribe(wire.traffic_selector(self.opts.ns), self._on_traffic)
         self.bus.subscribe(wire.goal_key(self.opts.ns, self.opts.id), self._on_goal)
         self.broadcaster = OwnshipBroadcaster(self.bus, self.opts.id, self.origin, self.cfg.ownship_radius_m,
                                               20.0, self.opts.fleet_key)
@@ -141,6 +152,8 @@ class FlightController:
                 return 1
             self._system = system
             tasks = self._start_telemetry(system)
+            if self.opts.traffic_source != "zenoh":
+                tasks.append(asyncio.create_task(self._adsb_traffic(system)))
             if not await self._take_control(system):
                 return 1
             await self._loop(system)
@@ -195,6 +208,24 @@ class FlightController:
                     self._tick_due.set()
 
         return [asyncio.create_task(f()) for f in (position, attitude, in_air, mode, clock)]
+
+    async def _adsb_traffic(self, system) -> None:
+        """Traffic from the vehicle's ADS-B receiver into the track table."""
+        from mavsdk.asyncio.plugins.transponder import TransponderAsync
+
+        transponder = TransponderAsync(system)
+        try:
+            await transponder.set_rate_transponder(ADSB_RATE_HZ)
+        except Exception as e:  # noqa: BLE001 - a receiver that streams at its own rate is fine
+            log.warning("ADS-B rate not set (%s): taking what the vehicle sends", e)
+        async for a in transponder.subscribe_transponder():
+            report = adsb.AdsbReport(
+                icao=int(a.icao_address), lat_deg=a.latitude_deg, lon_deg=a.longitude_deg, alt_m=a.absolute_altitude_m,
+                course_deg=a.heading_deg, ground_speed_m_s=a.horizontal_velocity_m_s,
+                climb_rate_m_s=a.vertical_velocity_m_s, callsign=str(a.callsign),
+                emitter_type=int(a.emitter_type.value), tslc_s=int(a.tslc_s), squawk=int(a.squawk),
+                altitude_type=int(a.altitude_type.value))
+            self.tracks.offer_adsb(report, int(time.time() * 1e6))
 
     async def _take_control(self, system) -> bool:
         from mavsdk.asyncio.plugins.action import ActionAsync
@@ -403,7 +434,8 @@ class FlightController:
         print(json.dumps({"ticks": self.core.ticks, "solve_ms_p50": float(np.percentile(s, 50)),
                           "solve_ms_p99": float(np.percentile(s, 99)), "fallbacks": self.controller.fallbacks,
                           "overruns": self.core.overruns, "stale_ticks": self.stale_ticks,
-                          "traffic_accepted": self.tracks.accepted, "traffic_rejected": rejected,
+                          "traffic_accepted": self.tracks.accepted,
+                          "traffic_by_source": dict(self.tracks.accepted_by_source), "traffic_rejected": rejected,
                           "goals_rejected": self.goal_rejected, "telemetry_rejected": self.telemetry.rejected,
                           "controller_rejected": dict(self.controller.rejected)}), flush=True)
 
@@ -418,6 +450,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="exact: the certified optimum each tick, the best found by the tick's budget when the "
                         "search runs out of time (its gap said); fast: the same search cut at a fixed number of "
                         "QPs (default: configs/cmpc.toml, exact)")
+    p.add_argument("--traffic-source", choices=TRAFFIC_SOURCES, default="zenoh",
+                   help="where other aircraft are heard: zenoh (their broadcasts, default), mavlink (the vehicle's "
+                        "ADS-B receiver, through MAVSDK's Transponder plugin) or both (one track per aircraft, "
+                        "the freshest report wins)")
+    p.add_argument("--adsb-radius", type=float, default=0.3, metavar="M",
+                   help="the radius assumed of an aircraft heard on ADS-B, which carries no size (default 0.3 m)")
+    p.add_argument("--traffic-max-speed", type=float, default=30.0, metavar="M_S",
+                   help="ADS-B reports faster than this, or further from the last than it allows, are refused "
+                        "(default 30 m/s)")
     p.add_argument("--goal", metavar="N,E,D", help="goal, metres NED about the field origin (default: where it is)")
     p.add_argument("--mavlink", metavar="URL", help="MAVSDK connection (default udpin://0.0.0.0:14540+I)")
     p.add_argument("--id", metavar="ID", help="our aircraft id on Zenoh (default ownship-I)")
@@ -432,6 +473,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     if args.instance < 0 or args.instance > 200:
         raise ConfigError(f"--instance must be within [0, 200], got {args.instance}")
+    for name in ("adsb_radius", "traffic_max_speed"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and 0 < value <= 1000):
+            raise ConfigError(f"--{name.replace('_', '-')} must be within (0, 1000], got {value}")
     for name in ("duration", "connect_timeout"):
         value = getattr(args, name)
         if value is not None and not (math.isfinite(value) and value > 0):
@@ -442,7 +487,8 @@ def main(args: argparse.Namespace) -> int:
         opts = FcOptions(args.instance, args.config, args.controller, args.contingency, goal, args.mavlink,
                          aircraft_id, wire.check_ns(args.ns), args.zenoh_connect, args.zenoh_listen, args.zenoh_config,
                          origin_from_args(args), fleet_key_from_args(args), args.log, args.duration,
-                         args.connect_timeout, args.solver)
+                         args.connect_timeout, args.solver, args.traffic_source, args.adsb_radius,
+                         args.traffic_max_speed)
         fcp = FlightController(opts)
     except ValueError as e:
         raise OptionError(str(e)) from None

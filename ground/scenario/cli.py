@@ -35,7 +35,7 @@ TABLE_KEYS = (("collided", "collided"), ("min_separation_m", "min sep. m"), ("ti
 
 def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0, progress=None,
             monitor_http: tuple[str, int] | None = None, solver: str | None = None,
-            cfg: CmpcConfig | None = None) -> dict:
+            cfg: CmpcConfig | None = None, traffic_source: str = "zenoh") -> dict:
     """Fly one run with the controller configuration ``cfg`` (default configs/cmpc.toml) and write its
     outputs, the configuration flown among them (cmpc.toml); returns the metrics."""
     out.mkdir(parents=True, exist_ok=True)
@@ -53,10 +53,11 @@ def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0
         from ground.scenario.stack import run_sitl
 
         run = run_sitl(scn, variant, out, progress=progress, monitor_http=monitor_http, solver=solver,
-                       config_file=out / "cmpc.toml")
+                       config_file=out / "cmpc.toml", traffic_source=traffic_source)
         traj = run.trajectory
         extra = {"tlog": run.tlog.name, "start_skew_s": run.start_skew_s, "max_tick_gap_s": run.max_tick_gap_s,
-                 "max_telemetry_age_s": run.max_telemetry_age_s, "starved": run.starved, "overruns": run.overruns}
+                 "max_telemetry_age_s": run.max_telemetry_age_s, "starved": run.starved, "overruns": run.overruns,
+                 "traffic_source": traffic_source}
     m = metrics.compute(traj, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode=mode,
                         solver=solver)
     m.update(label=variant.label, **extra)
@@ -143,6 +144,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--monitor", metavar="HOST:PORT",
                    help="sitl mode: watch the run live on the monitor's dashboard at http://HOST:PORT/ "
                         "(e.g. 127.0.0.1:8080)")
+    r.add_argument("--traffic-source", choices=("zenoh", "mavlink", "both"), default="zenoh",
+                   help="sitl mode: how the controller hears the intruders: their Zenoh broadcasts (default), the "
+                        "vehicle's simulated ADS-B receiver over MAVLink, or both")
     q = sub.add_parser("paper", help="run every scenario with both of its controllers and write report.md",
                        description="Every scenario, each compared controller, then report.md with the metrics "
                                    "table, figure pairs (one controller above the other) and the paper's claims "
@@ -228,8 +232,11 @@ def main(args: argparse.Namespace) -> int:
                 raise ScenarioError("--monitor needs --mode sitl (fast mode runs faster than anyone can watch)")
             http = parse_http(args.monitor, "--monitor")
             print(f"dashboard: http://{http[0]}:{http[1]}/ (from when the vehicle is up)")
+        if args.traffic_source != "zenoh" and args.mode != "sitl":
+            raise ScenarioError("--traffic-source needs --mode sitl (in fast mode there is no vehicle link)")
         bar = Progress(f"{scn.name} {variant.slug} ({args.mode})")
-        m = run_one(scn, variant, args.mode, out, args.seed, bar, http, args.solver, controller_config(args))
+        m = run_one(scn, variant, args.mode, out, args.seed, bar, http, args.solver, controller_config(args),
+                    args.traffic_source)
         bar.done()
         print(table([m]))
         print(f"report: {out / 'report.md'} (metrics.json, trajectory.csv, trajectory.png"

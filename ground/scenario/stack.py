@@ -161,11 +161,12 @@ class _TrafficRecorder:
 
 def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin | None = None,
              progress=None, monitor_http: tuple[str, int] | None = None, solver: str | None = None,
-             config_file: Path | None = None) -> SitlRun:
+             config_file: Path | None = None, traffic_source: str = "zenoh") -> SitlRun:
     """Fly ``scn`` over the real process stack; raises :class:`StackError` if any part fails.
     ``monitor_http``: also serve the monitor's live dashboard there while it flies. ``solver``:
     the controller's (exact or fast; default: the configuration's). ``config_file``: the
-    controller's TOML (default configs/cmpc.toml)."""
+    controller's TOML (default configs/cmpc.toml). ``traffic_source``: the controller's
+    (zenoh, mavlink: through the vehicle's simulated ADS-B receiver at 10 Hz, or both)."""
     origin = origin or Origin.load()
     logs = out_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -190,7 +191,9 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         gcs = GcsLink(f"udpin:127.0.0.1:{gcs_to}", TlogWriter(tlog)).start()  # the monitor's link
         procs.start("sitl", "sitl", "--airborne", "--spawn", start, "--origin", origin_arg,
                     "--offboard-port", str(off_to), "--offboard-bind-port", str(off_bind),
-                    "--gcs-port", str(gcs_to), "--gcs-bind-port", str(gcs_bind))
+                    "--gcs-port", str(gcs_to), "--gcs-bind-port", str(gcs_bind),
+                    *(("--adsb", "--adsb-rate", "10", "--id", OWN_ID, "--ns", ns, "--zenoh-connect", endpoint)
+                      if traffic_source != "zenoh" else ()))
         bus = ZenohBus(ns, "peer", [endpoint], ["tcp/127.0.0.1:0"])
         bus.open()
         recorder = _TrafficRecorder(bus, origin, ids, out_dir / "traffic.jsonl")
@@ -199,7 +202,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         procs.start("fc", "fc", "--mavlink", f"udpin://127.0.0.1:{off_to}", "--goal", start,
                     "--controller", variant.controller, "--contingency", variant.contingency, "--id", OWN_ID,
                     "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg, "--log", str(fc_log),
-                    *(("--solver", solver) if solver else ()),
+                    "--traffic-source", traffic_source, *(("--solver", solver) if solver else ()),
                     *(("--config", str(config_file)) if config_file else ()))
         _wait(lambda: any(r["mode"] == "OFFBOARD" for r in _read_ticks(fc_log)), START_TIMEOUT_S,
               "cmpc fc to fly the vehicle in OFFBOARD", procs)
