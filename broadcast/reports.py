@@ -79,8 +79,8 @@ class ReportTable:
 
     # --- offering ---------------------------------------------------------------------------
 
-    def offer(self, key: str, payload: bytes, now_us: int) -> bool:
-        """One Zenoh report (from any thread); True if it updated an aircraft."""
+    def offer(self, key: str, payload: bytes, now_us: int) -> bool | wire.Rejected:
+        """One Zenoh report (from any thread): True if it updated an aircraft, else why not (falsy)."""
         key_id = wire.id_from_key(key)
         if key_id is None:
             return self._reject("bad-key")
@@ -89,23 +89,28 @@ class ReportTable:
             return self._reject(state.reason)
         return self._offer(state, now_us, ZENOH, signed=self.fleet_key is not None)
 
-    def offer_adsb(self, report: adsb.AdsbReport, now_us: int) -> bool:
-        """One ADS-B report (from any thread), checked for plausibility; True if it updated an aircraft."""
+    def offer_adsb(self, report: adsb.AdsbReport, now_us: int) -> bool | wire.Rejected:
+        """One ADS-B report (from any thread), checked for plausibility: True if it updated an aircraft,
+        else why not (falsy)."""
         bad = adsb.check_report(report)
         if bad is not None:
             return self._reject(bad.reason)
-        with self._lock:
-            aircraft_id = self._ids_by_icao.get(report.icao) or adsb.bridged_id(report.icao)
+        aircraft_id = self.id_of(report.icao)
         state = adsb.traffic_state(report, aircraft_id, now_us - report.tslc_s * 1_000_000, self.adsb_radius_m)
         if math.hypot(*state.vel_ned_m_s) > self.max_speed_m_s:
             return self._reject("too-fast")
         return self._offer(state, now_us, ADSB)
 
-    def _offer(self, state: wire.TrafficState, now_us: int, source: str, signed: bool = False) -> bool:
+    def id_of(self, icao: int) -> str:
+        """The id of the aircraft with this ICAO address: as heard on Zenoh, else ``icao-XXXXXX``."""
+        with self._lock:
+            return self._ids_by_icao.get(icao) or adsb.bridged_id(icao)
+
+    def _offer(self, state: wire.TrafficState, now_us: int, source: str, signed: bool = False) -> bool | wire.Rejected:
         if state.id == self.own_id:
             with self._lock:
                 self.ignored_own += 1
-            return False
+            return wire.Rejected("own")
         if state.t_us > now_us + self.future_tolerance_us:
             return self._reject("future")
         heard = Heard(state, now_us, source, signed)
@@ -180,13 +185,13 @@ class ReportTable:
         del self._entries[min(lost, key=lambda h: h.received_us).id]
         return True
 
-    def _reject(self, reason: str, locked: bool = False) -> bool:
+    def _reject(self, reason: str, locked: bool = False) -> wire.Rejected:
         if locked:
             self.rejected[reason] += 1
         else:
             with self._lock:
                 self.rejected[reason] += 1
-        return False
+        return wire.Rejected(reason)
 
 
 _A, _B = 6378137.0, 6356752.31424518  # WGS-84 semi-axes (m)

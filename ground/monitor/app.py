@@ -21,8 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from broadcast import wire
+from broadcast import adsb, wire
 from broadcast.options import add_zenoh_arguments, bus_from_args, fleet_key_from_args
+from broadcast.reports import ReportTable
 from fc.frames import Origin, geodetic_to_ned
 from fc.options import OptionError, add_origin_argument, origin_from_args
 from ground.monitor.airspace import LEVELS, MonitorConfig, MonitorConfigError, encounter, load_monitor_config
@@ -43,6 +44,7 @@ class TrafficTrack:
     pos: np.ndarray
     vel: np.ndarray
     rx: float
+    source: str = "zenoh"  # zenoh | adsb (heard by a vehicle's ADS-B receiver, on the MAVLink link)
 
 
 class Monitor:
@@ -56,6 +58,9 @@ class Monitor:
         self.tracks: dict[str, TrafficTrack] = {}
         self.plans: dict[str, tuple[wire.PlanMessage, float]] = {}
         self.rejected = collections.Counter()   # Zenoh payloads refused, by reason
+        self.adsb_rejected = collections.Counter()  # ADSB_VEHICLE refused, by reason (the controller's rules)
+        self._adsb_rules = ReportTable(fleet_key=fleet_key, max_tracks=64)
+        link.on_adsb = self.on_adsb
         self.actions: collections.deque = collections.deque(maxlen=20)
         self._lock = threading.Lock()
         self._traffic_log, self._plan_log = recording or (None, None)
@@ -93,12 +98,14 @@ class Monitor:
         if not state:
             self._reject("traffic", state)
             return
+        self._adsb_rules.offer(key, payload, int(now * 1e6))  # what ADS-B reports are checked against
         pos = geodetic_to_ned(state.lat_deg, state.lon_deg, state.alt_m, self.origin)
         with self._lock:
             previous = self.tracks.get(state.id)
             # out of order, unless the last one is stale: a sender that restarted (or a forged
             # far-future time) freezes a track for at most stale_s
-            if previous is not None and state.t_us <= previous.state.t_us and now - previous.rx <= self.cfg.stale_s:
+            if previous is not None and previous.source == "zenoh" and state.t_us <= previous.state.t_us \
+                    and now - previous.rx <= self.cfg.stale_s:
                 self.rejected["traffic:out-of-order"] += 1
                 return
             if previous is None and not _room(self.tracks, lambda t: t.rx, now):
@@ -108,6 +115,24 @@ class Monitor:
         if self._traffic_log is not None:
             self._traffic_log.write({"rx_us": int(now * 1e6), "key": key, "msg": state.to_dict(),
                                      "pos_ned_m": [round(float(x), 4) for x in pos]})
+
+    def on_adsb(self, msg, now: float) -> None:
+        """An ADSB_VEHICLE heard on the GCS link (its thread): refused by the controller's rules, or
+        the aircraft's track when fresher than what Zenoh gave, marked as ADS-B."""
+        report = adsb.report_from_message(msg)
+        accepted = report and self._adsb_rules.offer_adsb(report, int(now * 1e6))
+        if not accepted:
+            with self._lock:
+                self.adsb_rejected[accepted.reason] += 1
+            return
+        state = adsb.traffic_state(report, self._adsb_rules.id_of(report.icao), int(now * 1e6),
+                                   self._adsb_rules.adsb_radius_m)
+        pos = geodetic_to_ned(state.lat_deg, state.lon_deg, state.alt_m, self.origin)
+        with self._lock:
+            if state.id not in self.tracks and not _room(self.tracks, lambda t: t.rx, now):
+                self.rejected["traffic:too-many"] += 1
+                return
+            self.tracks[state.id] = TrafficTrack(state, pos, np.array(state.vel_ned_m_s, float), now, "adsb")
 
     def on_plan(self, key: str, payload: bytes) -> None:
         now = time.time()
@@ -175,6 +200,7 @@ class Monitor:
             tracks = dict(self.tracks)
             plans = dict(self.plans)
             rejected = dict(self.rejected)
+            adsb_rejected = dict(self.adsb_rejected)
             actions = list(self.actions)
         # ownships: the MAVLink vehicles (ownship-<sysid-1>) and whatever publishes a plan, each
         # only while its position is fresh (a frozen position must not judge separations)
@@ -190,6 +216,7 @@ class Monitor:
             age = max(0.0, now - tr.rx)
             row = {"id": tid, "own": tid in owns, "age_s": round(age, 3), "stale": age > cfg.stale_s,
                    "pos_ned_m": _r(tr.pos), "vel_ned_m_s": _r(tr.vel), "radius_m": tr.state.radius_m,
+                   "source": tr.source,
                    "distance_m": None, "closing_m_s": None, "cpa_t_s": None, "cpa_m": None, "level": "clear",
                    "nearest_own": None}
             if not row["own"]:
@@ -218,7 +245,7 @@ class Monitor:
         level = alerts[0]["level"] if alerts else "clear"
         return {"t": now, "level": level, "alerts": alerts, "vehicles": vehicles, "traffic": traffic,
                 "plans": plan_rows, "actions": actions[-5:],
-                "counters": {"mavlink": link_counters, "zenoh_rejected": rejected,
+                "counters": {"mavlink": link_counters, "zenoh_rejected": rejected, "adsb_rejected": adsb_rejected,
                              "recording_errors": [w.error for w in self._writers() if w.error]},
                 "config": {"caution_m": cfg.caution_m, "warning_m": cfg.warning_m, "lookahead_s": cfg.lookahead_s,
                            "stale_s": cfg.stale_s, "trail_s": cfg.trail_s, "push_hz": cfg.push_hz,

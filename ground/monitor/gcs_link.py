@@ -122,6 +122,7 @@ class GcsLink:
         self.statustext_keep = statustext_keep
         self.vehicles: dict[int, VehicleView] = {}
         self.counters = collections.Counter()  # messages, bad_data, unknown_sender...
+        self.on_adsb = None  # on_adsb(msg, now): each ADSB_VEHICLE from a known vehicle
         self._parsers: dict[tuple[str, int], mavlink.MAVLink] = {}
         self._sender = _Sender(self)
         self._out = mavlink.MAVLink(self._sender, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
@@ -197,6 +198,8 @@ class GcsLink:
 
     def _handle(self, msg, addr, now: float) -> None:
         sysid, compid, kind = msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type()
+        if kind == "ADSB_VEHICLE" and self.on_adsb is not None and sysid in self.vehicles:
+            self.on_adsb(msg, now)  # traffic a vehicle's ADS-B receiver hears
         with self._lock:
             self.counters["messages"] += 1
             if compid != M.MAV_COMP_ID_AUTOPILOT1 or sysid == 0:

@@ -616,3 +616,37 @@ def test_tracks_are_bounded_and_forgotten():
         assert len(mon.snapshot(time.time() + monitor_module.FORGET_S + 1)["traffic"]) == 0 and not mon.tracks
     finally:
         mon.link.sock.close()
+
+
+def test_adsb_heard_by_the_vehicle_shows_as_traffic_and_a_spoof_is_refused():
+    """A vehicle with `--adsb` relays an intruder to the GCS link: the monitor (no Zenoh of its own)
+    shows it, marked ADS-B, with its alerts; a teleporting ADSB_VEHICLE is refused and counted."""
+    from broadcast import adsb
+    from tests.fc.test_fc_adsb import adsb_vehicle
+
+    ns = unique_ns()
+    with router() as (ep, _), sitl_process("--adsb", "--adsb-rate", "5", "--zenoh-connect", ep, "--ns", ns) as v:
+        mon = Monitor(CFG, Origin.load(), GcsLink(f"udpin:127.0.0.1:{v.gcs}")).open()
+        try:
+            with subprocess.Popen([*CMPC, "traffic", "--id", "intruder-1", "--behavior", "hold", "--at", "1.5,0,-10",
+                                   "--rate", "10", "--zenoh-connect", ep, "--ns", ns, "--duration", "20"],
+                                  stderr=subprocess.DEVNULL) as traffic:
+                try:
+                    name = adsb.bridged_id(adsb.icao_address("intruder-1"))  # ADS-B alone does not know our ids
+                    row = wait_for(lambda: next((t for t in mon.snapshot()["traffic"] if t["id"] == name), None),
+                                   20, "the ADS-B track")
+                    assert row["source"] == "adsb" and row["pos_ned_m"] == pytest.approx([1.5, 0, -10], abs=0.02)
+                    wait_for(lambda: mon.snapshot()["alerts"], 5, "an alert: 1.5 m from the vehicle")
+                    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as spoofer:
+                        spoofer.bind(("127.0.0.1", 0))
+                        assert 1 in mon.link.vehicles  # ADS-B from a known vehicle counts
+                        for _ in range(3):
+                            spoofer.sendto(adsb_vehicle("intruder-1", (400.0, 0.0, -10.0), 0), ("127.0.0.1", v.gcs))
+                            time.sleep(0.05)
+                    wait_for(lambda: mon.snapshot()["counters"]["adsb_rejected"].get("jump", 0) >= 3, 5, "refusals")
+                    row = next(t for t in mon.snapshot()["traffic"] if t["id"] == name)
+                    assert row["pos_ned_m"][0] == pytest.approx(1.5, abs=0.02)
+                finally:
+                    traffic.terminate()
+        finally:
+            mon.close()
