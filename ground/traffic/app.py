@@ -83,6 +83,12 @@ class TrafficProcess:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", metavar="FILE", help="fly every [[intruders]] entry of a scenario TOML file")
+    p.add_argument("--bridge-mavlink", metavar="URL",
+                   help="instead of simulating: publish the ADSB_VEHICLE traffic of a MAVLink source (an ADS-B "
+                        "receiver: udpin:HOST:PORT, tcp:HOST:PORT or a serial device) as Zenoh traffic, each "
+                        "aircraft as icao-XXXXXX, implausible reports refused")
+    p.add_argument("--bridge-baud", type=int, default=57600, metavar="BAUD",
+                   help="serial speed of --bridge-mavlink (default 57600)")
     p.add_argument("--id", metavar="ID", help="aircraft id on Zenoh (A-Z a-z 0-9 _ -)")
     p.add_argument("--behavior", choices=sorted(BEHAVIORS), help="what the intruder does")
     p.add_argument("--from", dest="from_", metavar="N,E,D", help="start, metres NED (line, divert, pursuit)")
@@ -123,6 +129,8 @@ def main(args: argparse.Namespace) -> int:
         raise TrafficError(f"--duration must be a positive number of seconds, got {args.duration}")
     if args.start_at is not None and not (math.isfinite(args.start_at) and abs(args.start_at - time.time()) < 3600):
         raise TrafficError(f"--start-at must be a UNIX time within an hour of now, got {args.start_at}")
+    if args.bridge_mavlink:
+        return _bridge(args)
     if args.scenario:
         given = [f for f in _FLAG_KEYS if f not in ("seed",) and getattr(args, f) is not None]
         if given:
@@ -152,4 +160,38 @@ def main(args: argparse.Namespace) -> int:
     finally:
         bus.close()
     log.info("stopped: sent %d, dropped %d", sent, dropped)
+    return 0
+
+
+def _bridge(args: argparse.Namespace) -> int:
+    from ground.traffic.bridge import MavlinkBridge, open_source
+
+    given = [f for f in _FLAG_KEYS if f not in ("seed",) and getattr(args, f) is not None]
+    if args.scenario or given:
+        raise TrafficError(f"--bridge-mavlink takes no intruder options (got --{(given or ['scenario'])[0]})")
+    fleet_key = fleet_key_from_args(args)
+    bus = bus_from_args(args)
+    try:
+        conn = open_source(args.bridge_mavlink, args.bridge_baud)
+    except OSError as e:
+        log.error("%s", e)
+        return 1
+    bridge = MavlinkBridge(conn, bus, fleet_key, args.duration)
+    signal.signal(signal.SIGINT, bridge.stop)
+    signal.signal(signal.SIGTERM, bridge.stop)
+    try:
+        bus.open()
+    except OSError as e:
+        conn.close()
+        log.error("%s", e)
+        return 1
+    log.info("bridging ADSB_VEHICLE from %s to %s/traffic/*/state", args.bridge_mavlink, bus.ns)
+    try:
+        bridge.run()
+    finally:
+        bus.close()
+        conn.close()
+    refused = ", ".join(f"{k} {v}" for k, v in sorted(bridge.refused.items()))
+    log.info("stopped: published %d, refused %d%s", bridge.published, sum(bridge.refused.values()),
+             f" ({refused})" if refused else "")
     return 0

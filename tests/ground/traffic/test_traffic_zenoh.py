@@ -242,3 +242,59 @@ def test_a_router_signalled_as_soon_as_it_listens_stops_cleanly():
             rproc.send_signal(signal.SIGINT)
             rproc.wait(5)
             assert rproc.returncode == 0, rproc.stderr.read() if rproc.stderr else ""
+
+
+def test_the_mavlink_bridge_round_trips_a_recorded_adsb_stream_into_zenoh(tmp_path):
+    """A recorded ADSB_VEHICLE stream (a tlog) played into `cmpc traffic --bridge-mavlink` arrives on
+    Zenoh as traffic states of `icao-XXXXXX`; a teleport and a pressure altitude are refused."""
+    import socket
+
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from broadcast import adsb
+    from fc.frames import ned_to_geodetic
+    from ground.ports import free_udp_ports
+
+    def fields(ned, t):
+        lat, lon, alt = ned_to_geodetic(ned, ORIGIN)
+        return adsb.message_fields(wire.TrafficState("real-1", t, lat, lon, alt, (1.0, 0.5, -0.2), 0.3))
+
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    track = [(5.0 + 0.2 * k, 1.0 + 0.1 * k, -20.0 - 0.04 * k) for k in range(10)]
+    frames = [mavlink.MAVLink_adsb_vehicle_message(**fields(p, 0)).pack(mav) for p in track]
+    frames.insert(5, mavlink.MAVLink_adsb_vehicle_message(**fields((900.0, 0.0, -20.0), 0)).pack(mav))
+    frames.insert(7, mavlink.MAVLink_adsb_vehicle_message(**(fields(track[6], 0) | {"altitude_type": 0})).pack(mav))
+    tlog = tmp_path / "adsb.tlog"
+    with tlog.open("wb") as f:
+        for k, buf in enumerate(frames):
+            f.write(int((1_700_000_000 + 0.2 * k) * 1e6).to_bytes(8, "big") + buf)
+    recorded = mavutil.mavlink_connection(str(tlog))
+    played = []
+    while (m := recorded.recv_match(type="ADSB_VEHICLE")) is not None:
+        played.append(m.get_msgbuf())
+    assert len(played) == 12
+
+    ns, (port,) = unique_ns(), free_udp_ports(1)
+    name = adsb.bridged_id(adsb.icao_address("real-1"))
+    got = []
+    with router() as (ep, _):
+        bus = listen(ep, ns, raw=got)
+        try:
+            with process("traffic", "--bridge-mavlink", f"udpin:127.0.0.1:{port}", "--zenoh-connect", ep,
+                         "--ns", ns, "--duration", "15") as proc:
+                time.sleep(2.0)  # the bridge is listening and connected
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                    for buf in played:
+                        s.sendto(bytes(buf), ("127.0.0.1", port))
+                        time.sleep(0.2)
+                wait_for(lambda: len(got) >= 10, 5, "ten bridged reports")
+        finally:
+            bus.close()
+    states = [wire.decode_traffic(p, name) for _, key, p in got]
+    assert all(states) and [s.seq for s in states] == list(range(10))
+    for s, p in zip(states, track, strict=True):
+        assert geodetic_to_ned(s.lat_deg, s.lon_deg, s.alt_m, ORIGIN) == pytest.approx(p, abs=0.012)
+        assert s.vel_ned_m_s == pytest.approx((1.0, 0.5, -0.2), abs=0.006) and s.radius_m == 0.3
+    assert "published 10, refused 2" in proc.stderr_text and "jump 1" in proc.stderr_text
+    assert "pressure-altitude 1" in proc.stderr_text
