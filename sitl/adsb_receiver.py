@@ -1,5 +1,6 @@
 """A simulated ADS-B receiver on the vehicle (a pingRX, as PX4 and ArduPilot take one): it hears the
-traffic broadcast on Zenoh and hands each aircraft to the links as MAVLink ``ADSB_VEHICLE``.
+traffic broadcast on Zenoh and hands each aircraft to the links as MAVLink ``ADSB_VEHICLE`` (and,
+optionally, as Remote ID: ``OPEN_DRONE_ID_BASIC_ID`` and ``OPEN_DRONE_ID_LOCATION``).
 
 Reports are taken by the same rules as the controller's track table (:mod:`broadcast.reports`:
 decoding, signing, order, our own id ignored). Each link gets an aircraft at most ``rate_hz``
@@ -10,8 +11,8 @@ report), like a receiver would:
 * a report is held ``latency_s`` before it is passed on;
 * each message is lost with probability ``drop_probability`` (seeded; counted ``dropped``).
 
-Field units and identity: :mod:`broadcast.adsb`. Time here is wall-clock UNIX microseconds, the
-clock of the traffic reports.
+Field units and identity: :mod:`broadcast.adsb`, :mod:`broadcast.remote_id`. Time here is wall-clock
+UNIX microseconds, the clock of the traffic reports.
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ from dataclasses import dataclass
 
 import pymap3d
 
-from broadcast import adsb
 from broadcast.reports import Heard, ReportTable
+from broadcast.wire import TrafficState
 from sitl.config import FieldOrigin
 
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 10.0
@@ -75,8 +76,8 @@ class AdsbReceiver:
             self._interval_us[link] = -1 if interval_us < 0 else int(min(max(interval_us, 1e6 / MAX_RATE_HZ),
                                                                          1e6 / MIN_RATE_HZ))
 
-    def due(self, link: str, now_us: int, vehicle_ned_m) -> list[dict]:
-        """The ADSB_VEHICLE messages (pymavlink keyword fields) ``link`` should send now."""
+    def due(self, link: str, now_us: int, vehicle_ned_m) -> list[tuple[TrafficState, float]]:
+        """The reports ``link`` should pass on now, each with its time since heard (s)."""
         interval = self._interval_us.get(link, round(1e6 / self.opts.rate_hz))
         if interval < 0:
             return []
@@ -96,7 +97,7 @@ class AdsbReceiver:
             if self.opts.drop_probability and self._rng.random() < self.opts.drop_probability:
                 self.counters["dropped"] += 1
                 continue
-            out.append(adsb.message_fields(s, tslc_s=(now_us - heard.received_us) * 1e-6))
+            out.append((s, (now_us - heard.received_us) * 1e-6))
             self.counters["sent"] += 1
         return out
 

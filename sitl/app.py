@@ -18,7 +18,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-from broadcast import wire
+from broadcast import adsb, remote_id, wire
 from broadcast.options import add_zenoh_arguments, fleet_key_from_args
 from sitl.adsb_receiver import AdsbOptions, AdsbReceiver
 from sitl.autopilot import Autopilot
@@ -52,6 +52,7 @@ class SitlOptions:
     duration_s: float | None = None
     wind: Wind | None = None  # replaces the vehicle file's [wind]
     adsb: AdsbOptions | None = None  # the simulated ADS-B receiver, off when None
+    remote_id: bool = False          # the receiver also passes traffic on as Remote ID
     aircraft_id: str | None = None   # our id on Zenoh, whose reports the receiver ignores
     ns: str = "cmpc"
     zenoh_connect: list[str] | None = None
@@ -137,13 +138,14 @@ class Sitl:
         wind = (f"; wind {w.speed_m_s:g} m/s from {w.direction_deg:g} deg, turbulence W20 {w.turbulence_w20_m_s:g} m/s"
                 if w.on else "")
         a = o.adsb
-        adsb = (f"; ADS-B receiver on Zenoh {o.ns}: {a.rate_hz:g} Hz per aircraft, range {a.range_m:g} m"
-                f"{f', latency {a.latency_s:g} s' if a.latency_s else ''}"
-                f"{f', drops {a.drop_probability:g}' if a.drop_probability else ''}" if a else "")
+        receiver = (f"; ADS-B receiver on Zenoh {o.ns}: {a.rate_hz:g} Hz per aircraft, range {a.range_m:g} m"
+                    f"{f', latency {a.latency_s:g} s' if a.latency_s else ''}"
+                    f"{f', drops {a.drop_probability:g}' if a.drop_probability else ''}"
+                    f"{', also as Remote ID' if o.remote_id else ''}" if a else "")
         log.info("vehicle sysid %d %s at N,E,D %s; offboard udp %s:%d -> %d, GCS udp %s:%d -> %d; speed %gx%s%s%s",
                  o.system_id, state, ",".join(f"{x:g}" for x in o.spawn_ned_m), HOST, lk[0].bind[1],
                  lk[0].remote[1], HOST, lk[1].bind[1], lk[1].remote[1], o.speed,
-                 "; MAVLink 2 signing on" if o.signing_key_file else "", wind, adsb)
+                 "; MAVLink 2 signing on" if o.signing_key_file else "", wind, receiver)
 
     def _loop(self) -> None:
         clock, rate = self.vehicle.clock, self.vehicle.cfg.simulation.physics_rate_hz
@@ -181,8 +183,11 @@ class Sitl:
     def _send_adsb(self) -> None:
         now_us, pos = int(time.time() * 1e6), self.vehicle.position
         for link in self.links:
-            for fields in self.adsb.due(link.name, now_us, pos):
-                link.mav.adsb_vehicle_send(**fields)
+            for state, tslc_s in self.adsb.due(link.name, now_us, pos):
+                link.mav.adsb_vehicle_send(**adsb.message_fields(state, tslc_s))
+                if self.opts.remote_id:
+                    link.mav.open_drone_id_basic_id_send(**remote_id.basic_id_fields(state))
+                    link.mav.open_drone_id_location_send(**remote_id.location_fields(state))
 
 
 def _port(value: int | None, default: int) -> int:
@@ -230,6 +235,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--adsb-drop", type=float, default=0.0, metavar="P",
                    help="probability that a message is lost, seeded by --adsb-seed (default 0)")
     g.add_argument("--adsb-seed", type=int, default=0, metavar="N", help="seed of the losses (default 0)")
+    g.add_argument("--remote-id", action="store_true",
+                   help="also pass each aircraft on as Remote ID (OPEN_DRONE_ID_BASIC_ID and _LOCATION; needs --adsb)")
     g.add_argument("--id", metavar="ID", help="our aircraft id on Zenoh, not reported back (default ownship-I)")
     add_zenoh_arguments(g)
 
@@ -255,12 +262,15 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         offboard_bind_port=args.offboard_bind_port, offboard_remote_port=args.offboard_port,
         gcs_bind_port=args.gcs_bind_port, gcs_port=args.gcs_port, signing_key_file=args.signing_key,
         duration_s=args.duration, wind=parse_wind(args.wind, args.wind_seed) if args.wind else None,
-        adsb=parse_adsb(args) if args.adsb else None, aircraft_id=args.id, ns=args.ns,
+        adsb=parse_adsb(args) if args.adsb or args.remote_id else None, remote_id=args.remote_id,
+        aircraft_id=args.id, ns=args.ns,
         zenoh_connect=args.zenoh_connect, zenoh_listen=args.zenoh_listen, zenoh_config=args.zenoh_config,
         fleet_key=fleet_key_from_args(args))
 
 
 def parse_adsb(args: argparse.Namespace) -> AdsbOptions:
+    if args.remote_id and not args.adsb:
+        raise ConfigError("--remote-id needs --adsb (the receiver that hears the traffic)")
     try:
         if args.id is not None:
             wire.check_id(args.id)

@@ -10,9 +10,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("sitl", "fc", "ground", "configschema", "broadcast")
 IO = {"socket", "select", "selectors", "subprocess", "zenoh", "mavsdk", "aiohttp", "http", "urllib"}
-PURE = ("configschema", "broadcast/wire.py", "broadcast/adsb.py", "broadcast/reports.py", "fc/cmpc", "fc/core.py",
-        "fc/frames.py", "fc/tracks.py", "sitl/dynamics.py",
-        "sitl/vehicle.py", "sitl/wind.py", "sitl/autopilot.py", "ground/traffic/spec.py", "ground/traffic/sim.py",
+PURE = ("configschema", "broadcast/wire.py", "broadcast/adsb.py", "broadcast/reports.py", "broadcast/remote_id.py",
+        "fc/cmpc", "fc/core.py", "fc/frames.py", "fc/tracks.py", "sitl/dynamics.py", "sitl/vehicle.py",
+        "sitl/wind.py", "sitl/autopilot.py", "ground/traffic/spec.py", "ground/traffic/sim.py",
         "ground/traffic/intruders.py", "ground/scenario/spec.py", "ground/scenario/lockstep.py",
         "ground/scenario/metrics.py", "ground/scenario/claims.py",
         "ground/campaign/model.py")

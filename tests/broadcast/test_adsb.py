@@ -104,3 +104,14 @@ def test_adsb_tracks_stay_live_longer():
     table = ReportTable(stale_us=1_500_000, adsb_stale_us=3_000_000)
     assert table.offer_adsb(report(state()), NOW)
     assert table.heard(NOW + 2_500_000) and not table.heard(NOW + 3_100_000)
+
+
+def test_remote_id_accuracy_categories_are_95_percent_bounds():
+    from broadcast import remote_id
+
+    assert remote_id.category(0.0, remote_id.HORIZONTAL) == 0           # unknown
+    assert remote_id.category(0.4, remote_id.HORIZONTAL) == 12          # 2 sigma 0.8 m: < 1 m
+    assert remote_id.category(0.5, remote_id.HORIZONTAL) == 12          # 1.0 m: still < 1 m
+    assert remote_id.category(0.8, remote_id.VERTICAL) == 5             # 1.6 m: < 3 m
+    assert remote_id.category(0.2, remote_id.SPEED) == 3                # 0.4 m/s: < 1 m/s
+    assert remote_id.category(1e6, remote_id.HORIZONTAL) == 0           # beyond every category

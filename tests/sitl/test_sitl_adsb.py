@@ -104,3 +104,21 @@ def test_bad_adsb_options_are_refused_with_their_name():
     with process("sitl", "--adsb", "--adsb-rate", "20") as proc:
         proc.wait(10)
     assert proc.returncode == 2 and "--adsb-rate must be within [1, 10] Hz" in proc.stderr_text
+
+
+def test_remote_id_carries_the_aircraft_in_its_own_units():
+    ns = unique_ns()
+    with router() as (ep, _), sitl_process(*adsb_args(ep, ns, "--remote-id")) as v, GroundStation(v.gcs) as gcs, \
+            process("traffic", "--id", "intruder-3", "--behavior", "line", "--from", "0,10,-15", "--to", "-40,10,-14",
+                    "--speed", "2", "--rate", "10", "--zenoh-connect", ep, "--ns", ns, "--duration", "6"):
+        basic = gcs.wait_type("OPEN_DRONE_ID_BASIC_ID", 15.0)
+        loc = gcs.wait_type("OPEN_DRONE_ID_LOCATION", 5.0, since=basic.received_at)
+    assert bytes(basic.uas_id).rstrip(b"\0") == b"intruder-3" and basic.id_type == 1 and basic.ua_type == 2
+    assert list(basic.id_or_mac) == list(loc.id_or_mac) and any(loc.id_or_mac[:6]) and not any(loc.id_or_mac[6:])
+    pos = geodetic_to_ned(loc.latitude * 1e-7, loc.longitude * 1e-7, loc.altitude_geodetic, ORIGIN)
+    assert pos[1] == pytest.approx(10.0, abs=0.02) and -15.0 <= pos[2] <= -14.0
+    assert loc.direction == 18000 and loc.status == 2  # flying south, airborne
+    assert loc.speed_horizontal == pytest.approx(200, abs=1)
+    assert loc.speed_vertical == pytest.approx(-5, abs=1)  # cm/s, positive up: it descends (D grows)
+    assert loc.altitude_barometric == -1000 and loc.height == -1000  # unknown
+    assert abs((time.time() % 3600) - loc.timestamp) < 2.0 or abs((time.time() % 3600) - loc.timestamp) > 3598
