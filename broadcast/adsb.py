@@ -7,7 +7,7 @@ controller, the monitor, the bridge):
   0xFFFFFF are not addresses, so then the next 24 bits;
 * the callsign is the id's first 8 characters, upper-cased, padded with spaces to 8;
 * an aircraft heard only on ADS-B, whose id we do not know, is ``icao-XXXXXX`` (its address in six
-  upper-case hex digits).
+  upper-case hex digits), and the address of such an id is that address.
 
 The message's units (pymavlink field names):
 
@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 from dataclasses import dataclass
 
 from broadcast.wire import ID_PATTERN, MAX_SPEED_M_S, Rejected, TrafficState
@@ -44,10 +45,13 @@ FLAG_COORDS, FLAG_ALTITUDE, FLAG_HEADING, FLAG_VELOCITY = 1, 2, 4, 8
 FLAG_CALLSIGN, FLAG_SQUAWK, FLAG_SIMULATED, FLAG_VERTICAL_VELOCITY = 16, 32, 64, 128
 FLAGS_EMITTED = (FLAG_COORDS | FLAG_ALTITUDE | FLAG_HEADING | FLAG_VELOCITY | FLAG_VERTICAL_VELOCITY
                  | FLAG_CALLSIGN | FLAG_SQUAWK | FLAG_SIMULATED)
-FLAGS_NEEDED = FLAG_COORDS | FLAG_ALTITUDE | FLAG_HEADING | FLAG_VELOCITY | FLAG_VERTICAL_VELOCITY
+FLAGS_NEEDED = FLAG_COORDS | FLAG_ALTITUDE | FLAG_HEADING | FLAG_VELOCITY
+BRIDGED = re.compile(r"^icao-[0-9A-F]{6}$")
 
 
 def icao_address(aircraft_id: str) -> int:
+    if BRIDGED.match(aircraft_id):  # an aircraft named by its address: that address
+        return int(aircraft_id[5:], 16)
     digest = hashlib.sha256(aircraft_id.encode("utf-8")).digest()
     for i in range(0, len(digest) - 2, 3):
         address = int.from_bytes(digest[i:i + 3], "big")
@@ -104,16 +108,18 @@ def message_fields(state: TrafficState, tslc_s: float = 0.0, squawk: int = SQUAW
 
 
 def report_from_message(msg) -> AdsbReport | Rejected:
-    """A received ADSB_VEHICLE (a pymavlink message or anything with its field names), checked:
-    it must say its position, altitude and velocity are valid, and be geometric altitude."""
+    """A received ADSB_VEHICLE (a pymavlink message or anything with its field names), checked: it
+    must say its position, altitude, course and speed are valid (a vertical speed not marked valid,
+    a flag older receivers do not set, is taken as level flight)."""
     try:
         flags = int(msg.flags)
         if flags & FLAGS_NEEDED != FLAGS_NEEDED:
             return Rejected("invalid-fields", f"flags {flags:#06x} lack position, altitude or velocity")
         name = msg.callsign
         name = (name.decode("ascii", "replace") if isinstance(name, bytes | bytearray) else str(name)).rstrip("\x00")
+        climb = msg.ver_velocity * 1e-2 if flags & FLAG_VERTICAL_VELOCITY else 0.0
         return AdsbReport(int(msg.ICAO_address), msg.lat * 1e-7, msg.lon * 1e-7, msg.altitude * 1e-3,
-                          msg.heading * 1e-2, msg.hor_velocity * 1e-2, msg.ver_velocity * 1e-2, name,
+                          msg.heading * 1e-2, msg.hor_velocity * 1e-2, climb, name,
                           int(msg.emitter_type), int(msg.tslc), int(msg.squawk), int(msg.altitude_type), flags)
     except (AttributeError, TypeError, ValueError) as e:
         return Rejected("not-adsb", str(e)[:80])

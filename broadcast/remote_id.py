@@ -4,14 +4,15 @@
 ================  ====================================================================================
 id_or_mac         for data received from another aircraft, its transmitter's MAC address: here a
                   locally administered unicast address from SHA-256 of the id, zero-padded to 20 bytes
-uas_id            the aircraft id in ASCII, zero-padded to 20 bytes; ``id_type`` SERIAL_NUMBER (a real
+uas_id            the aircraft id in ASCII, its first 20 characters, zero-padded to 20 bytes (ids longer than
+                  that can collide; the transmitter address tells them apart); ``id_type`` SERIAL_NUMBER (a real
                   one is ANSI/CTA-2063-A formatted), ``ua_type`` HELICOPTER_OR_MULTIROTOR
 direction         course over ground, cdeg 0..35999 (36100: unknown)
 speed_horizontal  cm/s, at most 25425 (25500: unknown)
 speed_vertical    cm/s, positive up, within +-6200 (6300: unknown)
 latitude, -itude  degrees x 1e7
 altitude_geodetic metres, WGS-84 (the Zenoh report's ``alt_m``); barometric and height: -1000 (unknown)
-*_accuracy        ASTM categories of a 95 % bound: the smallest category at least twice the report's
+*_accuracy        ASTM categories of a 95 % bound: the tightest category ("< bound") that holds twice the report's
                   1-sigma (0: unknown, for a sigma of 0)
 timestamp         seconds after the full UTC hour of the report's time, 0.1 s resolution
 ================  ====================================================================================
@@ -39,7 +40,7 @@ def category(sigma: float, table) -> int:
     """The ASTM accuracy category of a 1-sigma error: the tightest whose bound holds 2 sigma."""
     if not sigma > 0:
         return 0
-    return next((cat for bound, cat in table if 2.0 * sigma <= bound), 0)
+    return next((cat for bound, cat in table if 2.0 * sigma < bound), 0)
 
 
 def transmitter(aircraft_id: str) -> list[int]:
@@ -66,4 +67,4 @@ def location_fields(state: TrafficState) -> dict:
             "horizontal_accuracy": category(state.pos_acc_h_m, HORIZONTAL),
             "vertical_accuracy": category(state.pos_acc_v_m, VERTICAL), "barometer_accuracy": 0,
             "speed_accuracy": category(state.vel_acc_m_s, SPEED),
-            "timestamp": round((state.t_us * 1e-6) % 3600.0, 1), "timestamp_accuracy": TIME_ACCURACY_0_1_S}
+            "timestamp": round((state.t_us * 1e-6) % 3600.0, 1) % 3600.0, "timestamp_accuracy": TIME_ACCURACY_0_1_S}

@@ -1,5 +1,6 @@
 """The latest report of every other aircraft, from Zenoh and from ADS-B, with the checks every
-receiver applies (the controller's track table, the vehicle's simulated ADS-B receiver, the monitor).
+receiver applies (the controller's track table, the vehicle's simulated ADS-B receiver, the monitor,
+the ADS-B bridge).
 
 Reports arrive on other threads (Zenoh's callbacks, a MAVSDK stream) and readers take consistent
 snapshots; a lock hands them over. A refused report is counted by reason and never stored:
@@ -7,17 +8,25 @@ snapshots; a lock hands them over. A refused report is counted by reason and nev
 * a Zenoh payload that does not decode (:mod:`broadcast.wire`), unsigned or badly signed with a
   fleet key, or whose id differs from its key's ("id-mismatch"); our own broadcast is ignored and
   counted apart (``ignored_own``);
-* older than or as old as the aircraft's last report ("out-of-order", "duplicate"), or further in
-  the future than ``future_tolerance_us`` ("future");
-* the table full of live aircraft ("capacity").
+* as old as or older than the aircraft's last report from the same source ("duplicate",
+  "out-of-order"); further in the future than ``future_tolerance_us`` ("future");
+* the table full of live aircraft ("capacity"); a Zenoh report may take the place of an ADS-B-only
+  aircraft, so that made-up ADS-B addresses cannot crowd the broadcasting aircraft out.
 
 ADS-B is unauthenticated (anyone can transmit any ADSB_VEHICLE), so an ADS-B report must also be
-plausible: refused when it moves faster than ``max_speed_m_s`` ("too-fast"), lies further from the
-aircraft's last report than it could have flown since ("jump"), or, with a fleet key, disagrees with
-a live signed Zenoh report of the same aircraft ("disagrees-signed"). An ADS-B report has no time
-stamp of its own: its time is when it was received, less its ``tslc``. One aircraft is one entry,
-whichever source reports it (the ICAO address of a Zenoh id is :func:`broadcast.adsb.icao_address`);
-the freshest report wins and the entry says which source gave it.
+plausible: refused when it moves faster than ``max_speed_m_s`` ("too-fast"), when it lies further
+from the aircraft's last ADS-B report than that speed allows since ("jump"; the ``jump_tolerance_m``
+of slack is scaled by the time between them, so that many small steps cannot add up to a fast
+one), when it is older than the staleness allows ("stale"), and, with a fleet key, when it is away
+from a live signed Zenoh report of the aircraft ("disagrees-signed"). An ADS-B report has no time
+stamp of its own: its time is its arrival less its ``tslc`` (whole seconds), and it counts as
+received then.
+
+One aircraft is one entry, whichever source reports it (the ICAO address of a Zenoh id is
+:func:`broadcast.adsb.icao_address`). While the aircraft's Zenoh broadcast is live it is preferred,
+its time stamps being exact where ADS-B's are known to a second: an ADS-B report then is not needed
+("superseded", counted apart from the refusals' causes); ADS-B keeps the aircraft when its broadcast
+stops, or when it has none.
 
 An aircraft with no report for ``stale_us`` (``adsb_stale_us`` when ADS-B gave its last, which comes
 at 1 Hz from many receivers) is lost: it leaves the snapshot, and is forgotten after ``forget_us``.
@@ -34,11 +43,12 @@ from dataclasses import dataclass
 from broadcast import adsb, wire
 
 ZENOH, ADSB = "zenoh", "adsb"
+ADSB_TIME_UNCERTAINTY_S = 1.0  # an ADS-B report's age is known to the second (tslc) at best
 
 
 @dataclass(frozen=True)
 class Heard:
-    """One aircraft's latest report: the state, when it arrived and from which source."""
+    """One aircraft's latest report: the state, when it counts as received, and from which source."""
 
     state: wire.TrafficState
     received_us: int
@@ -57,8 +67,8 @@ class Heard:
 class ReportTable:
     def __init__(self, own_id: str | None = None, *, max_tracks: int = 32, stale_us: int = 1_500_000,
                  adsb_stale_us: int = 3_000_000, forget_us: int = 30_000_000, future_tolerance_us: int = 500_000,
-                 fleet_key: bytes | None = None, max_speed_m_s: float = 30.0, jump_tolerance_m: float = 1.0,
-                 adsb_radius_m: float = 0.3):
+                 fleet_key: bytes | None = None, max_speed_m_s: float = wire.MAX_SPEED_M_S,
+                 jump_tolerance_m: float = 1.0, adsb_radius_m: float = 0.3):
         self.own_id = own_id
         self.max_tracks = max_tracks
         self.stale_us = stale_us
@@ -72,79 +82,92 @@ class ReportTable:
         self.accepted = 0
         self.accepted_by_source: Counter[str] = Counter()
         self.ignored_own = 0  # our own broadcasts: expected, not an error
+        self.superseded = 0   # ADS-B reports of an aircraft whose broadcast is live: expected too
         self.rejected: Counter[str] = Counter()
-        self._entries: dict[str, tuple[Heard, object]] = {}  # id -> (the report, what readers get)
-        self._ids_by_icao: dict[int, str] = {} if own_id is None else {adsb.icao_address(own_id): own_id}
+        self._entries: dict[str, tuple[Heard, object]] = {}  # id -> (the latest report, what readers get)
+        self._last: dict[tuple[str, str], Heard] = {}        # (id, source) -> its latest accepted report
+        self._ids_by_icao: dict[int, str] = {}               # the Zenoh ids heard, by ICAO address
+        self._own_icao = adsb.icao_address(own_id) if own_id else None
         self._lock = threading.Lock()
 
     # --- offering ---------------------------------------------------------------------------
 
-    def offer(self, key: str, payload: bytes, now_us: int) -> bool | wire.Rejected:
-        """One Zenoh report (from any thread): True if it updated an aircraft, else why not (falsy)."""
+    def offer(self, key: str, payload: bytes, now_us: int) -> Heard | wire.Rejected:
+        """One Zenoh report (from any thread): what was stored, or why not (falsy)."""
         key_id = wire.id_from_key(key)
         if key_id is None:
             return self._reject("bad-key")
         state = wire.decode_traffic(payload, key_id, self.fleet_key)
         if not state:
             return self._reject(state.reason)
-        return self._offer(state, now_us, ZENOH, signed=self.fleet_key is not None)
+        if state.id == self.own_id:
+            return self._ignore_own()
+        if state.t_us > now_us + self.future_tolerance_us:
+            return self._reject("future")
+        heard = Heard(state, now_us, ZENOH, signed=self.fleet_key is not None)
+        view = self._view(heard)
+        icao = adsb.icao_address(state.id)
+        with self._lock:
+            last = self._last.get((state.id, ZENOH))
+            if last is not None and (why := _order(heard, last)):
+                return self._reject(why, locked=True)
+            if state.id not in self._entries and not self._room(now_us, for_zenoh=True):
+                return self._reject("capacity", locked=True)
+            self._ids_by_icao.setdefault(icao, state.id)
+            self._drop(adsb.bridged_id(icao))  # heard on ADS-B before its broadcast
+            return self._store(heard, view)
 
-    def offer_adsb(self, report: adsb.AdsbReport, now_us: int) -> bool | wire.Rejected:
-        """One ADS-B report (from any thread), checked for plausibility: True if it updated an aircraft,
-        else why not (falsy)."""
+    def offer_adsb(self, report: adsb.AdsbReport, now_us: int) -> Heard | wire.Rejected:
+        """One ADS-B report (from any thread), checked for plausibility: what was stored, or why not."""
         bad = adsb.check_report(report)
         if bad is not None:
             return self._reject(bad.reason)
-        aircraft_id = self.id_of(report.icao)
-        state = adsb.traffic_state(report, aircraft_id, now_us - report.tslc_s * 1_000_000, self.adsb_radius_m)
-        if math.hypot(*state.vel_ned_m_s) > self.max_speed_m_s:
+        if report.tslc_s * 1_000_000 > self.adsb_stale_us:
+            return self._reject("stale")
+        if math.hypot(report.ground_speed_m_s, report.climb_rate_m_s) > self.max_speed_m_s:
             return self._reject("too-fast")
-        return self._offer(state, now_us, ADSB)
-
-    def id_of(self, icao: int) -> str:
-        """The id of the aircraft with this ICAO address: as heard on Zenoh, else ``icao-XXXXXX``."""
+        if report.icao == self._own_icao:
+            return self._ignore_own()
+        heard_us = now_us - report.tslc_s * 1_000_000
         with self._lock:
-            return self._ids_by_icao.get(icao) or adsb.bridged_id(icao)
-
-    def _offer(self, state: wire.TrafficState, now_us: int, source: str, signed: bool = False) -> bool | wire.Rejected:
-        if state.id == self.own_id:
-            with self._lock:
-                self.ignored_own += 1
-            return wire.Rejected("own")
-        if state.t_us > now_us + self.future_tolerance_us:
-            return self._reject("future")
-        heard = Heard(state, now_us, source, signed)
-        view = self._view(heard)
-        with self._lock:
-            if source == ZENOH and state.id not in self._entries:
-                self._ids_by_icao.setdefault(adsb.icao_address(state.id), state.id)
-                self._entries.pop(adsb.bridged_id(adsb.icao_address(state.id)), None)  # heard on ADS-B first
-            last = self._entries.get(state.id, (None,))[0]
-            if last is not None:
-                if source == ADSB and (why := self._implausible(state, last, now_us)):
-                    return self._reject(why, locked=True)
-                if state.t_us == last.t_us:
-                    return self._reject("duplicate", locked=True)
-                if state.t_us < last.t_us:
-                    return self._reject("out-of-order" if last.source == source else "superseded", locked=True)
-            elif len(self._entries) >= self.max_tracks and not self._evict(now_us):
+            aircraft_id = self._ids_by_icao.get(report.icao) or adsb.bridged_id(report.icao)
+            heard = Heard(adsb.traffic_state(report, aircraft_id, heard_us, self.adsb_radius_m), heard_us, ADSB)
+            view = self._view(heard)
+            last = self._last.get((aircraft_id, ADSB))
+            if last is not None and (why := _order(heard, last) or self._jump(heard, last)):
+                return self._reject(why, locked=True)
+            broadcast = self._last.get((aircraft_id, ZENOH))
+            if broadcast is not None and now_us - broadcast.received_us <= self.stale_us:
+                why = self._disagrees(heard, broadcast) if broadcast.signed else None
+                if why is None:  # plausible, and not needed while the broadcast is live
+                    self._last[(aircraft_id, ADSB)] = heard
+                    self.superseded += 1
+                    return wire.Rejected("superseded")
+                return self._reject(why, locked=True)
+            if aircraft_id not in self._entries and not self._room(now_us, for_zenoh=False):
                 return self._reject("capacity", locked=True)
-            self._entries[state.id] = (heard, view)
-            self.accepted += 1
-            self.accepted_by_source[source] += 1
-        return True
+            return self._store(heard, view)
 
-    def _implausible(self, state: wire.TrafficState, last: Heard, now_us: int) -> str | None:
-        """Why an ADS-B report cannot be the aircraft of ``last`` (called with the lock held)."""
-        dt_s = abs(state.t_us - last.t_us) * 1e-6
-        distance = _distance_m(state, last.state)
-        if distance > self.max_speed_m_s * dt_s + self.jump_tolerance_m:
-            return "jump"
-        if last.signed and now_us - last.received_us <= self.stale_us:
-            speed = max(math.hypot(*state.vel_ned_m_s), math.hypot(*last.state.vel_ned_m_s))
-            if distance > speed * dt_s + self.jump_tolerance_m:
-                return "disagrees-signed"
-        return None
+    def _store(self, heard: Heard, view) -> Heard:
+        """(the lock held)"""
+        self._last[(heard.id, heard.source)] = heard
+        self._entries[heard.id] = (heard, view)
+        self.accepted += 1
+        self.accepted_by_source[heard.source] += 1
+        return heard
+
+    def _jump(self, heard: Heard, last: Heard) -> str | None:
+        dt_s = (heard.t_us - last.t_us) * 1e-6
+        allowed = self.max_speed_m_s * dt_s + self.jump_tolerance_m * min(1.0, dt_s)
+        return "jump" if _distance_m(heard.state, last.state) > allowed else None
+
+    def _disagrees(self, heard: Heard, signed: Heard) -> str | None:
+        """Whether an ADS-B report is away from the signed report, given the aircraft's own speed
+        and how little an ADS-B report's time is known."""
+        speed = math.hypot(*signed.state.vel_ned_m_s)
+        dt_s = abs(heard.t_us - signed.t_us) * 1e-6 + ADSB_TIME_UNCERTAINTY_S
+        allowed = speed * dt_s + self.jump_tolerance_m
+        return "disagrees-signed" if _distance_m(heard.state, signed.state) > allowed else None
 
     def _view(self, heard: Heard):
         """What readers get of a report (a subclass gives its own view, e.g. in local NED)."""
@@ -155,13 +178,13 @@ class ReportTable:
     def live(self, now_us: int) -> list:
         """The views of the live aircraft (reported within their staleness), by id; forgets very old ones."""
         with self._lock:
-            for aid in [h.id for h, _ in self._entries.values() if now_us - h.received_us > self.forget_us]:
-                del self._entries[aid]
-            return [v for aid, (h, v) in sorted(self._entries.items()) if not self._is_lost(h, now_us)]
+            self._forget(now_us)
+            return [v for _, (h, v) in sorted(self._entries.items()) if not self._is_lost(h, now_us)]
 
     def heard(self, now_us: int) -> list[Heard]:
         """The live aircraft's reports themselves, by id."""
         with self._lock:
+            self._forget(now_us)
             return [h for _, (h, _v) in sorted(self._entries.items()) if not self._is_lost(h, now_us)]
 
     def lost(self, now_us: int) -> list[str]:
@@ -172,18 +195,43 @@ class ReportTable:
         with self._lock:
             return {"accepted": self.accepted,
                     **{f"accepted_{k}": v for k, v in sorted(self.accepted_by_source.items())},
+                    **({"superseded": self.superseded} if self.superseded else {}),
                     **{f"rejected_{k}": v for k, v in sorted(self.rejected.items())}}
+
+    # --- housekeeping (the lock held) ------------------------------------------------------
 
     def _is_lost(self, heard: Heard, now_us: int) -> bool:
         return now_us - heard.received_us > (self.adsb_stale_us if heard.source == ADSB else self.stale_us)
 
-    def _evict(self, now_us: int) -> bool:
-        """Make room by dropping the longest-lost aircraft; False if every one is live."""
+    def _forget(self, now_us: int) -> None:
+        old = {aid for aid, (h, _) in self._entries.items() if now_us - h.received_us > self.forget_us}
+        for aid in old:
+            self._drop(aid)
+        if old:
+            self._ids_by_icao = {icao: aid for icao, aid in self._ids_by_icao.items() if aid not in old}
+
+    def _room(self, now_us: int, for_zenoh: bool) -> bool:
+        """Room for one more aircraft: free, or made by dropping the longest-lost one (or, for a
+        Zenoh report, the least recently heard aircraft known only by ADS-B)."""
+        if len(self._entries) < self.max_tracks:
+            return True
         lost = [h for h, _ in self._entries.values() if self._is_lost(h, now_us)]
+        if not lost and for_zenoh:
+            lost = [h for h, _ in self._entries.values() if h.source == ADSB and h.id.startswith("icao-")]
         if not lost:
             return False
-        del self._entries[min(lost, key=lambda h: h.received_us).id]
+        self._drop(min(lost, key=lambda h: h.received_us).id)
         return True
+
+    def _drop(self, aircraft_id: str) -> None:
+        self._entries.pop(aircraft_id, None)
+        for source in (ZENOH, ADSB):
+            self._last.pop((aircraft_id, source), None)
+
+    def _ignore_own(self) -> wire.Rejected:
+        with self._lock:
+            self.ignored_own += 1
+        return wire.Rejected("own")
 
     def _reject(self, reason: str, locked: bool = False) -> wire.Rejected:
         if locked:
@@ -192,6 +240,13 @@ class ReportTable:
             with self._lock:
                 self.rejected[reason] += 1
         return wire.Rejected(reason)
+
+
+def _order(heard: Heard, last: Heard) -> str | None:
+    """Why a report cannot follow the last one of the same source."""
+    if heard.t_us == last.t_us:
+        return "duplicate"
+    return "out-of-order" if heard.t_us < last.t_us else None
 
 
 _A, _B = 6378137.0, 6356752.31424518  # WGS-84 semi-axes (m)

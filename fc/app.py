@@ -74,7 +74,7 @@ class FcOptions:
     solver: str | None = None  # exact | fast; None: the configuration's
     traffic_source: str = "zenoh"
     adsb_radius_m: float = 0.3          # ADS-B carries no size
-    traffic_max_speed_m_s: float = 30.0  # an ADS-B report faster than this is refused
+    traffic_max_speed_m_s: float = wire.MAX_SPEED_M_S  # an ADS-B report faster than this is refused
 
     @property
     def url(self) -> str:
@@ -117,6 +117,7 @@ class FlightController:
         self._goal_lock = threading.Lock()
         self._pending_goal: np.ndarray | None = None
         self.goal_rejected = 0
+        self.adsb_errors = 0
         self.stop_event = asyncio.Event()
         self.hover_thrust_vehicle = self.cfg.hover_thrust
         self.stale_ticks = 0
@@ -218,14 +219,16 @@ class FlightController:
             await transponder.set_rate_transponder(ADSB_RATE_HZ)
         except Exception as e:  # noqa: BLE001 - a receiver that streams at its own rate is fine
             log.warning("ADS-B rate not set (%s): taking what the vehicle sends", e)
-        async for a in transponder.subscribe_transponder():
-            report = adsb.AdsbReport(
-                icao=int(a.icao_address), lat_deg=a.latitude_deg, lon_deg=a.longitude_deg, alt_m=a.absolute_altitude_m,
-                course_deg=a.heading_deg, ground_speed_m_s=a.horizontal_velocity_m_s,
-                climb_rate_m_s=a.vertical_velocity_m_s, callsign=str(a.callsign),
-                emitter_type=int(a.emitter_type.value), tslc_s=int(a.tslc_s), squawk=int(a.squawk),
-                altitude_type=int(a.altitude_type.value))
-            self.tracks.offer_adsb(report, int(time.time() * 1e6))
+        while True:
+            try:
+                async for a in transponder.subscribe_transponder():
+                    self.tracks.offer_adsb(_adsb_report(a), int(time.time() * 1e6))
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # noqa: BLE001 - a bad report must not leave the sky empty
+                self.adsb_errors += 1
+                log.exception("ADS-B traffic: reading the transponder failed; subscribing again")
+                await asyncio.sleep(0.5)
 
     async def _take_control(self, system) -> bool:
         from mavsdk.asyncio.plugins.action import ActionAsync
@@ -436,8 +439,18 @@ class FlightController:
                           "overruns": self.core.overruns, "stale_ticks": self.stale_ticks,
                           "traffic_accepted": self.tracks.accepted,
                           "traffic_by_source": dict(self.tracks.accepted_by_source), "traffic_rejected": rejected,
+                          "traffic_superseded": self.tracks.superseded, "adsb_errors": self.adsb_errors,
                           "goals_rejected": self.goal_rejected, "telemetry_rejected": self.telemetry.rejected,
                           "controller_rejected": dict(self.controller.rejected)}), flush=True)
+
+
+def _adsb_report(a) -> adsb.AdsbReport:
+    """MAVSDK's AdsbVehicle (SI units already; no flags) as our report."""
+    return adsb.AdsbReport(
+        icao=int(a.icao_address), lat_deg=a.latitude_deg, lon_deg=a.longitude_deg, alt_m=a.absolute_altitude_m,
+        course_deg=a.heading_deg, ground_speed_m_s=a.horizontal_velocity_m_s, climb_rate_m_s=a.vertical_velocity_m_s,
+        callsign=str(a.callsign), emitter_type=int(a.emitter_type.value), tslc_s=int(a.tslc_s), squawk=int(a.squawk),
+        altitude_type=int(a.altitude_type.value))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -456,9 +469,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the freshest report wins)")
     p.add_argument("--adsb-radius", type=float, default=0.3, metavar="M",
                    help="the radius assumed of an aircraft heard on ADS-B, which carries no size (default 0.3 m)")
-    p.add_argument("--traffic-max-speed", type=float, default=30.0, metavar="M_S",
+    p.add_argument("--traffic-max-speed", type=float, default=wire.MAX_SPEED_M_S, metavar="M_S",
                    help="ADS-B reports faster than this, or further from the last than it allows, are refused "
-                        "(default 30 m/s)")
+                        f"(default {wire.MAX_SPEED_M_S:g} m/s, as fast as aircraft fly; lower it where only "
+                        "small drones fly)")
     p.add_argument("--goal", metavar="N,E,D", help="goal, metres NED about the field origin (default: where it is)")
     p.add_argument("--mavlink", metavar="URL", help="MAVSDK connection (default udpin://0.0.0.0:14540+I)")
     p.add_argument("--id", metavar="ID", help="our aircraft id on Zenoh (default ownship-I)")

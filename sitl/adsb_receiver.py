@@ -104,9 +104,11 @@ class AdsbReceiver:
     def _advance(self, now_us: int) -> None:
         """Queue the reports heard since the last call; pass on those older than the latency."""
         live = {h.id: h for h in self.table.heard(now_us)}
-        for aid in [a for a in self._passed if a not in live]:
-            del self._passed[aid]
-            self._pending.pop(aid, None)
+        for table in (self._passed, self._pending):
+            for aid in [a for a in table if a not in live]:
+                del table[aid]
+        for key in [k for k in self._last_sent if k[1] not in live]:
+            del self._last_sent[key]
         latency_us = self.opts.latency_s * 1e6
         for aid, heard in live.items():
             queue = self._pending.setdefault(aid, deque(maxlen=256))

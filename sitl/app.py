@@ -262,15 +262,21 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         offboard_bind_port=args.offboard_bind_port, offboard_remote_port=args.offboard_port,
         gcs_bind_port=args.gcs_bind_port, gcs_port=args.gcs_port, signing_key_file=args.signing_key,
         duration_s=args.duration, wind=parse_wind(args.wind, args.wind_seed) if args.wind else None,
-        adsb=parse_adsb(args) if args.adsb or args.remote_id else None, remote_id=args.remote_id,
+        adsb=parse_adsb(args), remote_id=args.remote_id,
         aircraft_id=args.id, ns=args.ns,
         zenoh_connect=args.zenoh_connect, zenoh_listen=args.zenoh_listen, zenoh_config=args.zenoh_config,
         fleet_key=fleet_key_from_args(args))
 
 
-def parse_adsb(args: argparse.Namespace) -> AdsbOptions:
-    if args.remote_id and not args.adsb:
-        raise ConfigError("--remote-id needs --adsb (the receiver that hears the traffic)")
+def parse_adsb(args: argparse.Namespace) -> AdsbOptions | None:
+    """The receiver's options with ``--adsb``, else None (and none of the options it alone uses)."""
+    needing = [o for o, v in (("--remote-id", args.remote_id), ("--zenoh-connect", args.zenoh_connect),
+                              ("--zenoh-listen", args.zenoh_listen), ("--fleet-key", args.fleet_key),
+                              ("--id", args.id)) if v]
+    if needing and not args.adsb:
+        raise ConfigError(f"{needing[0]} needs --adsb (the receiver that hears the traffic on Zenoh)")
+    if not args.adsb:
+        return None
     try:
         if args.id is not None:
             wire.check_id(args.id)

@@ -118,19 +118,19 @@ class Monitor:
 
     def on_adsb(self, msg, now: float) -> None:
         """An ADSB_VEHICLE heard on the GCS link (its thread): refused by the controller's rules, or
-        the aircraft's track when fresher than what Zenoh gave, marked as ADS-B."""
+        the aircraft's track (while its Zenoh broadcast is not live), marked as ADS-B."""
         report = adsb.report_from_message(msg)
-        accepted = report and self._adsb_rules.offer_adsb(report, int(now * 1e6))
-        if not accepted:
-            with self._lock:
-                self.adsb_rejected[accepted.reason] += 1
+        heard = report and self._adsb_rules.offer_adsb(report, int(now * 1e6))
+        if not heard:
+            if heard.reason != "superseded":  # the aircraft's own broadcast is live: shown from it
+                with self._lock:
+                    self.adsb_rejected[heard.reason] += 1
             return
-        state = adsb.traffic_state(report, self._adsb_rules.id_of(report.icao), int(now * 1e6),
-                                   self._adsb_rules.adsb_radius_m)
+        state = heard.state
         pos = geodetic_to_ned(state.lat_deg, state.lon_deg, state.alt_m, self.origin)
         with self._lock:
             if state.id not in self.tracks and not _room(self.tracks, lambda t: t.rx, now):
-                self.rejected["traffic:too-many"] += 1
+                self.adsb_rejected["too-many"] += 1
                 return
             self.tracks[state.id] = TrafficTrack(state, pos, np.array(state.vel_ned_m_s, float), now, "adsb")
 

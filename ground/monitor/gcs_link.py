@@ -198,8 +198,9 @@ class GcsLink:
 
     def _handle(self, msg, addr, now: float) -> None:
         sysid, compid, kind = msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type()
-        if kind == "ADSB_VEHICLE" and self.on_adsb is not None and sysid in self.vehicles:
-            self.on_adsb(msg, now)  # traffic a vehicle's ADS-B receiver hears
+        if kind == "ADSB_VEHICLE" and self.on_adsb is not None and sysid in self.vehicles \
+                and compid in (M.MAV_COMP_ID_AUTOPILOT1, M.MAV_COMP_ID_ADSB):
+            self.on_adsb(msg, now)  # traffic a vehicle's ADS-B receiver hears (relayed, or its own component)
         with self._lock:
             self.counters["messages"] += 1
             if compid != M.MAV_COMP_ID_AUTOPILOT1 or sysid == 0:

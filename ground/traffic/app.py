@@ -86,7 +86,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bridge-mavlink", metavar="URL",
                    help="instead of simulating: publish the ADSB_VEHICLE traffic of a MAVLink source (an ADS-B "
                         "receiver: udpin:HOST:PORT, tcp:HOST:PORT or a serial device) as Zenoh traffic, each "
-                        "aircraft as icao-XXXXXX, implausible reports refused")
+                        "aircraft as icao-XXXXXX (--radius, default 0.3 m), implausible reports refused "
+                        "(--max-speed, default 350 m/s)")
     p.add_argument("--bridge-baud", type=int, default=57600, metavar="BAUD",
                    help="serial speed of --bridge-mavlink (default 57600)")
     p.add_argument("--id", metavar="ID", help="aircraft id on Zenoh (A-Z a-z 0-9 _ -)")
@@ -166,9 +167,14 @@ def main(args: argparse.Namespace) -> int:
 def _bridge(args: argparse.Namespace) -> int:
     from ground.traffic.bridge import MavlinkBridge, open_source
 
-    given = [f for f in _FLAG_KEYS if f not in ("seed",) and getattr(args, f) is not None]
+    given = [f for f in _FLAG_KEYS if f not in ("seed", "radius", "max_speed") and getattr(args, f) is not None]
     if args.scenario or given:
-        raise TrafficError(f"--bridge-mavlink takes no intruder options (got --{(given or ['scenario'])[0]})")
+        raise TrafficError(f"--bridge-mavlink takes no intruder options but --radius and --max-speed "
+                           f"(got --{(given or ['scenario'])[0].rstrip('_').replace('_', '-')})")
+    radius = 0.3 if args.radius is None else args.radius
+    max_speed = wire.MAX_SPEED_M_S if args.max_speed is None else args.max_speed
+    if not (math.isfinite(radius) and 0 < radius <= 1000 and math.isfinite(max_speed) and 0 < max_speed):
+        raise TrafficError(f"--radius and --max-speed must be positive, got {radius}, {max_speed}")
     fleet_key = fleet_key_from_args(args)
     bus = bus_from_args(args)
     try:
@@ -176,7 +182,7 @@ def _bridge(args: argparse.Namespace) -> int:
     except OSError as e:
         log.error("%s", e)
         return 1
-    bridge = MavlinkBridge(conn, bus, fleet_key, args.duration)
+    bridge = MavlinkBridge(conn, bus, fleet_key, args.duration, max_speed, radius)
     signal.signal(signal.SIGINT, bridge.stop)
     signal.signal(signal.SIGTERM, bridge.stop)
     try:

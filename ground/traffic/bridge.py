@@ -4,12 +4,15 @@ It reads ``ADSB_VEHICLE`` from a MAVLink source (an ADS-B receiver on a serial p
 an autopilot that forwards its receiver's reports), refuses what the controller's rules refuse
 (:mod:`broadcast.reports`: invalid fields, pressure altitude, implausible jumps and speeds; counted
 by reason) and publishes each accepted report as that aircraft's traffic state, id ``icao-XXXXXX``
-(ADS-B does not carry our ids), time-stamped when it arrived less its ``tslc``.
+(ADS-B does not carry our ids), time-stamped when it arrived less its ``tslc``. With a fleet key the
+bridge signs what it publishes: readers then trust the bridge's checks, not the aircraft, which
+ADS-B cannot authenticate.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import time
 
@@ -25,12 +28,11 @@ class MavlinkBridge:
     """Construct with an open MAVLink connection (pymavlink's) and an open bus; :meth:`run`."""
 
     def __init__(self, conn, bus, fleet_key: bytes | None = None, duration_s: float | None = None,
-                 max_speed_m_s: float = 30.0, radius_m: float = 0.3):
+                 max_speed_m_s: float = wire.MAX_SPEED_M_S, radius_m: float = 0.3):
         self.conn, self.bus, self.fleet_key, self.duration_s = conn, bus, fleet_key, duration_s
         self.rules = ReportTable(max_tracks=256, max_speed_m_s=max_speed_m_s, adsb_radius_m=radius_m)
         self.published = 0
         self.refused: collections.Counter[str] = collections.Counter()
-        self._seq: collections.Counter[str] = collections.Counter()
         self._stop = False
 
     def stop(self, *_args) -> None:
@@ -51,15 +53,12 @@ class MavlinkBridge:
     def take(self, msg, now_us: int) -> bool:
         """One ADSB_VEHICLE: published if the rules accept it."""
         report = adsb.report_from_message(msg)
-        accepted = report and self.rules.offer_adsb(report, now_us)
-        if not accepted:
-            self.refused[accepted.reason] += 1
+        heard = report and self.rules.offer_adsb(report, now_us)
+        if not heard:
+            self.refused[heard.reason] += 1
             return False
-        aircraft_id = self.rules.id_of(report.icao)
-        state = adsb.traffic_state(report, aircraft_id, now_us - report.tslc_s * 1_000_000, self.rules.adsb_radius_m,
-                                   seq=self._seq[aircraft_id])
-        self._seq[aircraft_id] += 1
-        self.bus.put(wire.traffic_key(self.bus.ns, aircraft_id), state.encode(self.fleet_key))
+        state = dataclasses.replace(heard.state, seq=self.published)  # increasing per aircraft too
+        self.bus.put(wire.traffic_key(self.bus.ns, state.id), state.encode(self.fleet_key))
         self.published += 1
         return True
 
