@@ -83,6 +83,11 @@ def imap(func: Callable, items: list, workers: int) -> Iterator[tuple[int, objec
             p.terminate()
         for p in procs.values():
             p.join(timeout=10)
+        for q in (tasks, results):
+            # Items no worker took stay in the queue's buffer: its feeder thread, blocked on the full
+            # pipe nobody reads now, must not hold up this process's exit.
+            q.cancel_join_thread()
+            q.close()
 
 
 def _worker(func: Callable, tasks, results) -> None:
