@@ -128,6 +128,9 @@ class PlanMessage:
     ``solver`` (fast | exact), ``gap`` (the proven relative optimality gap of the plan, at most
     the configured exact_gap when certified, None without one) and ``nodes`` (QPs solved) are
     optional on the wire: a plan without them decodes with None, so older controllers still show.
+    So are ``plan_t_us`` (the time of the horizons' first positions, UNIX microseconds, when it is
+    not ``t_us``) and ``dt_s`` (the time between positions): what another aircraft needs to fly
+    around this plan (the cooperative CMPC).
     """
 
     id: str
@@ -142,13 +145,19 @@ class PlanMessage:
     solver: str | None = None
     gap: float | None = None
     nodes: int | None = None
+    plan_t_us: int | None = None
+    dt_s: float | None = None
 
     def to_dict(self) -> dict:
         return {"v": VERSION, "id": self.id, "t_us": self.t_us, "status": self.status, "fallback": self.fallback,
                 "solve_ms": self.solve_ms, "u0": list(self.u0), "goal_ned_m": list(self.goal_ned_m),
                 "nearest_intruder_m": self.nearest_intruder_m,
                 "horizons": [{"name": n, "pos_ned_m": [list(p) for p in pts]} for n, pts in self.horizons],
-                "solver": self.solver, "gap": self.gap, "nodes": self.nodes}
+                "solver": self.solver, "gap": self.gap, "nodes": self.nodes, "plan_t_us": self.plan_t_us,
+                "dt_s": self.dt_s}
+
+    def horizon(self, name: str) -> tuple[tuple[float, float, float], ...] | None:
+        return next((pts for n, pts in self.horizons if n == name), None)
 
     def encode(self, fleet_key: bytes | None = None) -> bytes:
         return _encode(self.to_dict(), fleet_key)
@@ -307,8 +316,10 @@ def decode_plan(payload: bytes, key_id: str | None = None, fleet_key: bytes | No
     try:
         d = _load(payload, fleet_key)
         _fields(d, {"id", "t_us", "status", "fallback", "solve_ms", "u0", "goal_ned_m", "nearest_intruder_m",
-                    "horizons"}, {"solver", "gap", "nodes"})
+                    "horizons"}, {"solver", "gap", "nodes", "plan_t_us", "dt_s"})
         solver, gap, nodes = d.get("solver"), d.get("gap"), d.get("nodes")
+        plan_t_us = None if d.get("plan_t_us") is None else _int(d, "plan_t_us", 0, 2**63 - 1)
+        dt_s = None if d.get("dt_s") is None else _f(d, "dt_s", 1e-3, 10.0)
         if solver not in (None, *PLAN_SOLVERS):
             raise _BadPayloadError("range", f"solver {solver!r}")
         gap = None if gap is None else _f(d, "gap", 0.0, 1e30)
@@ -334,6 +345,7 @@ def decode_plan(payload: bytes, key_id: str | None = None, fleet_key: bytes | No
             parsed.append((h["name"], tuple(_vec3(p, "pos_ned_m", 1e5) for p in pts)))
         return PlanMessage(_id(d, key_id), _int(d, "t_us", 0, 2**63 - 1), d["status"], d["fallback"],
                            _f(d, "solve_ms", 0.0, 1e7), _vec3(d["u0"], "u0", 10.0),
-                           _vec3(d["goal_ned_m"], "goal_ned_m", 1e5), nearest, tuple(parsed), solver, gap, nodes)
+                           _vec3(d["goal_ned_m"], "goal_ned_m", 1e5), nearest, tuple(parsed), solver, gap, nodes,
+                           plan_t_us, dt_s)
     except _BadPayloadError as e:
         return Rejected(e.reason, e.detail)

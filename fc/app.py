@@ -39,7 +39,7 @@ from fc.cmpc.config import ConfigError, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS
 from fc.cmpc.solver import SOLVERS
-from fc.core import ControlCore, attitude_command
+from fc.core import ControlCore, HeardPlan, attitude_command
 from fc.frames import Origin
 from fc.options import OptionError, add_origin_argument, origin_from_args, parse_ned
 from fc.tracks import TrackTable
@@ -106,7 +106,7 @@ class FlightController:
     def __init__(self, opts: FcOptions):
         self.opts = opts
         self.cfg = load_cmpc_config(opts.config_file)
-        self.core = ControlCore(self.cfg, opts.controller, (opts.contingency,), solver=opts.solver)
+        self.core = ControlCore(self.cfg, opts.controller, (opts.contingency,), solver=opts.solver, own_id=opts.id)
         self.controller = self.core.controller
         self.origin = opts.origin or Origin.load()
         self.tracks = TrackTable(self.origin, own_id=opts.id, fleet_key=opts.fleet_key,
@@ -117,6 +117,9 @@ class FlightController:
         self._goal_lock = threading.Lock()
         self._pending_goal: np.ndarray | None = None
         self.goal_rejected = 0
+        self._plans: dict[str, HeardPlan] = {}  # the others' published nominal horizons (Zenoh's thread writes)
+        self._plans_lock = threading.Lock()
+        self.plans_rejected = 0
         self.adsb_errors = 0
         self.stop_event = asyncio.Event()
         self.hover_thrust_vehicle = self.cfg.hover_thrust
@@ -138,6 +141,8 @@ class FlightController:
         if self.opts.traffic_source != "mavlink":
             self.bus.subscribe(wire.traffic_selector(self.opts.ns), self._on_traffic)
         self.bus.subscribe(wire.goal_key(self.opts.ns, self.opts.id), self._on_goal)
+        if self.opts.controller == "cmpc-cooperative":
+            self.bus.subscribe(wire.plan_selector(self.opts.ns), self._on_plan)
         self.broadcaster = OwnshipBroadcaster(self.bus, self.opts.id, self.origin, self.cfg.ownship_radius_m,
                                               20.0, self.opts.fleet_key)
         if self.opts.log_file:
@@ -347,7 +352,9 @@ class FlightController:
         t_tracks = time.perf_counter()
         delay_s = self.core.delay_s(age_s, self._time_rate)
         plan_at_us = now_us + round((delay_s / self._time_rate - age_s) * 1e6)  # when the command lands
-        result = self.core.tick(measured, self.goal, tracks, delay_s, plan_at_us)
+        with self._plans_lock:
+            plans = dict(self._plans)
+        result = self.core.tick(measured, self.goal, tracks, delay_s, plan_at_us, plans)
         t_solve = time.perf_counter()
         # 5. setpoint
         await off.set_attitude(self._attitude(result.u))
@@ -355,7 +362,7 @@ class FlightController:
         # 6.-7. broadcast and plan
         x0 = result.x0
         self.broadcaster.maybe_publish(now_us, x0[:3], x0[3:6])
-        self._publish_plan(now_us, result.decision, result.nearest_m)
+        self._publish_plan(now_us, plan_at_us, result.decision, result.nearest_m)
         t_pub = time.perf_counter()
         self._log_tick(now_us, result, {
             "read": (t_read - t_start) * 1e3, "tracks": (t_tracks - t_read) * 1e3, "solve": (t_solve - t_tracks) * 1e3,
@@ -373,12 +380,13 @@ class FlightController:
         except Exception:  # noqa: BLE001 - the link may be down: the stream stops all the same
             pass
 
-    def _publish_plan(self, now_us: int, decision, nearest) -> None:
+    def _publish_plan(self, now_us: int, plan_at_us: int, decision, nearest) -> None:
         plan = decision.plan
         horizons = tuple((h.name, tuple(tuple(float(v) for v in p) for p in h.x[:, :3])) for h in plan.horizons)
         msg = wire.PlanMessage(self.opts.id, now_us, plan.status, decision.fallback, float(plan.stats.solve_ms),
                                tuple(float(v) for v in decision.u), tuple(float(v) for v in self.goal), nearest,
-                               horizons, plan.stats.solver, plan.stats.gap, int(plan.stats.nodes))
+                               horizons, plan.stats.solver, plan.stats.gap, int(plan.stats.nodes), plan_at_us,
+                               self.cfg.dt_s)
         self.bus.put(wire.plan_key(self.opts.ns, self.opts.id), msg.encode(self.opts.fleet_key))
 
     def _log_tick(self, now_us: int, result, stages: dict, age_s: float) -> None:
@@ -402,6 +410,17 @@ class FlightController:
 
     def _on_traffic(self, key: str, payload: bytes) -> None:
         self.tracks.offer(key, payload, int(time.time() * 1e6))
+
+    def _on_plan(self, key: str, payload: bytes) -> None:
+        plan = wire.decode_plan(payload, wire.id_from_key(key, "fc"), self.opts.fleet_key)
+        nominal = plan.horizon("nominal") if plan else None
+        if plan and plan.id == self.opts.id:
+            return
+        with self._plans_lock:
+            if not nominal or len(nominal) < 2 or plan.dt_s is None:
+                self.plans_rejected += 1
+                return
+            self._plans[plan.id] = HeardPlan(plan.plan_t_us or plan.t_us, plan.dt_s, np.array(nominal, float))
 
     def _on_goal(self, key: str, payload: bytes) -> None:
         goal = wire.decode_goal(payload, self.opts.id, self.opts.fleet_key)
@@ -440,7 +459,8 @@ class FlightController:
                           "traffic_accepted": self.tracks.accepted,
                           "traffic_by_source": dict(self.tracks.accepted_by_source), "traffic_rejected": rejected,
                           "traffic_superseded": self.tracks.superseded, "adsb_errors": self.adsb_errors,
-                          "goals_rejected": self.goal_rejected, "telemetry_rejected": self.telemetry.rejected,
+                          "goals_rejected": self.goal_rejected, "plans_heard": len(self._plans),
+                          "plans_rejected": self.plans_rejected, "telemetry_rejected": self.telemetry.rejected,
                           "controller_rejected": dict(self.controller.rejected)}), flush=True)
 
 
@@ -456,7 +476,9 @@ def _adsb_report(a) -> adsb.AdsbReport:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--instance", type=int, default=0, metavar="I", help="vehicle instance (default 0)")
     p.add_argument("--config", metavar="FILE", help="controller TOML (default configs/cmpc.toml)")
-    p.add_argument("--controller", choices=CONTROLLERS, default="cmpc", help="cmpc (default), mpc or none")
+    p.add_argument("--controller", choices=CONTROLLERS, default="cmpc",
+                   help="cmpc (default), mpc, none, or cmpc-cooperative (the others' published plans in its "
+                        "nominal horizon, priority by id)")
     p.add_argument("--contingency", choices=sorted(PREDICTORS), default="constant-velocity",
                    help="what the contingency horizon assumes of intruders (default constant-velocity)")
     p.add_argument("--solver", choices=SOLVERS,

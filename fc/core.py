@@ -7,6 +7,13 @@ runner runs the same tick on the simulated vehicle's state, so both fly the same
     a few QPs of the solve budget) -> deadline check (late: the plan's next input instead of its first)
     -> attitude command
 
+Cooperation (``cmpc-cooperative``): the plans other aircraft publish reach the tick with the
+tracks; each becomes the track's :class:`fc.cmpc.predictors.PublishedPlan`, re-timed to the tick.
+Who gives way is decided by one deterministic rule, so that two aircraft never wait for each other
+nor mirror each other's avoidance: priority by id (the smaller id, as strings, goes first). An
+aircraft of lower priority yields: our nominal horizon does not hold it, and it holds our plan in
+its own. Every contingency horizon holds every aircraft, cooperative or not.
+
 Pure apart from timing its own solve (wall time, for the deadline); time is passed in.
 """
 
@@ -21,11 +28,25 @@ import numpy as np
 from fc.cmpc.config import CmpcConfig
 from fc.cmpc.controller import Controller, Decision
 from fc.cmpc.model import predict
-from fc.cmpc.predictors import Intruder
+from fc.cmpc.predictors import Intruder, PublishedPlan
 
 DEADLINE_MS = 90.0       # a solve later than this is not flown as is: its plan's next input is
 MAX_PREDICTION_S = 0.1   # never extrapolate the measured state further than one control step
 MAX_TRACK_PREDICTION_S = 0.5  # ...nor a track further than a few of its reports (10 Hz senders)
+
+
+@dataclass(frozen=True)
+class HeardPlan:
+    """Another aircraft's published nominal horizon: positions NED (m) at ``t0_us + k dt_s``."""
+
+    t0_us: int
+    dt_s: float
+    pos_ned_m: np.ndarray
+
+
+def yields_to(other_id: str, own_id: str | None) -> bool:
+    """The priority rule: the aircraft with the greater id gives way."""
+    return own_id is not None and other_id > own_id
 
 
 @dataclass(frozen=True)
@@ -54,11 +75,13 @@ class ControlCore:
             within a few QPs of ``solve_budget_ms``; ``None``: neither (lockstep runs, which must not depend
             on the machine's load).
         solver: ``exact`` or ``fast`` (default: the configuration's).
+        own_id: our aircraft id, for the priority rule of the cooperative controller.
     """
 
     def __init__(self, cfg: CmpcConfig, controller: str, contingencies: tuple[str, ...],
-                 deadline_ms: float | None = DEADLINE_MS, solver: str | None = None):
+                 deadline_ms: float | None = DEADLINE_MS, solver: str | None = None, own_id: str | None = None):
         self.cfg = cfg
+        self.own_id = own_id
         self.controller = Controller(cfg, controller, contingencies, solver)
         self.model = self.controller.model
         self.deadline_ms = deadline_ms
@@ -73,15 +96,19 @@ class ControlCore:
         typical_solve_s = float(np.median(self.solve_ms[-20:])) * 1e-3 if self.solve_ms else 0.0
         return min((telemetry_age_s + typical_solve_s) * time_rate, MAX_PREDICTION_S)
 
-    def tick(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0, at_us: int | None = None) -> Tick:
+    def tick(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0, at_us: int | None = None,
+             plans=None) -> Tick:
         """Plan from ``measured`` (pos NED, vel NED, roll, pitch) as it will be ``delay_s`` later
         under the input in force, avoiding ``tracks`` (:class:`fc.tracks.Track`) as they will be
         then: each moved at its reported velocity from its reception to ``at_us`` (the same
         instant, on the tracks' clock; None: as reported). So a report's age does not matter: a
-        tick that just missed a 50 Hz report sees the same intruder as one that just got it."""
+        tick that just missed a 50 Hz report sees the same intruder as one that just got it.
+        ``plans``: id -> :class:`HeardPlan`, the plans the tracks' aircraft published."""
         x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s)
+        plans = plans or {}
         intruders = tuple(Intruder(t.id, _predicted(t, at_us), t.vel_ned_m_s, t.radius_m,
-                                   self.cfg.ballistic_max_speed_m_s) for t in tracks)
+                                   self.cfg.ballistic_max_speed_m_s, self._published(plans.get(t.id), t.id, at_us))
+                          for t in tracks)
         t0 = time.perf_counter()
         budget = None if self.deadline_ms is None else t0 + self.cfg.solve_budget_ms * 1e-3
         decision = self.controller.step(x0, goal_ned_m, intruders, budget)
@@ -95,6 +122,13 @@ class ControlCore:
         self.ticks += 1
         nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)
         return Tick(x0, intruders, decision, step_ms, overrun, nearest, np.asarray(goal_ned_m, float))
+
+
+    def _published(self, plan: HeardPlan | None, aircraft_id: str, at_us: int | None) -> PublishedPlan | None:
+        if plan is None:
+            return None
+        lead_s = 0.0 if at_us is None else (at_us - plan.t0_us) * 1e-6
+        return PublishedPlan(plan.pos_ned_m, plan.dt_s, lead_s, yields_to(aircraft_id, self.own_id))
 
 
 def _predicted(track, at_us: int | None) -> np.ndarray:

@@ -6,6 +6,10 @@
 * ``cmpc``: a nominal horizon without intruders plus one contingency horizon per hypothesis, each
   holding every intruder; all share x0 and u0 (the paper's CMPC; more than one contingency as its
   conclusion proposes).
+* ``cmpc-cooperative``: the CMPC whose nominal horizon holds the other aircraft along the plans
+  they publish (:class:`fc.cmpc.predictors.FollowsPlan`: those that yield to us not at all, those
+  without a usable plan at constant velocity), its contingencies holding every one as
+  non-cooperative (the paper's next step: cooperative multi-agent systems).
 
 :class:`Controller` solves each tick (``exact`` or ``fast``, see :mod:`fc.cmpc.solver`) and never
 hands out an unchecked input: when no plan is found it flies a recovery plan (the least intrusion
@@ -24,10 +28,10 @@ import numpy as np
 
 from fc.cmpc.config import CmpcConfig
 from fc.cmpc.model import NU
-from fc.cmpc.predictors import PREDICTORS, Intruder
+from fc.cmpc.predictors import FOLLOWS_PLAN, PREDICTORS, Intruder
 from fc.cmpc.solver import SOLVERS, CmpcSolver, HorizonSpec, Plan, Problem, SolveStats
 
-CONTROLLERS = ("none", "mpc", "cmpc")
+CONTROLLERS = ("none", "mpc", "cmpc", "cmpc-cooperative")
 
 
 def horizons_for(controller: str, contingencies: tuple[str, ...], cfg: CmpcConfig) -> list[HorizonSpec]:
@@ -43,7 +47,8 @@ def horizons_for(controller: str, contingencies: tuple[str, ...], cfg: CmpcConfi
         raise ValueError(f"controller {controller!r} needs at least one contingency hypothesis")
     if controller == "mpc":
         return [HorizonSpec(contingencies[0], cfg.nominal_weight, PREDICTORS[contingencies[0]])]
-    return [HorizonSpec("nominal", cfg.nominal_weight, None)] + [
+    nominal = FOLLOWS_PLAN if controller == "cmpc-cooperative" else None
+    return [HorizonSpec("nominal", cfg.nominal_weight, nominal)] + [
         HorizonSpec(c, cfg.contingency_weight, PREDICTORS[c]) for c in contingencies]
 
 

@@ -1,7 +1,8 @@
 """Intruder predictors: where an intruder will be at each step of the horizon, under a hypothesis.
 
 Each is a pure function of the intruder's track, the ownship's position and the horizon timing,
-returning positions for t = 0..N (shape (N+1, 3), NED metres). They satisfy :class:`Predictor`.
+returning positions for t = 0..N (shape (N+1, 3), NED metres), or None where the horizon does not
+hold the intruder at all. They satisfy :class:`Predictor`.
 """
 
 from __future__ import annotations
@@ -13,22 +14,43 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class PublishedPlan:
+    """Another aircraft's own nominal plan, as it published it: positions NED (m) at ``t0 + k dt_s``
+    (k = 0..M), seen ``lead_s`` after t0 (our horizon's t = 0 is ``t0 + lead_s``). ``yields``: it
+    gives way to us (the priority rule, :mod:`fc.core`), so our nominal horizon need not hold it."""
+
+    pos_ned_m: np.ndarray
+    dt_s: float
+    lead_s: float
+    yields: bool = False
+
+    def at(self, t_s: np.ndarray) -> np.ndarray:
+        """Positions at times ``t_s`` after t0: interpolated, and past its end along its last step."""
+        pts = self.pos_ned_m
+        u = np.asarray(t_s, float) / self.dt_s
+        k = np.clip(np.floor(u).astype(int), 0, len(pts) - 2)
+        w = (u - k)[:, None]
+        return pts[k] + w * (pts[k + 1] - pts[k])
+
+
+@dataclass(frozen=True)
 class Intruder:
-    """An intruder as the controller sees it: NED position (m) and velocity (m/s), radius (m) and
-    the maximum speed assumed by the ballistic hypothesis (m/s)."""
+    """An intruder as the controller sees it: NED position (m) and velocity (m/s), radius (m), the
+    maximum speed assumed by the ballistic hypothesis (m/s) and, if it publishes one, its plan."""
 
     id: str
     pos_ned_m: np.ndarray
     vel_ned_m_s: np.ndarray
     radius_m: float
     max_speed_m_s: float
+    plan: PublishedPlan | None = None
 
 
 class Predictor(Protocol):
     name: str
 
-    def __call__(self, intruder: Intruder, own_pos_ned_m: np.ndarray, steps: int, dt: float) -> np.ndarray:
-        """Predicted positions for t = 0..steps, shape (steps + 1, 3)."""
+    def __call__(self, intruder: Intruder, own_pos_ned_m: np.ndarray, steps: int, dt: float) -> np.ndarray | None:
+        """Predicted positions for t = 0..steps, shape (steps + 1, 3); None: not held."""
         ...
 
 
@@ -58,4 +80,32 @@ class Ballistic:
         return intruder.pos_ned_m[None, :] + travelled[:, None] * (offset / dist)[None, :]
 
 
-PREDICTORS: dict[str, Predictor] = {p.name: p for p in (ConstantVelocity(), Ballistic())}
+class FollowsPlan:
+    """The cooperative hypothesis: an aircraft that publishes a plan flies it. Its nominal plan is
+    re-timed to our horizon by its time stamp; one that yields to us is not held. The plan is not
+    trusted, and the aircraft is held at constant velocity, when it is older than ``max_age_s``,
+    when the aircraft is off it by more than ``tolerance_m``, or when it has none."""
+
+    name = "plan"
+
+    def __init__(self, max_age_s: float = 0.5, tolerance_m: float = 0.3):
+        self.max_age_s, self.tolerance_m = max_age_s, tolerance_m
+        self._fallback = ConstantVelocity()
+
+    def usable(self, intruder: Intruder) -> bool:
+        plan = intruder.plan
+        if plan is None or len(plan.pos_ned_m) < 2 or not 0.0 <= plan.lead_s <= self.max_age_s:
+            return False
+        now = plan.at(np.array([plan.lead_s]))[0]
+        return float(np.linalg.norm(now - intruder.pos_ned_m)) <= self.tolerance_m
+
+    def __call__(self, intruder, own_pos_ned_m, steps, dt):
+        if not self.usable(intruder):
+            return self._fallback(intruder, own_pos_ned_m, steps, dt)
+        if intruder.plan.yields:
+            return None
+        return intruder.plan.at(intruder.plan.lead_s + np.arange(steps + 1) * dt)
+
+
+PREDICTORS: dict[str, Predictor] = {p.name: p for p in (ConstantVelocity(), Ballistic())}  # the contingencies
+FOLLOWS_PLAN = FollowsPlan()  # the cooperative controller's nominal hypothesis

@@ -29,6 +29,9 @@ from fc.cmpc.recovery import Recovery
 from fc.cmpc.search import Budget, Search, SearchResult
 
 SOLVERS = ("fast", "exact")
+# A horizon that does not hold an intruder keeps its rows (the layout is fixed), the intruder out of
+# reach: 10 km above the ownship, where its constraint cannot bind.
+UNHELD_OFFSET_M = np.array([0.0, 0.0, -1e4])
 ALTERNATIVE_ROUNDS = 2  # settling rounds of each alternative side (the previous plan gets settle_rounds)
 
 
@@ -166,7 +169,8 @@ class CmpcSolver:
         preds = np.zeros((k_obs, n, N + 1, 3))
         for k, h in enumerate(self.obstacle_horizons):
             for j, intr in enumerate(problem.intruders[:n]):
-                preds[k, j] = self.horizons[h].predictor(intr, origin, N, c.dt_s) - origin
+                p = self.horizons[h].predictor(intr, origin, N, c.dt_s)
+                preds[k, j] = UNHELD_OFFSET_M if p is None else p - origin
         r0 = np.array([c.ownship_radius_m + i.radius_m for i in problem.intruders[:n]])
         margin = c.safety_margin_m + self.reach_margin_m + (
             (math.sqrt(3.0) - 1.0) * r0 if c.clearance == "euclidean" else np.zeros(n))
@@ -262,6 +266,8 @@ class CmpcSolver:
             horizons.append(HorizonPlan(spec.name, spec.weight, cost, xs[h], us[h]))
         for k, h in enumerate(self.obstacle_horizons):
             for j, intr in enumerate(problem.intruders[:tick.n_intruders]):
+                if np.array_equal(tick.predictions[k, j, 0], UNHELD_OFFSET_M):
+                    continue  # not held by this horizon
                 chosen = [None] + FACETS[facets[k, j]].astype(int).tolist()
                 horizons[h].obstacles.append(ObstaclePlan(intr.id, tick.predictions[k, j] + tick.origin,
                                                           tick.radii[j], chosen, float(tick.r0[j]),

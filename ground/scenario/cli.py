@@ -42,6 +42,8 @@ def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0
     cfg = cfg or load_cmpc_config()
     solver = solver or cfg.solver
     (out / "cmpc.toml").write_text(cfg.to_toml())
+    if scn.fleet:
+        return _run_fleet(scn, variant, mode, out, seed, progress, solver, cfg)
     extra = {}
     if mode == "fast":
         from ground.scenario.lockstep import run_fast
@@ -87,6 +89,39 @@ def _cell(v) -> str:
     if isinstance(v, float):
         return f"{v:.3f}" if abs(v) < 10 else f"{v:.1f}"
     return str(v)
+
+
+def _run_fleet(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int, progress, solver: str,
+               cfg: CmpcConfig) -> dict:
+    """A scenario with several ownships: every one flown, the run's and each one's metrics."""
+    if mode != "fast":
+        raise ScenarioError(f"{scn.name}: several ownships fly in lockstep only (--mode fast) for now")
+    from ground.scenario.fleet import run_fleet
+
+    run = run_fleet(scn, variant, cmpc_cfg=cfg, seed=seed, solver=solver, progress=progress)
+    per = {oid: metrics.compute(traj, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode=mode,
+                                solver=solver) for oid, traj in run.trajectories.items()}
+    m = metrics.fleet(per, run.trajectories, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug,
+                      mode=mode, solver=solver)
+    m.update(label=variant.label, real_time_factor=run.real_time_factor, seed=seed)
+    next(iter(run.trajectories.values())).write_csv(out / "trajectory.csv")  # the first's view: every aircraft
+    figures.fleet_png(out / "trajectory.png", run.trajectories, scn.base_ned_m,
+                      f"{scn.title}: {variant.label} ({mode})")
+    (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n")
+    rows = "\n".join(f"| {o['id']} | {'yes' if o['collided'] else 'no'} | {o['min_separation_m']:.3f} | "
+                     f"{_num(o['time_to_goal_s'])} | {o['path_length_m']:.2f} | {o['fallbacks']} |"
+                     for o in m["ownships"])
+    (out / "report.md").write_text(
+        f"# {scn.title}: {variant.label}, mode `{mode}`, solver `{solver}`\n\n" + table([m]) +
+        f"\n\nNMAC pairs {m['nmac_count']}, deadlock {'yes' if m['deadlock'] else 'no'}, path over straight "
+        f"line {_num(m['path_ratio_mean'])}, real-time factor {run.real_time_factor:.2f}\n\n"
+        "| ownship | collided | min sep. m | to goal s | path m | fallbacks |\n|---|---|---|---|---|---|\n"
+        + rows + "\n\n![trajectory](trajectory.png)\n")
+    return m
+
+
+def _num(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
 
 
 def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None,

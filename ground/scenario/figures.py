@@ -72,3 +72,46 @@ def pair_png(path: Path, runs: list[tuple[str, Trajectory]], base_ned_m, window_
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def fleet_png(path: Path, trajs: dict[str, Trajectory], base_ned_m, title: str) -> None:
+    """Every aircraft of a run with several ownships in one picture: top-down (east right, north up)
+    and 3-D; each ownship in its own colour from its start (circle) to its goal (star), a dot every
+    0.1 s, intruders in red."""
+    base = np.asarray(base_ned_m)
+    colours = plt.get_cmap("tab10")
+    fig = plt.figure(figsize=(11, 5), dpi=110)
+    top, side = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2, projection="3d")
+    first = next(iter(trajs.values()))
+    own_ids = list(trajs)
+    for k, (oid, traj) in enumerate(trajs.items()):
+        idx = _dots(traj, float(traj.t_s[-1] - traj.t_s[0]))
+        p = traj.own_pos[idx] - base
+        c = colours(k % 10)
+        top.plot(p[:, 1], p[:, 0], "-", color=c, lw=0.8)
+        top.scatter(p[:, 1], p[:, 0], s=4, color=c, label=oid)
+        top.scatter(p[0, 1], p[0, 0], s=30, color=c, marker="o")
+        top.scatter(*(traj.goal[0, [1, 0]] - base[[1, 0]]), s=60, color=c, marker="*")
+        side.plot(p[:, 0], p[:, 1], p[:, 2], "-", color=c, lw=0.8)
+        side.scatter(p[:, 0], p[:, 1], p[:, 2], s=4, color=c)
+    idx = _dots(first, float(first.t_s[-1] - first.t_s[0]))
+    for m, name in enumerate(first.intruder_ids):
+        if name in own_ids:
+            continue
+        p = first.intruder_pos[idx, m] - base
+        ok = ~np.isnan(p[:, 0])
+        top.plot(p[ok, 1], p[ok, 0], "x-", color=INTRUDER_COLOUR, lw=0.8, ms=3, label=name)
+        side.plot(p[ok, 0], p[ok, 1], p[ok, 2], "x-", color=INTRUDER_COLOUR, lw=0.8, ms=3)
+    top.set_xlabel("y = east (m)")
+    top.set_ylabel("x = north (m)")
+    top.set_aspect("equal")
+    top.grid(alpha=0.3)
+    top.legend(fontsize=6, loc="upper right")
+    side.set_xlabel("x = north (m)")
+    side.set_ylabel("y = east (m)")
+    side.set_zlabel("z = down (m)")
+    _equal_box(side, np.vstack([t.own_pos - base for t in trajs.values()]))
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

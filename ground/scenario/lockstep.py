@@ -84,7 +84,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
                             f"got {vcfg.simulation.physics_rate_hz}")
     steps_per_tick = round(CONTROL_PERIOD_S / STEP_S)
     n_steps = int(round(scn.duration_s / STEP_S))
-    rec = _Recorder([a.intruder.id for a in aircraft], [a.intruder.radius_m for a in aircraft], n_steps + 1)
+    rec = Recorder([a.intruder.id for a in aircraft], [a.intruder.radius_m for a in aircraft], n_steps + 1)
     targets: dict[str, np.ndarray] = {}
     wall0 = time.perf_counter()
     # As over the processes, the ownship holds its start under the controller while the intruders
@@ -123,7 +123,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     return FastRun(traj, wall, float(traj.t_s[-1]) + lead_in * STEP_S)
 
 
-class _Recorder:
+class Recorder:
     """Samples into preallocated arrays (one row per 50 Hz step)."""
 
     def __init__(self, ids: list[str], radii: list[float], capacity: int):

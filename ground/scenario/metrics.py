@@ -181,3 +181,72 @@ def goal_crossings(traj: Trajectory, tolerance_m: float = GOAL_TOLERANCE_M) -> i
     """How many times the ownship came back within ``tolerance_m`` of the goal after leaving it."""
     near = np.linalg.norm(traj.own_pos - traj.goal, axis=1) <= tolerance_m
     return int(np.count_nonzero(near[1:] & ~near[:-1]))
+
+
+DEADLOCK_S = 5.0           # no progress toward the goal for this long (and not at it): a deadlock
+PROGRESS_M = 0.1           # ...progress being at least this much closer
+
+
+def deadlocked(traj: Trajectory, window_s: float = DEADLOCK_S, tolerance_m: float = GOAL_TOLERANCE_M) -> bool:
+    """Whether the ownship, away from its goal, came no closer to it by PROGRESS_M over some
+    ``window_s`` stretch (waiting for another, or circling)."""
+    dist = np.linalg.norm(traj.own_pos - traj.goal, axis=1)
+    t = traj.t_s
+    j = 0
+    for k in range(len(t)):
+        while t[k] - t[j] > window_s:
+            j += 1
+        if t[k] - t[j] >= window_s - 1e-9 and dist[j] > tolerance_m and dist[j:k + 1].min() > dist[j] - PROGRESS_M:
+            return True
+    return False
+
+
+def fleet(per_ownship: dict[str, dict], trajs: dict[str, Trajectory], own_radius_m: float, *, scenario: str,
+          controller: str, mode: str, solver: str | None = None) -> dict:
+    """metrics.json of a run with several ownships: today's keys for the run as a whole (collided:
+    any pair closer than their radii summed; min_separation_m over every pair; time_to_goal_s: the
+    time until all reach their goals), then nmac_count (pairs that came that close), time_to_all_goals_s,
+    deadlock, path_ratio_mean (path length over the straight line), and each ownship's own metrics."""
+    ms = list(per_ownship.values())
+    nmac_pairs = set()
+    for oid, traj in trajs.items():
+        sep = traj.separations()
+        combined = own_radius_m + traj.intruder_radius_m
+        close = np.any((sep < combined[None, :]) & ~np.isnan(sep), axis=0)
+        nmac_pairs |= {tuple(sorted((oid, other))) for other, c in zip(traj.intruder_ids, close, strict=True) if c}
+    arrivals = [m["time_to_goal_s"] for m in ms]
+    all_goals = None if any(a is None for a in arrivals) else float(max(arrivals))
+    ratios = []
+    for traj in trajs.values():
+        straight = float(np.linalg.norm(traj.goal[-1] - traj.own_pos[0]))
+        steps = float(np.linalg.norm(np.diff(traj.own_pos, axis=0), axis=1).sum())
+        if straight > GOAL_TOLERANCE_M:
+            ratios.append(steps / straight)
+    solve = np.concatenate([t.solve_ms[t.tick & ~np.isnan(t.solve_ms)] for t in trajs.values()])
+    certified = [m["certified_fraction"] for m in ms if m["certified_fraction"] is not None]
+    gaps = np.concatenate([t.gap[np.flatnonzero(t.tick)] for t in trajs.values()])
+    gaps = gaps[~np.isnan(gaps)]
+    seps = [m["min_separation_m"] for m in ms if m["min_separation_m"] is not None]
+    out = {
+        "scenario": scenario, "controller": controller, "mode": mode,
+        "collided": bool(nmac_pairs), "min_separation_m": min(seps) if seps else None,
+        "time_to_goal_s": all_goals,
+        "mean_goal_deviation_m": float(np.mean([m["mean_goal_deviation_m"] for m in ms])),
+        "max_goal_deviation_m": float(max(m["max_goal_deviation_m"] for m in ms)),
+        "path_length_m": float(sum(m["path_length_m"] for m in ms)),
+        "solve_ms_p50": float(np.percentile(solve, 50)) if solve.size else None,
+        "solve_ms_p99": float(np.percentile(solve, 99)) if solve.size else None,
+        "fallbacks": int(sum(m["fallbacks"] for m in ms)),
+        "duration_s": float(max(m["duration_s"] for m in ms)),
+        "solver": solver,
+        "gap_p50": float(np.percentile(gaps, 50)) if gaps.size else None,
+        "gap_max": float(gaps.max()) if gaps.size else None,
+        "certified_fraction": float(np.mean(certified)) if certified else None,
+        "nodes_p99": float(max((m["nodes_p99"] or 0.0) for m in ms)),
+        "nmac_count": len(nmac_pairs),
+        "time_to_all_goals_s": all_goals,
+        "deadlock": any(deadlocked(t) for t in trajs.values()),
+        "path_ratio_mean": float(np.mean(ratios)) if ratios else None,
+        "ownships": [dict(m, id=oid, deadlock=deadlocked(trajs[oid])) for oid, m in per_ownship.items()],
+    }
+    return out

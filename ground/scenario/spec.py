@@ -2,8 +2,10 @@
 
     [scenario]   name, title, paper, claim, base_ned_m, duration_s, stop_when_goal_held_s, figure_window_s
     [ownship]    start, goal                      (paper (x, y, z) -> (north, east, down) offsets, m)
+      or [[ownships]]  id, start, goal            (several ownships, each with its own controller)
     [[controllers]]  label, controller, contingency   (top, then bottom in the figure)
     [[intruders]]    as `cmpc traffic --scenario` reads them, positions relative to base_ned_m
+                     (optional with [[ownships]])
 
 Every key is checked (unknown, missing, wrong type, out of range) and an error names the file and key.
 """
@@ -24,7 +26,7 @@ from ground.traffic.spec import Aircraft, TrafficError, aircraft_from_scenario
 from sitl.config import load_vehicle_config
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
-CLAIMS = ("less-perturbed", "smaller-goal-deviation", "loops")  # what the paper says of each experiment
+CLAIMS = ("less-perturbed", "smaller-goal-deviation", "loops", "cooperative")  # what is said of each experiment
 GOAL_TOLERANCE_M = 0.1                                             # "at the goal"
 OWN_ID = "ownship-0"                                               # the ownship's broadcast id in scenarios
 RESERVED_IDS = {OWN_ID, "own", "goal"}                             # trajectory.csv prefixes these
@@ -47,6 +49,13 @@ class Variant:
 
 
 @dataclass(frozen=True)
+class Ownship:
+    id: str
+    start_ned_m: np.ndarray      # absolute: local NED about the field origin
+    goal_ned_m: np.ndarray
+
+
+@dataclass(frozen=True)
 class Scenario:
     path: Path
     name: str
@@ -61,9 +70,17 @@ class Scenario:
     figure_window_s: float
     variants: tuple[Variant, ...]
     doc: dict
+    ownships: tuple[Ownship, ...] = ()
+
+    @property
+    def fleet(self) -> bool:
+        """Several ownships ([[ownships]]), each flown by its own controller."""
+        return "ownships" in self.doc
 
     def aircraft(self) -> list[Aircraft]:
         """Fresh intruders (their state changes as they fly)."""
+        if "intruders" not in self.doc:
+            return []
         try:
             return aircraft_from_scenario(self.path, self.doc)
         except TrafficError as e:
@@ -90,8 +107,9 @@ PAPER_ORDER = ("headon", "headon-divert", "hold-pass", "hold-ballistic", "hold-l
 
 
 def load_many(names: list[str] | None = None) -> list[Scenario]:
-    """The named scenarios (default: every one of configs/scenarios/) in the paper's order."""
-    scns = [load(n) for n in (names or [p.stem for p in available()])]
+    """The named scenarios (default: every single-ownship one of configs/scenarios/, the paper's
+    experiments) in the paper's order."""
+    scns = [load(n) for n in names] if names else [s for s in (load(p.stem) for p in available()) if not s.fleet]
     order = {name: k for k, name in enumerate(PAPER_ORDER)}
     return sorted(scns, key=lambda s: order.get(s.name, len(order)))
 
@@ -116,16 +134,30 @@ _SCENARIO = {"name": text(NAME_RE.pattern), "title": text(), "paper": text(), "c
              "base_ned_m": vector(3), "duration_s": number(0.1, 3600.0), "stop_when_goal_held_s": number(0.1, 3600.0),
              "figure_window_s": number(0.1, 3600.0)}
 _OWNSHIP = {"start": vector(3), "goal": vector(3)}
+_OWNSHIPS = {"id": text(NAME_RE.pattern), "start": vector(3), "goal": vector(3)}
 _CONTROLLER = {"label": text(), "controller": choice(*CONTROLLERS), "contingency": choice(*PREDICTORS)}
 
 
 def load(name_or_file: str) -> Scenario:
     path = resolve(name_or_file)
     doc = read_toml(path, ScenarioError)
-    check_keys(doc, {"scenario", "ownship", "controllers", "intruders"}, path, "", ScenarioError, kind="section")
+    fleet = "ownships" in doc
+    own_section = "ownships" if fleet else "ownship"
+    check_keys(doc, {"scenario", own_section, "controllers"} | (set() if fleet else {"intruders"}), path, "",
+               ScenarioError, kind="section", optional=frozenset({"intruders"}) if fleet else frozenset())
     s = check_table(doc["scenario"], _SCENARIO, path, "scenario", ScenarioError,
                     optional=frozenset({"stop_when_goal_held_s"}))
-    own = check_table(doc["ownship"], _OWNSHIP, path, "ownship", ScenarioError)
+    if fleet:
+        entries = doc["ownships"]
+        if not isinstance(entries, list) or len(entries) < 2:
+            raise ScenarioError(f"{path}: ownships: expected two or more [[ownships]] tables")
+        owns = [check_table(o, _OWNSHIPS, path, f"ownships[{i}]", ScenarioError) for i, o in enumerate(entries)]
+        if len({o["id"] for o in owns}) != len(owns):
+            raise ScenarioError(f"{path}: ownships: two with the same id")
+        own = owns[0]
+    else:
+        owns = [dict(doc["ownship"], id=OWN_ID)]
+        own = check_table(doc["ownship"], _OWNSHIP, path, "ownship", ScenarioError)
     entries = doc["controllers"]
     if not isinstance(entries, list) or not entries:
         raise ScenarioError(f"{path}: controllers: expected one or more [[controllers]] tables")
@@ -137,16 +169,23 @@ def load(name_or_file: str) -> Scenario:
         raise ScenarioError(f"{path}: controllers: claim 'loops' compares a constant-velocity contingency "
                             "(first) with a ballistic one (second)")
     base = np.array(s["base_ned_m"])
+    ownships = tuple(Ownship(o["id"], base + np.array(o["start"], float), base + np.array(o["goal"], float))
+                     for o in owns)
     scn = Scenario(path, s["name"], s["title"], s["paper"], s["claim"], base, base + np.array(own["start"]),
                    base + np.array(own["goal"]), s["duration_s"], s.get("stop_when_goal_held_s"),
-                   s["figure_window_s"], tuple(variants), doc)
+                   s["figure_window_s"], tuple(variants), doc, ownships)
     ground = load_vehicle_config().simulation.ground_down_m
-    for key, point in (("start", scn.start_ned_m), ("goal", scn.goal_ned_m)):
-        if point[2] >= ground:
-            raise ScenarioError(f"{path}: [ownship] {key}: must be in the air (base_ned_m + {key} has down "
-                                f"{point[2]:g} m; the ground is at {ground:g} m)")
+    for i, o in enumerate(ownships):
+        where = f"[[ownships]][{i}]" if fleet else "[ownship]"
+        for key, point in (("start", o.start_ned_m), ("goal", o.goal_ned_m)):
+            if point[2] >= ground:
+                raise ScenarioError(f"{path}: {where} {key}: must be in the air (base_ned_m + {key} has down "
+                                    f"{point[2]:g} m; the ground is at {ground:g} m)")
+    reserved = RESERVED_IDS | {o.id for o in ownships}
     for a in scn.aircraft():  # validates the intruders now, with their file and key
-        if a.intruder.id in RESERVED_IDS:
-            raise ScenarioError(f"{path}: intruder id {a.intruder.id!r} is reserved (the ownship, or a "
+        if a.intruder.id in reserved:
+            raise ScenarioError(f"{path}: intruder id {a.intruder.id!r} is reserved (an ownship, or a "
                                 "trajectory.csv column prefix)")
+    if not fleet and any(v.controller == "cmpc-cooperative" for v in variants):
+        raise ScenarioError(f"{path}: controllers: cmpc-cooperative needs [[ownships]] (others that publish plans)")
     return scn

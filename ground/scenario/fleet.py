@@ -1,0 +1,169 @@
+"""`cmpc scenario run` of a scenario with several ownships ([[ownships]]): lockstep, one process.
+
+Every ownship is the vehicle and autopilot of `cmpc sitl` under its own `cmpc fc` tick
+(:class:`fc.core.ControlCore`, 10 Hz) with its own track table, and each hears only what it would
+hear over Zenoh: the others' broadcasts (each controller broadcasts its planned-from state at its
+tick, as `cmpc fc` does, encoded and decoded), the intruders' reports, and, for the cooperative
+controller, the plans the others published at the previous tick (one control period late, for
+all alike: no ownship sees a plan made in the same tick, whatever the order they are stepped in).
+
+Deterministic, as the single-ownship runner (:mod:`ground.scenario.lockstep`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from broadcast import wire
+from fc.cmpc.config import CmpcConfig, load_cmpc_config
+from fc.core import ControlCore, HeardPlan, attitude_command
+from fc.frames import Origin, euler_to_quat, ned_to_geodetic
+from fc.tracks import TrackTable
+from ground.scenario.lockstep import CONTROL_PERIOD_S, NS, Recorder
+from ground.scenario.metrics import Trajectory, goal_held_since
+from ground.scenario.spec import Ownship, Scenario, ScenarioError, Variant
+from ground.traffic.sim import LEAD_IN_S, STEP_S, TrafficSim, encode_report
+from sitl.autopilot import Autopilot, Mode
+from sitl.config import VehicleConfig, load_vehicle_config
+from sitl.vehicle import Vehicle
+
+
+@dataclass
+class FleetRun:
+    trajectories: dict[str, Trajectory]  # per ownship, the others (ownships, then intruders) as its intruders
+    wall_s: float
+    sim_s: float
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
+
+
+class _Flown:
+    """One ownship: its vehicle, autopilot, controller and track table, and what it broadcasts."""
+
+    def __init__(self, own: Ownship, vcfg: VehicleConfig, cfg: CmpcConfig, variant: Variant, solver: str | None,
+                 origin: Origin, others: int):
+        self.own, self.cfg, self.origin = own, cfg, origin
+        self.vehicle = Vehicle(vcfg, own.start_ned_m, airborne=True)
+        self.vehicle.warm_up()
+        self.autopilot = Autopilot(self.vehicle)
+        self.core = ControlCore(cfg, variant.controller, (variant.contingency,), deadline_ms=None, solver=solver,
+                                own_id=own.id)
+        self.core.controller.warm_up(others)
+        self.tracks = TrackTable(origin, own_id=own.id, max_tracks=max(32, others + 1))
+        self.hover_thrust = self.vehicle.params["MPC_THR_HOVER"]
+        self.seq, self.last_t_us = 0, -1
+        self.command(0, self.core.model.u_hover)
+        main, sub = Mode.OFFBOARD.value
+        self.autopilot.set_mode(0, main, sub)
+
+    def command(self, t_us: int, u: np.ndarray) -> None:
+        roll_deg, pitch_deg, yaw_deg, thrust = attitude_command(u, self.cfg.hover_thrust, self.hover_thrust)
+        q = euler_to_quat(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
+        self.autopilot.offboard_attitude(t_us, q, thrust)
+
+    def broadcast(self, t_us: int, pos, vel, radius_m: float) -> tuple[str, bytes]:
+        """Our state as `cmpc fc` broadcasts it (its broadcaster's fields)."""
+        t_us = max(int(t_us), self.last_t_us + 1)
+        lat, lon, alt = ned_to_geodetic(pos, self.origin)
+        state = wire.TrafficState(self.own.id, t_us, lat, lon, alt, tuple(float(v) for v in vel), radius_m,
+                                  0.5, 0.8, 0.2, self.seq)
+        self.seq, self.last_t_us = self.seq + 1, t_us
+        return wire.traffic_key(NS, self.own.id), state.encode()
+
+
+def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | None = None,
+              cmpc_cfg: CmpcConfig | None = None, origin: Origin | None = None, seed: int = 0,
+              solver: str | None = None, progress=None) -> FleetRun:
+    """Fly every ownship of ``scn`` with ``variant``, in lockstep (``seed``: measurement noise and
+    the intruders' drops, as :func:`ground.scenario.lockstep.run_fast`)."""
+    if not scn.fleet:
+        raise ScenarioError(f"{scn.name}: has one ownship: flown by the single-ownship runner")
+    vcfg = vehicle_cfg or load_vehicle_config()
+    cfg = cmpc_cfg or load_cmpc_config()
+    origin = origin or Origin.load()
+    aircraft = scn.aircraft()
+    for a in aircraft if seed else ():
+        a.broadcast.rng = np.random.default_rng(a.broadcast.rng.integers(2**32) + seed)
+    traffic = TrafficSim(aircraft)
+    others = len(scn.ownships) - 1 + len(aircraft)
+    fleet = []
+    for i, own in enumerate(scn.ownships):  # each vehicle its own measurement noise
+        noise = dataclasses.replace(vcfg.noise, seed=vcfg.noise.seed + seed + 1000 * i)
+        fleet.append(_Flown(own, dataclasses.replace(vcfg, noise=noise), cfg, variant, solver, origin, others))
+    radius = vcfg.airframe.collision_radius_m
+    physics_per_step = round(vcfg.simulation.physics_rate_hz * STEP_S)
+    if abs(physics_per_step - vcfg.simulation.physics_rate_hz * STEP_S) > 1e-9:
+        raise ScenarioError(f"lockstep needs a physics rate that is a multiple of {1 / STEP_S:g} Hz, "
+                            f"got {vcfg.simulation.physics_rate_hz}")
+    steps_per_tick = round(CONTROL_PERIOD_S / STEP_S)
+    n_steps = int(round(scn.duration_s / STEP_S))
+    ids = [f.own.id for f in fleet] + [a.intruder.id for a in aircraft]
+    radii = [radius] * len(fleet) + [a.intruder.radius_m for a in aircraft]
+    recorders = [Recorder([x for x in ids if x != f.own.id], [r for x, r in zip(ids, radii, strict=True)
+                                                               if x != f.own.id], n_steps + 1) for f in fleet]
+    cooperative = variant.controller == "cmpc-cooperative"
+    plans: dict[str, HeardPlan] = {}
+    targets: dict[str, np.ndarray] = {}
+    lead_in = round(LEAD_IN_S / STEP_S)
+    wall0 = time.perf_counter()
+    for k in range(-lead_in, n_steps + 1):
+        t_s, t_us = k * STEP_S, fleet[0].vehicle.clock.t_us
+        truth = [(f.vehicle.position.copy(), f.vehicle.velocity.copy()) for f in fleet] + \
+                [(a.intruder.pos.copy(), a.intruder.vel.copy()) for a in aircraft]
+        ticks = [None] * len(fleet)
+        if k % steps_per_tick == 0:
+            published: dict[str, HeardPlan] = {}
+            reports = []
+            for i, f in enumerate(fleet):
+                s = f.vehicle.measure()
+                goal = f.own.goal_ned_m if k >= 0 else f.own.start_ned_m
+                tick = f.core.tick(np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad[:2]]), goal,
+                                   f.tracks.snapshot(t_us), at_us=t_us, plans=plans if cooperative else None)
+                f.command(t_us, tick.u)
+                ticks[i] = tick
+                targets[f.own.id] = tick.x0[:3].copy()
+                reports.append(f.broadcast(t_us, tick.x0[:3], tick.x0[3:6], radius))
+                nominal = next((h for h in tick.decision.plan.horizons if h.name == "nominal"), None)
+                if nominal is not None:
+                    published[f.own.id] = HeardPlan(t_us, cfg.dt_s, nominal.x[:, :3].copy())
+            for key, payload in reports:  # heard by the others (each table ignores its own)
+                for f in fleet:
+                    f.tracks.offer(key, payload, t_us)
+            plans = published  # heard at the next tick
+        if k >= 0:
+            for i, (f, rec) in enumerate(zip(fleet, recorders, strict=True)):
+                rec.add(t_s, truth[i][0], truth[i][1], f.own.goal_ned_m, truth[:i] + truth[i + 1:], ticks[i],
+                        f.core.u_applied, f.autopilot.mode.name)
+            if scn.stop_when_goal_held_s is not None and k % steps_per_tick == 0 and _all_held(
+                    recorders, t_s, scn.stop_when_goal_held_s):
+                break
+        if k == n_steps:
+            break
+        for a, pos, vel in traffic.step(t_s, targets):
+            key, payload = encode_report(a, pos, vel, t_us, origin, NS)
+            for f in fleet:
+                f.tracks.offer(key, payload, t_us)
+        for f in fleet:
+            f.vehicle.step(physics_per_step)
+            f.autopilot.update(f.vehicle.clock.t_us)
+        if progress is not None and k % 50 == 0 and k >= 0:
+            progress(k / n_steps)
+    wall = time.perf_counter() - wall0
+    trajs = {f.own.id: rec.trajectory() for f, rec in zip(fleet, recorders, strict=True)}
+    first = next(iter(trajs.values()))
+    return FleetRun(trajs, wall, float(first.t_s[-1]) + lead_in * STEP_S)
+
+
+def _all_held(recorders, t_s: float, hold_s: float) -> bool:
+    for rec in recorders:
+        held = goal_held_since(rec.trajectory())
+        if held is None or t_s - held < hold_s:
+            return False
+    return True

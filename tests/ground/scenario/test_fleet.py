@@ -1,0 +1,111 @@
+"""Several ownships: the scenario files, the lockstep runner of them all, the cooperative
+controller's priority rule, and the metrics of a run as a whole."""
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from fc.cmpc.config import load_cmpc_config
+from fc.core import ControlCore, HeardPlan
+from fc.tracks import Track
+from ground.scenario import metrics
+from ground.scenario import spec as scenario
+from ground.scenario.fleet import run_fleet
+from ground.scenario.metrics import Trajectory
+from ground.scenario.spec import ScenarioError
+from tests.zenoh_procs import CMPC
+
+CFG = load_cmpc_config()
+
+
+def test_the_fleet_scenarios_load_and_fly_the_cooperative_cmpc_by_default():
+    for name, n in (("swap-2", 2), ("swap-4", 4), ("swap-8", 8)):
+        s = scenario.load(name)
+        assert s.fleet and len(s.ownships) == n and s.variant().controller == "cmpc-cooperative"
+        starts = np.array([o.start_ned_m for o in s.ownships])
+        goals = np.array([o.goal_ned_m for o in s.ownships])
+        assert goals == pytest.approx(2 * s.base_ned_m - starts)  # each to the opposite point
+    assert not any(s.fleet for s in scenario.load_many())  # the paper's runs are the single-ownship ones
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda t: t.replace('id = "ownship-1"', 'id = "ownship-0"'), "two with the same id"),
+    (lambda t: t[:t.index("[[ownships]]", t.index("[[ownships]]") + 1)] + t[t.index("[[controllers]]"):],
+     "two or more"),
+    (lambda t: t.replace("goal = [-2.0, 0.0, 0.0]", "goal = [-2.0, 0.0, 12.0]"), "must be in the air"),
+])
+def test_bad_fleet_files_are_refused_naming_the_key(tmp_path, change, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(change(scenario.resolve("swap-2").read_text()))
+    with pytest.raises(ScenarioError, match=message):
+        scenario.load(str(path))
+
+
+def test_the_cooperative_controller_needs_others_that_publish_plans(tmp_path):
+    text = scenario.resolve("headon").read_text().replace('controller = "cmpc"\n', 'controller = "cmpc-cooperative"\n')
+    (tmp_path / "single.toml").write_text(text)
+    with pytest.raises(ScenarioError, match="needs \\[\\[ownships\\]\\]"):
+        scenario.load(str(tmp_path / "single.toml"))
+
+
+def test_priority_by_id_decides_who_yields():
+    core = ControlCore(CFG, "cmpc-cooperative", ("constant-velocity",), deadline_ms=None, own_id="ownship-1")
+    plan = HeardPlan(1_000_000, 0.1, np.array([[0.0, 0.1 * k, -10.0] for k in range(31)]))
+    tracks = [Track(i, 1_000_000, 1_000_000, np.array([0.0, 0.0, -10.0]), np.array([0.0, 1.0, 0.0]), 0.3, None)
+              for i in ("ownship-0", "ownship-2")]
+    tick = core.tick(np.array([3.0, 0, -10, 0, 0, 0, 0, 0]), np.array([3.0, 0, -10]), tracks, at_us=1_100_000,
+                     plans={"ownship-0": plan, "ownship-2": plan})
+    by_id = {i.id: i.plan for i in tick.intruders}
+    assert not by_id["ownship-0"].yields and by_id["ownship-2"].yields  # the greater id gives way
+    assert by_id["ownship-0"].lead_s == pytest.approx(0.1)
+    nominal = next(h for h in tick.decision.plan.horizons if h.name == "nominal")
+    assert [o.id for o in nominal.obstacles] == ["ownship-0"]  # who yields is not held by our nominal horizon
+    contingency = next(h for h in tick.decision.plan.horizons if h.name == "constant-velocity")
+    assert sorted(o.id for o in contingency.obstacles) == ["ownship-0", "ownship-2"]  # every one, as intruders
+
+
+def test_swap_4_in_lockstep_without_collision_or_deadlock():
+    s = scenario.load("swap-4")
+    run = run_fleet(s, s.variant())
+    per = {oid: metrics.compute(t, CFG.ownship_radius_m, scenario="swap-4", controller="c", mode="fast")
+           for oid, t in run.trajectories.items()}
+    m = metrics.fleet(per, run.trajectories, CFG.ownship_radius_m, scenario="swap-4", controller="c", mode="fast")
+    assert not m["collided"] and m["nmac_count"] == 0 and not m["deadlock"], m
+    assert m["time_to_all_goals_s"] is not None and m["min_separation_m"] > 2 * CFG.ownship_radius_m
+    assert 1.0 <= m["path_ratio_mean"] < 1.3 and [o["id"] for o in m["ownships"]] == [o.id for o in s.ownships]
+    # each controller saw the other three, and only through what it heard
+    first = run.trajectories["ownship-0"]
+    assert first.intruder_ids == ["ownship-1", "ownship-2", "ownship-3"]
+
+
+def test_swap_2_the_cooperative_cmpc_flies_straighter_than_the_cmpc_that_does_not_listen(tmp_path):
+    out = {}
+    for controller in ("cmpc", "cmpc-cooperative"):
+        proc = subprocess.run([*CMPC, "scenario", "run", "swap-2", "--controller", controller,
+                               "--out", str(tmp_path / controller)], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        out[controller] = json.loads((tmp_path / controller / "metrics.json").read_text())
+        assert (tmp_path / controller / "trajectory.png").stat().st_size > 10_000
+    coop, alone = out["cmpc-cooperative"], out["cmpc"]
+    assert not coop["collided"] and not coop["deadlock"]
+    assert coop["path_ratio_mean"] < alone["path_ratio_mean"], (coop, alone)  # the two mirror each other alone
+
+
+def _traj(dist):
+    t = np.arange(len(dist)) * 0.1
+    pos = np.stack([np.asarray(dist, float), np.zeros(len(dist)), np.full(len(dist), -10.0)], 1)
+    n = len(t)
+    return Trajectory(t_s=t, own_pos=pos, own_vel=np.zeros((n, 3)), goal=np.tile([0.0, 0.0, -10.0], (n, 1)),
+                      intruder_ids=[], intruder_radius_m=np.zeros(0), intruder_pos=np.zeros((n, 0, 3)),
+                      intruder_vel=np.zeros((n, 0, 3)), tick=np.zeros(n, bool), u=np.zeros((n, 3)),
+                      solve_ms=np.full(n, np.nan), status=[""] * n, fallback=[""] * n, mode=[""] * n)
+
+
+def test_a_deadlock_is_no_progress_for_5_s_away_from_the_goal():
+    assert metrics.deadlocked(_traj([3.0] * 60))                               # 6 s waiting at 3 m
+    assert not metrics.deadlocked(_traj([3.0] * 40))                           # 4 s only
+    assert not metrics.deadlocked(_traj(np.linspace(3.0, 0.0, 60)))            # on its way
+    assert not metrics.deadlocked(_traj([0.05] * 80))                          # at its goal, holding it
+    assert metrics.deadlocked(_traj(3.0 + 0.04 * np.sin(np.arange(80))))       # circling without getting closer
