@@ -27,6 +27,10 @@ def test_the_fleet_scenarios_load_and_fly_the_cooperative_cmpc_by_default():
         starts = np.array([o.start_ned_m for o in s.ownships])
         goals = np.array([o.goal_ned_m for o in s.ownships])
         assert goals == pytest.approx(2 * s.base_ned_m - starts)  # each to the opposite point
+    for name in ("crossing-4", "mixed-4"):
+        s = scenario.load(name)
+        assert len(s.ownships) == 4 and s.variant().controller == "cmpc-cooperative"
+    assert [a.intruder.id for a in scenario.load("mixed-4").aircraft()] == ["pursuer"]  # one that does not cooperate
     assert not any(s.fleet for s in scenario.load_many())  # the paper's runs are the single-ownship ones
 
 
