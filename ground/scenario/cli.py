@@ -193,6 +193,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     paper_profile = ", ".join(f"{k}={study.value_text(v)}" for k, v in study.PAPER_PROFILE.items())
     why = "; ".join(f"{k} ({'/'.join(study.value_text(v) for v in vs)}): {study.AXIS_WHY[k]}"
                     for k, vs in study.DEFAULT_AXES.items())
+    fl = sub.add_parser(
+        "fleet", help="several ownships: the cooperative CMPC against the CMPC and the MPC, over seeds",
+        description="Fly the scenarios with several ownships ([[ownships]]: swap-2, swap-4, swap-8, crossing-4, "
+                    "mixed-4) with each controller they compare and N seeds of measurement noise, in lockstep over "
+                    "a process pool, and write fleet.md and fleet.json into --out (NMAC, deadlocks, path ratio, "
+                    "time to all goals, real-time factor; the figure of seed 0). Ctrl-C stops and keeps what "
+                    "finished; --resume continues.")
+    fl.add_argument("--scenarios", metavar="A,B", help="comma-separated scenario names (default: every fleet one)")
+    fl.add_argument("--seeds", type=int, metavar="N", help="seeds 0..N-1 (default 1: seed 0, no noise)")
+    fl.add_argument("--workers", type=int, metavar="W", help="processes flying runs side by side (default: one a core)")
+    fl.add_argument("--out", metavar="DIR", default="runs/fleet", help="output directory (default runs/fleet)")
+    fl.add_argument("--resume", action="store_true", help="continue the comparison in --out")
     st = sub.add_parser(
         "study", help="which claims hold: the scenarios x profiles (readings of the paper) x seeds",
         description="Fly the paper's scenarios with the controllers each compares, under every profile (one "
@@ -279,6 +291,13 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if args.action == "study":
         return run_study(args)
+    if args.action == "fleet":
+        from ground.scenario import fleet_compare
+
+        return fleet_compare.main(args)
+    fleets = [n for n in args.only or () if scenarios.load(n).fleet]
+    if fleets:
+        raise ScenarioError(f"--only {fleets[0]}: several ownships: `cmpc scenario fleet` compares those")
     out = Path(args.out or f"runs/paper-{args.mode}")
     report, rows = paper(out, args.mode, args.seed, args.only, args.solver, controller_config(args))
     print(table(rows))
