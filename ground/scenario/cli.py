@@ -43,7 +43,9 @@ def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0
     solver = solver or cfg.solver
     (out / "cmpc.toml").write_text(cfg.to_toml())
     if scn.fleet:
-        return _run_fleet(scn, variant, mode, out, seed, progress, solver, cfg)
+        if traffic_source != "zenoh":
+            raise ScenarioError(f"{scn.name}: several ownships hear each other over Zenoh (--traffic-source zenoh)")
+        return _run_fleet(scn, variant, mode, out, seed, progress, solver, cfg, monitor_http)
     extra = {}
     if mode == "fast":
         from ground.scenario.lockstep import run_fast
@@ -92,18 +94,27 @@ def _cell(v) -> str:
 
 
 def _run_fleet(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int, progress, solver: str,
-               cfg: CmpcConfig) -> dict:
+               cfg: CmpcConfig, monitor_http: tuple[str, int] | None = None) -> dict:
     """A scenario with several ownships: every one flown, the run's and each one's metrics."""
-    if mode != "fast":
-        raise ScenarioError(f"{scn.name}: several ownships fly in lockstep only (--mode fast) for now")
-    from ground.scenario.fleet import run_fleet
+    extra = {"seed": seed}
+    if mode == "fast":
+        from ground.scenario.fleet import run_fleet
 
-    run = run_fleet(scn, variant, cmpc_cfg=cfg, seed=seed, solver=solver, progress=progress)
+        run = run_fleet(scn, variant, cmpc_cfg=cfg, seed=seed, solver=solver, progress=progress)
+        extra["real_time_factor"] = run.real_time_factor
+    else:
+        from ground.scenario.stack import run_fleet_sitl
+
+        run = run_fleet_sitl(scn, variant, out, progress=progress, monitor_http=monitor_http, solver=solver,
+                             config_file=out / "cmpc.toml")
+        extra = {"tlog": run.tlog.name, "max_tick_gap_s": run.max_tick_gap_s,
+                 "max_telemetry_age_s": run.max_telemetry_age_s, "starved": run.starved, "overruns": run.overruns,
+                 "cpu_share": run.cpu_share}
     per = {oid: metrics.compute(traj, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode=mode,
                                 solver=solver) for oid, traj in run.trajectories.items()}
     m = metrics.fleet(per, run.trajectories, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug,
                       mode=mode, solver=solver)
-    m.update(label=variant.label, real_time_factor=run.real_time_factor, seed=seed)
+    m.update(label=variant.label, **extra)
     next(iter(run.trajectories.values())).write_csv(out / "trajectory.csv")  # the first's view: every aircraft
     figures.fleet_png(out / "trajectory.png", run.trajectories, scn.base_ned_m,
                       f"{scn.title}: {variant.label} ({mode})")
@@ -114,7 +125,9 @@ def _run_fleet(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int,
     (out / "report.md").write_text(
         f"# {scn.title}: {variant.label}, mode `{mode}`, solver `{solver}`\n\n" + table([m]) +
         f"\n\nNMAC pairs {m['nmac_count']}, deadlock {'yes' if m['deadlock'] else 'no'}, path over straight "
-        f"line {_num(m['path_ratio_mean'])}, real-time factor {run.real_time_factor:.2f}\n\n"
+        f"line {_num(m['path_ratio_mean'])}"
+        + (f", real-time factor {m['real_time_factor']:.2f}" if mode == "fast" else
+           f", overruns {m['overruns']}, CPU per process {m['cpu_share']}") + "\n\n"
         "| ownship | collided | min sep. m | to goal s | path m | fallbacks |\n|---|---|---|---|---|---|\n"
         + rows + "\n\n![trajectory](trajectory.png)\n")
     return m

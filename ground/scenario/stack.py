@@ -93,6 +93,20 @@ class Processes:
                 raise StackError(f"cmpc {name} exited early with code {proc.returncode}; "
                                  f"see {self.log_dir / (name + '.log')}")
 
+    def cpu_share(self, wall_s: float) -> dict[str, float]:
+        """CPU seconds (user and system) each running process used per second of ``wall_s``."""
+        import os
+
+        tick = os.sysconf("SC_CLK_TCK")
+        out = {}
+        for name, proc, _ in self.procs:
+            try:
+                fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                out[name] = round((int(fields[11]) + int(fields[12])) / tick / max(wall_s, 1e-9), 3)
+            except (OSError, IndexError, ValueError):  # gone, or not Linux
+                continue
+        return out
+
     def stop_all(self) -> dict[str, int | None]:
         codes = {}
         for name, proc, out in reversed(self.procs):
@@ -335,3 +349,150 @@ def _trajectory(ticks: list[dict], reports: list, t0_us: int, radii: dict[str, f
 
 def _cut(traj: Trajectory, end_s: float) -> Trajectory:
     return traj.rows(traj.t_s <= end_s)
+
+
+@dataclass
+class FleetSitlRun:
+    trajectories: dict[str, Trajectory]   # per ownship, the others (ownships, then intruders) as its intruders
+    tlog: Path
+    exit_codes: dict[str, int | None] = field(default_factory=dict)
+    max_tick_gap_s: float = 0.0
+    max_telemetry_age_s: float = 0.0
+    overruns: int = 0
+    cpu_share: dict[str, float] = field(default_factory=dict)  # process -> CPU seconds per wall second
+
+    @property
+    def starved(self) -> bool:
+        return self.max_tick_gap_s > STARVED_GAP_S or self.max_telemetry_age_s > STARVED_AGE_S
+
+
+def run_fleet_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin | None = None, progress=None,
+                   monitor_http: tuple[str, int] | None = None, solver: str | None = None,
+                   config_file: Path | None = None) -> FleetSitlRun:
+    """Fly every ownship of ``scn`` over the real processes: `cmpc sitl --instance i` and `cmpc fc
+    --instance i` for each (their own ports, system ids and aircraft ids), one router, the traffic
+    of the intruders if any; this process is the ground station of them all (one GCS port, as
+    QGroundControl with several vehicles), records every broadcast and, with ``monitor_http``, serves
+    the monitor's dashboard of them all. Raises :class:`StackError`."""
+    origin = origin or Origin.load()
+    logs = out_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    tlog = out_dir / "flight.tlog"
+    fc_logs = {o.id: out_dir / f"fc-{o.id}.jsonl" for o in scn.ownships}
+    for stale in (tlog, out_dir / "traffic.jsonl", *fc_logs.values()):
+        stale.unlink(missing_ok=True)
+    aircraft = scn.aircraft()
+    own_ids = [o.id for o in scn.ownships]
+    radius = float(_vehicle_radius())
+    radii = {**{i: radius for i in own_ids}, **{a.intruder.id: a.intruder.radius_m for a in aircraft}}
+    ns = f"scn-{uuid.uuid4().hex[:10]}"
+    zport = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    origin_arg = f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
+    (gcs_to,) = free_udp_ports(1)
+    procs = Processes(logs)
+    bus = gcs = recorder = dashboard = None
+    codes: dict[str, int | None] = {}
+    cpu: dict[str, float] = {}
+    t_start = time.monotonic()
+    try:
+        procs.start("router", "router", "--listen", endpoint)
+        _wait(lambda: _listening(zport), 15.0, "cmpc router to listen", procs)
+        gcs = GcsLink(f"udpin:127.0.0.1:{gcs_to}", TlogWriter(tlog)).start()
+        bus = ZenohBus(ns, "peer", [endpoint], ["tcp/127.0.0.1:0"])
+        bus.open()
+        recorder = _TrafficRecorder(bus, origin, set(radii), out_dir / "traffic.jsonl")
+        if monitor_http is not None:
+            dashboard = _dashboard(gcs, bus, origin, monitor_http)
+        for i, own in enumerate(scn.ownships):
+            off_to, off_bind, gcs_bind = free_udp_ports(3)
+            start = ",".join(repr(float(v)) for v in own.start_ned_m)
+            procs.start(f"sitl-{i}", "sitl", "--instance", str(i), "--airborne", "--spawn", start, "--origin",
+                        origin_arg, "--offboard-port", str(off_to), "--offboard-bind-port", str(off_bind),
+                        "--gcs-port", str(gcs_to), "--gcs-bind-port", str(gcs_bind))
+            procs.start(f"fc-{i}", "fc", "--instance", str(i), "--mavlink", f"udpin://127.0.0.1:{off_to}",
+                        "--goal", start, "--controller", variant.controller, "--contingency", variant.contingency,
+                        "--id", own.id, "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg,
+                        "--log", str(fc_logs[own.id]), *(("--solver", solver) if solver else ()),
+                        *(("--config", str(config_file)) if config_file else ()))
+        _wait(lambda: all(any(r["mode"] == "OFFBOARD" for r in _read_ticks(p)) for p in fc_logs.values()),
+              START_TIMEOUT_S * max(1, len(own_ids) // 2), "every cmpc fc to fly its vehicle in OFFBOARD", procs)
+        t0_us = _tick_ahead(_read_ticks(fc_logs[own_ids[0]]), time.time() + START_LEAD_S)
+        if aircraft:
+            procs.start("traffic", "traffic", "--scenario", str(scn.path), "--ns", ns, "--zenoh-connect", endpoint,
+                        "--origin", origin_arg, "--duration", f"{scn.duration_s + 5.0:g}", "--start-at",
+                        f"{t0_us * 1e-6:.6f}")
+        while (left := t0_us * 1e-6 - GOAL_LEAD_S - time.time()) > 0:
+            procs.check_alive()
+            time.sleep(min(left, 0.05))
+        for own in scn.ownships:
+            goal = wire.GoalMessage(own.id, int(time.time() * 1e6), tuple(float(v) for v in own.goal_ned_m))
+            bus.put(wire.goal_key(ns, own.id), goal.encode())
+        t_end = time.monotonic() + scn.duration_s
+        while time.monotonic() < t_end:
+            procs.check_alive()
+            time.sleep(0.5)
+            if progress is not None:
+                progress(min(1.0 - (t_end - time.monotonic()) / scn.duration_s, 1.0))
+            if scn.stop_when_goal_held_s is not None and _fleet_held(
+                    _fleet_trajectories(scn, fc_logs, recorder.snapshot(), t0_us, radii), scn.stop_when_goal_held_s):
+                break
+        cpu = procs.cpu_share(time.monotonic() - t_start)
+    finally:
+        if dashboard is not None:
+            dashboard.stop.set()
+            dashboard.join(timeout=5.0)
+        codes = procs.stop_all()
+        if gcs is not None:
+            gcs.stop()
+            gcs.tlog.close()
+        if bus is not None:
+            bus.close()
+        if recorder is not None:
+            recorder.close()
+    failed = {n: c for n, c in codes.items() if c != 0}
+    if failed:
+        raise StackError("processes failed: " + ", ".join(f"cmpc {n} exit {c}" for n, c in failed.items())
+                         + f"; logs in {logs}")
+    trajs = _fleet_trajectories(scn, fc_logs, recorder.snapshot(), t0_us, radii)
+    ends = [goal_held_since(t) for t in trajs.values()]
+    end = scn.duration_s + 1e-9
+    if scn.stop_when_goal_held_s is not None and all(e is not None for e in ends):
+        end = min(end, max(ends) + scn.stop_when_goal_held_s + 1e-9)
+    gap_s = age_s = 0.0
+    overruns = 0
+    for path in fc_logs.values():
+        flown = [r for r in _read_ticks(path) if t0_us - TICK_JITTER_US <= r["t_us"] <= t0_us + end * 1e6]
+        gap_s = max(gap_s, max(((b["t_us"] - a["t_us"]) * 1e-6 for a, b in zip(flown, flown[1:], strict=False)),
+                               default=0.0))
+        age_s = max(age_s, max((r["telemetry_age_ms"] * 1e-3 for r in flown), default=0.0))
+        overruns += sum(bool(r["overrun"]) for r in flown)
+    run = FleetSitlRun({i: _cut(t, end) for i, t in trajs.items()}, tlog, codes, gap_s, age_s, overruns, cpu)
+    if run.starved:
+        log.warning("the processes did not get the CPU in time (ticks up to %.2f s apart, telemetry up to %.2f s "
+                    "old): a loaded machine", gap_s, age_s)
+    return run
+
+
+def _fleet_trajectories(scn: Scenario, fc_logs: dict[str, Path], reports: list, t0_us: int,
+                        radii: dict[str, float]) -> dict[str, Trajectory]:
+    """Each ownship's own path from its controller's log; the others' from their broadcasts."""
+    out = {}
+    for own in scn.ownships:
+        others = [i for i in radii if i != own.id]
+        out[own.id] = _trajectory(_read_ticks(fc_logs[own.id]), reports, t0_us, radii, others, own.goal_ned_m)
+    return out
+
+
+def _fleet_held(trajs: dict[str, Trajectory], hold_s: float) -> bool:
+    for traj in trajs.values():
+        held = goal_held_since(traj) if len(traj) else None
+        if held is None or traj.t_s[-1] - held < hold_s:
+            return False
+    return True
+
+
+def _vehicle_radius() -> float:
+    from sitl.config import load_vehicle_config
+
+    return load_vehicle_config().airframe.collision_radius_m

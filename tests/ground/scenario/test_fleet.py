@@ -113,3 +113,45 @@ def test_a_deadlock_is_no_progress_for_5_s_away_from_the_goal():
     assert not metrics.deadlocked(_traj(np.linspace(3.0, 0.0, 60)))            # on its way
     assert not metrics.deadlocked(_traj([0.05] * 80))                          # at its goal, holding it
     assert metrics.deadlocked(_traj(3.0 + 0.04 * np.sin(np.arange(80))))       # circling without getting closer
+
+
+@pytest.mark.integration
+def test_swap_2_over_real_processes_seen_by_the_monitor(tmp_path):
+    """`--mode sitl`: a router, two `cmpc sitl --instance i`, two `cmpc fc --instance i`; the monitor's
+    dashboard shows both vehicles and both plans meanwhile; no collision, no deadlock."""
+    import time
+    import urllib.request
+
+    from ground.ports import free_tcp_port
+
+    out, http = tmp_path / "sitl", free_tcp_port()
+    proc = subprocess.Popen([*CMPC, "scenario", "run", "swap-2", "--mode", "sitl", "--out", str(out),
+                             "--monitor", f"127.0.0.1:{http}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    seen = set()
+    try:
+        deadline = time.monotonic() + 180
+        while proc.poll() is None and time.monotonic() < deadline and len(seen) < 2:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/snapshot", timeout=2) as resp:
+                    snap = json.loads(resp.read())
+                if len([v for v in snap["vehicles"] if v["mode"] == "Offboard"]) == 2:
+                    seen.add("vehicles")
+                if {p["id"] for p in snap["plans"]} == {"ownship-0", "ownship-1"}:
+                    seen.add("plans")
+            except OSError:
+                pass
+            time.sleep(0.2)
+        _, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err[-3000:]
+    assert seen == {"vehicles", "plans"}, seen
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mode"] == "sitl" and not m["collided"] and not m["deadlock"] and m["time_to_all_goals_s"] is not None
+    assert [o["id"] for o in m["ownships"]] == ["ownship-0", "ownship-1"]
+    assert set(m["cpu_share"]) >= {"sitl-0", "sitl-1", "fc-0", "fc-1"}
+    for name in ("sitl-0", "sitl-1", "fc-0", "fc-1", "router"):
+        assert (out / "logs" / f"{name}.log").exists()
