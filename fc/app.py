@@ -39,7 +39,7 @@ from fc.cmpc.config import ConfigError, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS
 from fc.cmpc.solver import SOLVERS
-from fc.core import ControlCore, HeardPlan, attitude_command
+from fc.core import ControlCore, HeardPlan, attitude_command, plan_message
 from fc.frames import Origin
 from fc.options import OptionError, add_origin_argument, origin_from_args, parse_ned
 from fc.tracks import TrackTable
@@ -362,7 +362,8 @@ class FlightController:
         # 6.-7. broadcast and plan
         x0 = result.x0
         self.broadcaster.maybe_publish(now_us, x0[:3], x0[3:6])
-        self._publish_plan(now_us, plan_at_us, result.decision, result.nearest_m)
+        msg = plan_message(self.opts.id, now_us, plan_at_us, result, self.cfg.dt_s)
+        self.bus.put(wire.plan_key(self.opts.ns, self.opts.id), msg.encode(self.opts.fleet_key))
         t_pub = time.perf_counter()
         self._log_tick(now_us, result, {
             "read": (t_read - t_start) * 1e3, "tracks": (t_tracks - t_read) * 1e3, "solve": (t_solve - t_tracks) * 1e3,
@@ -379,15 +380,6 @@ class FlightController:
             await asyncio.wait_for(off.stop(), timeout=1.0)
         except Exception:  # noqa: BLE001 - the link may be down: the stream stops all the same
             pass
-
-    def _publish_plan(self, now_us: int, plan_at_us: int, decision, nearest) -> None:
-        plan = decision.plan
-        horizons = tuple((h.name, tuple(tuple(float(v) for v in p) for p in h.x[:, :3])) for h in plan.horizons)
-        msg = wire.PlanMessage(self.opts.id, now_us, plan.status, decision.fallback, float(plan.stats.solve_ms),
-                               tuple(float(v) for v in decision.u), tuple(float(v) for v in self.goal), nearest,
-                               horizons, plan.stats.solver, plan.stats.gap, int(plan.stats.nodes), plan_at_us,
-                               self.cfg.dt_s)
-        self.bus.put(wire.plan_key(self.opts.ns, self.opts.id), msg.encode(self.opts.fleet_key))
 
     def _log_tick(self, now_us: int, result, stages: dict, age_s: float) -> None:
         if self._log_file is None:
@@ -412,15 +404,15 @@ class FlightController:
         self.tracks.offer(key, payload, int(time.time() * 1e6))
 
     def _on_plan(self, key: str, payload: bytes) -> None:
-        plan = wire.decode_plan(payload, wire.id_from_key(key, "fc"), self.opts.fleet_key)
-        nominal = plan.horizon("nominal") if plan else None
-        if plan and plan.id == self.opts.id:
+        msg = wire.decode_plan(payload, wire.id_from_key(key, "fc"), self.opts.fleet_key)
+        if msg and msg.id == self.opts.id:
             return
+        heard = HeardPlan.from_message(msg) if msg else None
         with self._plans_lock:
-            if not nominal or len(nominal) < 2 or plan.dt_s is None:
+            if heard is None:
                 self.plans_rejected += 1
-                return
-            self._plans[plan.id] = HeardPlan(plan.plan_t_us or plan.t_us, plan.dt_s, np.array(nominal, float))
+            else:
+                self._plans[msg.id] = heard
 
     def _on_goal(self, key: str, payload: bytes) -> None:
         goal = wire.decode_goal(payload, self.opts.id, self.opts.fleet_key)

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from broadcast import wire
-from broadcast.bus import ZenohBus
 from fc.frames import Origin, ned_to_geodetic
+
+if TYPE_CHECKING:  # a bus is anything with ``ns`` and ``put(key, payload)``: Zenoh's, or lockstep's
+    from broadcast.bus import ZenohBus
 
 
 class OwnshipBroadcaster:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from broadcast import wire
 from fc.cmpc.config import CmpcConfig
 from fc.cmpc.controller import Controller, Decision
 from fc.cmpc.model import predict
@@ -42,6 +43,25 @@ class HeardPlan:
     t0_us: int
     dt_s: float
     pos_ned_m: np.ndarray
+
+    @classmethod
+    def from_message(cls, msg: wire.PlanMessage) -> HeardPlan | None:
+        """What a cooperative controller takes of a published plan (None: nothing to fly around)."""
+        nominal = msg.horizon("nominal")
+        if nominal is None or len(nominal) < 2 or msg.dt_s is None:
+            return None
+        return cls(msg.plan_t_us or msg.t_us, msg.dt_s, np.array(nominal, float))
+
+
+def plan_message(aircraft_id: str, now_us: int, plan_at_us: int, tick: Tick, dt_s: float) -> wire.PlanMessage:
+    """The plan and health a controller publishes after a tick (``plan_at_us``: the time of the
+    horizons' first positions)."""
+    decision, plan = tick.decision, tick.decision.plan
+    horizons = tuple((h.name, tuple(tuple(float(v) for v in p) for p in h.x[:, :3])) for h in plan.horizons)
+    return wire.PlanMessage(aircraft_id, now_us, plan.status, decision.fallback, float(plan.stats.solve_ms),
+                            tuple(float(v) for v in decision.u), tuple(float(v) for v in tick.goal_ned_m),
+                            tick.nearest_m, horizons, plan.stats.solver, plan.stats.gap, int(plan.stats.nodes),
+                            plan_at_us, dt_s)
 
 
 def yields_to(other_id: str, own_id: str | None) -> bool:

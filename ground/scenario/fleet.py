@@ -2,10 +2,10 @@
 
 Every ownship is the vehicle and autopilot of `cmpc sitl` under its own `cmpc fc` tick
 (:class:`fc.core.ControlCore`, 10 Hz) with its own track table, and each hears only what it would
-hear over Zenoh: the others' broadcasts (each controller broadcasts its planned-from state at its
-tick, as `cmpc fc` does, encoded and decoded), the intruders' reports, and, for the cooperative
-controller, the plans the others published at the previous tick (one control period late, for
-all alike: no ownship sees a plan made in the same tick, whatever the order they are stepped in).
+hear over Zenoh, encoded and decoded as there: the others' state (`cmpc fc`'s broadcaster, at its
+tick), the intruders' reports, and, for the cooperative controller, the plans the others published
+at the previous tick (one control period late, for all alike: no ownship sees a plan made in the
+same tick, whatever the order they are stepped in).
 
 Deterministic, as the single-ownship runner (:mod:`ground.scenario.lockstep`).
 """
@@ -20,9 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from broadcast import wire
+from fc.broadcaster import OwnshipBroadcaster
 from fc.cmpc.config import CmpcConfig, load_cmpc_config
-from fc.core import ControlCore, HeardPlan, attitude_command
-from fc.frames import Origin, euler_to_quat, ned_to_geodetic
+from fc.core import ControlCore, HeardPlan, attitude_command, plan_message
+from fc.frames import Origin, euler_to_quat
 from fc.tracks import TrackTable
 from ground.scenario.lockstep import CONTROL_PERIOD_S, NS, Recorder
 from ground.scenario.metrics import Trajectory, goal_held_since
@@ -44,11 +45,23 @@ class FleetRun:
         return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
 
 
+class _Air:
+    """What the ownships put on the air in one tick, as a bus takes it (``ns``, ``put``)."""
+
+    ns = NS
+
+    def __init__(self):
+        self.sent: list[tuple[str, bytes]] = []
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.sent.append((key, payload))
+
+
 class _Flown:
-    """One ownship: its vehicle, autopilot, controller and track table, and what it broadcasts."""
+    """One ownship: its vehicle, autopilot, controller and track table, and its broadcaster."""
 
     def __init__(self, own: Ownship, vcfg: VehicleConfig, cfg: CmpcConfig, variant: Variant, solver: str | None,
-                 origin: Origin, others: int):
+                 origin: Origin, others: int, air: _Air):
         self.own, self.cfg, self.origin = own, cfg, origin
         self.vehicle = Vehicle(vcfg, own.start_ned_m, airborne=True)
         self.vehicle.warm_up()
@@ -58,7 +71,7 @@ class _Flown:
         self.core.controller.warm_up(others)
         self.tracks = TrackTable(origin, own_id=own.id, max_tracks=max(32, others + 1))
         self.hover_thrust = self.vehicle.params["MPC_THR_HOVER"]
-        self.seq, self.last_t_us = 0, -1
+        self.broadcaster = OwnshipBroadcaster(air, own.id, origin, cfg.ownship_radius_m)
         self.command(0, self.core.model.u_hover)
         main, sub = Mode.OFFBOARD.value
         self.autopilot.set_mode(0, main, sub)
@@ -68,14 +81,6 @@ class _Flown:
         q = euler_to_quat(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
         self.autopilot.offboard_attitude(t_us, q, thrust)
 
-    def broadcast(self, t_us: int, pos, vel, radius_m: float) -> tuple[str, bytes]:
-        """Our state as `cmpc fc` broadcasts it (its broadcaster's fields)."""
-        t_us = max(int(t_us), self.last_t_us + 1)
-        lat, lon, alt = ned_to_geodetic(pos, self.origin)
-        state = wire.TrafficState(self.own.id, t_us, lat, lon, alt, tuple(float(v) for v in vel), radius_m,
-                                  0.5, 0.8, 0.2, self.seq)
-        self.seq, self.last_t_us = self.seq + 1, t_us
-        return wire.traffic_key(NS, self.own.id), state.encode()
 
 
 def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | None = None,
@@ -94,9 +99,10 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
     traffic = TrafficSim(aircraft)
     others = len(scn.ownships) - 1 + len(aircraft)
     fleet = []
+    air = _Air()
     for i, own in enumerate(scn.ownships):  # each vehicle its own measurement noise
         noise = dataclasses.replace(vcfg.noise, seed=vcfg.noise.seed + seed + 1000 * i)
-        fleet.append(_Flown(own, dataclasses.replace(vcfg, noise=noise), cfg, variant, solver, origin, others))
+        fleet.append(_Flown(own, dataclasses.replace(vcfg, noise=noise), cfg, variant, solver, origin, others, air))
     radius = vcfg.airframe.collision_radius_m
     physics_per_step = round(vcfg.simulation.physics_rate_hz * STEP_S)
     if abs(physics_per_step - vcfg.simulation.physics_rate_hz * STEP_S) > 1e-9:
@@ -120,7 +126,6 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
         ticks = [None] * len(fleet)
         if k % steps_per_tick == 0:
             published: dict[str, HeardPlan] = {}
-            reports = []
             for i, f in enumerate(fleet):
                 s = f.vehicle.measure()
                 goal = f.own.goal_ned_m if k >= 0 else f.own.start_ned_m
@@ -129,13 +134,16 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
                 f.command(t_us, tick.u)
                 ticks[i] = tick
                 targets[f.own.id] = tick.x0[:3].copy()
-                reports.append(f.broadcast(t_us, tick.x0[:3], tick.x0[3:6], radius))
-                nominal = next((h for h in tick.decision.plan.horizons if h.name == "nominal"), None)
-                if nominal is not None:
-                    published[f.own.id] = HeardPlan(t_us, cfg.dt_s, nominal.x[:, :3].copy())
-            for key, payload in reports:  # heard by the others (each table ignores its own)
+                f.broadcaster.maybe_publish(t_us, tick.x0[:3], tick.x0[3:6])
+                if cooperative:
+                    msg = wire.decode_plan(plan_message(f.own.id, t_us, t_us, tick, cfg.dt_s).encode(), f.own.id)
+                    heard = HeardPlan.from_message(msg) if msg else None
+                    if heard is not None:
+                        published[f.own.id] = heard
+            for key, payload in air.sent:  # heard by the others (each table ignores its own)
                 for f in fleet:
                     f.tracks.offer(key, payload, t_us)
+            air.sent.clear()
             plans = published  # heard at the next tick
         if k >= 0:
             for i, (f, rec) in enumerate(zip(fleet, recorders, strict=True)):
