@@ -129,8 +129,9 @@ class PlanMessage:
     the configured exact_gap when certified, None without one) and ``nodes`` (QPs solved) are
     optional on the wire: a plan without them decodes with None, so older controllers still show.
     So are ``plan_t_us`` (the time of the horizons' first positions, UNIX microseconds, when it is
-    not ``t_us``) and ``dt_s`` (the time between positions): what another aircraft needs to fly
-    around this plan (the cooperative CMPC).
+    not ``t_us``), ``dt_s`` (the time between positions) and ``controller`` (its name, e.g. ``cmpc``,
+    ``cmpc-cooperative``): what another aircraft needs to fly around this plan, and to know whether
+    this one yields by the cooperative priority rule.
     """
 
     id: str
@@ -147,6 +148,7 @@ class PlanMessage:
     nodes: int | None = None
     plan_t_us: int | None = None
     dt_s: float | None = None
+    controller: str | None = None
 
     def to_dict(self) -> dict:
         return {"v": VERSION, "id": self.id, "t_us": self.t_us, "status": self.status, "fallback": self.fallback,
@@ -154,7 +156,7 @@ class PlanMessage:
                 "nearest_intruder_m": self.nearest_intruder_m,
                 "horizons": [{"name": n, "pos_ned_m": [list(p) for p in pts]} for n, pts in self.horizons],
                 "solver": self.solver, "gap": self.gap, "nodes": self.nodes, "plan_t_us": self.plan_t_us,
-                "dt_s": self.dt_s}
+                "dt_s": self.dt_s, "controller": self.controller}
 
     def horizon(self, name: str) -> tuple[tuple[float, float, float], ...] | None:
         return next((pts for n, pts in self.horizons if n == name), None)
@@ -316,10 +318,13 @@ def decode_plan(payload: bytes, key_id: str | None = None, fleet_key: bytes | No
     try:
         d = _load(payload, fleet_key)
         _fields(d, {"id", "t_us", "status", "fallback", "solve_ms", "u0", "goal_ned_m", "nearest_intruder_m",
-                    "horizons"}, {"solver", "gap", "nodes", "plan_t_us", "dt_s"})
+                    "horizons"}, {"solver", "gap", "nodes", "plan_t_us", "dt_s", "controller"})
         solver, gap, nodes = d.get("solver"), d.get("gap"), d.get("nodes")
         plan_t_us = None if d.get("plan_t_us") is None else _int(d, "plan_t_us", 0, 2**63 - 1)
         dt_s = None if d.get("dt_s") is None else _f(d, "dt_s", 1e-3, 10.0)
+        controller = d.get("controller")
+        if controller is not None and not (isinstance(controller, str) and ID_PATTERN.match(controller)):
+            raise _BadPayloadError("type", "controller must be a name")
         if solver not in (None, *PLAN_SOLVERS):
             raise _BadPayloadError("range", f"solver {solver!r}")
         gap = None if gap is None else _f(d, "gap", 0.0, 1e30)
@@ -346,6 +351,6 @@ def decode_plan(payload: bytes, key_id: str | None = None, fleet_key: bytes | No
         return PlanMessage(_id(d, key_id), _int(d, "t_us", 0, 2**63 - 1), d["status"], d["fallback"],
                            _f(d, "solve_ms", 0.0, 1e7), _vec3(d["u0"], "u0", 10.0),
                            _vec3(d["goal_ned_m"], "goal_ned_m", 1e5), nearest, tuple(parsed), solver, gap, nodes,
-                           plan_t_us, dt_s)
+                           plan_t_us, dt_s, controller)
     except _BadPayloadError as e:
         return Rejected(e.reason, e.detail)

@@ -362,7 +362,7 @@ class FlightController:
         # 6.-7. broadcast and plan
         x0 = result.x0
         self.broadcaster.maybe_publish(now_us, x0[:3], x0[3:6])
-        msg = plan_message(self.opts.id, now_us, plan_at_us, result, self.cfg.dt_s)
+        msg = plan_message(self.opts.id, now_us, plan_at_us, result, self.cfg.dt_s, self.opts.controller)
         self.bus.put(wire.plan_key(self.opts.ns, self.opts.id), msg.encode(self.opts.fleet_key))
         t_pub = time.perf_counter()
         self._log_tick(now_us, result, {
@@ -405,12 +405,16 @@ class FlightController:
 
     def _on_plan(self, key: str, payload: bytes) -> None:
         msg = wire.decode_plan(payload, wire.id_from_key(key, "fc"), self.opts.fleet_key)
-        if msg and msg.id == self.opts.id:
-            return
-        heard = HeardPlan.from_message(msg) if msg else None
-        with self._plans_lock:
-            if heard is None:
+        if not msg:
+            with self._plans_lock:
                 self.plans_rejected += 1
+            return
+        if msg.id == self.opts.id:
+            return
+        heard = HeardPlan.from_message(msg)
+        with self._plans_lock:
+            if heard is None:  # no nominal plan now (a fallback, an MPC): its last one is not to be flown around
+                self._plans.pop(msg.id, None)
             else:
                 self._plans[msg.id] = heard
 

@@ -38,11 +38,13 @@ MAX_TRACK_PREDICTION_S = 0.5  # ...nor a track further than a few of its reports
 
 @dataclass(frozen=True)
 class HeardPlan:
-    """Another aircraft's published nominal horizon: positions NED (m) at ``t0_us + k dt_s``."""
+    """Another aircraft's published nominal horizon: positions NED (m) at ``t0_us + k dt_s``;
+    ``cooperative``: its controller flies around our plan too (so the priority rule applies)."""
 
     t0_us: int
     dt_s: float
     pos_ned_m: np.ndarray
+    cooperative: bool = False
 
     @classmethod
     def from_message(cls, msg: wire.PlanMessage) -> HeardPlan | None:
@@ -50,10 +52,11 @@ class HeardPlan:
         nominal = msg.horizon("nominal")
         if nominal is None or len(nominal) < 2 or msg.dt_s is None:
             return None
-        return cls(msg.plan_t_us or msg.t_us, msg.dt_s, np.array(nominal, float))
+        return cls(msg.plan_t_us or msg.t_us, msg.dt_s, np.array(nominal, float), msg.controller == COOPERATIVE)
 
 
-def plan_message(aircraft_id: str, now_us: int, plan_at_us: int, tick: Tick, dt_s: float) -> wire.PlanMessage:
+def plan_message(aircraft_id: str, now_us: int, plan_at_us: int, tick: Tick, dt_s: float,
+                 controller: str) -> wire.PlanMessage:
     """The plan and health a controller publishes after a tick (``plan_at_us``: the time of the
     horizons' first positions)."""
     decision, plan = tick.decision, tick.decision.plan
@@ -61,11 +64,14 @@ def plan_message(aircraft_id: str, now_us: int, plan_at_us: int, tick: Tick, dt_
     return wire.PlanMessage(aircraft_id, now_us, plan.status, decision.fallback, float(plan.stats.solve_ms),
                             tuple(float(v) for v in decision.u), tuple(float(v) for v in tick.goal_ned_m),
                             tick.nearest_m, horizons, plan.stats.solver, plan.stats.gap, int(plan.stats.nodes),
-                            plan_at_us, dt_s)
+                            plan_at_us, dt_s, controller)
+
+
+COOPERATIVE = "cmpc-cooperative"
 
 
 def yields_to(other_id: str, own_id: str | None) -> bool:
-    """The priority rule: the aircraft with the greater id gives way."""
+    """The priority rule between cooperative aircraft: the one with the greater id gives way."""
     return own_id is not None and other_id > own_id
 
 
@@ -148,7 +154,8 @@ class ControlCore:
         if plan is None:
             return None
         lead_s = 0.0 if at_us is None else (at_us - plan.t0_us) * 1e-6
-        return PublishedPlan(plan.pos_ned_m, plan.dt_s, lead_s, yields_to(aircraft_id, self.own_id))
+        return PublishedPlan(plan.pos_ned_m, plan.dt_s, lead_s,
+                             plan.cooperative and yields_to(aircraft_id, self.own_id))
 
 
 def _predicted(track, at_us: int | None) -> np.ndarray:

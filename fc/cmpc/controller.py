@@ -90,8 +90,10 @@ class Controller:
         self.rejected = Counter()           # inputs that are not numbers, by kind: state, goal, intruder
         self._previous: Plan | None = None  # the last plan that was found
         self._since_previous = 0            # ticks since that plan was made
-        contingency = self.solver.obstacle_horizons
-        self._contingency = contingency[0] if contingency else 0
+        # the horizon a fallback flies on: the first contingency (the nominal holds no intruder, or,
+        # cooperative, trusts the others' plans); for the MPC its one horizon
+        specs = self.solver.horizons
+        self._contingency = next((h for h in self.solver.obstacle_horizons if specs[h].name != "nominal"), 0)
 
     def warm_up(self, max_intruders: int | None = None) -> None:
         """Build the QP workspaces for up to ``max_intruders`` (default: the configured maximum)."""

@@ -61,6 +61,9 @@ def parse_instance(doc, base: CmpcConfig) -> tuple[CmpcSolver, Problem, str]:
     controller = doc.get("controller", "cmpc")
     if controller not in CONTROLLERS:
         raise InstanceError(f"controller: expected one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    if controller == "cmpc-cooperative":
+        raise InstanceError("controller: cmpc-cooperative flies around the others' published plans, which an "
+                            "instance does not carry; solve it as cmpc")
     contingency = doc.get("contingency", "constant-velocity")
     names = [contingency] if isinstance(contingency, str) else contingency
     if not isinstance(names, list) or not names or any(n not in PREDICTORS for n in names):

@@ -26,7 +26,7 @@ from fc.core import ControlCore, HeardPlan, attitude_command, plan_message
 from fc.frames import Origin, euler_to_quat
 from fc.tracks import TrackTable
 from ground.scenario.lockstep import CONTROL_PERIOD_S, NS, Recorder
-from ground.scenario.metrics import Trajectory, goal_held_since
+from ground.scenario.metrics import Trajectory, all_goals_held
 from ground.scenario.spec import Ownship, Scenario, ScenarioError, Variant
 from ground.traffic.sim import LEAD_IN_S, STEP_S, TrafficSim, encode_report
 from sitl.autopilot import Autopilot, Mode
@@ -90,6 +90,8 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
     the intruders' drops, as :func:`ground.scenario.lockstep.run_fast`)."""
     if not scn.fleet:
         raise ScenarioError(f"{scn.name}: has one ownship: flown by the single-ownship runner")
+    if len(scn.ownships) > 256:
+        raise ScenarioError(f"{scn.name}: at most 256 ownships")
     vcfg = vehicle_cfg or load_vehicle_config()
     cfg = cmpc_cfg or load_cmpc_config()
     origin = origin or Origin.load()
@@ -101,7 +103,7 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
     fleet = []
     air = _Air()
     for i, own in enumerate(scn.ownships):  # each vehicle its own measurement noise
-        noise = dataclasses.replace(vcfg.noise, seed=vcfg.noise.seed + seed + 1000 * i)
+        noise = dataclasses.replace(vcfg.noise, seed=vcfg.noise.seed + (seed << 8) + i)  # distinct for i < 256
         fleet.append(_Flown(own, dataclasses.replace(vcfg, noise=noise), cfg, variant, solver, origin, others, air))
     radius = vcfg.airframe.collision_radius_m
     physics_per_step = round(vcfg.simulation.physics_rate_hz * STEP_S)
@@ -136,7 +138,8 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
                 targets[f.own.id] = tick.x0[:3].copy()
                 f.broadcaster.maybe_publish(t_us, tick.x0[:3], tick.x0[3:6])
                 if cooperative:
-                    msg = wire.decode_plan(plan_message(f.own.id, t_us, t_us, tick, cfg.dt_s).encode(), f.own.id)
+                    msg = wire.decode_plan(plan_message(f.own.id, t_us, t_us, tick, cfg.dt_s,
+                                                        variant.controller).encode(), f.own.id)
                     heard = HeardPlan.from_message(msg) if msg else None
                     if heard is not None:
                         published[f.own.id] = heard
@@ -149,8 +152,8 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
             for i, (f, rec) in enumerate(zip(fleet, recorders, strict=True)):
                 rec.add(t_s, truth[i][0], truth[i][1], f.own.goal_ned_m, truth[:i] + truth[i + 1:], ticks[i],
                         f.core.u_applied, f.autopilot.mode.name)
-            if scn.stop_when_goal_held_s is not None and k % steps_per_tick == 0 and _all_held(
-                    recorders, t_s, scn.stop_when_goal_held_s):
+            if scn.stop_when_goal_held_s is not None and k % steps_per_tick == 0 and all_goals_held(
+                    (rec.trajectory() for rec in recorders), scn.stop_when_goal_held_s):
                 break
         if k == n_steps:
             break
@@ -168,10 +171,3 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
     first = next(iter(trajs.values()))
     return FleetRun(trajs, wall, float(first.t_s[-1]) + lead_in * STEP_S)
 
-
-def _all_held(recorders, t_s: float, hold_s: float) -> bool:
-    for rec in recorders:
-        held = goal_held_since(rec.trajectory())
-        if held is None or t_s - held < hold_s:
-            return False
-    return True

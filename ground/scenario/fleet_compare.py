@@ -93,19 +93,29 @@ def _valid(rec: dict) -> FleetTask:
     return task
 
 
-def run(names: list[str], seeds: int, out: Path, workers: int, resume: bool, progress=None) -> tuple[list[dict], str]:
-    """Fly what runs.jsonl does not hold yet; (records, how it stopped: "" | interrupted | terminated)."""
+def run(names: list[str], seeds: int, out: Path, workers: int, resume: bool,
+        progress=None) -> tuple[list[dict], int, str]:
+    """Fly what runs.jsonl does not hold yet; (records, failed runs, how it stopped: "" | interrupted
+    | terminated). plan.json keeps the options and the digests of what the runs read (the controller,
+    vehicle and field configurations, the scenarios), so a resumed comparison is the same one."""
+    import hashlib
+
+    from fc.cmpc.config import DEFAULT_CMPC_CONFIG
+    from ground.scenario.study import input_digests
     from ground.signals import Terminated
 
     out.mkdir(parents=True, exist_ok=True)
-    plan = {"scenarios": names, "seeds": seeds}
+    plan = {"scenarios": names, "seeds": seeds, "inputs": input_digests(tuple(names))
+            | {"cmpc.toml": hashlib.sha256(DEFAULT_CMPC_CONFIG.read_bytes()).hexdigest()}}
     plan_path = out / PLAN_FILE
     if plan_path.exists() and not resume:
         raise ScenarioError(f"{out} holds a comparison already: --resume continues it, or choose another --out")
     if resume and plan_path.exists():
         held = json.loads(plan_path.read_text())
         if held != plan:
-            raise ScenarioError(f"--resume: {out} holds another comparison ({held}); give the same options")
+            differ = sorted(k for k in plan if held.get(k) != plan[k])
+            raise ScenarioError(f"--resume: {out} holds another comparison (its {', '.join(differ)} differ: the "
+                                "options, or files it read, changed)")
     plan_path.write_text(json.dumps(plan, indent=2) + "\n")
     todo_all = tasks(names, seeds)
     log = pool.RunLog(out, _valid)
@@ -113,22 +123,23 @@ def run(names: list[str], seeds: int, out: Path, workers: int, resume: bool, pro
     todo = [t for t in todo_all if t.key not in done]
     if progress is not None:
         progress.begin(len(todo_all), len(done))
-    stopped = ""
+    stopped, failed = "", 0
     with log:
         try:
             for k, rec in pool.imap(_fly_item, [(t, str(out)) for t in todo], workers):
                 if isinstance(rec, pool.WorkerDied) or "error" in rec:
+                    failed += 1
                     log.fail(rec if isinstance(rec, dict) else {"task": dataclasses.asdict(todo[k]),
                                                                   "error": f"worker died ({rec.exitcode})"})
                 else:
                     log.add(rec)
                     done[todo[k].key] = rec
                 if progress is not None:
-                    progress.step(len(done))
+                    progress.step(len(done) + failed)
         except KeyboardInterrupt as e:
             stopped = "terminated" if isinstance(e, Terminated) else "interrupted"
     order = {t.key: i for i, t in enumerate(todo_all)}
-    return sorted(done.values(), key=lambda r: order.get(_valid(r).key, math.inf)), stopped
+    return sorted(done.values(), key=lambda r: order.get(_valid(r).key, math.inf)), failed, stopped
 
 
 def summarize(records: list[dict]) -> list[dict]:
@@ -146,7 +157,9 @@ def summarize(records: list[dict]) -> list[dict]:
                     "nmac_pairs": sum(m["nmac_count"] for m in ms), "deadlocks": sum(m["deadlock"] for m in ms),
                     "all_at_goals": sum(m["time_to_all_goals_s"] is not None for m in ms),
                     "path_ratio_mean": mean("path_ratio_mean"), "time_to_all_goals_s_mean": mean("time_to_all_goals_s"),
-                    "min_separation_m": min(m["min_separation_m"] for m in ms),
+                    "min_separation_m": min((m["min_separation_m"] for m in ms if m["min_separation_m"] is not None),
+                                            default=None),
+                    "solver": ms[0]["solver"],
                     "fallbacks_mean": mean("fallbacks"), "real_time_factor_mean": mean("real_time_factor")})
     return out
 
@@ -156,7 +169,8 @@ def report(rows: list[dict], out: Path, wall_s: float) -> Path:
         return "-" if v is None else f"{v:.{d}f}"
 
     lines = ["# Several ownships: the cooperative CMPC against the CMPC and the MPC", "",
-             f"Lockstep, exact solver, {wall_s:.0f} s of wall time for what this invocation flew. Seed 0 without "
+             f"Lockstep, solver `{rows[0]['solver'] if rows else '-'}`, {wall_s:.0f} s of wall time for what this "
+             "invocation flew. Seed 0 without "
              "noise, seeds > 0 with measurement noise. NMAC: two aircraft closer than their radii summed; "
              "deadlock: an ownship away from its goal came no closer to it by 0.1 m in 5 s; path ratio: the "
              "path flown over the straight line, averaged over the ownships.", "",
@@ -194,9 +208,9 @@ def main(args) -> int:
     total = len(tasks(names, seeds))
     bar = BatchProgress("fleet")
     t0 = time.monotonic()
-    records, stopped = run(names, seeds, out, workers, args.resume, bar)
+    records, failed, stopped = run(names, seeds, out, workers, args.resume, bar)
     bar.done(f"{len(records)} of {total} runs", stopped=bool(stopped))
     path = report(summarize(records), out, time.monotonic() - t0)
     print(f"report: {path} ({SUMMARY_FILE}, runs.jsonl, figures/)")
-    return pool.finish(stopped, 0, len(records), total, out / "failures.jsonl",
+    return pool.finish(stopped, failed, len(records), total, out / "failures.jsonl",
                        f"cmpc scenario fleet --resume --out {out}")

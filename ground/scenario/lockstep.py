@@ -52,6 +52,8 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     """Fly ``scn`` with ``variant`` in lockstep; ``progress(fraction)`` is called now and then,
     ``on_tick(tick)`` with every controller tick (:class:`fc.core.Tick`). ``solver``: ``exact`` or
     ``fast`` (default: the configuration's)."""
+    if scn.fleet:
+        raise ScenarioError(f"{scn.name}: several ownships: flown by ground.scenario.fleet")
     vcfg = vehicle_cfg or load_vehicle_config()
     if seed:
         vcfg = dataclasses.replace(vcfg, noise=dataclasses.replace(vcfg.noise, seed=vcfg.noise.seed + seed))

@@ -188,17 +188,28 @@ PROGRESS_M = 0.1           # ...progress being at least this much closer
 
 
 def deadlocked(traj: Trajectory, window_s: float = DEADLOCK_S, tolerance_m: float = GOAL_TOLERANCE_M) -> bool:
-    """Whether the ownship, away from its goal, came no closer to it by PROGRESS_M over some
-    ``window_s`` stretch (waiting for another, or circling)."""
+    """Whether the ownship, away from its goal all along some ``window_s`` stretch (or more: the
+    samples need not be evenly spaced), came no closer to it by PROGRESS_M over it (waiting for
+    another, or circling)."""
     dist = np.linalg.norm(traj.own_pos - traj.goal, axis=1)
     t = traj.t_s
     j = 0
     for k in range(len(t)):
-        while t[k] - t[j] > window_s:
+        while j + 1 < k and t[k] - t[j + 1] >= window_s - 1e-9:  # the latest start a window back
             j += 1
-        if t[k] - t[j] >= window_s - 1e-9 and dist[j] > tolerance_m and dist[j:k + 1].min() > dist[j] - PROGRESS_M:
+        stretch = dist[j:k + 1]
+        if t[k] - t[j] >= window_s - 1e-9 and stretch.min() > tolerance_m and stretch.min() > dist[j] - PROGRESS_M:
             return True
     return False
+
+
+def all_goals_held(trajs, hold_s: float) -> bool:
+    """Every ownship has held its goal for ``hold_s`` at the end of its trajectory."""
+    for traj in trajs:
+        held = goal_held_since(traj) if len(traj) else None
+        if held is None or traj.t_s[-1] - held < hold_s:
+            return False
+    return True
 
 
 def fleet(per_ownship: dict[str, dict], trajs: dict[str, Trajectory], own_radius_m: float, *, scenario: str,
@@ -242,7 +253,7 @@ def fleet(per_ownship: dict[str, dict], trajs: dict[str, Trajectory], own_radius
         "gap_p50": float(np.percentile(gaps, 50)) if gaps.size else None,
         "gap_max": float(gaps.max()) if gaps.size else None,
         "certified_fraction": float(np.mean(certified)) if certified else None,
-        "nodes_p99": float(max((m["nodes_p99"] or 0.0) for m in ms)),
+        "nodes_p99": max((m["nodes_p99"] for m in ms if m["nodes_p99"] is not None), default=None),
         "nmac_count": len(nmac_pairs),
         "time_to_all_goals_s": all_goals,
         "deadlock": any(deadlocked(t) for t in trajs.values()),

@@ -88,7 +88,11 @@ class Scenario:
 
     def variant(self, controller: str | None = None, contingency: str | None = None) -> Variant:
         """The compared variant that matches; by default the last (the CMPC). A controller the
-        scenario does not compare runs with ``contingency`` (default constant velocity)."""
+        scenario does not compare runs with ``contingency`` (default constant velocity); the
+        cooperative one only among several ownships."""
+        if controller == "cmpc-cooperative" and not self.fleet:
+            raise ScenarioError(f"{self.name}: cmpc-cooperative needs other ownships that publish plans "
+                                "(a scenario with [[ownships]])")
         matches = [v for v in self.variants if controller in (None, v.controller)
                    and contingency in (None, v.contingency)]
         if matches:
@@ -154,10 +158,13 @@ def load(name_or_file: str) -> Scenario:
         owns = [check_table(o, _OWNSHIPS, path, f"ownships[{i}]", ScenarioError) for i, o in enumerate(entries)]
         if len({o["id"] for o in owns}) != len(owns):
             raise ScenarioError(f"{path}: ownships: two with the same id")
+        clash = [o["id"] for o in owns if o["id"] in RESERVED_IDS - {OWN_ID}]
+        if clash:
+            raise ScenarioError(f"{path}: ownships: id {clash[0]!r} is reserved (a trajectory.csv column prefix)")
         own = owns[0]
     else:
-        owns = [dict(doc["ownship"], id=OWN_ID)]
         own = check_table(doc["ownship"], _OWNSHIP, path, "ownship", ScenarioError)
+        owns = [dict(own, id=OWN_ID)]
     entries = doc["controllers"]
     if not isinstance(entries, list) or not entries:
         raise ScenarioError(f"{path}: controllers: expected one or more [[controllers]] tables")
@@ -186,6 +193,10 @@ def load(name_or_file: str) -> Scenario:
         if a.intruder.id in reserved:
             raise ScenarioError(f"{path}: intruder id {a.intruder.id!r} is reserved (an ownship, or a "
                                 "trajectory.csv column prefix)")
+        target = getattr(a.intruder.behavior, "target_id", None)
+        if target is not None and target not in {o.id for o in ownships}:
+            raise ScenarioError(f"{path}: intruder {a.intruder.id!r}: target {target!r} is no ownship of the "
+                                f"scenario ({', '.join(o.id for o in ownships)})")
     if not fleet and any(v.controller == "cmpc-cooperative" for v in variants):
         raise ScenarioError(f"{path}: controllers: cmpc-cooperative needs [[ownships]] (others that publish plans)")
     return scn

@@ -38,7 +38,7 @@ from fc.frames import Origin, geodetic_to_ned
 from ground.monitor.gcs_link import GcsLink
 from ground.monitor.recording import TlogWriter
 from ground.ports import free_tcp_port, free_udp_ports
-from ground.scenario.metrics import Trajectory, goal_held_since
+from ground.scenario.metrics import Trajectory, all_goals_held, goal_held_since
 from ground.scenario.spec import OWN_ID, Scenario, Variant
 
 log = logging.getLogger("cmpc.scenario")
@@ -390,6 +390,7 @@ def run_fleet_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Or
     endpoint = f"tcp/127.0.0.1:{zport}"
     origin_arg = f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
     (gcs_to,) = free_udp_ports(1)
+    ports = free_udp_ports(3 * len(scn.ownships))  # all at once: none handed out twice before it is bound
     procs = Processes(logs)
     bus = gcs = recorder = dashboard = None
     codes: dict[str, int | None] = {}
@@ -405,7 +406,7 @@ def run_fleet_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Or
         if monitor_http is not None:
             dashboard = _dashboard(gcs, bus, origin, monitor_http)
         for i, own in enumerate(scn.ownships):
-            off_to, off_bind, gcs_bind = free_udp_ports(3)
+            off_to, off_bind, gcs_bind = ports[3 * i:3 * i + 3]
             start = ",".join(repr(float(v)) for v in own.start_ned_m)
             procs.start(f"sitl-{i}", "sitl", "--instance", str(i), "--airborne", "--spawn", start, "--origin",
                         origin_arg, "--offboard-port", str(off_to), "--offboard-bind-port", str(off_bind),
@@ -434,8 +435,9 @@ def run_fleet_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Or
             time.sleep(0.5)
             if progress is not None:
                 progress(min(1.0 - (t_end - time.monotonic()) / scn.duration_s, 1.0))
-            if scn.stop_when_goal_held_s is not None and _fleet_held(
-                    _fleet_trajectories(scn, fc_logs, recorder.snapshot(), t0_us, radii), scn.stop_when_goal_held_s):
+            if scn.stop_when_goal_held_s is not None and all_goals_held(
+                    _fleet_trajectories(scn, fc_logs, recorder.snapshot(), t0_us, radii).values(),
+                    scn.stop_when_goal_held_s):
                 break
         cpu = procs.cpu_share(time.monotonic() - t_start)
     finally:
@@ -482,14 +484,6 @@ def _fleet_trajectories(scn: Scenario, fc_logs: dict[str, Path], reports: list, 
         others = [i for i in radii if i != own.id]
         out[own.id] = _trajectory(_read_ticks(fc_logs[own.id]), reports, t0_us, radii, others, own.goal_ned_m)
     return out
-
-
-def _fleet_held(trajs: dict[str, Trajectory], hold_s: float) -> bool:
-    for traj in trajs.values():
-        held = goal_held_since(traj) if len(traj) else None
-        if held is None or traj.t_s[-1] - held < hold_s:
-            return False
-    return True
 
 
 def _vehicle_radius() -> float:

@@ -605,6 +605,8 @@ def scenario_names(text: str) -> list[str]:
         if n not in known:
             raise StudyError(f"--scenarios: {n!r} is not a scenario of configs/scenarios/ (known: "
                              f"{', '.join(sorted(known))}); a study flies those by name")
+        if scenarios.load(n).fleet:
+            raise StudyError(f"--scenarios: {n!r} has several ownships: `cmpc scenario fleet` compares those")
     return list(dict.fromkeys(names))
 
 

@@ -1,6 +1,7 @@
 """Several ownships: the scenario files, the lockstep runner of them all, the cooperative
 controller's priority rule, and the metrics of a run as a whole."""
 
+import dataclasses
 import json
 import subprocess
 
@@ -56,7 +57,7 @@ def test_the_cooperative_controller_needs_others_that_publish_plans(tmp_path):
 
 def test_priority_by_id_decides_who_yields():
     core = ControlCore(CFG, "cmpc-cooperative", ("constant-velocity",), deadline_ms=None, own_id="ownship-1")
-    plan = HeardPlan(1_000_000, 0.1, np.array([[0.0, 0.1 * k, -10.0] for k in range(31)]))
+    plan = HeardPlan(1_000_000, 0.1, np.array([[0.0, 0.1 * k, -10.0] for k in range(31)]), cooperative=True)
     tracks = [Track(i, 1_000_000, 1_000_000, np.array([0.0, 0.0, -10.0]), np.array([0.0, 1.0, 0.0]), 0.3, None)
               for i in ("ownship-0", "ownship-2")]
     tick = core.tick(np.array([3.0, 0, -10, 0, 0, 0, 0, 0]), np.array([3.0, 0, -10]), tracks, at_us=1_100_000,
@@ -68,6 +69,20 @@ def test_priority_by_id_decides_who_yields():
     assert [o.id for o in nominal.obstacles] == ["ownship-0"]  # who yields is not held by our nominal horizon
     contingency = next(h for h in tick.decision.plan.horizons if h.name == "constant-velocity")
     assert sorted(o.id for o in contingency.obstacles) == ["ownship-0", "ownship-2"]  # every one, as intruders
+    # an aircraft whose controller does not cooperate does not yield, whatever its id
+    alone = dataclasses.replace(plan, cooperative=False)
+    tick = core.tick(np.array([3.0, 0, -10, 0, 0, 0, 0, 0]), np.array([3.0, 0, -10]), tracks, at_us=1_100_000,
+                     plans={"ownship-0": plan, "ownship-2": alone})
+    assert not {i.id: i.plan for i in tick.intruders}["ownship-2"].yields
+
+
+@pytest.mark.parametrize("controller", ["mpc", "cmpc", "cmpc-cooperative"])
+def test_a_fallback_flies_a_horizon_that_holds_every_intruder(controller):
+    from fc.cmpc.controller import Controller
+
+    c = Controller(CFG, controller, ("constant-velocity",))
+    spec = c.solver.horizons[c._contingency]  # noqa: SLF001 - the choice under test
+    assert spec.predictor is not None and (spec.name != "nominal" or controller == "mpc")
 
 
 def test_swap_4_in_lockstep_without_collision_or_deadlock():
@@ -113,6 +128,12 @@ def test_a_deadlock_is_no_progress_for_5_s_away_from_the_goal():
     assert not metrics.deadlocked(_traj(np.linspace(3.0, 0.0, 60)))            # on its way
     assert not metrics.deadlocked(_traj([0.05] * 80))                          # at its goal, holding it
     assert metrics.deadlocked(_traj(3.0 + 0.04 * np.sin(np.arange(80))))       # circling without getting closer
+    held = 0.05 + 0.07 * (np.arange(80) % 2)                                   # 0.05-0.12 m: at the goal, wobbling
+    assert not metrics.deadlocked(_traj(held))
+    jittered = _traj([2.0] * 100)                                              # 10 s stuck, ticks not evenly spaced
+    jittered.t_s = jittered.t_s + np.random.default_rng(1).uniform(-0.02, 0.02, 100)
+    jittered.t_s.sort()
+    assert metrics.deadlocked(jittered)
 
 
 @pytest.mark.integration
