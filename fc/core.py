@@ -48,9 +48,10 @@ class HeardPlan:
 
     @classmethod
     def from_message(cls, msg: wire.PlanMessage) -> HeardPlan | None:
-        """What a cooperative controller takes of a published plan (None: nothing to fly around)."""
+        """What a cooperative controller takes of a published plan (None: nothing to fly around: no
+        nominal horizon, or a fallback, which is not what the aircraft flies now)."""
         nominal = msg.horizon("nominal")
-        if nominal is None or len(nominal) < 2 or msg.dt_s is None:
+        if nominal is None or len(nominal) < 2 or msg.dt_s is None or msg.fallback is not None:
             return None
         return cls(msg.plan_t_us or msg.t_us, msg.dt_s, np.array(nominal, float), msg.controller == COOPERATIVE)
 

@@ -176,3 +176,23 @@ def test_swap_2_over_real_processes_seen_by_the_monitor(tmp_path):
     assert set(m["cpu_share"]) >= {"sitl-0", "sitl-1", "fc-0", "fc-1"}
     for name in ("sitl-0", "sitl-1", "fc-0", "fc-1", "router"):
         assert (out / "logs" / f"{name}.log").exists()
+
+
+def test_a_published_plan_is_flown_around_only_when_it_is_the_aircrafts_own_nominal_plan():
+    from broadcast import wire
+
+    pts = tuple((0.0, 0.1 * k, -10.0) for k in range(31))
+
+    def msg(**kw):
+        base = dict(id="ownship-0", t_us=5, status="optimal", fallback=None, solve_ms=1.0, u0=(0.0, 0.0, 0.5),
+                    goal_ned_m=(0.0, 3.0, -10.0), nearest_intruder_m=None,
+                    horizons=(("nominal", pts), ("constant-velocity", pts)), plan_t_us=7, dt_s=0.1,
+                    controller="cmpc-cooperative")
+        return wire.decode_plan(wire.PlanMessage(**(base | kw)).encode(), "ownship-0")
+
+    heard = HeardPlan.from_message(msg())
+    assert heard.t0_us == 7 and heard.dt_s == 0.1 and heard.cooperative and heard.pos_ned_m.shape == (31, 3)
+    assert not HeardPlan.from_message(msg(controller="cmpc")).cooperative
+    assert HeardPlan.from_message(msg(fallback="previous-contingency", status="fallback")) is None
+    assert HeardPlan.from_message(msg(horizons=(("constant-velocity", pts),))) is None  # an MPC's
+    assert HeardPlan.from_message(msg(dt_s=None)) is None
