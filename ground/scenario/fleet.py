@@ -25,7 +25,7 @@ from fc.cmpc.config import CmpcConfig, load_cmpc_config
 from fc.core import ControlCore, HeardPlan, attitude_command, plan_message
 from fc.frames import Origin, euler_to_quat
 from fc.tracks import TrackTable
-from ground.scenario.lockstep import CONTROL_PERIOD_S, NS, Recorder
+from ground.scenario.lockstep import CONTROL_PERIOD_S, NS, Recorder, physics_steps
 from ground.scenario.metrics import Trajectory, all_goals_held
 from ground.scenario.spec import Ownship, Scenario, ScenarioError, Variant
 from ground.traffic.sim import LEAD_IN_S, STEP_S, TrafficSim, encode_report
@@ -106,10 +106,7 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
         noise = dataclasses.replace(vcfg.noise, seed=vcfg.noise.seed + (seed << 8) + i)  # distinct for i < 256
         fleet.append(_Flown(own, dataclasses.replace(vcfg, noise=noise), cfg, variant, solver, origin, others, air))
     radius = vcfg.airframe.collision_radius_m
-    physics_per_step = round(vcfg.simulation.physics_rate_hz * STEP_S)
-    if abs(physics_per_step - vcfg.simulation.physics_rate_hz * STEP_S) > 1e-9:
-        raise ScenarioError(f"lockstep needs a physics rate that is a multiple of {1 / STEP_S:g} Hz, "
-                            f"got {vcfg.simulation.physics_rate_hz}")
+    physics_per_step = physics_steps(vcfg)
     steps_per_tick = round(CONTROL_PERIOD_S / STEP_S)
     n_steps = int(round(scn.duration_s / STEP_S))
     ids = [f.own.id for f in fleet] + [a.intruder.id for a in aircraft]

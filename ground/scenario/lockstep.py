@@ -80,10 +80,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     command(0, core.model.u_hover)
     main, sub = Mode.OFFBOARD.value
     autopilot.set_mode(0, main, sub)
-    physics_per_step = round(vcfg.simulation.physics_rate_hz * STEP_S)
-    if abs(physics_per_step - vcfg.simulation.physics_rate_hz * STEP_S) > 1e-9:
-        raise ScenarioError(f"lockstep needs a physics rate that is a multiple of {1 / STEP_S:g} Hz, "
-                            f"got {vcfg.simulation.physics_rate_hz}")
+    physics_per_step = physics_steps(vcfg)
     steps_per_tick = round(CONTROL_PERIOD_S / STEP_S)
     n_steps = int(round(scn.duration_s / STEP_S))
     rec = Recorder([a.intruder.id for a in aircraft], [a.intruder.radius_m for a in aircraft], n_steps + 1)
@@ -123,6 +120,15 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     wall = time.perf_counter() - wall0
     traj = rec.trajectory()
     return FastRun(traj, wall, float(traj.t_s[-1]) + lead_in * STEP_S)
+
+
+def physics_steps(vcfg: VehicleConfig) -> int:
+    """Physics steps per lockstep step (the traffic's 50 Hz); the rate must be a multiple of it."""
+    n = round(vcfg.simulation.physics_rate_hz * STEP_S)
+    if abs(n - vcfg.simulation.physics_rate_hz * STEP_S) > 1e-9:
+        raise ScenarioError(f"lockstep needs a physics rate that is a multiple of {1 / STEP_S:g} Hz, "
+                            f"got {vcfg.simulation.physics_rate_hz}")
+    return n
 
 
 class Recorder:

@@ -198,7 +198,6 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     start = ",".join(repr(float(v)) for v in scn.start_ned_m)
     procs = Processes(logs)
     bus = gcs = recorder = dashboard = None
-    codes: dict[str, int | None] = {}
     try:
         procs.start("router", "router", "--listen", endpoint)
         _wait(lambda: _listening(zport), 15.0, "cmpc router to listen", procs)
@@ -245,21 +244,8 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
                 if held is not None and traj.t_s[-1] - held >= scn.stop_when_goal_held_s:
                     break
     finally:
-        if dashboard is not None:
-            dashboard.stop.set()
-            dashboard.join(timeout=5.0)
-        codes = procs.stop_all()
-        if gcs is not None:
-            gcs.stop()
-            gcs.tlog.close()
-        if bus is not None:
-            bus.close()
-        if recorder is not None:
-            recorder.close()
-    failed = {n: c for n, c in codes.items() if c != 0}
-    if failed:
-        raise StackError("processes failed: " + ", ".join(f"cmpc {n} exit {c}" for n, c in failed.items())
-                         + f"; logs in {logs}")
+        codes = _shut_down(procs, dashboard, gcs, bus, recorder)
+    _check_exits(codes, logs)
     reports = recorder.snapshot()
     # the first report of the flight (t >= 0; the lead-in's come before), due at t = 0
     skew_s = (min((r[0] for r in reports if r[0] >= t0_us - 5_000), default=t0_us) - t0_us) * 1e-6
@@ -280,6 +266,31 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         log.warning("the processes did not get the CPU in time (ticks up to %.2f s apart, telemetry up to %.2f s "
                     "old): a loaded machine; this run is not comparable with lockstep", gap_s, age_s)
     return run
+
+
+def _shut_down(procs: Processes, dashboard, gcs: GcsLink | None, bus: ZenohBus | None,
+               recorder: _TrafficRecorder | None) -> dict[str, int | None]:
+    """Stop what a run started, however it ended: the dashboard, the processes (their exit codes),
+    then this process's links."""
+    if dashboard is not None:
+        dashboard.stop.set()
+        dashboard.join(timeout=5.0)
+    codes = procs.stop_all()
+    if gcs is not None:
+        gcs.stop()
+        gcs.tlog.close()
+    if bus is not None:
+        bus.close()
+    if recorder is not None:
+        recorder.close()
+    return codes
+
+
+def _check_exits(codes: dict[str, int | None], logs: Path) -> None:
+    failed = {n: c for n, c in codes.items() if c != 0}
+    if failed:
+        raise StackError("processes failed: " + ", ".join(f"cmpc {n} exit {c}" for n, c in failed.items())
+                         + f"; logs in {logs}")
 
 
 def _tick_ahead(ticks: list[dict], not_before_s: float) -> int:
@@ -393,7 +404,6 @@ def run_fleet_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Or
     ports = free_udp_ports(3 * len(scn.ownships))  # all at once: none handed out twice before it is bound
     procs = Processes(logs)
     bus = gcs = recorder = dashboard = None
-    codes: dict[str, int | None] = {}
     cpu: dict[str, float] = {}
     t_start = time.monotonic()
     try:
@@ -441,21 +451,8 @@ def run_fleet_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Or
                 break
         cpu = procs.cpu_share(time.monotonic() - t_start)
     finally:
-        if dashboard is not None:
-            dashboard.stop.set()
-            dashboard.join(timeout=5.0)
-        codes = procs.stop_all()
-        if gcs is not None:
-            gcs.stop()
-            gcs.tlog.close()
-        if bus is not None:
-            bus.close()
-        if recorder is not None:
-            recorder.close()
-    failed = {n: c for n, c in codes.items() if c != 0}
-    if failed:
-        raise StackError("processes failed: " + ", ".join(f"cmpc {n} exit {c}" for n, c in failed.items())
-                         + f"; logs in {logs}")
+        codes = _shut_down(procs, dashboard, gcs, bus, recorder)
+    _check_exits(codes, logs)
     trajs = _fleet_trajectories(scn, fc_logs, recorder.snapshot(), t0_us, radii)
     ends = [goal_held_since(t) for t in trajs.values()]
     end = scn.duration_s + 1e-9
