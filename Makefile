@@ -21,10 +21,12 @@ $(STAMP): pyproject.toml | $(PY)
 demo: $(STAMP)
 	$(VENV)/bin/cmpc scenario run headon --mode sitl --out runs/demo
 
-test: $(STAMP)
-	$(PY) -m pytest -q
+# The unit tests on both cores, then the integration tests (real processes and sockets, timed
+# against the wall clock) one at a time.
+test: test-unit
+	$(PY) -m pytest -q -m integration
 
-# The unit tests alone (no processes, sockets or browser), on both cores: well under a minute.
+# The unit tests alone (no processes, sockets or browser), on both cores: about a minute and a half.
 test-unit: $(STAMP)
 	$(PY) -m pytest -q -m "not integration" -n 2
 

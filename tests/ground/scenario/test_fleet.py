@@ -99,6 +99,7 @@ def test_swap_4_in_lockstep_without_collision_or_deadlock():
     assert first.intruder_ids == ["ownship-1", "ownship-2", "ownship-3"]
 
 
+@pytest.mark.integration  # `cmpc scenario run` as a process
 def test_swap_2_the_cooperative_cmpc_flies_straighter_than_the_cmpc_that_does_not_listen(tmp_path):
     out = {}
     for controller in ("cmpc", "cmpc-cooperative"):
