@@ -80,3 +80,30 @@ def stop_batch_after(args: list[str], runs: Path, records: int, sig: int, timeou
             proc.kill()
             proc.wait(timeout=10)
     return proc.returncode, err
+
+
+def run_watching_dashboard(args: list[str], http: int, looks: dict, timeout_s: float = 180.0):
+    """Run ``cmpc *args`` (started with ``--monitor 127.0.0.1:<http>``) to its end while polling its
+    dashboard's snapshot; return (exit code, stderr, the names of ``looks`` (name -> predicate of a
+    snapshot) seen true at least once)."""
+    import json
+    import urllib.request
+
+    proc = subprocess.Popen([*CMPC, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = set()
+    try:
+        deadline = time.monotonic() + timeout_s
+        while proc.poll() is None and time.monotonic() < deadline and len(seen) < len(looks):
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/snapshot", timeout=2) as resp:
+                    snap = json.loads(resp.read())
+                seen |= {name for name, look in looks.items() if look(snap)}
+            except OSError:
+                pass
+            time.sleep(0.2)
+        _, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return proc.returncode, err, seen

@@ -222,12 +222,7 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         # t = 0: a tick of the controller a few seconds ahead (its ticks are 0.1 s apart); the
         # traffic starts then, and the goal arrives just before, so that tick flies it.
         t0_us = _tick_ahead(_read_ticks(fc_log), time.time() + START_LEAD_S)
-        procs.start("traffic", "traffic", "--scenario", str(scn.path), "--ns", ns, "--zenoh-connect", endpoint,
-                    "--origin", origin_arg, "--duration", f"{scn.duration_s + 5.0:g}", "--start-at",
-                    f"{t0_us * 1e-6:.6f}")
-        while (left := t0_us * 1e-6 - GOAL_LEAD_S - time.time()) > 0:
-            procs.check_alive()
-            time.sleep(min(left, 0.05))
+        _start_traffic_and_wait(procs, scn, ns, endpoint, origin_arg, t0_us)
         goal = wire.GoalMessage(OWN_ID, int(time.time() * 1e6), tuple(float(v) for v in scn.goal_ned_m))
         bus.put(wire.goal_key(ns, OWN_ID), goal.encode())
         _wait(recorder.first.is_set, START_TIMEOUT_S, "the first intruder broadcast", procs)
@@ -266,6 +261,19 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         log.warning("the processes did not get the CPU in time (ticks up to %.2f s apart, telemetry up to %.2f s "
                     "old): a loaded machine; this run is not comparable with lockstep", gap_s, age_s)
     return run
+
+
+def _start_traffic_and_wait(procs: Processes, scn: Scenario, ns: str, endpoint: str, origin_arg: str, t0_us: int,
+                            with_traffic: bool = True) -> None:
+    """Start the scenario's intruders at ``t0_us`` (reported waiting from LEAD_IN_S before), then
+    return just before it, when the goals are to be sent."""
+    if with_traffic:
+        procs.start("traffic", "traffic", "--scenario", str(scn.path), "--ns", ns, "--zenoh-connect", endpoint,
+                    "--origin", origin_arg, "--duration", f"{scn.duration_s + 5.0:g}", "--start-at",
+                    f"{t0_us * 1e-6:.6f}")
+    while (left := t0_us * 1e-6 - GOAL_LEAD_S - time.time()) > 0:
+        procs.check_alive()
+        time.sleep(min(left, 0.05))
 
 
 def _shut_down(procs: Processes, dashboard, gcs: GcsLink | None, bus: ZenohBus | None,
@@ -429,13 +437,7 @@ def run_fleet_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Or
         _wait(lambda: all(any(r["mode"] == "OFFBOARD" for r in _read_ticks(p)) for p in fc_logs.values()),
               START_TIMEOUT_S * max(1, len(own_ids) // 2), "every cmpc fc to fly its vehicle in OFFBOARD", procs)
         t0_us = _tick_ahead(_read_ticks(fc_logs[own_ids[0]]), time.time() + START_LEAD_S)
-        if aircraft:
-            procs.start("traffic", "traffic", "--scenario", str(scn.path), "--ns", ns, "--zenoh-connect", endpoint,
-                        "--origin", origin_arg, "--duration", f"{scn.duration_s + 5.0:g}", "--start-at",
-                        f"{t0_us * 1e-6:.6f}")
-        while (left := t0_us * 1e-6 - GOAL_LEAD_S - time.time()) > 0:
-            procs.check_alive()
-            time.sleep(min(left, 0.05))
+        _start_traffic_and_wait(procs, scn, ns, endpoint, origin_arg, t0_us, with_traffic=bool(aircraft))
         for own in scn.ownships:
             goal = wire.GoalMessage(own.id, int(time.time() * 1e6), tuple(float(v) for v in own.goal_ned_m))
             bus.put(wire.goal_key(ns, own.id), goal.encode())

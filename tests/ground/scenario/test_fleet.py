@@ -16,7 +16,7 @@ from ground.scenario import spec as scenario
 from ground.scenario.fleet import run_fleet
 from ground.scenario.metrics import Trajectory
 from ground.scenario.spec import ScenarioError
-from tests.zenoh_procs import CMPC
+from tests.zenoh_procs import CMPC, run_watching_dashboard
 
 CFG = load_cmpc_config()
 
@@ -94,8 +94,7 @@ def test_swap_4_in_lockstep_without_collision_or_deadlock():
     assert not m["collided"] and m["nmac_count"] == 0 and not m["deadlock"], m
     assert m["time_to_all_goals_s"] is not None and m["min_separation_m"] > 2 * CFG.ownship_radius_m
     assert 1.0 <= m["path_ratio_mean"] < 1.3 and [o["id"] for o in m["ownships"]] == [o.id for o in s.ownships]
-    # each controller saw the other three, and only through what it heard
-    first = run.trajectories["ownship-0"]
+    first = run.trajectories["ownship-0"]  # the others, in the first one's view
     assert first.intruder_ids == ["ownship-1", "ownship-2", "ownship-3"]
 
 
@@ -141,35 +140,15 @@ def test_a_deadlock_is_no_progress_for_5_s_away_from_the_goal():
 def test_swap_2_over_real_processes_seen_by_the_monitor(tmp_path):
     """`--mode sitl`: a router, two `cmpc sitl --instance i`, two `cmpc fc --instance i`; the monitor's
     dashboard shows both vehicles and both plans meanwhile; no collision, no deadlock."""
-    import time
-    import urllib.request
-
     from ground.ports import free_tcp_port
 
     out, http = tmp_path / "sitl", free_tcp_port()
-    proc = subprocess.Popen([*CMPC, "scenario", "run", "swap-2", "--mode", "sitl", "--out", str(out),
-                             "--monitor", f"127.0.0.1:{http}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    seen = set()
-    try:
-        deadline = time.monotonic() + 180
-        while proc.poll() is None and time.monotonic() < deadline and len(seen) < 2:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/snapshot", timeout=2) as resp:
-                    snap = json.loads(resp.read())
-                if len([v for v in snap["vehicles"] if v["mode"] == "Offboard"]) == 2:
-                    seen.add("vehicles")
-                if {p["id"] for p in snap["plans"]} == {"ownship-0", "ownship-1"}:
-                    seen.add("plans")
-            except OSError:
-                pass
-            time.sleep(0.2)
-        _, err = proc.communicate(timeout=240)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 0, err[-3000:]
+    code, err, seen = run_watching_dashboard(
+        ["scenario", "run", "swap-2", "--mode", "sitl", "--out", str(out), "--monitor", f"127.0.0.1:{http}"], http, {
+            "vehicles": lambda snap: len([v for v in snap["vehicles"] if v["mode"] == "Offboard"]) == 2,
+            "plans": lambda snap: {p["id"] for p in snap["plans"]} == {"ownship-0", "ownship-1"},
+        })
+    assert code == 0, err[-3000:]
     assert seen == {"vehicles", "plans"}, seen
     m = json.loads((out / "metrics.json").read_text())
     assert m["mode"] == "sitl" and not m["collided"] and not m["deadlock"] and m["time_to_all_goals_s"] is not None

@@ -5,7 +5,6 @@ import math
 import signal
 import subprocess
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,7 @@ from ground.scenario import spec as scenario
 from ground.scenario.lockstep import run_fast
 from ground.scenario.metrics import Trajectory
 from ground.scenario.spec import ScenarioError
-from tests.zenoh_procs import CMPC
+from tests.zenoh_procs import CMPC, run_watching_dashboard
 
 pytestmark = pytest.mark.integration  # real processes, sockets or a browser
 
@@ -173,33 +172,15 @@ def test_headon_over_the_real_stack(tmp_path):
     """`--mode sitl`: router, sitl, fc and traffic as processes; a clean run and its outputs; the
     monitor's dashboard (--monitor) shows the vehicle, the intruder and the CMPC's plans meanwhile."""
     out, http = tmp_path / "sitl", free_tcp_port()
-    proc = subprocess.Popen([*CMPC, "scenario", "run", "headon", "--mode", "sitl", "--out", str(out),
-                             "--monitor", f"127.0.0.1:{http}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    seen = {}
-    try:
-        deadline = time.monotonic() + 120
-        while proc.poll() is None and time.monotonic() < deadline and len(seen) < 3:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{http}/api/snapshot", timeout=2) as resp:
-                    snap = json.loads(resp.read())
-            except OSError:
-                snap = None
-            if snap:
-                if any(v["mode"] == "Offboard" for v in snap["vehicles"]):
-                    seen["vehicle"] = True
-                if any(t["id"] == "intruder-1" and t["distance_m"] is not None for t in snap["traffic"]):
-                    seen["intruder"] = True
-                if any(len(p["horizons"]) == 2 for p in snap["plans"]):  # nominal + one contingency
-                    seen["plan"] = True
-            time.sleep(0.2)
-        _, err = proc.communicate(timeout=240)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 0, err[-3000:]
-    assert seen == {"vehicle": True, "intruder": True, "plan": True}, seen
+    code, err, seen = run_watching_dashboard(
+        ["scenario", "run", "headon", "--mode", "sitl", "--out", str(out), "--monitor", f"127.0.0.1:{http}"], http, {
+            "vehicle": lambda snap: any(v["mode"] == "Offboard" for v in snap["vehicles"]),
+            "intruder": lambda snap: any(t["id"] == "intruder-1" and t["distance_m"] is not None
+                                         for t in snap["traffic"]),
+            "plan": lambda snap: any(len(p["horizons"]) == 2 for p in snap["plans"]),  # nominal + one contingency
+        }, timeout_s=120)
+    assert code == 0, err[-3000:]
+    assert seen == {"vehicle", "intruder", "plan"}, seen
     m = json.loads((out / "metrics.json").read_text())
     assert m["mode"] == "sitl" and m["time_to_goal_s"] is not None
     assert not m["collided"], m
