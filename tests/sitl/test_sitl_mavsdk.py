@@ -107,15 +107,19 @@ def test_offboard_loss_puts_the_vehicle_in_hold_within_com_of_loss_t():
         await offboard.start()
         await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
         await asyncio.sleep(1.0)
+        t_before = time.monotonic()
         mavsdk.destroy()  # the offboard computer dies: setpoints stop now
-        return time.monotonic()
+        return t_before, time.monotonic()
 
     with sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
         gcs.wait_heartbeat()
-        t_lost = run(fly_then_vanish(sitl.mavsdk_url), 40)
-        hb = gcs.wait_mode(main=4, sub=3, timeout_s=5.0, since=t_lost)  # AUTO.LOITER: Hold
-        elapsed = hb.received_at - t_lost
-        assert 0.9 <= elapsed <= 1.0 + 0.3, f"Hold after {elapsed:.2f} s"
+        t_before, t_after = run(fly_then_vanish(sitl.mavsdk_url), 40)
+        hb = gcs.wait_mode(main=4, sub=3, timeout_s=5.0, since=t_before)  # AUTO.LOITER: Hold
+        # The last setpoint left at most one MAVSDK resend period (50 ms) before destroy() began,
+        # and no later than destroy() returned; the failsafe comes COM_OF_LOSS_T = 1 s after it.
+        early, late = hb.received_at - t_before, hb.received_at - t_after
+        assert early >= 1.0 - 0.1 and late <= 1.0 + 0.3, (
+            f"Hold {early:.2f} s after destroy() began, {late:.2f} s after it returned")
         assert hb.system_status == 5  # MAV_STATE_CRITICAL while the failsafe holds
         assert any("offboard control lost" in t for t in gcs.statustexts)
 
