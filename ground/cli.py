@@ -32,7 +32,7 @@ def _bench_args(p) -> None:
     p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
     p.add_argument("--only", metavar="SECTION", action="append",
                    help="run only this section (repeatable): physics, sitl, cmpc, exact-loop, gamma, traffic, fc, "
-                        "scenario, monitor, campaign")
+                        "scenario, monitor, campaign, fleet, load")
     p.set_defaults(func=_bench)
 
 

@@ -99,6 +99,11 @@ class Sitl:
         self.vehicle.warm_up()  # before the clock starts, so pacing starts on time
         self.lag_events = 0
         self._stop = False
+        rate = cfg.simulation.physics_rate_hz
+        self._steps_per_s = rate * opts.speed
+        self._end_steps = math.inf if opts.duration_s is None else opts.duration_s * rate
+        self._wall0 = 0.0               # wall time (monotonic) of simulated time 0, moved on by lags
+        self._next_commander_us = 0
 
     def stop(self, *_args) -> None:
         self._stop = True
@@ -148,37 +153,42 @@ class Sitl:
                  "; MAVLink 2 signing on" if o.signing_key_file else "", wind, receiver)
 
     def _loop(self) -> None:
-        clock, rate = self.vehicle.clock, self.vehicle.cfg.simulation.physics_rate_hz
-        steps_per_s = rate * self.opts.speed
-        end_steps = math.inf if self.opts.duration_s is None else self.opts.duration_s * rate
-        wall0 = time.monotonic()
-        next_commander_us = 0
+        clock = self.vehicle.clock
+        self._wall0 = time.monotonic()
+        self._next_commander_us = 0
         next_adsb_s = 0.0
         socks = {link.sock: link for link in self.links}
-        while not self._stop and clock.steps < end_steps:
+        while not self._stop and clock.steps < self._end_steps:
             if self.adsb is not None and time.monotonic() >= next_adsb_s:
                 next_adsb_s = time.monotonic() + ADSB_POLL_S
                 self._send_adsb()
-            target = min(int((time.monotonic() - wall0) * steps_per_s), end_steps)
-            if target - clock.steps > MAX_LAG_S * steps_per_s:
-                # Too far behind (a stall, an overloaded machine): slow down rather than jump.
-                self.lag_events += 1
-                wall0 += (target - clock.steps) / steps_per_s
-                target = clock.steps
-            while clock.steps < target:
-                due_us = min(next_commander_us, self.endpoint.next_due_us() or next_commander_us)
-                due_step = max(clock.steps + 1, -(-due_us * rate // 1_000_000))
-                self.vehicle.step(int(min(target, due_step) - clock.steps))
-                t_us = clock.t_us
-                if t_us >= next_commander_us:
-                    self.autopilot.update(t_us)
-                    next_commander_us = t_us + COMMANDER_PERIOD_US
-                self.endpoint.send_telemetry(t_us)
-            wait = (clock.steps + 1) / steps_per_s - (time.monotonic() - wall0)
+            self._advance()
+            wait = (clock.steps + 1) / self._steps_per_s - (time.monotonic() - self._wall0)
             readable, _, _ = select.select(list(socks), [], [], max(0.0, min(wait, 0.05)))
             for sock in readable:
                 self.endpoint.poll(socks[sock], clock.t_us)
+                self._advance()  # a flooded link must not hold back the other's telemetry
 
+    def _advance(self) -> None:
+        """Step the physics to where wall time says the simulated clock should be, stopping at every
+        commander and telemetry deadline on the way to run the autopilot and send what is due."""
+        clock, rate = self.vehicle.clock, self.vehicle.cfg.simulation.physics_rate_hz
+        target = min(int((time.monotonic() - self._wall0) * self._steps_per_s), self._end_steps)
+        if target - clock.steps > MAX_LAG_S * self._steps_per_s:
+            # Too far behind (a stall, an overloaded machine): slow down rather than jump.
+            self.lag_events += 1
+            self._wall0 += (target - clock.steps) / self._steps_per_s
+            target = clock.steps
+        while clock.steps < target:
+            due_us = min(self._next_commander_us, self.endpoint.next_due_us() or self._next_commander_us)
+            due_step = max(clock.steps + 1, -(-due_us * rate // 1_000_000))
+            self.vehicle.step(int(min(target, due_step) - clock.steps))
+            t_us = clock.t_us
+            if t_us >= self._next_commander_us:
+                self.autopilot.update(t_us)
+                self._next_commander_us = t_us + COMMANDER_PERIOD_US
+            self.endpoint.send_telemetry(t_us)
+        self.endpoint.keep_alive(clock.t_us, time.monotonic())
 
     def _send_adsb(self) -> None:
         now_us, pos = int(time.time() * 1e6), self.vehicle.position

@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
+import time
 from collections import Counter
 
 import numpy as np
@@ -50,6 +51,7 @@ SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | 
            | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
            | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_SENSOR_BATTERY)
 BAD_SETPOINT_WARN_US = 5_000_000     # at most one STATUSTEXT per this about rejected setpoints
+HEARTBEAT_MAX_GAP_S = 1.0            # wall time: a ground station hears the vehicle at least this often
 
 # Telemetry streams and their default rates (Hz), as PX4 SITL's "onboard" and "normal" links.
 STREAMS = (M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
@@ -322,6 +324,16 @@ class MavlinkEndpoint:
             for msg_id in link.due(t_us):
                 self._send_stream(link, msg_id, t_us)
 
+    def keep_alive(self, t_us: int, now_s: float) -> None:
+        """A HEARTBEAT now on every link whose heartbeat stream is on and that has sent none for
+        :data:`HEARTBEAT_MAX_GAP_S` of wall time (``now_s``, ``time.monotonic()``): the streams run on
+        simulated time, which falls behind when the machine is overloaded (or runs slower with
+        ``--speed`` < 1), while a ground station's link-loss timer runs on wall time."""
+        for link in self.links:
+            if (link.intervals_us.get(M.MAVLINK_MSG_ID_HEARTBEAT, -1) > 0
+                    and now_s - link.heartbeat_sent_s >= HEARTBEAT_MAX_GAP_S):
+                self._send_stream(link, M.MAVLINK_MSG_ID_HEARTBEAT, t_us)
+
     def next_due_us(self) -> int | None:
         times = [t for t in (link.next_due_us() for link in self.links) if t is not None]
         return min(times) if times else None
@@ -352,6 +364,7 @@ class MavlinkEndpoint:
             status = (M.MAV_STATE_CRITICAL if ap.failsafe else
                       M.MAV_STATE_ACTIVE if ap.armed else M.MAV_STATE_STANDBY)
             mav.heartbeat_send(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, ap.mode.custom_mode, status)
+            link.heartbeat_sent_s = time.monotonic()
         elif msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             health = SENSORS | (M.MAV_SYS_STATUS_PREARM_CHECK if not ap.failsafe else 0)
             volts, _, remaining = self._battery()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import errno
 import hashlib
 import logging
+import math
 import socket
 import time
 from collections import Counter
@@ -20,7 +21,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 log = logging.getLogger(__name__)
 
-MAX_DATAGRAMS_PER_POLL = 200  # bounds the work one poll can take, so a flood cannot stall physics
+MAX_DATAGRAMS_PER_POLL = 200  # bounds the work one poll can take, so a flood cannot stall physics...
+MAX_POLL_S = 0.003            # ...and so does this much parsing (hostile bytes cost ~0.1 ms each)
+MAGIC = (mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2)  # every datagram starts with a frame
 SIGNING_EPOCH = 1420070400  # 2015-01-01T00:00:00Z
 UNSIGNED_ALLOWED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
 
@@ -82,6 +85,7 @@ class Link:
         self.intervals_us: dict[int, int] = dict(self._defaults)  # -1 = off
         self._next_due_us: dict[int, int] = {mid: 0 for mid in self.intervals_us}
         self.sock: socket.socket | None = None
+        self.heartbeat_sent_s = -math.inf  # monotonic wall time of the last HEARTBEAT sent
 
     # --- socket -----------------------------------------------------------------------------
 
@@ -110,8 +114,11 @@ class Link:
             self.counters[f"tx_error_{errno.errorcode.get(e.errno, e.errno)}"] += 1
 
     def receive(self) -> list:
-        """Every valid message waiting on the socket (bounded); bad frames are counted and dropped."""
+        """Every valid message waiting on the socket, bounded in count and parsing time (the rest
+        waits for the next poll, or overflows the socket's buffer in a flood); bad frames are
+        counted and dropped."""
         out = []
+        end = time.perf_counter() + MAX_POLL_S
         for _ in range(MAX_DATAGRAMS_PER_POLL):
             try:
                 data = self.sock.recv(65535)
@@ -121,9 +128,14 @@ class Link:
                 self.counters[f"rx_error_{errno.errorcode.get(e.errno, e.errno)}"] += 1
                 break
             out.extend(self._parse(data))
+            if time.perf_counter() > end:
+                break
         return out
 
     def _parse(self, data: bytes) -> list:
+        if not data or data[0] not in MAGIC:  # garbage: not worth pymavlink's byte-by-byte scan
+            self.counters["rx_malformed"] += 1
+            return []
         try:
             msgs = self.mav.parse_buffer(data) or []
         except Exception as e:  # noqa: BLE001 - pymavlink raises assorted errors on hostile bytes

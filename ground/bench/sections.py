@@ -731,6 +731,12 @@ def bench_exact(cfg: VehicleConfig, quick: bool) -> Section:
     return bench_exact_loop(cfg, quick)
 
 
+def bench_load(cfg: VehicleConfig, quick: bool) -> Section:
+    from ground.bench.load import bench_load
+
+    return bench_load(cfg, quick)
+
+
 def _s(v) -> str:
     return "never" if v is None else f"{v:.2f}"
 
@@ -820,6 +826,7 @@ SECTIONS: dict[str, Callable[[VehicleConfig, bool], Section]] = {
     "monitor": bench_monitor,
     "campaign": bench_campaign,
     "fleet": bench_fleet,
+    "load": bench_load,
 }
 
 
