@@ -191,6 +191,8 @@ class Sitl:
         self.endpoint.keep_alive(clock.t_us, time.monotonic())
 
     def _send_adsb(self) -> None:
+        if self.endpoint.failures.now.receiver_off:
+            return
         now_us, pos = int(time.time() * 1e6), self.vehicle.position
         for link in self.links:
             for state, tslc_s in self.adsb.due(link.name, now_us, pos):

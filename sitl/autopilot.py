@@ -11,6 +11,8 @@ PX4 behaviours reproduced:
   detection, auto-disarm after ``COM_DISARM_LAND``), with PX4's custom mode numbers;
 * OFFBOARD is refused unless a setpoint arrived in the last 0.5 s; in OFFBOARD, setpoints that
   stop for ``COM_OF_LOSS_T`` trigger the ``COM_OBL_RC_ACT`` failsafe (Hold, or Land);
+* without a position (``SENSOR_GPS`` failed, :mod:`sitl.failures`) Hold, Position and Takeoff are
+  refused, and a vehicle flying one of them (or Offboard on position setpoints) fails safe to Land;
 * arming is refused in the air and during a failsafe; disarming is refused in the air unless forced;
   an armed vehicle that never takes off disarms after ``COM_DISARM_PRFLT``.
 """
@@ -95,6 +97,9 @@ class LandedState(enum.IntEnum):
     LANDING = 4
 
 
+NEEDS_POSITION = frozenset({Mode.HOLD, Mode.POSCTL, Mode.TAKEOFF})
+
+
 @dataclass(frozen=True)
 class Event:
     severity: Severity
@@ -113,6 +118,7 @@ class Autopilot:
         self.vehicle = vehicle
         self.events: list[Event] = []
         self.failsafe = False
+        self.position_valid = True
         self.mode = Mode.HOLD
         self.mode_changes = 0  # bumps on every change of mode or arming, for an immediate heartbeat
         self.home_ned_m = vehicle.position.copy()
@@ -186,6 +192,8 @@ class Autopilot:
         mode = Mode.from_px4(main, sub)
         if mode is None:
             return self._reject(f"Mode {main}.{sub} is not supported by this vehicle", Result.UNSUPPORTED)
+        if mode in NEEDS_POSITION and not self.position_valid:
+            return self._reject(f"Switching to {mode.label} is currently not possible: no local position")
         if mode is Mode.OFFBOARD and not self.offboard_fresh(t_us):
             return self._reject("Switching to Offboard is currently not possible: no recent setpoints")
         if mode is Mode.TAKEOFF:
@@ -255,9 +263,27 @@ class Autopilot:
             loss_us = self.param("COM_OF_LOSS_T") * 1e6
             if self._offboard_t_us is None or t_us - self._offboard_t_us > loss_us:
                 self._offboard_lost(t_us)
+        if not self.position_valid and self._needs_position() and not self.vehicle.landed:
+            self._say(Severity.CRITICAL, "Failsafe: no local position, activating Land")
+            self._enter(Mode.LAND, t_us, announce=False)
+            self.failsafe = True
         if self.mode is Mode.TAKEOFF:
             self._takeoff_progress(t_us, dt)
         self._land_detector(t_us)
+
+    def lose_position(self, t_us: int) -> None:
+        """The position estimate is gone (a failed GPS); the next :meth:`update` fails safe."""
+        self.position_valid = False
+
+    def regain_position(self) -> None:
+        self.position_valid = True
+
+    def say_failure(self, text: str) -> None:
+        self._say(Severity.WARNING, text)
+
+    def _needs_position(self) -> bool:
+        return self.mode in NEEDS_POSITION or (self.mode is Mode.OFFBOARD and self._offboard_sp is not None
+                                               and self._offboard_sp[0] == "position")
 
     def _offboard_lost(self, t_us: int) -> None:
         action = Mode.LAND if int(self.param("COM_OBL_RC_ACT")) == OBL_ACT_LAND else Mode.HOLD

@@ -38,8 +38,8 @@ ROTOR_SPIN = np.array([1.0, 1.0, -1.0, -1.0])
 
 # Layout of the flat parameter vector the kernels take.
 (P_MASS, P_G, P_K, P_B, P_IXX, P_IYY, P_IZZ, P_IR, P_AX, P_AY, P_AZ, P_TAU_MOTOR, P_W_MIN, P_W_MAX,
- P_GROUND, P_LEVER, P_WIND_N, P_WIND_E, P_WIND_D) = range(19)
-PARAM_SIZE = 19
+ P_GROUND, P_LEVER, P_WIND_N, P_WIND_E, P_WIND_D, P_MOTOR_OK) = range(20)
+PARAM_SIZE = 23  # P_MOTOR_OK.. +4: 1.0 a working motor, 0.0 one failed (it makes no thrust)
 
 
 def param_vector(cfg: VehicleConfig) -> np.ndarray:
@@ -58,6 +58,7 @@ def param_vector(cfg: VehicleConfig) -> np.ndarray:
     p[P_W_MAX] = cfg.rotor_speed_max_rad_s
     p[P_GROUND] = cfg.simulation.ground_down_m
     p[P_LEVER] = a.arm_length_m / math.sqrt(2.0)
+    p[P_MOTOR_OK:P_MOTOR_OK + 4] = 1.0
     return p
 
 

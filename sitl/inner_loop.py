@@ -10,7 +10,7 @@ import numpy as np
 from numba import njit
 
 from sitl.attitude_control import C_INT, C_PREV_RATE, C_SAT, attitude_rate_setpoint, rate_control
-from sitl.dynamics import QUAT, RATE, rk4_step
+from sitl.dynamics import P_MOTOR_OK, QUAT, RATE, rk4_step
 from sitl.mixer import mix
 
 
@@ -36,7 +36,7 @@ def run(x, ctrl, q_sp, rate_sp_in, use_attitude, thrust, p, g, dt, n, armed, lan
             rate = x[RATE:RATE + 3]
             rate_sp = attitude_rate_setpoint(q, q_sp, g) if use_attitude else rate_sp_in
             torque = rate_control(rate_sp, rate, ctrl, g, dt, landed)
-            w_cmd = mix(thrust, torque, p, sat)
+            w_cmd = mix(thrust, torque, p, sat) * p[P_MOTOR_OK:P_MOTOR_OK + 4]
             ctrl[C_SAT:C_SAT + 6] = sat
         else:
             w_cmd = w_stop

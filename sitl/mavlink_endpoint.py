@@ -24,6 +24,7 @@ from sitl import quat
 from sitl.adsb_receiver import AdsbReceiver
 from sitl.autopilot import FORCE_MAGIC, Autopilot, Event, Mode, Result, Severity
 from sitl.config import FieldOrigin
+from sitl.failures import FailureInjector
 from sitl.mavlink_link import Link
 from sitl.params import PARAMS
 from sitl.vehicle import SetpointError, VehicleState
@@ -61,6 +62,8 @@ STREAMS = (M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MS
            M.MAVLINK_MSG_ID_ODOMETRY)
 OFFBOARD_RATES_HZ = dict(zip(STREAMS, (1, 5, 5, 50, 50, 50, 50, 5, 1, 0.5, 10, 5, 50), strict=True))
 GCS_RATES_HZ = dict(zip(STREAMS, (1, 1, 1, 30, 20, 10, 10, 1, 0.5, 0.5, 2, 4, 0), strict=True))
+POSITION_STREAMS = frozenset({M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                              M.MAVLINK_MSG_ID_ODOMETRY})  # not sent without a position (a failed GPS)
 UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20
 
 # A simple 4S battery: full at 16.8 V, empty at 14.0 V, drained by flight time.
@@ -93,6 +96,7 @@ class MavlinkEndpoint:
         self._flight_s = 0.0
         self._last_state_us = 0
         self._last_setpoint_warning_us: int | None = None
+        self.failures = FailureInjector(autopilot, links, adsb is not None)
         self._handlers = {
             "COMMAND_LONG": self._on_command,
             "COMMAND_INT": self._on_command,
@@ -170,6 +174,8 @@ class MavlinkEndpoint:
             return self._request_message(link, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, t_us)
         if command == M.MAV_CMD_GET_HOME_POSITION:
             return self._request_message(link, M.MAVLINK_MSG_ID_HOME_POSITION, t_us)
+        if command == M.MAV_CMD_INJECT_FAILURE:
+            return self.failures.inject(t_us, p[0], p[1], p[2])
         return Result.UNSUPPORTED
 
     def _set_interval(self, link: Link, msg_id: float, interval: float) -> Result:
@@ -353,6 +359,8 @@ class MavlinkEndpoint:
 
     def _send_stream(self, link: Link, msg_id: int, t_us: int) -> None:
         ap, mav = self.ap, link.mav
+        if msg_id in POSITION_STREAMS and self.failures.now.gps_off:
+            return  # as PX4: no valid position estimate, no position message
         s = self._measure(t_us)
         boot_ms = (t_us // 1000) & 0xFFFFFFFF
         if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
@@ -367,6 +375,8 @@ class MavlinkEndpoint:
             link.heartbeat_sent_s = time.monotonic()
         elif msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
             health = SENSORS | (M.MAV_SYS_STATUS_PREARM_CHECK if not ap.failsafe else 0)
+            if self.failures.now.gps_off:
+                health &= ~M.MAV_SYS_STATUS_SENSOR_GPS
             volts, _, remaining = self._battery()
             mav.sys_status_send(SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK, SENSORS | M.MAV_SYS_STATUS_PREARM_CHECK,
                                 health, 0, int(volts * 1000), self._current_ca(), remaining, 0, 0, 0, 0, 0, 0)
@@ -393,8 +403,9 @@ class MavlinkEndpoint:
             ground = math.hypot(v[0], v[1])
             cog = _cdeg(math.atan2(v[1], v[0])) if ground > 0.1 else 65535
             mm = int(round(alt * 1000))
-            mav.gps_raw_int_send(t_us, M.GPS_FIX_TYPE_3D_FIX, _e7(lat), _e7(lon), mm, 90, 120,
-                                 int(round(ground * 100)), cog, 12, alt_ellipsoid=mm, h_acc=500, v_acc=800,
+            fix, sats = (M.GPS_FIX_TYPE_NO_FIX, 0) if self.failures.now.gps_off else (M.GPS_FIX_TYPE_3D_FIX, 12)
+            mav.gps_raw_int_send(t_us, fix, _e7(lat), _e7(lon), mm, 90, 120,
+                                 int(round(ground * 100)), cog, sats, alt_ellipsoid=mm, h_acc=500, v_acc=800,
                                  vel_acc=200, hdg_acc=0)
         elif msg_id == M.MAVLINK_MSG_ID_BATTERY_STATUS:
             volts, consumed_mah, remaining = self._battery()

@@ -86,6 +86,7 @@ class Link:
         self._next_due_us: dict[int, int] = {mid: 0 for mid in self.intervals_us}
         self.sock: socket.socket | None = None
         self.heartbeat_sent_s = -math.inf  # monotonic wall time of the last HEARTBEAT sent
+        self.cut = False  # an injected link loss (sitl.failures): nothing in or out, counted
 
     # --- socket -----------------------------------------------------------------------------
 
@@ -106,6 +107,9 @@ class Link:
             self.sock = None
 
     def transmit(self, buf: bytes) -> None:
+        if self.cut:
+            self.counters["tx_cut"] += 1
+            return
         try:
             self.sock.sendto(buf, self.remote)
             self.counters["tx_messages"] += 1
@@ -127,7 +131,10 @@ class Link:
             except OSError as e:
                 self.counters[f"rx_error_{errno.errorcode.get(e.errno, e.errno)}"] += 1
                 break
-            out.extend(self._parse(data))
+            if self.cut:
+                self.counters["rx_cut"] += 1
+            else:
+                out.extend(self._parse(data))
             if time.perf_counter() > end:
                 break
         return out

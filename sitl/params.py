@@ -65,6 +65,7 @@ PARAMS: dict[str, ParamSpec] = {
     "COM_OBL_RC_ACT": ParamSpec("", 0, 7, "Offboard loss failsafe mode (4 Land, 5 Hold; others: Hold)", "int"),
     "COM_DISARM_LAND": ParamSpec("s", -1.0, 20.0, "Auto-disarm delay after landing (-1: never)"),
     "COM_DISARM_PRFLT": ParamSpec("s", -1.0, 20.0, "Auto-disarm if not taking off after arming (-1: never)"),
+    "SYS_FAILURE_EN": ParamSpec("", 0, 1, "Failure injection (MAV_CMD_INJECT_FAILURE): 0 denied, 1 enabled", "int"),
 }
 
 # COM_OBL_RC_ACT value (PX4's enum) for Land; every other value means Hold (PX4's 5) here.

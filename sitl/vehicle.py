@@ -120,6 +120,10 @@ class Vehicle:
     def disarm(self) -> None:
         self.armed = False
 
+    def set_motors_off(self, motors: set[int]) -> None:
+        """Fail the given motors (1..4, PX4 order): they make no thrust until taken out of the set."""
+        self._p[dynamics.P_MOTOR_OK:dynamics.P_MOTOR_OK + 4] = [0.0 if i in motors else 1.0 for i in range(1, 5)]
+
     def set_attitude_target(self, q_wxyz, thrust: float) -> None:
         """Fly attitude ``q_wxyz`` (unit quaternion, body FRD -> NED) at normalized ``thrust``."""
         q, thrust = check_attitude_setpoint(q_wxyz, thrust)

@@ -152,3 +152,35 @@ def test_offboard_position_setpoints_fly_to_a_point():
     with sitl_process() as sitl:
         run(fly(sitl.mavsdk_url), 60)
     assert "Traceback" not in sitl.stderr
+
+
+def test_mavsdk_failure_plugin_injects_a_gps_loss_the_vehicle_lands_on():
+    from mavsdk.asyncio.plugins.failure import FailureAsync
+    from mavsdk.plugins.failure import FailureError, FailureResult, FailureType, FailureUnit
+
+    async def fail_gps(url):
+        mavsdk, system = await connect(url)
+        try:
+            param, tel = ParamAsync(system), TelemetryAsync(system)
+            await first(tel.subscribe_health(), lambda h: h.is_global_position_ok)
+            with pytest.raises(FailureError) as refused:  # SYS_FAILURE_EN = 0, PX4's default
+                await FailureAsync(system).inject(FailureUnit.SENSOR_GPS, FailureType.OFF, 0)
+            # MAVSDK reads SYS_FAILURE_EN when the plugin starts and refuses by itself (DISABLED).
+            assert refused.value.result in (FailureResult.DISABLED, FailureResult.DENIED)
+            await param.set_param_int("SYS_FAILURE_EN", 1)
+            failure = FailureAsync(system)
+            await failure.inject(FailureUnit.SENSOR_GPS, FailureType.OFF, 0)
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.LAND)
+            await first(tel.subscribe_health(), lambda h: not h.is_global_position_ok)
+            await failure.inject(FailureUnit.SENSOR_GPS, FailureType.OK, 0)
+            await first(tel.subscribe_health(), lambda h: h.is_global_position_ok)
+            with pytest.raises(FailureError) as unsupported:
+                await failure.inject(FailureUnit.SENSOR_BARO, FailureType.OFF, 0)
+            assert unsupported.value.result is FailureResult.UNSUPPORTED
+        finally:
+            mavsdk.destroy()
+
+    with sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
+        run(fail_gps(sitl.mavsdk_url), 60)
+        assert any("no local position" in t for t in gcs.statustexts)
+    assert sitl.proc.returncode == 0, sitl.stderr
