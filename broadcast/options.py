@@ -1,5 +1,5 @@
 """The Zenoh options every process shares (``--ns``, ``--zenoh-connect``, ``--zenoh-listen``,
-``--zenoh-config``, ``--fleet-key``), with their checks; no Zenoh is loaded until a bus is made."""
+``--zenoh-config``, ``--zenoh-mode``, ``--fleet-key``), with their checks; no Zenoh is loaded until a bus is made."""
 
 from __future__ import annotations
 
@@ -19,17 +19,21 @@ def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-listen", action="append", metavar="EP",
                    help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:0)")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (default configs/zenoh.json5)")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                   help="peer (default): also meets the other peers directly, as the router tells of them; "
+                        "client: only through the endpoints it connects to (a process behind one uplink, "
+                        "or behind a fault relay)")
     p.add_argument("--fleet-key", metavar="FILE",
                    help="shared fleet key: sign what is sent, accept only correctly signed reports")
 
 
-def bus_from_args(args, mode: str = "peer"):
+def bus_from_args(args):
     """The :class:`broadcast.bus.ZenohBus` the options ask for (imported here: the modules that only need
     this file's option parsing stay free of Zenoh)."""
     from broadcast.bus import ZenohBus
 
     try:
-        return ZenohBus(args.ns, mode, args.zenoh_connect, args.zenoh_listen, args.zenoh_config)
+        return ZenohBus(args.ns, args.zenoh_mode, args.zenoh_connect, args.zenoh_listen, args.zenoh_config)
     except ValueError as e:
         raise OptionError(str(e)) from None
 

@@ -75,6 +75,7 @@ class FcOptions:
     traffic_source: str = "zenoh"
     adsb_radius_m: float = 0.3          # ADS-B carries no size
     traffic_max_speed_m_s: float = wire.MAX_SPEED_M_S  # an ADS-B report faster than this is refused
+    zenoh_mode: str = "peer"
 
     @property
     def url(self) -> str:
@@ -111,7 +112,7 @@ class FlightController:
         self.origin = opts.origin or Origin.load()
         self.tracks = TrackTable(self.origin, own_id=opts.id, fleet_key=opts.fleet_key,
                                  adsb_radius_m=opts.adsb_radius_m, max_speed_m_s=opts.traffic_max_speed_m_s)
-        self.bus = ZenohBus(opts.ns, "peer", opts.zenoh_connect, opts.zenoh_listen, opts.zenoh_config)
+        self.bus = ZenohBus(opts.ns, opts.zenoh_mode, opts.zenoh_connect, opts.zenoh_listen, opts.zenoh_config)
         self.telemetry = Telemetry()
         self.goal = np.asarray(opts.goal_ned_m, float) if opts.goal_ned_m is not None else None
         self._goal_lock = threading.Lock()
@@ -520,7 +521,7 @@ def main(args: argparse.Namespace) -> int:
                          aircraft_id, wire.check_ns(args.ns), args.zenoh_connect, args.zenoh_listen, args.zenoh_config,
                          origin_from_args(args), fleet_key_from_args(args), args.log, args.duration,
                          args.connect_timeout, args.solver, args.traffic_source, args.adsb_radius,
-                         args.traffic_max_speed)
+                         args.traffic_max_speed, args.zenoh_mode)
         fcp = FlightController(opts)
     except ValueError as e:
         raise OptionError(str(e)) from None

@@ -58,6 +58,7 @@ class SitlOptions:
     zenoh_connect: list[str] | None = None
     zenoh_listen: list[str] | None = None
     zenoh_config: str | None = None
+    zenoh_mode: str = "peer"
     fleet_key: bytes | None = None
 
     @property
@@ -95,7 +96,7 @@ class Sitl:
         if self.adsb:
             from broadcast.bus import ZenohBus  # Zenoh only with a receiver
 
-            self._bus = ZenohBus(opts.ns, "peer", opts.zenoh_connect, opts.zenoh_listen, opts.zenoh_config)
+            self._bus = ZenohBus(opts.ns, opts.zenoh_mode, opts.zenoh_connect, opts.zenoh_listen, opts.zenoh_config)
         self.vehicle.warm_up()  # before the clock starts, so pacing starts on time
         self.lag_events = 0
         self._stop = False
@@ -277,13 +278,14 @@ def options_from_args(args: argparse.Namespace) -> SitlOptions:
         adsb=parse_adsb(args), remote_id=args.remote_id,
         aircraft_id=args.id, ns=args.ns,
         zenoh_connect=args.zenoh_connect, zenoh_listen=args.zenoh_listen, zenoh_config=args.zenoh_config,
-        fleet_key=fleet_key_from_args(args))
+        zenoh_mode=args.zenoh_mode, fleet_key=fleet_key_from_args(args))
 
 
 def parse_adsb(args: argparse.Namespace) -> AdsbOptions | None:
     """The receiver's options with ``--adsb``, else None (and none of the options it alone uses)."""
     needing = [o for o, v in (("--remote-id", args.remote_id), ("--zenoh-connect", args.zenoh_connect),
                               ("--zenoh-listen", args.zenoh_listen), ("--fleet-key", args.fleet_key),
+                              ("--zenoh-mode", args.zenoh_mode != "peer"),
                               ("--id", args.id)) if v]
     if needing and not args.adsb:
         raise ConfigError(f"{needing[0]} needs --adsb (the receiver that hears the traffic on Zenoh)")
