@@ -125,6 +125,7 @@ class FlightController:
         self.stop_event = asyncio.Event()
         self.hover_thrust_vehicle = self.cfg.hover_thrust
         self.stale_ticks = 0
+        self._last_setpoint_s: float | None = None  # monotonic time of the last setpoint sent
         self._log_file = None
         self._system = None
         self._offboard_active = False
@@ -339,6 +340,12 @@ class FlightController:
                             tel.age_s(now))
                 await self._stop_stream(off)
             return
+        if self._offboard_active and self._last_setpoint_s is not None \
+                and now - self._last_setpoint_s > TELEMETRY_STALE_S:
+            # Our own stream stopped (this process was stopped, or starved): the vehicle has failed
+            # safe, and PX4 does not return to Offboard by itself.
+            log.warning("no setpoint sent for %.2f s: restarting offboard", now - self._last_setpoint_s)
+            self._offboard_active = False
         if not self._offboard_active:
             log.info("telemetry back: restarting offboard")
             if not await self._start_offboard(system):
@@ -359,6 +366,7 @@ class FlightController:
         t_solve = time.perf_counter()
         # 5. setpoint
         await off.set_attitude(self._attitude(result.u))
+        self._last_setpoint_s = time.monotonic()
         t_send = time.perf_counter()
         # 6.-7. broadcast and plan
         x0 = result.x0

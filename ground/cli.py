@@ -161,6 +161,15 @@ def _campaign_args(p) -> None:
     p.set_defaults(func=campaign_cli.main)
 
 
+def _soak_args(p) -> None:
+    from ground import soak
+    from ground.signals import unwind_on_sigterm
+
+    unwind_on_sigterm()  # its processes are stopped on the way out
+    soak.add_arguments(p)
+    p.set_defaults(func=soak.main)
+
+
 def _scenario_args(p) -> None:
     from ground.scenario import cli as scenario_cli
 
@@ -217,6 +226,12 @@ COMMANDS = {
                  "Sample encounters from a parametric small-UAS encounter model (configs/encounters.toml), fly each "
                  "with no avoidance, the MPC and the CMPC in lockstep (on a process pool or a Ray cluster), and "
                  "report P(NMAC), P(LoWC) and risk ratios with 95 % intervals.", _campaign_args),
+    "soak": ("fly the whole stack for a long time under a seeded schedule of faults",
+             "Router, sitl, fc, traffic and a recording monitor fly random encounters while a seeded schedule "
+             "injects link, process, input, machine and vehicle faults (one every 25 s after a 60 s warm-up). "
+             "Writes soak.json and soak.md: every fault with what the stack did and how soon control came "
+             "back, crashes, collisions, memory and descriptor growth, records lost, unresponsive processes.",
+             _soak_args),
     "model": ("print the controller's model, weights and bounds",
               "The controller's linear model x+ = A x + B u + c at dt, with names, cost weights, bounds, tau, "
               "gamma, r0 and how x_ref/u_ref are formed.", _model_args),

@@ -26,6 +26,8 @@ import random
 import selectors
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 from collections import Counter
@@ -109,8 +111,12 @@ class _Relay:
 class UdpRelay(_Relay):
     """A UDP relay: ``listen`` (host, port) faces one side, ``target`` is the other side's address."""
 
-    def __init__(self, listen: tuple[str, int], target: tuple[str, int], seed: int = 0, faults: LinkFaults = NONE):
+    def __init__(self, listen: tuple[str, int], target: tuple[str, int], seed: int = 0, faults: LinkFaults = NONE,
+                 tap=None):
+        """``tap(data)``, if given, sees every datagram from the ``listen`` side as it arrives, before
+        any fault (in the relay's thread): an observer on the link."""
         super().__init__(seed, faults)
+        self.tap = tap
         self.listen, self.target = loopback(listen, "listen"), loopback(target, "target")
         self._near = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._far = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -154,6 +160,8 @@ class UdpRelay(_Relay):
                 return
             if side == "near":
                 self._near_peer = src
+                if self.tap is not None:
+                    self.tap(data)
                 self._pass(self._far, data, self.target)
             elif self._near_peer is not None:
                 self._pass(self._near, data, self._near_peer)
@@ -335,3 +343,26 @@ def _abort(sock: socket.socket) -> None:
         pass
     sock.close()
 
+
+
+# Process and input faults that need another process: Python busy loops and a hostile MAVLink sender.
+_BUSY = "while True: pass"
+_MAVLINK_FLOOD = """\
+import random, socket, sys, time
+r, o = random.Random(int(sys.argv[1])), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+ports, end = [int(p) for p in sys.argv[3:]], time.monotonic() + float(sys.argv[2])
+while time.monotonic() < end:
+    for port in ports:
+        o.sendto(b"\\xfd" + r.randbytes(r.randint(8, 279)), ("127.0.0.1", port))
+"""
+
+
+def cpu_load(n: int) -> list[subprocess.Popen]:
+    """``n`` processes that keep a core busy each, until killed."""
+    return [subprocess.Popen([sys.executable, "-c", _BUSY]) for _ in range(n)]
+
+
+def mavlink_flood(ports: list[int], seconds: float, seed: int = 0) -> subprocess.Popen:
+    """A process sending hostile MAVLink (frames that start like MAVLink 2, so each costs a full
+    parse) to each UDP port on 127.0.0.1 as fast as it can for ``seconds``."""
+    return subprocess.Popen([sys.executable, "-c", _MAVLINK_FLOOD, str(seed), str(seconds), *map(str, ports)])

@@ -20,19 +20,11 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from ground.faults import cpu_load, mavlink_flood
 from ground.ports import free_udp_ports
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; Python names it only on some builds
 GCS_LPN_PERIOD_S = 1 / 30  # LOCAL_POSITION_NED on the GCS link (sitl.mavlink_endpoint.GCS_RATES_HZ)
-FLOOD = """\
-import random, socket, sys, time
-r, o = random.Random(0), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-ports, end = [int(p) for p in sys.argv[1:3]], time.monotonic() + float(sys.argv[3])
-while time.monotonic() < end:
-    for port in ports:
-        o.sendto(b"\\xfd" + r.randbytes(r.randint(8, 279)), ("127.0.0.1", port))
-"""
-BUSY = "while True: pass"
 
 
 def _listen(sock: socket.socket, seconds: float) -> tuple[np.ndarray, np.ndarray]:
@@ -65,12 +57,11 @@ def _measure(busy: int, flood: bool, seconds: float) -> tuple[float, float, int]
                              "--offboard-port", str(offboard), "--offboard-bind-port", str(offboard_bind),
                              "--gcs-port", str(gcs), "--gcs-bind-port", str(gcs_bind)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    others = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(busy)]
+    others = cpu_load(busy)
     try:
         _listen(sock, 2.0)  # start-up
         if flood:
-            others.append(subprocess.Popen([sys.executable, "-c", FLOOD, str(gcs_bind), str(offboard_bind),
-                                            str(seconds)]))
+            others.append(mavlink_flood([gcs_bind, offboard_bind], seconds))
         hb, lpn = _listen(sock, seconds)
     finally:
         for p in others:

@@ -1,0 +1,657 @@
+"""`cmpc soak`: the whole stack flying random encounters while a seeded schedule injects faults.
+
+The stack: a router, `cmpc sitl` (airborne at the hold point), `cmpc fc` holding that point,
+`cmpc traffic` flying an intruder across it every ~20 s (and a far one holding still, so the
+process is always heard), `cmpc monitor` recording. The fc's MAVLink link passes a UDP fault relay;
+the fc and the traffic reach the router through TCP fault relays, as Zenoh clients (a peer would
+meet the others directly, around its relay). The vehicle's GCS link passes a tap on its way to
+the monitor: what the vehicle said, when, is the soak's evidence.
+
+After a warm-up, one fault every ``SLOT_S`` (every class once in a shuffled order, then drawn at
+random), each held for its class's duration; all from ``--seed``. Written into ``--out``:
+``soak.json`` (the contract in DESIGN/docs: faults with outcome and recovery, crashes, collisions,
+memory and descriptor growth, records lost, unresponsive processes) and ``soak.md``; the processes'
+logs, the fc's tick logs and the monitor's recording beside them.
+
+Definitions:
+* a failsafe: the vehicle leaves OFFBOARD during a fault or within 3 s of its end; ``recovered_s``:
+  from the fault's end to the vehicle's first OFFBOARD heartbeat after it (0 without a failsafe);
+* a collision: the vehicle's centre within its radius plus an intruder's of the intruder's last
+  report (at most 0.5 s old); "controllable" when the CMPC had flown the vehicle (OFFBOARD, no fault
+  active) for the 2 s before it -- not when a fault had just handed it an intruder at close range;
+* a crash: a process that exits without being told to (it is restarted);
+* unresponsive: a process not heard (sitl: heartbeat; fc: plan; traffic: report; router: TCP
+  connect; monitor: HTTP) for 10 s outside a fault window (its start to 10 s after its end);
+* memory and descriptors: each process's longest-lived run, from 60 s after its start to the end;
+* records lost: LOCAL_POSITION_NED the vehicle sent that the monitor's tlog lacks, in seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from broadcast import wire
+from broadcast.options import OptionError
+from fc.frames import Origin, geodetic_to_ned, ned_to_geodetic
+from ground.faults import LinkFaults, TcpRelay, UdpRelay, cpu_load, mavlink_flood
+from ground.ports import free_tcp_port, free_udp_ports
+from ground.progress import Progress
+
+log = logging.getLogger("cmpc.soak")
+M = mavlink
+
+HOLD_NED = (0.0, 0.0, -10.0)
+SLOT_S = 25.0             # one fault per slot
+WARM_UP_S = 60.0          # before the first fault (and the baseline of memory and descriptors)
+FAILSAFE_WINDOW_S = 3.0   # a mode change this long after a fault's end still counts as its failsafe
+QUIET_S = 10.0            # unheard this long outside a fault window: unresponsive
+SETTLED_S = 2.0           # a collision counts as controllable after the CMPC flew this long undisturbed
+OWN_RADIUS_M = 0.3
+DURATIONS_S = {"link-loss": 2.0, "link-delay": 5.0, "link-reorder": 5.0, "zenoh-stall": 3.0, "router-kill": 2.0,
+               "fc-kill": 1.0, "fc-freeze": 2.0, "traffic-kill": 2.0, "vehicle-restart": 0.0, "traffic-flood": 3.0,
+               "mavlink-flood": 3.0, "clock-skew": 5.0, "cpu-load": 8.0, "inject-failure": 4.0}
+TARGETS = {"link-loss": "offboard link", "link-delay": "offboard link", "link-reorder": "offboard link",
+           "zenoh-stall": "fc's Zenoh link", "router-kill": "router", "fc-kill": "fc", "fc-freeze": "fc",
+           "traffic-kill": "traffic", "vehicle-restart": "sitl", "traffic-flood": "Zenoh traffic",
+           "mavlink-flood": "sitl's links", "clock-skew": "Zenoh traffic", "cpu-load": "machine",
+           "inject-failure": "sitl GPS"}
+KINDS = tuple(DURATIONS_S)
+CUTS_SETPOINTS = {"link-loss", "fc-kill", "fc-freeze"}  # the vehicle's offboard-loss failsafe must act
+COM_OF_LOSS_T_S = 1.0     # configs/vehicle.toml
+
+
+class SoakError(OptionError):
+    """A bad option of `cmpc soak`."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    t_s: float
+    kind: str
+    target: str
+    duration_s: float
+
+
+def schedule(duration_s: float, seed: int, classes: tuple[str, ...] = KINDS) -> list[Fault]:
+    """The faults of a soak: every class once (shuffled), then random ones, one per slot."""
+    rng = random.Random(seed)
+    slots = int((duration_s - WARM_UP_S - SLOT_S / 2) // SLOT_S)
+    kinds = list(classes)
+    rng.shuffle(kinds)
+    kinds += [rng.choice(classes) for _ in range(max(0, slots - len(kinds)))]
+    return [Fault(round(WARM_UP_S + i * SLOT_S + rng.uniform(0.0, 0.2 * SLOT_S), 2), kind, TARGETS[kind],
+                  DURATIONS_S[kind]) for i, kind in enumerate(kinds[:max(slots, 0)])]
+
+
+def encounters_toml(start_s: float, end_s: float, seed: int) -> str:
+    """`cmpc traffic --scenario` text: an intruder across the hold point every ~20 s of [start, end)
+    (times from the traffic process's start), and one holding 50 m away all along."""
+    rng = random.Random(seed)
+    out = ['[[intruders]]\nid = "watch-0"\nbehavior = "hold"\nat = [50.0, 50.0, -10.0]\nrate_hz = 10\n']
+    t = 20.0 * math.ceil(start_s / 20.0)
+    while t < end_s:
+        bearing, speed = rng.uniform(0, 2 * math.pi), rng.uniform(0.8, 1.5)
+        a = [HOLD_NED[0] + 8 * math.cos(bearing), HOLD_NED[1] + 8 * math.sin(bearing), HOLD_NED[2]]
+        b = [HOLD_NED[0] - 8 * math.cos(bearing), HOLD_NED[1] - 8 * math.sin(bearing), HOLD_NED[2]]
+        out.append(f'[[intruders]]\nid = "intruder-{int(t)}"\nbehavior = "line"\nfrom = {a}\nto = {b}\n'
+                   f'speed_m_s = {speed:.2f}\nrate_hz = 20\nstart_delay_s = {t - start_s:.1f}\n')
+        t += 20.0
+    return "\n".join(out)
+
+
+class Observer:
+    """What the vehicle said (through the GCS tap) and what was heard on Zenoh, time-stamped."""
+
+    def __init__(self, origin: Origin):
+        self.origin = origin
+        self._mav = M.MAVLink(None, 255, 190)
+        self._mav.robust_parsing = True
+        self.lock = threading.Lock()
+        self.modes: list[tuple[float, int]] = []              # (t, custom_mode) at each change
+        self.heartbeat_t = 0.0
+        self.mode = None
+        self.positions = 0                                    # LOCAL_POSITION_NED seen while counting
+        self.counting: tuple[float, float] | None = None      # (from, to) UNIX time: the soak proper
+        self.pos: np.ndarray | None = None
+        self.intruders: dict[str, tuple[float, np.ndarray, float]] = {}  # id -> (t, NED, radius)
+        self.heard: dict[str, float] = defaultdict(float)     # what was last heard when
+        self.in_collision: set[str] = set()
+        self.collisions: list[dict] = []
+        self.offboard_since = math.inf  # monotonic: since when the vehicle flies OFFBOARD
+        self.calm_since: float | None = 0.0  # since when no fault is active (None: one is)
+
+    def on_vehicle(self, data: bytes) -> None:
+        try:
+            msgs = self._mav.parse_buffer(data) or []
+        except Exception:  # noqa: BLE001 - a flood's garbage reaches the tap too
+            self._mav = M.MAVLink(None, 255, 190)
+            return
+        now = time.monotonic()
+        for m in msgs:
+            kind = m.get_type()
+            if kind == "HEARTBEAT" and m.get_srcComponent() == 1:
+                with self.lock:
+                    self.heard["sitl"] = now
+                    if m.custom_mode != self.mode:
+                        self.mode = m.custom_mode
+                        self.modes.append((now, m.custom_mode))
+                        self.offboard_since = now if m.custom_mode == OFFBOARD else math.inf
+            elif kind == "LOCAL_POSITION_NED":
+                with self.lock:
+                    if self.counting is not None and self.counting[0] <= time.time() <= self.counting[1]:
+                        self.positions += 1
+                    self.pos = np.array([m.x, m.y, m.z])
+                self._check_collisions(now)
+
+    def on_traffic(self, key: str, payload: bytes) -> None:
+        try:
+            s = wire.decode_traffic(payload, key.rsplit("/", 2)[-2])
+        except ValueError:
+            return
+        now = time.monotonic()
+        with self.lock:
+            self.heard["traffic"] = now
+            if s.id.startswith(("intruder-", "watch-")):
+                self.intruders[s.id] = (now, geodetic_to_ned(s.lat_deg, s.lon_deg, s.alt_m, self.origin), s.radius_m)
+
+    def on_plan(self, key: str, payload: bytes) -> None:
+        with self.lock:
+            self.heard["fc"] = time.monotonic()
+
+    def _controllable(self, now: float) -> bool:
+        """The CMPC has flown the vehicle, with no fault active, for the last ``SETTLED_S``."""
+        return self.calm_since is not None and now - max(self.offboard_since, self.calm_since) >= SETTLED_S
+
+    def _check_collisions(self, now: float) -> None:
+        with self.lock:
+            if self.pos is None:
+                return
+            for iid, (t, ned, radius) in self.intruders.items():
+                close = now - t <= 0.5 and float(np.linalg.norm(ned - self.pos)) < OWN_RADIUS_M + radius
+                if close and iid not in self.in_collision:
+                    self.in_collision.add(iid)
+                    self.collisions.append({"t": now, "intruder": iid, "controllable": self._controllable(now)})
+                elif not close:
+                    self.in_collision.discard(iid)
+
+
+OFFBOARD = 6 << 16
+
+
+class Stack:
+    """The processes, relays and ports of one soak; every process can be killed and restarted."""
+
+    def __init__(self, out: Path, seed: int, duration_s: float):
+        self.out, self.seed, self.duration_s = out, seed, duration_s
+        self.ns = f"soak-{os.getpid()}-{seed}"
+        self.router_port = free_tcp_port()
+        self.mavsdk_port, self.offboard_bind, self.gcs_bind, self.monitor_port = free_udp_ports(4)
+        self.http_port = free_tcp_port()
+        router = ("127.0.0.1", self.router_port)
+        self.offboard_relay = UdpRelay(("127.0.0.1", 0), ("127.0.0.1", self.mavsdk_port), seed=seed)
+        self.fc_relay = TcpRelay(("127.0.0.1", 0), router, seed=seed + 1)
+        self.traffic_relay = TcpRelay(("127.0.0.1", 0), router, seed=seed + 2)
+        self.origin = Origin.load()
+        self.observer = Observer(self.origin)
+        self.gcs_tap = UdpRelay(("127.0.0.1", 0), ("127.0.0.1", self.monitor_port), seed=seed + 3,
+                                tap=self.observer.on_vehicle)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.runs: dict[str, list[dict]] = defaultdict(list)  # per process: each run's pid, start, samples
+        self.crashes: list[dict] = []
+        self._expected_exit: set[str] = set()
+        self._logs: dict[str, object] = {}
+        self.t0 = time.monotonic()
+        self._fc_runs = 0
+
+    # --- processes --------------------------------------------------------------------------
+
+    def _args(self, name: str) -> list[str]:
+        zenoh = ["--ns", self.ns, "--zenoh-mode", "client"]
+        if name == "router":
+            return ["router", "--listen", f"tcp/127.0.0.1:{self.router_port}"]
+        if name == "sitl":
+            pos = self.observer.pos if self.observer.pos is not None and self.observer.pos[2] < -1.0 else HOLD_NED
+            return ["sitl", "--airborne", "--spawn", ",".join(f"{v:.2f}" for v in pos),
+                    "--offboard-port", str(self.offboard_relay.listen[1]),
+                    "--offboard-bind-port", str(self.offboard_bind),
+                    "--gcs-port", str(self.gcs_tap.listen[1]), "--gcs-bind-port", str(self.gcs_bind)]
+        if name == "fc":
+            self._fc_runs += 1
+            return ["fc", "--mavlink", f"udpin://127.0.0.1:{self.mavsdk_port}", "--goal", ",".join(map(str, HOLD_NED)),
+                    "--zenoh-connect", f"tcp/127.0.0.1:{self.fc_relay.listen[1]}", *zenoh,
+                    "--log", str(self.out / f"fc-{self._fc_runs}.jsonl"), "--connect-timeout", "30"]
+        if name == "traffic":
+            now = time.monotonic() - self.t0
+            path = self.out / f"traffic-{int(now)}.toml"
+            path.write_text(encounters_toml(now, self.duration_s + 30.0, self.seed))
+            return ["traffic", "--scenario", str(path), "--zenoh-connect",
+                    f"tcp/127.0.0.1:{self.traffic_relay.listen[1]}", *zenoh]
+        return ["monitor", "--mavlink", f"udpin:127.0.0.1:{self.monitor_port}", "--http",
+                f"127.0.0.1:{self.http_port}", "--record", str(self.out / "recording"),
+                "--zenoh-connect", f"tcp/127.0.0.1:{self.router_port}", "--ns", self.ns]
+
+    def start(self, name: str) -> None:
+        out = self._logs.get(name) or open(self.out / f"{name}.log", "a")
+        self._logs[name] = out
+        proc = subprocess.Popen([sys.executable, "-m", "ground.cli", *self._args(name)], stdout=out,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        self.procs[name] = proc
+        self.runs[name].append({"pid": proc.pid, "start": time.monotonic(), "samples": []})
+        self._expected_exit.discard(name)
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        proc = self.procs.get(name)
+        if proc is not None and proc.poll() is None:
+            self._expected_exit.add(name)
+            proc.send_signal(sig)
+            proc.wait(timeout=10)
+
+    def signal(self, name: str, sig: int) -> None:
+        proc = self.procs.get(name)
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(sig)
+
+    def check(self) -> None:
+        """A process that exited by itself is a crash: counted, and started again."""
+        for name, proc in list(self.procs.items()):
+            if proc.poll() is not None and name not in self._expected_exit:
+                self.crashes.append({"t_s": round(time.monotonic() - self.t0, 2), "process": name,
+                                     "exit_code": proc.returncode})
+                log.error("cmpc %s exited by itself (code %s): restarting it", name, proc.returncode)
+                self.start(name)
+
+    def sample(self) -> None:
+        for name, proc in self.procs.items():
+            if proc.poll() is None:
+                rss, fds = _rss_kib(proc.pid), _fds(proc.pid)
+                if rss is not None:
+                    self.runs[name][-1]["samples"].append((time.monotonic(), rss, fds))
+
+    def stop_all(self) -> dict[str, int | None]:
+        codes = {}
+        for name in ("traffic", "fc", "monitor", "sitl", "router"):
+            proc = self.procs.get(name)
+            if proc is None:
+                continue
+            self._expected_exit.add(name)
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)
+                proc.send_signal(signal.SIGTERM)
+            try:
+                codes[name] = proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                codes[name] = None
+        for f in self._logs.values():
+            f.close()
+        return codes
+
+
+class FaultRunner:
+    """Starts and ends each fault on the stack; the input faults run in threads or processes."""
+
+    def __init__(self, stack: Stack, seed: int):
+        self.stack, self.rng = stack, random.Random(seed + 100)
+        self._busy: list[subprocess.Popen] = []
+        self._stop_input = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._cmd_mav = M.MAVLink(_Out(self._cmd, stack.gcs_bind), 255, 190)
+        self.bus = None
+
+    def enable_failure_injection(self) -> None:
+        from sitl.mavlink_endpoint import encode_param_int  # integer parameters travel bytewise, as PX4's
+
+        self._cmd_mav.param_set_send(1, 1, b"SYS_FAILURE_EN", encode_param_int(1), M.MAV_PARAM_TYPE_INT32)
+
+    def begin(self, f: Fault) -> None:
+        s = self.stack
+        if f.kind == "link-loss":
+            s.offboard_relay.set_faults(LinkFaults(loss=1.0))
+        elif f.kind == "link-delay":
+            s.offboard_relay.set_faults(LinkFaults(delay_s=0.15, jitter_s=0.05))
+        elif f.kind == "link-reorder":
+            s.offboard_relay.set_faults(LinkFaults(reorder=0.3, duplicate=0.2, loss=0.1))
+        elif f.kind == "zenoh-stall":
+            s.fc_relay.set_faults(LinkFaults(stalled=True))
+        elif f.kind in ("router-kill", "fc-kill", "traffic-kill"):
+            s.kill(f.kind.removesuffix("-kill"))
+        elif f.kind == "fc-freeze":
+            s.signal("fc", signal.SIGSTOP)
+        elif f.kind == "vehicle-restart":
+            s.kill("sitl", signal.SIGTERM)
+            s.start("sitl")
+        elif f.kind == "traffic-flood":
+            self._input(self._traffic_flood, f.duration_s)
+        elif f.kind == "clock-skew":
+            self._input(self._skewed_reports, f.duration_s)
+        elif f.kind == "mavlink-flood":
+            self._busy.append(mavlink_flood([s.offboard_bind, s.gcs_bind], f.duration_s, self.rng.randrange(1 << 30)))
+        elif f.kind == "cpu-load":
+            self._busy += cpu_load(os.cpu_count() or 1)
+        elif f.kind == "inject-failure":
+            self._inject(M.FAILURE_TYPE_OFF)
+
+    def end(self, f: Fault) -> None:
+        s = self.stack
+        if f.kind.startswith("link-"):
+            s.offboard_relay.set_faults(LinkFaults())
+        elif f.kind == "zenoh-stall":
+            s.fc_relay.set_faults(LinkFaults())
+        elif f.kind in ("router-kill", "fc-kill", "traffic-kill"):
+            s.start(f.kind.removesuffix("-kill"))
+        elif f.kind == "fc-freeze":
+            s.signal("fc", signal.SIGCONT)
+        elif f.kind in ("traffic-flood", "clock-skew"):
+            self._stop_input.set()
+            for t in self._threads:
+                t.join(timeout=5)
+            self._threads.clear()
+            self._stop_input.clear()
+        elif f.kind in ("mavlink-flood", "cpu-load"):
+            for p in self._busy:
+                p.kill()
+                p.wait()
+            self._busy.clear()
+        elif f.kind == "inject-failure":
+            self._inject(M.FAILURE_TYPE_OK)
+
+    def _inject(self, ftype: int) -> None:
+        self.enable_failure_injection()  # again: a restarted vehicle has its defaults
+        time.sleep(0.1)
+        self._cmd_mav.command_long_send(1, 1, M.MAV_CMD_INJECT_FAILURE, 0, M.FAILURE_UNIT_SENSOR_GPS, ftype, 0,
+                                        0, 0, 0, 0)
+
+    def _input(self, fn, seconds: float) -> None:
+        t = threading.Thread(target=fn, args=(time.monotonic() + seconds,), daemon=True)
+        self._threads.append(t)
+        t.start()
+
+    def _traffic_flood(self, until: float) -> None:
+        """10k reports a second, half garbage, half valid ones of far-away aircraft."""
+        rng, bus, ns = random.Random(self.rng.random()), self.bus, self.stack.ns
+        lat, lon, alt = ned_to_geodetic((300.0, 300.0, -10.0), self.stack.origin)
+        k = 0
+        while time.monotonic() < until and not self._stop_input.is_set():
+            t_batch = time.monotonic()
+            for _ in range(100):
+                k += 1
+                aid = f"flood-{k % 500}"
+                if k % 2:
+                    bus.put(wire.traffic_key(ns, aid), rng.randbytes(rng.randint(1, 200)))
+                else:
+                    state = wire.TrafficState(aid, int(time.time() * 1e6), lat, lon, alt, (0.0, 0.0, 0.0), 0.3)
+                    bus.put(wire.traffic_key(ns, aid), state.encode())
+            time.sleep(max(0.0, 0.01 - (time.monotonic() - t_batch)))
+
+    def _skewed_reports(self, until: float) -> None:
+        """An aircraft 12 m away whose clock is 2 s ahead, then 2 s behind."""
+        lat, lon, alt = ned_to_geodetic((12.0, 0.0, -10.0), self.stack.origin)
+        start = time.monotonic()
+        while time.monotonic() < until and not self._stop_input.is_set():
+            skew = 2.0 if time.monotonic() - start < (until - start) / 2 else -2.0
+            state = wire.TrafficState("skewed-1", int((time.time() + skew) * 1e6), lat, lon, alt, (0.0, 0.0, 0.0), 0.3)
+            self.bus.put(wire.traffic_key(self.stack.ns, "skewed-1"), state.encode())
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        for p in self._busy:
+            p.kill()
+            p.wait()
+        self._stop_input.set()
+        self._cmd.close()
+
+
+class _Out:
+    def __init__(self, sock: socket.socket, port: int):
+        self.sock, self.port = sock, port
+
+    def write(self, buf: bytes) -> None:
+        self.sock.sendto(buf, ("127.0.0.1", self.port))
+
+
+def _rss_kib(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _fds(pid: int) -> int:
+    try:
+        return len(os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        return -1
+
+
+def _heard_ok(name: str, stack: Stack) -> bool:
+    if name == "router":
+        with socket.socket() as s:
+            s.settimeout(1.0)
+            return s.connect_ex(("127.0.0.1", stack.router_port)) == 0
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{stack.http_port}/", timeout=2.0) as r:
+            return r.status == 200
+    except OSError:
+        return False
+
+
+def run(duration_s: float, seed: int, out: Path, classes: tuple[str, ...] = KINDS,
+        progress: Progress | None = None) -> dict:
+    from broadcast.bus import ZenohBus
+
+    out.mkdir(parents=True, exist_ok=True)
+    faults = schedule(duration_s, seed, classes)
+    stack = Stack(out, seed, duration_s)
+    runner = FaultRunner(stack, seed)
+    obs = stack.observer
+    for relay in (stack.offboard_relay, stack.fc_relay, stack.traffic_relay, stack.gcs_tap):
+        relay.start()
+    bus = None
+    done: list[dict] = []
+    unresponsive: set[str] = set()
+    try:
+        stack.start("router")
+        time.sleep(1.5)
+        for name in ("sitl", "monitor", "traffic", "fc"):
+            stack.start(name)
+        bus = ZenohBus(stack.ns, "peer", [f"tcp/127.0.0.1:{stack.router_port}"], ["tcp/127.0.0.1:0"]).open()
+        bus.subscribe(wire.traffic_selector(stack.ns), obs.on_traffic)
+        bus.subscribe(wire.plan_selector(stack.ns), obs.on_plan)
+        runner.bus = bus
+        time.sleep(3.0)
+        runner.enable_failure_injection()
+        stack.t0 = t0 = time.monotonic()
+        obs.counting = (time.time(), math.inf)
+        pending, active = list(faults), []
+        last_sample = last_probe = 0.0
+        while (now := time.monotonic()) - t0 < duration_s:
+            t = now - t0
+            while pending and pending[0].t_s <= t:
+                f = pending.pop(0)
+                log.info("t=%.1f s: %s (%s) for %.1f s", t, f.kind, f.target, f.duration_s)
+                obs.calm_since = None
+                began = time.monotonic()
+                runner.begin(f)
+                active.append((f, began))
+            for f, began in list(active):
+                if time.monotonic() - began >= f.duration_s:
+                    runner.end(f)
+                    active.remove((f, began))
+                    done.append({"fault": f, "began": began, "ended": time.monotonic()})
+                    if not active:
+                        obs.calm_since = time.monotonic()
+            stack.check()
+            if now - last_sample >= 10.0:
+                stack.sample()
+                last_sample = now
+            if now - last_probe >= 5.0:
+                last_probe = now
+                for name in ("router", "monitor"):
+                    if _heard_ok(name, stack):
+                        obs.heard[name] = now
+                for name in ("sitl", "fc", "traffic", "router", "monitor"):
+                    if now - max(obs.heard[name], t0) > QUIET_S and not _in_fault_window(now, done, active):
+                        unresponsive.add(name)
+            if progress is not None:
+                progress(t / duration_s, f"{len(done)}/{len(faults)} faults")
+            time.sleep(0.1)
+        for f, began in active:  # the last one, cut short by the end
+            runner.end(f)
+            done.append({"fault": f, "began": began, "ended": time.monotonic()})
+        time.sleep(FAILSAFE_WINDOW_S)
+        obs.counting = (obs.counting[0], time.time())
+    finally:
+        runner.close()
+        if bus is not None:
+            bus.close()
+        codes = stack.stop_all()
+        for relay in (stack.offboard_relay, stack.fc_relay, stack.traffic_relay, stack.gcs_tap):
+            relay.close()
+    return report(stack, done, codes, sorted(unresponsive), duration_s, seed)
+
+
+def _in_fault_window(now: float, done: list[dict], active: list) -> bool:
+    return bool(active) or any(d["began"] <= now <= d["ended"] + QUIET_S for d in done)
+
+
+def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str], duration_s: float, seed: int) -> dict:
+    obs, t0 = stack.observer, stack.t0
+    modes = list(obs.modes)
+    faults = []
+    for d in done:
+        f, began, ended = d["fault"], d["began"], d["ended"]
+        left = next(((t, m) for t, m in modes if began <= t <= ended + FAILSAFE_WINDOW_S and m != OFFBOARD), None)
+        mode_at_start = next((m for t, m in reversed(modes) if t <= began), None)
+        if left is None or mode_at_start != OFFBOARD:
+            outcome = "flew on" if mode_at_start == OFFBOARD else "not in offboard when it began"
+            recovered = 0.0 if mode_at_start == OFFBOARD else None
+        else:
+            back = next((t for t, m in modes if t >= left[0] and m == OFFBOARD), None)
+            outcome = f"left offboard: {_mode_name(left[1])} after {left[0] - began:.2f} s"
+            recovered = None if back is None else round(max(0.0, back - ended), 2)
+        faults.append({"t_s": round(began - t0, 2), "kind": f.kind, "target": f.target, "duration_s": f.duration_s,
+                       "outcome": outcome, "recovered_s": recovered})
+    collisions = [c for c in obs.collisions if c["t"] >= t0]
+    result = {
+        "duration_s": duration_s, "seed": seed, "faults": faults,
+        "crashes": len(stack.crashes), "crash_list": stack.crashes,
+        "collisions": len(collisions), "collisions_controllable": sum(c["controllable"] for c in collisions),
+        "collision_list": [{"t_s": round(c["t"] - t0, 2), "intruder": c["intruder"], "controllable": c["controllable"]}
+                           for c in collisions],
+        "memory_growth_pct": {}, "fd_growth": {}, "records_lost_s": None, "unresponsive": unresponsive,
+        "exit_codes": codes,
+    }
+    for name, runs in stack.runs.items():
+        longest = max(runs, key=lambda r: len(r["samples"]))
+        samples = [s for s in longest["samples"] if s[0] >= longest["start"] + WARM_UP_S] or longest["samples"]
+        if len(samples) >= 2:
+            result["memory_growth_pct"][name] = round(100.0 * (samples[-1][1] - samples[0][1]) / samples[0][1], 1)
+            result["fd_growth"][name] = samples[-1][2] - samples[0][2]
+    if obs.counting is not None:
+        result["records_lost_s"] = _records_lost_s(stack.out / "recording" / "flight.tlog", obs.positions,
+                                                   obs.counting)
+    return result
+
+
+def _records_lost_s(tlog: Path, sent: int, window: tuple[float, float]) -> float | None:
+    """Seconds of the vehicle's LOCAL_POSITION_NED (sent within ``window``) not in the tlog."""
+    from pymavlink import mavutil
+
+    if not tlog.exists():
+        return None
+    conn = mavutil.mavlink_connection(str(tlog), dialect="common")
+    got = 0
+    while (m := conn.recv_match(type="LOCAL_POSITION_NED")) is not None:
+        got += m.get_srcSystem() == 1 and window[0] <= m._timestamp <= window[1]
+    conn.close()
+    return round(max(0, sent - got) / 30.0, 2)  # the GCS link's 30 Hz
+
+
+PX4_MODES = {(3, 0): "Position", (4, 2): "Takeoff", (4, 3): "Hold", (4, 6): "Land", (6, 0): "Offboard"}
+
+
+def _mode_name(custom: int) -> str:
+    return PX4_MODES.get(((custom >> 16) & 0xFF, (custom >> 24) & 0xFF), f"mode {custom:#x}")
+
+
+def markdown(r: dict) -> str:
+    lines = [f"# Soak: {r['duration_s']:g} s, seed {r['seed']}", "",
+             f"* crashes: {r['crashes']}; collisions: {r['collisions']} ({r['collisions_controllable']} while the "
+             f"CMPC had control); unresponsive: {', '.join(r['unresponsive']) or 'none'}",
+             f"* records the monitor lost: {r['records_lost_s']} s",
+             "* memory growth after warm-up: "
+             + ", ".join(f"{k} {v:+.1f} %" for k, v in r["memory_growth_pct"].items()),
+             "* descriptor growth: " + ", ".join(f"{k} {v:+d}" for k, v in r["fd_growth"].items()), "",
+             "| t s | fault | target | held s | outcome | control back s after its end |", "|---|---|---|---|---|---|"]
+    for f in r["faults"]:
+        back = "-" if f["recovered_s"] is None else f"{f['recovered_s']:.2f}"
+        lines.append(f"| {f['t_s']:.1f} | {f['kind']} | {f['target']} | {f['duration_s']:g} | {f['outcome']} "
+                     f"| {back} |")
+    by_kind = defaultdict(list)
+    for f in r["faults"]:
+        by_kind[f["kind"]].append(f)
+    lines += ["", "| fault | times | left offboard | worst time to leave s | worst recovery s |", "|---|---|---|---|---|"]
+    for kind, fs in sorted(by_kind.items()):
+        delays = [float(f["outcome"].split()[-2]) for f in fs if f["outcome"].startswith("left offboard")]
+        backs = [f["recovered_s"] for f in fs if f["recovered_s"] is not None]
+        never = sum(f["recovered_s"] is None for f in fs)
+        lines.append(f"| {kind} | {len(fs)} | {len(delays)} | {max(delays, default=0):.2f} | "
+                     f"{max(backs, default=0):.2f}{f' ({never} never)' if never else ''} |")
+    return "\n".join(lines) + "\n"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=1800.0, metavar="S",
+                   help="seconds of flight under faults after the start-up (default 1800; at least 120)")
+    p.add_argument("--seed", type=int, default=0, metavar="N",
+                   help="seed of the fault schedule and the traffic (default 0)")
+    p.add_argument("--faults", metavar="A,B", default=",".join(KINDS),
+                   help=f"the fault classes to inject (default all: {', '.join(KINDS)})")
+    p.add_argument("--out", default="runs/soak", metavar="DIR",
+                   help="output directory: soak.json, soak.md, logs and the recording (default runs/soak)")
+
+
+def main(args: argparse.Namespace) -> int:
+    if not (math.isfinite(args.duration) and 120.0 <= args.duration <= 7 * 86400):
+        raise SoakError(f"--duration must be within [120, 604800] s, got {args.duration}")
+    if args.seed < 0:
+        raise SoakError(f"--seed must be >= 0, got {args.seed}")
+    classes = tuple(k.strip() for k in args.faults.split(",") if k.strip())
+    unknown = [k for k in classes if k not in KINDS]
+    if unknown or not classes:
+        raise SoakError(f"--faults: {unknown[0] if unknown else 'none given'}: not a fault class "
+                        f"(one of {', '.join(KINDS)})")
+    out = Path(args.out)
+    if (out / "soak.json").exists() or (out / "recording").exists():
+        raise SoakError(f"--out {out}: holds an earlier soak; choose another directory")
+    progress = Progress("soak", eta=True, lines=20)
+    result = run(args.duration, args.seed, out, classes, progress)
+    (out / "soak.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
+    (out / "soak.md").write_text(markdown(result))
+    progress.done(f"{out / 'soak.md'}: {result['crashes']} crashes, {result['collisions']} collisions, "
+                  f"{len(result['faults'])} faults")
+    return 0
+

@@ -1,0 +1,85 @@
+"""`cmpc soak`'s pure parts: the fault schedule, the traffic it flies, and how outcomes are read."""
+
+import json
+import types
+from pathlib import Path
+
+import pytest
+
+from ground import soak
+from ground.soak import KINDS, OFFBOARD, Fault, Observer, encounters_toml, markdown, report, schedule
+from ground.traffic.spec import aircraft_from_scenario
+
+HOLD = (4 << 16) | (3 << 24)
+
+
+def test_the_schedule_is_seeded_and_holds_every_class_once_before_repeating():
+    a, b = schedule(1800, 0), schedule(1800, 0)
+    assert a == b and a != schedule(1800, 1)
+    assert {f.kind for f in a[:len(KINDS)]} == set(KINDS)
+    assert len(a) == int((1800 - soak.WARM_UP_S - soak.SLOT_S / 2) // soak.SLOT_S)
+    for i, f in enumerate(a):
+        assert soak.WARM_UP_S + i * soak.SLOT_S <= f.t_s <= soak.WARM_UP_S + (i + 0.2) * soak.SLOT_S
+        assert f.duration_s == soak.DURATIONS_S[f.kind] and f.target == soak.TARGETS[f.kind]
+        assert f.t_s + f.duration_s < 1800
+    assert [f.kind for f in schedule(200, 4, ("fc-kill",))] == ["fc-kill"] * 5
+
+
+def test_the_traffic_crosses_the_hold_point_and_loads_as_a_traffic_scenario(tmp_path):
+    path = tmp_path / "t.toml"
+    path.write_text(encounters_toml(30.0, 130.0, 0))
+    aircraft = aircraft_from_scenario(path)
+    ids = [a.intruder.id for a in aircraft]
+    assert ids == ["watch-0", "intruder-40", "intruder-60", "intruder-80", "intruder-100", "intruder-120"]
+    assert encounters_toml(30.0, 130.0, 0) == path.read_text()  # seeded
+
+
+def stack_with(modes, t0=100.0, collisions=()):
+    obs = Observer(origin=None)
+    obs.modes = list(modes)
+    obs.collisions = list(collisions)
+    return types.SimpleNamespace(observer=obs, t0=t0, crashes=[], runs={}, out=Path("/nonexistent"))
+
+
+def test_a_fault_that_cuts_the_setpoints_reads_as_left_offboard_then_recovered():
+    stack = stack_with([(90.0, OFFBOARD), (111.0, HOLD), (113.4, OFFBOARD)])
+    done = [{"fault": Fault(10.0, "link-loss", "offboard link", 2.0), "began": 110.0, "ended": 112.0},
+            {"fault": Fault(40.0, "cpu-load", "machine", 8.0), "began": 140.0, "ended": 148.0}]
+    r = report(stack, done, {}, [], 200.0, 0)
+    assert r["faults"][0] == {"t_s": 10.0, "kind": "link-loss", "target": "offboard link", "duration_s": 2.0,
+                              "outcome": "left offboard: Hold after 1.00 s", "recovered_s": 1.4}
+    assert r["faults"][1]["outcome"] == "flew on" and r["faults"][1]["recovered_s"] == 0.0
+    assert "| link-loss | 1 | 1 | 1.00 | 1.40 |" in markdown(r)
+    json.dumps(r)  # the contract is JSON
+
+
+def test_a_vehicle_that_never_comes_back_is_said_so():
+    stack = stack_with([(90.0, OFFBOARD), (111.0, HOLD)])
+    done = [{"fault": Fault(10.0, "fc-kill", "fc", 1.0), "began": 110.0, "ended": 111.0}]
+    r = report(stack, done, {}, ["fc"], 200.0, 0)
+    assert r["faults"][0]["recovered_s"] is None and r["unresponsive"] == ["fc"]
+    assert "(1 never)" in markdown(r)
+
+
+def test_only_collisions_after_the_cmpc_flew_undisturbed_count_as_controllable():
+    obs = Observer(origin=None)
+    obs.mode, obs.offboard_since, obs.calm_since = OFFBOARD, 10.0, 11.0
+    assert obs._controllable(13.5) and not obs._controllable(12.5)
+    obs.calm_since = None  # a fault is active
+    assert not obs._controllable(100.0)
+    stack = stack_with([], collisions=[{"t": 120.0, "intruder": "intruder-20", "controllable": False}])
+    r = report(stack, [], {}, [], 200.0, 0)
+    assert r["collisions"] == 1 and r["collisions_controllable"] == 0
+
+
+def test_bad_options_are_refused_with_their_name(tmp_path):
+    args = types.SimpleNamespace(duration=60.0, seed=0, faults="link-loss", out=str(tmp_path))
+    with pytest.raises(soak.SoakError, match="--duration"):
+        soak.main(args)
+    args.duration, args.faults = 300.0, "link-loss,meteor"
+    with pytest.raises(soak.SoakError, match="meteor"):
+        soak.main(args)
+    (tmp_path / "soak.json").write_text("{}")
+    args.faults = "link-loss"
+    with pytest.raises(soak.SoakError, match="earlier soak"):
+        soak.main(args)
