@@ -50,6 +50,7 @@ PERIOD_S = 0.1
 TRAFFIC_SOURCES = ("zenoh", "mavlink", "both")
 ADSB_RATE_HZ = 10.0        # asked of the vehicle (SET_MESSAGE_INTERVAL of ADSB_VEHICLE)
 TELEMETRY_STALE_S = 0.5
+RESUME_WINDOW_S = 3.0     # after a gap in our own setpoints, how long a failsafe may take to show
 CONNECT_TIMEOUT_S = 30.0
 
 
@@ -126,6 +127,7 @@ class FlightController:
         self.hover_thrust_vehicle = self.cfg.hover_thrust
         self.stale_ticks = 0
         self._last_setpoint_s: float | None = None  # monotonic time of the last setpoint sent
+        self._resume_until = 0.0  # after a gap in our setpoints, a failsafe seen before this restarts offboard
         self._log_file = None
         self._system = None
         self._offboard_active = False
@@ -340,12 +342,17 @@ class FlightController:
                             tel.age_s(now))
                 await self._stop_stream(off)
             return
-        if self._offboard_active and self._last_setpoint_s is not None \
-                and now - self._last_setpoint_s > TELEMETRY_STALE_S:
-            # Our own stream stopped (this process was stopped, or starved): the vehicle has failed
-            # safe, and PX4 does not return to Offboard by itself.
-            log.warning("no setpoint sent for %.2f s: restarting offboard", now - self._last_setpoint_s)
+        if self._last_setpoint_s is not None and now - self._last_setpoint_s > TELEMETRY_STALE_S:
+            # Our own stream stopped (this process was stopped, or starved): the vehicle may have
+            # failed safe meanwhile, which its mode shows once telemetry catches up. PX4 does not
+            # return to Offboard by itself. A mode changed while we stream (a pilot's Hold) is left alone.
+            log.warning("no setpoint sent for %.2f s: watching for a failsafe", now - self._last_setpoint_s)
+            self._resume_until = now + RESUME_WINDOW_S
+        if self._offboard_active and now < self._resume_until and tel.flight_mode not in ("OFFBOARD", "?"):
+            log.warning("the vehicle left offboard (%s) while our setpoints stopped: restarting offboard",
+                        tel.flight_mode)
             self._offboard_active = False
+            self._resume_until = 0.0
         if not self._offboard_active:
             log.info("telemetry back: restarting offboard")
             if not await self._start_offboard(system):

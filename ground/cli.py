@@ -163,9 +163,7 @@ def _campaign_args(p) -> None:
 
 def _soak_args(p) -> None:
     from ground import soak
-    from ground.signals import unwind_on_sigterm
 
-    unwind_on_sigterm()  # its processes are stopped on the way out
     soak.add_arguments(p)
     p.set_defaults(func=soak.main)
 

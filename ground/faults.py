@@ -14,8 +14,8 @@ reordering act on each datagram, in both directions, from one seeded generator.
 
 TCP (Zenoh): each connection accepted on ``listen`` is joined to a new one to ``target``; bytes are
 passed on in both directions after the delay; a stall holds them (the connection stays open, as a
-frozen peer's would), a reset closes every connection with an RST (SO_LINGER 0) and refuses new
-ones for the stall's duration when one is set.
+frozen peer's would, until its backlog of MAX_QUEUED chunks cuts it), a reset closes every
+connection with an RST (SO_LINGER 0) and refuses new ones for as long as asked.
 """
 
 from __future__ import annotations
@@ -96,7 +96,14 @@ class _Relay:
 
     def close(self) -> None:
         self._stop.set()
+        if self._thread.ident is None:  # never started: its sockets are closed here, not by its loop
+            for sock in self._sockets():
+                sock.close()
+            return
         self._thread.join(timeout=5.0)
+
+    def _sockets(self) -> list[socket.socket]:
+        raise NotImplementedError
 
     def __enter__(self):
         return self.start()
@@ -134,13 +141,17 @@ class UdpRelay(_Relay):
         self._queue: list[tuple[float, int, socket.socket, bytes, tuple]] = []
         self._seq = 0
 
+    def _sockets(self) -> list[socket.socket]:
+        return [self._near, self._far]
+
     def _run(self) -> None:
         sel = selectors.DefaultSelector()
         sel.register(self._near, selectors.EVENT_READ, "near")
         sel.register(self._far, selectors.EVENT_READ, "far")
         try:
             while not self._stop.is_set():
-                timeout = 0.05 if not self._queue else max(0.0, min(0.05, self._queue[0][0] - time.monotonic()))
+                due = self._queue[0][0] - time.monotonic() if self._queue and not self.faults.stalled else 0.05
+                timeout = max(0.0, min(0.05, due))
                 for key, _ in sel.select(timeout):
                     self._receive(key.fileobj, key.data)
                 self._release()
@@ -161,7 +172,10 @@ class UdpRelay(_Relay):
             if side == "near":
                 self._near_peer = src
                 if self.tap is not None:
-                    self.tap(data)
+                    try:
+                        self.tap(data)
+                    except Exception:  # noqa: BLE001 - an observer's bug must not cut the link it watches
+                        self.counters["tap_error"] += 1
                 self._pass(self._far, data, self.target)
             elif self._near_peer is not None:
                 self._pass(self._near, data, self._near_peer)
@@ -226,6 +240,9 @@ class TcpRelay(_Relay):
         with self._lock:
             self._reset_requested = True
             self._refuse_until = time.monotonic() + refuse_s
+
+    def _sockets(self) -> list[socket.socket]:
+        return [self._server]
 
     @property
     def connections(self) -> int:

@@ -1,8 +1,9 @@
 """`cmpc soak`: the whole stack flying random encounters while a seeded schedule injects faults.
 
 The stack: a router, `cmpc sitl` (airborne at the hold point), `cmpc fc` holding that point,
-`cmpc traffic` flying an intruder across it every ~20 s (and a far one holding still, so the
-process is always heard), `cmpc monitor` recording. The fc's MAVLink link passes a UDP fault relay;
+`cmpc traffic` holding an aircraft 70 m away (a beacon, always heard) and, every 20 s, another
+`cmpc traffic` flying an intruder across the hold point (a process a pass, so an intruder is heard
+only while it crosses), `cmpc monitor` recording. The fc's MAVLink link passes a UDP fault relay;
 the fc and the traffic reach the router through TCP fault relays, as Zenoh clients (a peer would
 meet the others directly, around its relay). The vehicle's GCS link passes a tap on its way to
 the monitor: what the vehicle said, when, is the soak's evidence.
@@ -63,8 +64,12 @@ SLOT_S = 25.0             # one fault per slot
 WARM_UP_S = 60.0          # before the first fault (and the baseline of memory and descriptors)
 FAILSAFE_WINDOW_S = 3.0   # a mode change this long after a fault's end still counts as its failsafe
 QUIET_S = 10.0            # unheard this long outside a fault window: unresponsive
+RESTART_WINDOW_S = 20.0   # a restarted vehicle is heard (in Hold) within this of its restart
+RESTART_AFTER_S = 2.0     # a process that crashed is started again this much later (no restart storm)
 SETTLED_S = 2.0           # a collision counts as controllable after the CMPC flew this long undisturbed
 OWN_RADIUS_M = 0.3
+ENCOUNTER_EVERY_S = 20.0  # an intruder starts across the hold point this often
+ENCOUNTER_M = 8.0         # ...from this far out, to as far beyond
 DURATIONS_S = {"link-loss": 2.0, "link-delay": 5.0, "link-reorder": 5.0, "zenoh-stall": 3.0, "router-kill": 2.0,
                "fc-kill": 1.0, "fc-freeze": 2.0, "traffic-kill": 2.0, "vehicle-restart": 0.0, "traffic-flood": 3.0,
                "mavlink-flood": 3.0, "clock-skew": 5.0, "cpu-load": 8.0, "inject-failure": 4.0}
@@ -76,6 +81,7 @@ TARGETS = {"link-loss": "offboard link", "link-delay": "offboard link", "link-re
 KINDS = tuple(DURATIONS_S)
 CUTS_SETPOINTS = {"link-loss", "fc-kill", "fc-freeze"}  # the vehicle's offboard-loss failsafe must act
 COM_OF_LOSS_T_S = 1.0     # configs/vehicle.toml
+FAILSAFE_SLACK_S = 0.5    # the target: a failsafe within COM_OF_LOSS_T + this
 
 
 class SoakError(OptionError):
@@ -101,20 +107,15 @@ def schedule(duration_s: float, seed: int, classes: tuple[str, ...] = KINDS) -> 
                   DURATIONS_S[kind]) for i, kind in enumerate(kinds[:max(slots, 0)])]
 
 
-def encounters_toml(start_s: float, end_s: float, seed: int) -> str:
-    """`cmpc traffic --scenario` text: an intruder across the hold point every ~20 s of [start, end)
-    (times from the traffic process's start), and one holding 50 m away all along."""
-    rng = random.Random(seed)
-    out = ['[[intruders]]\nid = "watch-0"\nbehavior = "hold"\nat = [50.0, 50.0, -10.0]\nrate_hz = 10\n']
-    t = 20.0 * math.ceil(start_s / 20.0)
-    while t < end_s:
-        bearing, speed = rng.uniform(0, 2 * math.pi), rng.uniform(0.8, 1.5)
-        a = [HOLD_NED[0] + 8 * math.cos(bearing), HOLD_NED[1] + 8 * math.sin(bearing), HOLD_NED[2]]
-        b = [HOLD_NED[0] - 8 * math.cos(bearing), HOLD_NED[1] - 8 * math.sin(bearing), HOLD_NED[2]]
-        out.append(f'[[intruders]]\nid = "intruder-{int(t)}"\nbehavior = "line"\nfrom = {a}\nto = {b}\n'
-                   f'speed_m_s = {speed:.2f}\nrate_hz = 20\nstart_delay_s = {t - start_s:.1f}\n')
-        t += 20.0
-    return "\n".join(out)
+def encounter(k: int, seed: int) -> tuple[str, list[float], list[float], float]:
+    """The ``k``-th intruder: (id, from, to, speed m/s), a straight pass over the hold point from a
+    seeded bearing, 8 m out to 8 m beyond."""
+    rng = random.Random(seed * 1_000_003 + k)
+    bearing, speed = rng.uniform(0, 2 * math.pi), rng.uniform(0.8, 1.5)
+    a = [round(HOLD_NED[0] + ENCOUNTER_M * math.cos(bearing), 3),
+         round(HOLD_NED[1] + ENCOUNTER_M * math.sin(bearing), 3), HOLD_NED[2]]
+    b = [round(2 * HOLD_NED[0] - a[0], 3), round(2 * HOLD_NED[1] - a[1], 3), HOLD_NED[2]]
+    return f"intruder-{k}", a, b, round(speed, 2)
 
 
 class Observer:
@@ -162,15 +163,13 @@ class Observer:
                 self._check_collisions(now)
 
     def on_traffic(self, key: str, payload: bytes) -> None:
-        try:
-            s = wire.decode_traffic(payload, key.rsplit("/", 2)[-2])
-        except ValueError:
+        s = wire.decode_traffic(payload, key.rsplit("/", 2)[-2])
+        if not s or not s.id.startswith(SCENARIO_IDS):  # a rejection, or another sender (fc, floods)
             return
         now = time.monotonic()
         with self.lock:
             self.heard["traffic"] = now
-            if s.id.startswith(("intruder-", "watch-")):
-                self.intruders[s.id] = (now, geodetic_to_ned(s.lat_deg, s.lon_deg, s.alt_m, self.origin), s.radius_m)
+            self.intruders[s.id] = (now, geodetic_to_ned(s.lat_deg, s.lon_deg, s.alt_m, self.origin), s.radius_m)
 
     def on_plan(self, key: str, payload: bytes) -> None:
         with self.lock:
@@ -194,6 +193,7 @@ class Observer:
 
 
 OFFBOARD = 6 << 16
+SCENARIO_IDS = ("intruder-", "watch-")  # the aircraft `cmpc traffic` flies in a soak
 
 
 class Stack:
@@ -220,6 +220,9 @@ class Stack:
         self._logs: dict[str, object] = {}
         self.t0 = time.monotonic()
         self._fc_runs = 0
+        self._monitor_runs = 0
+        self._restart_at: dict[str, float] = {}  # a crashed process is started again at this time
+        self.encounters: list[subprocess.Popen] = []  # the intruders crossing now, a process each
 
     # --- processes --------------------------------------------------------------------------
 
@@ -238,17 +241,17 @@ class Stack:
             return ["fc", "--mavlink", f"udpin://127.0.0.1:{self.mavsdk_port}", "--goal", ",".join(map(str, HOLD_NED)),
                     "--zenoh-connect", f"tcp/127.0.0.1:{self.fc_relay.listen[1]}", *zenoh,
                     "--log", str(self.out / f"fc-{self._fc_runs}.jsonl"), "--connect-timeout", "30"]
-        if name == "traffic":
-            now = time.monotonic() - self.t0
-            path = self.out / f"traffic-{int(now)}.toml"
-            path.write_text(encounters_toml(now, self.duration_s + 30.0, self.seed))
-            return ["traffic", "--scenario", str(path), "--zenoh-connect",
-                    f"tcp/127.0.0.1:{self.traffic_relay.listen[1]}", *zenoh]
+        if name == "traffic":  # the beacon: always heard, far away
+            return ["traffic", "--id", "watch-0", "--behavior", "hold", "--at", "50,50,-10", "--rate", "10",
+                    "--zenoh-connect", f"tcp/127.0.0.1:{self.traffic_relay.listen[1]}", *zenoh]
+        self._monitor_runs += 1  # a fresh directory a run: a recording is never overwritten
         return ["monitor", "--mavlink", f"udpin:127.0.0.1:{self.monitor_port}", "--http",
-                f"127.0.0.1:{self.http_port}", "--record", str(self.out / "recording"),
+                f"127.0.0.1:{self.http_port}", "--record", str(self.out / f"recording-{self._monitor_runs}"),
                 "--zenoh-connect", f"tcp/127.0.0.1:{self.router_port}", "--ns", self.ns]
 
     def start(self, name: str) -> None:
+        """Start ``name`` (stopping a copy that still runs: never two of one process)."""
+        self.kill(name)
         out = self._logs.get(name) or open(self.out / f"{name}.log", "a")
         self._logs[name] = out
         proc = subprocess.Popen([sys.executable, "-m", "ground.cli", *self._args(name)], stdout=out,
@@ -258,11 +261,18 @@ class Stack:
         self._expected_exit.discard(name)
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Stop ``name`` with ``sig`` (SIGKILL if it has not stopped within 10 s); an expected exit."""
+        self._expected_exit.add(name)
         proc = self.procs.get(name)
-        if proc is not None and proc.poll() is None:
-            self._expected_exit.add(name)
-            proc.send_signal(sig)
+        if proc is None or proc.poll() is not None:
+            return
+        proc.send_signal(signal.SIGCONT)
+        proc.send_signal(sig)
+        try:
             proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
     def signal(self, name: str, sig: int) -> None:
         proc = self.procs.get(name)
@@ -275,7 +285,13 @@ class Stack:
             if proc.poll() is not None and name not in self._expected_exit:
                 self.crashes.append({"t_s": round(time.monotonic() - self.t0, 2), "process": name,
                                      "exit_code": proc.returncode})
-                log.error("cmpc %s exited by itself (code %s): restarting it", name, proc.returncode)
+                self._expected_exit.add(name)
+                log.error("cmpc %s exited by itself (code %s): restarting it in %.0f s", name, proc.returncode,
+                          RESTART_AFTER_S)
+                self._restart_at[name] = time.monotonic() + RESTART_AFTER_S
+        for name, at in list(self._restart_at.items()):
+            if time.monotonic() >= at:
+                del self._restart_at[name]
                 self.start(name)
 
     def sample(self) -> None:
@@ -285,7 +301,29 @@ class Stack:
                 if rss is not None:
                     self.runs[name][-1]["samples"].append((time.monotonic(), rss, fds))
 
+    def fly_encounter(self, k: int) -> None:
+        """The ``k``-th intruder as a process of its own that ends with its pass: an aircraft is heard
+        only while it crosses, never parked at either end."""
+        iid, a, b, speed = encounter(k, self.seed)
+        args = ["traffic", "--id", iid, "--behavior", "line", "--from", ",".join(map(str, a)), "--to",
+                ",".join(map(str, b)), "--speed", str(speed), "--rate", "20",
+                "--duration", f"{2 * ENCOUNTER_M / speed:.1f}",
+                "--zenoh-connect", f"tcp/127.0.0.1:{self.traffic_relay.listen[1]}", "--ns", self.ns,
+                "--zenoh-mode", "client"]
+        self.encounters = [p for p in self.encounters if p.poll() is None]
+        self.encounters.append(subprocess.Popen([sys.executable, "-m", "ground.cli", *args],
+                                                stdout=self._logs["traffic"], stderr=subprocess.STDOUT,
+                                                stdin=subprocess.DEVNULL))
+
+    def kill_encounters(self) -> None:
+        for p in self.encounters:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+        self.encounters.clear()
+
     def stop_all(self) -> dict[str, int | None]:
+        self.kill_encounters()
         codes = {}
         for name in ("traffic", "fc", "monitor", "sitl", "router"):
             proc = self.procs.get(name)
@@ -335,6 +373,8 @@ class FaultRunner:
             s.fc_relay.set_faults(LinkFaults(stalled=True))
         elif f.kind in ("router-kill", "fc-kill", "traffic-kill"):
             s.kill(f.kind.removesuffix("-kill"))
+            if f.kind == "traffic-kill":
+                s.kill_encounters()
         elif f.kind == "fc-freeze":
             s.signal("fc", signal.SIGSTOP)
         elif f.kind == "vehicle-restart":
@@ -418,6 +458,8 @@ class FaultRunner:
             p.kill()
             p.wait()
         self._stop_input.set()
+        for t in self._threads:
+            t.join(timeout=5)
         self._cmd.close()
 
 
@@ -487,6 +529,7 @@ def run(duration_s: float, seed: int, out: Path, classes: tuple[str, ...] = KIND
         obs.counting = (time.time(), math.inf)
         pending, active = list(faults), []
         last_sample = last_probe = 0.0
+        next_encounter = 1
         while (now := time.monotonic()) - t0 < duration_s:
             t = now - t0
             while pending and pending[0].t_s <= t:
@@ -503,6 +546,9 @@ def run(duration_s: float, seed: int, out: Path, classes: tuple[str, ...] = KIND
                     done.append({"fault": f, "began": began, "ended": time.monotonic()})
                     if not active:
                         obs.calm_since = time.monotonic()
+            if t >= next_encounter * ENCOUNTER_EVERY_S:
+                stack.fly_encounter(next_encounter)
+                next_encounter += 1
             stack.check()
             if now - last_sample >= 10.0:
                 stack.sample()
@@ -523,13 +569,15 @@ def run(duration_s: float, seed: int, out: Path, classes: tuple[str, ...] = KIND
             done.append({"fault": f, "began": began, "ended": time.monotonic()})
         time.sleep(FAILSAFE_WINDOW_S)
         obs.counting = (obs.counting[0], time.time())
-    finally:
-        runner.close()
-        if bus is not None:
-            bus.close()
-        codes = stack.stop_all()
-        for relay in (stack.offboard_relay, stack.fc_relay, stack.traffic_relay, stack.gcs_tap):
-            relay.close()
+    finally:  # every step, whatever the one before it did: no process outlives the soak
+        codes = {}
+        for step in (runner.close, lambda: bus is not None and bus.close(), lambda: codes.update(stack.stop_all()),
+                     *(relay.close for relay in (stack.offboard_relay, stack.fc_relay, stack.traffic_relay,
+                                                 stack.gcs_tap))):
+            try:
+                step()
+            except Exception:  # noqa: BLE001 - logged; the next step still runs
+                log.exception("soak: while stopping")
     return report(stack, done, codes, sorted(unresponsive), duration_s, seed)
 
 
@@ -540,10 +588,11 @@ def _in_fault_window(now: float, done: list[dict], active: list) -> bool:
 def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str], duration_s: float, seed: int) -> dict:
     obs, t0 = stack.observer, stack.t0
     modes = list(obs.modes)
-    faults = []
+    faults, late = [], []
     for d in done:
         f, began, ended = d["fault"], d["began"], d["ended"]
-        left = next(((t, m) for t, m in modes if began <= t <= ended + FAILSAFE_WINDOW_S and m != OFFBOARD), None)
+        window = ended + FAILSAFE_WINDOW_S + (RESTART_WINDOW_S if f.kind == "vehicle-restart" else 0.0)
+        left = next(((t, m) for t, m in modes if began <= t <= window and m != OFFBOARD), None)
         mode_at_start = next((m for t, m in reversed(modes) if t <= began), None)
         if left is None or mode_at_start != OFFBOARD:
             outcome = "flew on" if mode_at_start == OFFBOARD else "not in offboard when it began"
@@ -554,6 +603,9 @@ def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str],
             recovered = None if back is None else round(max(0.0, back - ended), 2)
         faults.append({"t_s": round(began - t0, 2), "kind": f.kind, "target": f.target, "duration_s": f.duration_s,
                        "outcome": outcome, "recovered_s": recovered})
+        if f.kind in CUTS_SETPOINTS and mode_at_start == OFFBOARD and (
+                left is None or left[0] - began > COM_OF_LOSS_T_S + FAILSAFE_SLACK_S):
+            late.append(faults[-1])
     collisions = [c for c in obs.collisions if c["t"] >= t0]
     result = {
         "duration_s": duration_s, "seed": seed, "faults": faults,
@@ -561,6 +613,7 @@ def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str],
         "collisions": len(collisions), "collisions_controllable": sum(c["controllable"] for c in collisions),
         "collision_list": [{"t_s": round(c["t"] - t0, 2), "intruder": c["intruder"], "controllable": c["controllable"]}
                            for c in collisions],
+        "failsafes_late": late,  # setpoints cut, and no failsafe within COM_OF_LOSS_T + 0.5 s
         "memory_growth_pct": {}, "fd_growth": {}, "records_lost_s": None, "unresponsive": unresponsive,
         "exit_codes": codes,
     }
@@ -571,22 +624,23 @@ def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str],
             result["memory_growth_pct"][name] = round(100.0 * (samples[-1][1] - samples[0][1]) / samples[0][1], 1)
             result["fd_growth"][name] = samples[-1][2] - samples[0][2]
     if obs.counting is not None:
-        result["records_lost_s"] = _records_lost_s(stack.out / "recording" / "flight.tlog", obs.positions,
-                                                   obs.counting)
+        result["records_lost_s"] = _records_lost_s(sorted(stack.out.glob("recording-*/flight.tlog")),
+                                                   obs.positions, obs.counting)
     return result
 
 
-def _records_lost_s(tlog: Path, sent: int, window: tuple[float, float]) -> float | None:
-    """Seconds of the vehicle's LOCAL_POSITION_NED (sent within ``window``) not in the tlog."""
+def _records_lost_s(tlogs: list[Path], sent: int, window: tuple[float, float]) -> float | None:
+    """Seconds of the vehicle's LOCAL_POSITION_NED (sent within ``window``) in none of the tlogs."""
     from pymavlink import mavutil
 
-    if not tlog.exists():
+    if not tlogs:
         return None
-    conn = mavutil.mavlink_connection(str(tlog), dialect="common")
     got = 0
-    while (m := conn.recv_match(type="LOCAL_POSITION_NED")) is not None:
-        got += m.get_srcSystem() == 1 and window[0] <= m._timestamp <= window[1]
-    conn.close()
+    for tlog in tlogs:
+        conn = mavutil.mavlink_connection(str(tlog), dialect="common")
+        while (m := conn.recv_match(type="LOCAL_POSITION_NED")) is not None:
+            got += m.get_srcSystem() == 1 and window[0] <= m._timestamp <= window[1]
+        conn.close()
     return round(max(0, sent - got) / 30.0, 2)  # the GCS link's 30 Hz
 
 
@@ -601,6 +655,8 @@ def markdown(r: dict) -> str:
     lines = [f"# Soak: {r['duration_s']:g} s, seed {r['seed']}", "",
              f"* crashes: {r['crashes']}; collisions: {r['collisions']} ({r['collisions_controllable']} while the "
              f"CMPC had control); unresponsive: {', '.join(r['unresponsive']) or 'none'}",
+             f"* faults that cut the setpoints without a failsafe within {COM_OF_LOSS_T_S + FAILSAFE_SLACK_S:g} s: "
+             f"{len(r['failsafes_late'])}",
              f"* records the monitor lost: {r['records_lost_s']} s",
              "* memory growth after warm-up: "
              + ", ".join(f"{k} {v:+.1f} %" for k, v in r["memory_growth_pct"].items()),
@@ -613,7 +669,8 @@ def markdown(r: dict) -> str:
     by_kind = defaultdict(list)
     for f in r["faults"]:
         by_kind[f["kind"]].append(f)
-    lines += ["", "| fault | times | left offboard | worst time to leave s | worst recovery s |", "|---|---|---|---|---|"]
+    lines += ["", "| fault | times | left offboard | worst time to leave s | worst recovery s |",
+              "|---|---|---|---|---|"]
     for kind, fs in sorted(by_kind.items()):
         delays = [float(f["outcome"].split()[-2]) for f in fs if f["outcome"].startswith("left offboard")]
         backs = [f["recovered_s"] for f in fs if f["recovered_s"] is not None]
@@ -645,8 +702,16 @@ def main(args: argparse.Namespace) -> int:
         raise SoakError(f"--faults: {unknown[0] if unknown else 'none given'}: not a fault class "
                         f"(one of {', '.join(KINDS)})")
     out = Path(args.out)
-    if (out / "soak.json").exists() or (out / "recording").exists():
+    if (out / "soak.json").exists() or any(out.glob("recording-*")):
         raise SoakError(f"--out {out}: holds an earlier soak; choose another directory")
+    from ground.signals import unwind_on_sigterm
+
+    unwind_on_sigterm()  # its processes are stopped on the way out
+    slots = len(schedule(args.duration, args.seed, classes))
+    if slots < len(classes):
+        log.warning("--duration %g s holds %d faults: %d of the %d classes asked will not be injected "
+                    "(every class needs %.0f s)", args.duration, slots, len(classes) - slots, len(classes),
+                    WARM_UP_S + SLOT_S * (len(classes) + 0.5))
     progress = Progress("soak", eta=True, lines=20)
     result = run(args.duration, args.seed, out, classes, progress)
     (out / "soak.json").write_text(json.dumps(result, indent=1, default=str) + "\n")

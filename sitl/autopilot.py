@@ -205,6 +205,8 @@ class Autopilot:
 
     def takeoff(self, t_us: int, target_down_m: float | None = None) -> Result:
         """Climb to ``target_down_m`` (NED down), default ``MIS_TAKEOFF_ALT`` above home, then Hold."""
+        if not self.position_valid:
+            return self._reject("Takeoff is currently not possible: no local position")
         if not self.armed:
             return self._reject("Takeoff denied: disarmed")
         if target_down_m is None or not math.isfinite(target_down_m):

@@ -183,14 +183,18 @@ def _build(cls: type, table: object, path: Path, section: str):
     return cls(**check_table(table, rules, path, section, ConfigError))
 
 
+PX4_DEFAULTS = {"SYS_FAILURE_EN": 0}  # parameters a vehicle file may leave out (PX4's default then)
+
+
 def _read_px4(table: object, path: Path) -> dict[str, float]:
     """PX4's parameters by their own names and units; integer parameters as whole numbers."""
-    check_keys(table, set(PARAMS), path, "px4", ConfigError)
+    check_keys(table, set(PARAMS) - set(PX4_DEFAULTS), path, "px4", ConfigError, optional=frozenset(PX4_DEFAULTS))
     out = {}
     for name, spec in PARAMS.items():
         here = _where(path, "px4", name)
-        value = number(spec.min, spec.max).check(table[name], f"{here} ({spec.unit or 'no unit'})", ConfigError)
+        raw = table.get(name, PX4_DEFAULTS.get(name))
+        value = number(spec.min, spec.max).check(raw, f"{here} ({spec.unit or 'no unit'})", ConfigError)
         if spec.type == "int" and not value.is_integer():
-            raise ConfigError(f"{here}: expected an integer, got {table[name]!r}")
+            raise ConfigError(f"{here}: expected an integer, got {raw!r}")
         out[name] = value
     return out

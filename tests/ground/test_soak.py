@@ -1,14 +1,14 @@
 """`cmpc soak`'s pure parts: the fault schedule, the traffic it flies, and how outcomes are read."""
 
 import json
+import math
 import types
 from pathlib import Path
 
 import pytest
 
 from ground import soak
-from ground.soak import KINDS, OFFBOARD, Fault, Observer, encounters_toml, markdown, report, schedule
-from ground.traffic.spec import aircraft_from_scenario
+from ground.soak import KINDS, OFFBOARD, Fault, Observer, encounter, markdown, report, schedule
 
 HOLD = (4 << 16) | (3 << 24)
 
@@ -25,13 +25,13 @@ def test_the_schedule_is_seeded_and_holds_every_class_once_before_repeating():
     assert [f.kind for f in schedule(200, 4, ("fc-kill",))] == ["fc-kill"] * 5
 
 
-def test_the_traffic_crosses_the_hold_point_and_loads_as_a_traffic_scenario(tmp_path):
-    path = tmp_path / "t.toml"
-    path.write_text(encounters_toml(30.0, 130.0, 0))
-    aircraft = aircraft_from_scenario(path)
-    ids = [a.intruder.id for a in aircraft]
-    assert ids == ["watch-0", "intruder-40", "intruder-60", "intruder-80", "intruder-100", "intruder-120"]
-    assert encounters_toml(30.0, 130.0, 0) == path.read_text()  # seeded
+def test_each_intruder_crosses_the_hold_point_and_is_seeded():
+    iid, a, b, speed = encounter(3, 0)
+    assert iid == "intruder-3" and encounter(3, 0) == (iid, a, b, speed) and encounter(4, 0)[1] != a
+    assert 0.8 <= speed <= 1.5
+    mid = [(x + y) / 2 for x, y in zip(a, b, strict=True)]
+    assert mid == pytest.approx(list(soak.HOLD_NED), abs=1e-3)
+    assert math.dist(a, soak.HOLD_NED) == pytest.approx(soak.ENCOUNTER_M, abs=1e-2)
 
 
 def stack_with(modes, t0=100.0, collisions=()):
@@ -46,6 +46,7 @@ def test_a_fault_that_cuts_the_setpoints_reads_as_left_offboard_then_recovered()
     done = [{"fault": Fault(10.0, "link-loss", "offboard link", 2.0), "began": 110.0, "ended": 112.0},
             {"fault": Fault(40.0, "cpu-load", "machine", 8.0), "began": 140.0, "ended": 148.0}]
     r = report(stack, done, {}, [], 200.0, 0)
+    assert r["failsafes_late"] == []
     assert r["faults"][0] == {"t_s": 10.0, "kind": "link-loss", "target": "offboard link", "duration_s": 2.0,
                               "outcome": "left offboard: Hold after 1.00 s", "recovered_s": 1.4}
     assert r["faults"][1]["outcome"] == "flew on" and r["faults"][1]["recovered_s"] == 0.0

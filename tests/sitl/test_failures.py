@@ -118,9 +118,11 @@ def test_offboard_on_attitude_setpoints_flies_on_without_a_position(rig):
     enable(v)
     ap.offboard_attitude(0, [1.0, 0.0, 0.0, 0.0], 0.25)
     assert ap.set_mode(0, *Mode.OFFBOARD.value) is Result.ACCEPTED
-    inject(ep, links[1], M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_TYPE_OFF)
+    assert inject(ep, links[1], M.FAILURE_UNIT_SENSOR_GPS, M.FAILURE_TYPE_OFF) is Result.ACCEPTED
+    assert not ap.position_valid
     ap.update(20_000)
     assert ap.mode is Mode.OFFBOARD  # as PX4: attitude control needs no position
+    assert ap.takeoff(40_000) is Result.TEMPORARILY_REJECTED  # nor can it take off without one
 
 
 def test_mavlink_signal_off_silences_the_offboard_link_until_restored_from_the_gcs(rig):
