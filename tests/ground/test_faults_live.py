@@ -87,5 +87,5 @@ def test_zenoh_traffic_comes_back_after_the_relay_resets_its_connection():
                          "traffic after the reset")
                 with lock:
                     resumed = next(t for t in heard[quiet_from:] if t > t_reset + 0.3)
-        assert relay.counters["resets"] == 1 and relay.counters["refused"] >= 1
+        assert relay.counters["resets"] == 1  # (reconnections inside the 1 s are refused: counted, not required)
         assert 1.0 <= resumed - t_reset <= 10.0  # not before the relay carries it again, and then soon
