@@ -56,6 +56,9 @@ def test_a_relay_without_faults_passes_every_datagram_in_order_both_ways():
         # ...and to the relay's far socket: it goes back to whoever last sent to the relay.
         far.sendto(b"back", _far_address(relay))
         assert near.recv(10) == b"back"
+        deadline = time.monotonic() + 1.0  # the relay counts a datagram once sendto has returned
+        while relay.counters["forwarded"] < sent_from_relay + 1 and time.monotonic() < deadline:
+            time.sleep(0.005)
         assert relay.counters["forwarded"] == sent_from_relay + 1
 
 
