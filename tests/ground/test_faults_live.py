@@ -37,7 +37,11 @@ def test_mavsdk_flies_offboard_over_a_lossy_link_and_a_cut_link_fails_safe():
                     system = await mavsdk.first_autopilot(timeout_s=15.0)
                     assert system is not None
                     tel, offboard = TelemetryAsync(system), OffboardAsync(system)
+                    async for health in tel.subscribe_health():  # PX4 refuses Offboard without a position
+                        if health.is_local_position_ok:
+                            break
                     await offboard.set_attitude(Attitude(0.0, 0.0, 0.0, 0.25))
+                    await asyncio.sleep(0.5)  # ... and without setpoints heard lately: some are lost here
                     await offboard.start()
                     async for mode in tel.subscribe_flight_mode():
                         if mode == FlightMode.OFFBOARD:
