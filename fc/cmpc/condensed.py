@@ -33,7 +33,7 @@ import numpy as np
 import scipy.linalg as sla
 from numba import njit
 
-from fc.cmpc.model import NU, NX, POS, LinearModel
+from fc.cmpc.model import NU, NX, POS, VEL_NE, LinearModel
 
 FACETS = np.array(list(itertools.product((1.0, -1.0), repeat=3)))  # 8 sign vectors, NED order
 N_FACETS = len(FACETS)
@@ -83,6 +83,7 @@ class CondensedLayout:
             self.zeta[(t - 1) * NX:t * NX] = drift
             for s in range(t):
                 gamma[(t - 1) * NX:t * NX, s * NU:(s + 1) * NU] = powers[t - 1 - s] @ model.B
+        self._hover_drive = (gamma @ np.tile(model.u_hover, N)).reshape(N, NX)  # hover inputs' share of x_t
         # E_h picks U_h out of v; S_h = Gamma E_h maps v to the states of horizon h
         self.E, self.S = [], []
         for h in range(K):
@@ -193,13 +194,17 @@ class CondensedLayout:
         f, x_star = maps["f"] @ w, maps["x_star"] @ w
         const = float(self.weights.sum() * (dx @ (self._q_bar * dx) + u_bar @ (self._r_bar * u_bar)))
         lo, hi = self._lo0.copy(), self._hi0.copy()
-        x_min, x_max = m.x_min.copy(), m.x_max.copy()
-        x_max[2] = floor_rel
+        x_min, x_max = np.tile(m.x_min, (N, 1)), np.tile(m.x_max, (N, 1))  # (N, NX): steps 1..N
+        x_max[:, 2] = floor_rel
+        speed = None
+        if np.isfinite(m.speed_max):
+            speed = m.speed_bounds((free_steps + self._hover_drive)[:, VEL_NE])
+            x_min[:, VEL_NE], x_max[:, VEL_NE] = -speed, speed
         bs, nb = self.bounded_states, len(self.bounded_states)
         states = slice(self.row_states, self.row_obs)
         shape = (nb, self.K, N)  # every horizon starts at x_0: the same free response
-        lo_s = np.broadcast_to((x_min[bs] - free_steps[:, bs]).T[:, None, :], shape).ravel()
-        hi_s = np.broadcast_to((x_max[bs] - free_steps[:, bs]).T[:, None, :], shape).ravel()
+        lo_s = np.broadcast_to((x_min[:, bs] - free_steps[:, bs]).T[:, None, :], shape).ravel()
+        hi_s = np.broadcast_to((x_max[:, bs] - free_steps[:, bs]).T[:, None, :], shape).ravel()
         cannot_bind = (self._state_reach[0] >= lo_s) & (self._state_reach[1] <= hi_s)
         lo[states] = np.where(cannot_bind, -np.inf, lo_s)
         hi[states] = np.where(cannot_bind, np.inf, hi_s)
@@ -214,7 +219,7 @@ class CondensedLayout:
         implied = implied_regions(predictions[:, :, 1:], radii[:, 1:])
         return TickQp(self, f, const, x_star, float(0.5 * f @ x_star), lo * self.scale, hi * self.scale,
                       maps["d"] @ w, predictions, radii, rhs, np.ascontiguousarray(rhs_v), maps["p_star"] @ w,
-                      x0_rel, n, x_ref_rel, u_ref, floor_rel, origin, r0, margin, implied, dense_end)
+                      x0_rel, n, x_ref_rel, u_ref, floor_rel, origin, r0, margin, implied, dense_end, speed)
 
 
 @dataclass(frozen=True)
@@ -249,6 +254,7 @@ class TickQp:
     margin: np.ndarray       # (n,) what the radii add to r0 gamma^t
     implied: np.ndarray      # (K_obs, n, N) bool: the step's region lies inside another intruder's
     dense_end: int           # rows before this are evaluated densely by the solver, the rest if bounded
+    speed: np.ndarray | None = None  # (N, 2) the bound on |vel_n|, |vel_e| at steps 1..N (None: no limit)
 
     def bounds(self, facets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Scaled (lo, hi) with ``facets`` (K_obs, n, N; -1 = free) switched on."""

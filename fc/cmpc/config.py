@@ -48,6 +48,7 @@ class CmpcConfig:
     thrust_max: float = 1.0
     tilt_max_rad: float = 0.7
     min_altitude_m: float = 0.5
+    max_speed_m_s: float = 0.0
     # [cost]
     state_weights: tuple[float, ...] = (1.0,) * 8
     input_weights: tuple[float, ...] = (1.0,) * 3
@@ -60,6 +61,7 @@ class CmpcConfig:
     safety_margin_m: float = 0.15
     clearance: str = "euclidean"
     reachability_margin: bool = False
+    between_steps: bool = False
     max_intruders: int = 8
     # [solver]
     solver: str = "exact"
@@ -115,13 +117,14 @@ SCHEMA: dict[str, dict[str, Rule]] = {
               "gravity_m_s2": number(1.0, 20.0), "max_thrust_to_weight": number(1.01, 20.0),
               "linear_drag_per_mass_1_s": number(0.0, 10.0)},
     "limits": {"tilt_cmd_max_rad": number(0.01, 1.5), "thrust_min": number(0.0, 1.0), "thrust_max": number(0.0, 1.0),
-               "tilt_max_rad": number(0.01, 1.5), "min_altitude_m": number(-1e4, 1e5)},
+               "tilt_max_rad": number(0.01, 1.5), "min_altitude_m": number(-1e4, 1e5),
+               "max_speed_m_s": number(0.0, 1e3)},
     "cost": {"state_weights": vector(8, 0.0), "input_weights": vector(3, 0.0), "nominal_weight": number(0.0, 1e6),
              "contingency_weight": number(0.0, 1e6)},
     "obstacles": {"ownship_radius_m": number(0.0, 100.0), "gamma": number(1.0, 2.0),
                   "gamma_time": choice("seconds", "steps"), "safety_margin_m": number(0.0, 100.0),
                   "clearance": choice("euclidean", "l1"), "reachability_margin": flag(),
-                  "max_intruders": integer(1, 64)},
+                  "between_steps": flag(), "max_intruders": integer(1, 64)},
     "solver": {"solver": choice("fast", "exact"), "exact_gap": number(0.0, 1.0),
                "fast_max_nodes": integer(1, 1_000_000), "exact_max_nodes": integer(1, 10_000_000),
                "settle_rounds": integer(1, 20),

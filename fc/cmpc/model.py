@@ -45,6 +45,7 @@ class LinearModel:
     x_max: np.ndarray
     u_min: np.ndarray
     u_max: np.ndarray
+    speed_max: float = np.inf    # |vel_n|, |vel_e| (x_min/x_max hold it too)
 
     def x_ref(self, goal_ned_m) -> np.ndarray:
         """The reference state: at the goal, at rest, level."""
@@ -61,6 +62,21 @@ class LinearModel:
         x_max = self.x_max.copy()
         x_max[2] = max(x_max[2], float(x0[2]))
         return x_max
+
+    def speed_bounds(self, hover_vel: np.ndarray) -> np.ndarray:
+        """(N, 2) the bound on |vel_n|, |vel_e| at steps 1..N for a plan whose response to level
+        hover commands has the horizontal velocities ``hover_vel`` (N, 2): the speed limit, or, where that
+        response is faster, its speed less BRAKE_M_S2 after BRAKE_LAG_S. Hover commands meet the
+        bound by definition, so it makes no plan impossible that was possible without it; braking
+        brings a vehicle that is faster down to the limit."""
+        t = np.arange(1, len(hover_vel) + 1)[:, None] * self.dt
+        shed = BRAKE_M_S2 * np.maximum(0.0, t - BRAKE_LAG_S)
+        return np.maximum(self.speed_max, np.abs(hover_vel) - shed)
+
+
+BRAKE_M_S2 = 3.0   # what the speed bound asks a vehicle over it to shed: half its tilt's deceleration ...
+BRAKE_LAG_S = 0.3  # ... after twice the attitude's time constant (the tilt must turn first)
+VEL_NE = slice(3, 5)  # the velocities the speed limit bounds (north, east), as PX4's MPC_XY_VEL_MAX
 
 
 def continuous(cfg: CmpcConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -104,11 +120,13 @@ def build_model(cfg: CmpcConfig) -> LinearModel:
     a, b, c = discretize(*continuous(cfg), cfg.dt_s)
     inf = np.inf
     tilt, tilt_cmd = cfg.tilt_max_rad, cfg.tilt_cmd_max_rad
+    speed = cfg.max_speed_m_s if cfg.max_speed_m_s > 0.0 else inf
     return LinearModel(
         A=a, B=b, c=c, dt=cfg.dt_s, tau=cfg.attitude_tau_s,
         u_hover=np.array([0.0, 0.0, cfg.hover_thrust]),
-        x_min=np.array([-inf] * 6 + [-tilt, -tilt]),
-        x_max=np.array([inf, inf, -cfg.min_altitude_m] + [inf] * 3 + [tilt, tilt]),  # D <= -altitude
+        x_min=np.array([-inf] * 3 + [-speed, -speed, -inf] + [-tilt, -tilt]),
+        x_max=np.array([inf, inf, -cfg.min_altitude_m] + [speed, speed, inf] + [tilt, tilt]),  # D <= -altitude
         u_min=np.array([-tilt_cmd, -tilt_cmd, cfg.thrust_min]),
         u_max=np.array([tilt_cmd, tilt_cmd, cfg.thrust_max]),
+        speed_max=speed,
     )

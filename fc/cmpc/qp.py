@@ -177,6 +177,14 @@ class QpLayout:
         j = int(np.flatnonzero(self._x_bounded == i)[0])
         hi[self.row_xb + j:self.row_obs:nb] = value
 
+    def state_bounds_per_step(self, lo: np.ndarray, hi: np.ndarray, i: int, lo_t: np.ndarray,
+                              hi_t: np.ndarray) -> None:
+        """Set bounded state component ``i`` at steps 1..N (``lo_t``, ``hi_t``: (N,)) in every horizon."""
+        nb = len(self._x_bounded)
+        j = int(np.flatnonzero(self._x_bounded == i)[0])
+        lo[self.row_xb:self.row_obs].reshape(self.K, self.N, nb)[:, :, j] = lo_t
+        hi[self.row_xb:self.row_obs].reshape(self.K, self.N, nb)[:, :, j] = hi_t
+
     # --- per-solve data ---------------------------------------------------------------------
 
     def linear_cost(self, x_ref: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, float]:
@@ -240,17 +248,20 @@ class QpSolver:
                          warm_starting=True, rho=rho, adaptive_rho_tolerance=rho_tolerance)
 
     def solve(self, q, lo, hi, max_iter: int | None = None) -> QpResult:
-        """One solve; ``max_iter`` lowers the workspace's iteration cap for this solve only."""
+        """One solve; ``max_iter`` lowers the workspace's iteration cap for this solve only. It
+        starts from the last solve's iterate; one that stops unsolved is solved again from zero
+        (the last QP's duals can be a start from which ADMM does not converge within the cap:
+        seen on recovery QPs of seven intruders that solve from zero in a third of it)."""
         t0 = time.perf_counter()
         cap = self.max_iter if max_iter is None else max(1, min(int(max_iter), self.max_iter))
         if cap != self._max_iter_set:
             self._osqp.update_settings(max_iter=cap)
             self._max_iter_set = cap
         self._osqp.update(q=q, l=lo, u=hi)
-        if self._rho_moved:
-            self._osqp.update_settings(rho=self.rho)
-        res = self._osqp.solve(raise_error=False)
-        self._rho_moved = res.info.rho_updates > 0
+        res = self._run()
+        if str(res.info.status) != "solved":
+            self._osqp.warm_start(x=np.zeros(self.layout.n_var), y=np.zeros(self.layout.n_con))
+            res = self._run()
         status = str(res.info.status)
         x, y, obj = res.x, res.y, float(res.info.obj_val)
         ok = status == "solved"
@@ -264,6 +275,13 @@ class QpSolver:
         elapsed = time.perf_counter() - t0
         return QpResult(status, x.copy() if ok else None, y.copy() if ok else None,
                         obj if ok else float("inf"), int(res.info.iter), elapsed)
+
+    def _run(self):
+        if self._rho_moved:
+            self._osqp.update_settings(rho=self.rho)
+        res = self._osqp.solve(raise_error=False)
+        self._rho_moved = res.info.rho_updates > 0
+        return res
 
     def residual(self, x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
         """The largest violation of ``lo <= A x <= hi`` (0 when every row holds)."""

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from fc.cmpc.model import NU, NX, POS
+from fc.cmpc.model import NU, NX, POS, VEL_NE
 from fc.cmpc.qp import QpSolver, SoftQpLayout
 from fc.cmpc.search import settle
 
@@ -43,6 +43,9 @@ class Recovery:
         lo0, hi0 = lay.l0.copy(), lay.u0.copy()
         lay.dynamics_bounds(lo0, hi0, tick.x0)
         lay.state_upper(hi0, 2, tick.floor)
+        if tick.speed is not None:
+            for axis, i in enumerate(range(VEL_NE.start, VEL_NE.stop)):
+                lay.state_bounds_per_step(lo0, hi0, i, -tick.speed[:, axis], tick.speed[:, axis])
         k_obs, N = len(lay.obstacle_horizons), lay.N
 
         def solve(facets, _chain):

@@ -218,6 +218,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fl.add_argument("--workers", type=int, metavar="W", help="processes flying runs side by side (default: one a core)")
     fl.add_argument("--out", metavar="DIR", default="runs/fleet", help="output directory (default runs/fleet)")
     fl.add_argument("--resume", action="store_true", help="continue the comparison in --out")
+    _config_options(fl)
     st = sub.add_parser(
         "study", help="which claims hold: the scenarios x profiles (readings of the paper) x seeds",
         description="Fly the paper's scenarios with the controllers each compares, under every profile (one "

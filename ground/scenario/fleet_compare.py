@@ -18,6 +18,7 @@ import time
 import traceback
 from pathlib import Path
 
+from fc.cmpc.config import CmpcConfig
 from ground import pool
 from ground.scenario import spec as scenarios
 from ground.scenario.spec import ScenarioError
@@ -46,16 +47,15 @@ def tasks(names: list[str], seeds: int) -> list[FleetTask]:
             for v in s.variants]
 
 
-def fly(task: FleetTask, out: str) -> dict:
+def fly(task: FleetTask, out: str, cfg: CmpcConfig) -> dict:
     """One run (in a worker): its record, or ``{"error": ...}``."""
     try:
-        return _fly(task, Path(out))
+        return _fly(task, Path(out), cfg)
     except Exception as e:  # reported, and flown again by --resume; the others go on
         return {"task": dataclasses.asdict(task), "error": f"{type(e).__name__}: {e}", "where": traceback.format_exc()}
 
 
-def _fly(task: FleetTask, out: Path) -> dict:
-    from fc.cmpc.config import load_cmpc_config
+def _fly(task: FleetTask, out: Path, cfg: CmpcConfig) -> dict:
     from ground.scenario import figures, metrics
     from ground.scenario.fleet import run_fleet
     from ground.scenario.study import NOISE
@@ -63,7 +63,7 @@ def _fly(task: FleetTask, out: Path) -> dict:
 
     scn = scenarios.load(task.scenario)
     variant = scn.variant(task.controller, task.contingency)
-    cfg, vcfg = load_cmpc_config(), load_vehicle_config()
+    vcfg = load_vehicle_config()
     if task.seed:
         vcfg = dataclasses.replace(vcfg, noise=dataclasses.replace(vcfg.noise, position_m=NOISE[0],
                                                                    velocity_m_s=NOISE[1]))
@@ -93,20 +93,19 @@ def _valid(rec: dict) -> FleetTask:
     return task
 
 
-def run(names: list[str], seeds: int, out: Path, workers: int, resume: bool,
+def run(names: list[str], seeds: int, out: Path, workers: int, resume: bool, cfg: CmpcConfig | None = None,
         progress=None) -> tuple[list[dict], int, str]:
-    """Fly what runs.jsonl does not hold yet; (records, failed runs, how it stopped: "" | interrupted
-    | terminated). plan.json keeps the options and the digests of what the runs read (the controller,
+    """Fly what runs.jsonl does not hold yet with the controller configuration ``cfg`` (default
+    configs/cmpc.toml); (records, failed runs, how it stopped: "" | interrupted | terminated).
+    plan.json keeps the options, the configuration and the digests of what the runs read (the
     vehicle and field configurations, the scenarios), so a resumed comparison is the same one."""
-    import hashlib
-
-    from fc.cmpc.config import DEFAULT_CMPC_CONFIG
+    from fc.cmpc.config import load_cmpc_config
     from ground.scenario.study import input_digests
     from ground.signals import Terminated
 
+    cfg = cfg or load_cmpc_config()
     out.mkdir(parents=True, exist_ok=True)
-    plan = {"scenarios": names, "seeds": seeds, "inputs": input_digests(tuple(names))
-            | {"cmpc.toml": hashlib.sha256(DEFAULT_CMPC_CONFIG.read_bytes()).hexdigest()}}
+    plan = {"scenarios": names, "seeds": seeds, "inputs": input_digests(tuple(names)), "config": cfg.to_toml()}
     plan_path = out / PLAN_FILE
     if plan_path.exists() and not resume:
         raise ScenarioError(f"{out} holds a comparison already: --resume continues it, or choose another --out")
@@ -126,7 +125,7 @@ def run(names: list[str], seeds: int, out: Path, workers: int, resume: bool,
     stopped, failed = "", 0
     with log:
         try:
-            for k, rec in pool.imap(_fly_item, [(t, str(out)) for t in todo], workers):
+            for k, rec in pool.imap(_fly_item, [(t, str(out), cfg) for t in todo], workers):
                 if isinstance(rec, pool.WorkerDied) or "error" in rec:
                     failed += 1
                     log.fail(rec if isinstance(rec, dict) else {"task": dataclasses.asdict(todo[k]),
@@ -164,13 +163,13 @@ def summarize(records: list[dict]) -> list[dict]:
     return out
 
 
-def report(rows: list[dict], out: Path, wall_s: float) -> Path:
+def report(rows: list[dict], out: Path, wall_s: float, config: str = "configs/cmpc.toml") -> Path:
     def f(v, d=3):
         return "-" if v is None else f"{v:.{d}f}"
 
     lines = ["# Several ownships: the cooperative CMPC against the CMPC and the MPC", "",
-             f"Lockstep, solver `{rows[0]['solver'] if rows else '-'}`, {wall_s:.0f} s of wall time for what this "
-             "invocation flew. Seed 0 without "
+             f"Lockstep, solver `{rows[0]['solver'] if rows else '-'}`, the controller of {config}, {wall_s:.0f} s "
+             "of wall time for what this invocation flew. Seed 0 without "
              "noise, seeds > 0 with measurement noise. NMAC: two aircraft closer than their radii summed; "
              "deadlock: an ownship away from its goal came no closer to it by 0.1 m in 5 s; path ratio: the "
              "path flown over the straight line, averaged over the ownships.", "",
@@ -195,6 +194,7 @@ def main(args) -> int:
     import os
 
     from ground.progress import BatchProgress
+    from ground.scenario.cli import controller_config
 
     names = [n.strip() for n in args.scenarios.split(",")] if args.scenarios else \
         [p.stem for p in scenarios.available() if scenarios.load(p.stem).fleet]
@@ -208,9 +208,10 @@ def main(args) -> int:
     total = len(tasks(names, seeds))
     bar = BatchProgress("fleet")
     t0 = time.monotonic()
-    records, failed, stopped = run(names, seeds, out, workers, args.resume, bar)
+    records, failed, stopped = run(names, seeds, out, workers, args.resume, controller_config(args), bar)
     bar.done(f"{len(records)} of {total} runs", stopped=bool(stopped))
-    path = report(summarize(records), out, time.monotonic() - t0)
+    config = (args.config or "configs/cmpc.toml") + "".join(f" --set {o}" for o in args.overrides)
+    path = report(summarize(records), out, time.monotonic() - t0, config)
     print(f"report: {path} ({SUMMARY_FILE}, runs.jsonl, figures/)")
     return pool.finish(stopped, failed, len(records), total, out / "failures.jsonl",
                        f"cmpc scenario fleet --resume --out {out}")

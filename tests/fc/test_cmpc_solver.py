@@ -12,10 +12,11 @@ from hypothesis import strategies as st
 from fc.cmpc.condensed import FACETS
 from fc.cmpc.config import load_cmpc_config
 from fc.cmpc.controller import Controller, horizons_for
+from fc.cmpc.model import BRAKE_LAG_S, BRAKE_M_S2
 from fc.cmpc.predictors import Intruder
 from fc.cmpc.qp import QpLayout, QpSolver
 from fc.cmpc.search import Budget
-from fc.cmpc.solver import CmpcSolver, Problem
+from fc.cmpc.solver import CmpcSolver, Problem, between_steps_margin
 from ground.bench.miqp_reference import scip_optimum
 
 BASE = load_cmpc_config()
@@ -276,6 +277,79 @@ def test_reachability_margin_is_the_one_step_reach_of_the_inputs():
     assert plan.horizons[0].obstacles[0].safety_margin_m == pytest.approx(expected)
 
 
+def test_a_speed_limit_holds_along_every_plan_and_a_faster_vehicle_is_braked_down_to_it():
+    limit = 2.0
+    far = Problem(np.zeros(8), np.array([20.0, -15.0, 0.0]), HEADON.intruders)
+    free = solver("cmpc").solve(far)
+    assert np.abs(free.horizons[0].x[:, 3:5]).max() > 2 * limit  # what a far goal asks without a limit
+    s = solver("cmpc", max_speed_m_s=limit)
+    for plan in (s.solve(far), s.solve(far, solver="fast"), s.solve_recovery(far)):
+        check_plan(s, plan, tol=5e-3)
+        for h in plan.horizons:
+            assert np.abs(h.x[1:, 3:5]).max() <= limit + 5e-3, h.name
+    # 6 m/s north, twice the limit and more: a plan still exists, and it brakes as the bound asks
+    fast = np.zeros(8)
+    fast[3] = 6.0
+    rushing = Problem(fast, np.array([20.0, 0.0, 0.0]), ())
+    plan = s.solve(rushing)
+    assert plan.found
+    vel = plan.horizons[0].x[1:, 3]
+    t = np.arange(1, len(vel) + 1) * s.cfg.dt_s
+    assert np.all(vel <= np.maximum(limit, 6.0 - BRAKE_M_S2 * np.maximum(0.0, t - BRAKE_LAG_S)) + 1e-6)
+    assert np.all(vel[t >= BRAKE_LAG_S + (6.0 - limit) / BRAKE_M_S2 + 1e-9] <= limit + 1e-6)
+    assert s.tick_qp(rushing).speed[0, 0] > limit  # the bound starts at what level commands give
+
+
+def closest_between_steps(plan, sub=41):
+    """The least distance to any intruder along each horizon, its path and the intruder's
+    prediction joined by straight lines between the steps."""
+    least, s = np.inf, np.linspace(0.0, 1.0, sub)[:, None]
+    for h in plan.horizons:
+        for o in h.obstacles:
+            p, q = h.x[:, :3], o.predicted_ned_m
+            for t in range(len(p) - 1):
+                rel = (p[t] - q[t]) + s * ((p[t + 1] - p[t]) - (q[t + 1] - q[t]))
+                least = min(least, float(np.linalg.norm(rel, axis=1).min()))
+    return least
+
+
+def test_between_steps_keeps_r0_between_the_steps_of_a_fast_crossing():
+    """Fast crossings (closing at 5-13 m/s: 0.5-1.3 m a step): kept apart at the steps only, some
+    plans pass nearer than r0 between two of them; with between_steps none does."""
+    rng = np.random.default_rng(0)
+    problems = []
+    for _ in range(16):
+        x0 = np.zeros(8)
+        x0[3] = rng.uniform(2.0, 6.0)
+        bearing = rng.uniform(-0.6, 0.6)
+        v = rng.uniform(3.0, 7.0) * np.array([-math.cos(bearing), math.sin(bearing), 0.0])
+        at = np.array([4.0, rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2)])
+        problems.append(Problem(x0, np.array([12.0, 0.0, 0.0]), (Intruder("i1", at, v, 0.3, 8.0),)))
+    least = {}
+    for on in (False, True):
+        s = solver("cmpc", between_steps=on)
+        plans = [s.solve(p) for p in problems]
+        assert all(p.found for p in plans)
+        least[on] = [closest_between_steps(p) for p in plans]
+    assert min(least[False]) < 0.6 - 0.05  # the steps alone do not hold r0 between them ...
+    assert min(least[True]) >= 0.6 - 1e-6  # ... the grown radii do
+
+
+def test_between_steps_margin_is_the_segment_bound():
+    """Two ends of a segment of length d, each sqrt(r0^2 + d^2/4) from the centre: the segment's
+    closest point is r0 away at worst (the chord), so no less margin would do."""
+    r0 = np.array([0.6])
+    preds = np.zeros((1, 1, 3, 3))
+    preds[0, 0, :, 0] = [1.0, 0.5, 0.0]                    # the intruder 0.5 m a step toward -x ...
+    own = np.zeros((1, 2, 3))
+    own[0, :, 0] = 0.5                                      # ... and we 0.5 m toward +x: d = 1 m
+    margin = between_steps_margin(r0, preds, own, 1.0)
+    assert margin == pytest.approx(np.full((1, 3), math.sqrt(0.36 + 0.25) - 0.6))
+    assert between_steps_margin(r0, preds, own, math.sqrt(3.0)) == pytest.approx(math.sqrt(3.0) * margin)
+    still = np.zeros((1, 1, 3, 3))
+    assert between_steps_margin(r0, still, np.zeros((1, 2, 3)), 1.0) == pytest.approx(np.zeros((1, 3)))
+
+
 def test_plans_keep_above_the_floor_and_climb_back_from_below_it():
     floor_d = -BASE.min_altitude_m
     # a goal under the floor: the plan goes down to the floor and no lower
@@ -414,6 +488,26 @@ def test_a_qp_solves_the_same_whatever_the_workspace_solved_before():
     a, b = used.solve(q, lo, hi), fresh.solve(q, lo, hi)
     assert a.status == b.status == "solved"
     assert a.iters == b.iters and a.x == pytest.approx(b.x, abs=1e-9)
+
+
+def test_a_qp_that_its_warm_start_keeps_from_converging_is_solved_again_from_zero():
+    s = solver("cmpc")
+    plan = s.solve(HEADON)
+    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.warm_start.facets)
+    fresh = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
+    cold = fresh.solve(q, lo, hi)
+    assert cold.status == "solved"
+    cap = cold.iters + 25
+    rng = np.random.default_rng(0)
+    bad = (rng.normal(0.0, 1e3, lay.n_var), rng.normal(0.0, 1e3, lay.n_con))  # another QP's iterate, far off
+    raw = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, cap, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
+    raw._osqp.update(q=q, l=lo, u=hi)
+    raw._osqp.warm_start(x=bad[0], y=bad[1])
+    assert str(raw._osqp.solve(raise_error=False).info.status) != "solved"  # from there: not within the cap
+    workspace = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, cap, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
+    workspace._osqp.warm_start(x=bad[0], y=bad[1])
+    again = workspace.solve(q, lo, hi)
+    assert again.status == "solved" and again.iters == cold.iters and again.x == pytest.approx(cold.x, abs=1e-9)
 
 
 def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
