@@ -14,8 +14,10 @@ reordering act on each datagram, in both directions, from one seeded generator.
 
 TCP (Zenoh): each connection accepted on ``listen`` is joined to a new one to ``target``; bytes are
 passed on in both directions after the delay; a stall holds them (the connection stays open, as a
-frozen peer's would, until its backlog of MAX_QUEUED chunks cuts it), a reset closes every
-connection with an RST (SO_LINGER 0) and refuses new ones for as long as asked.
+frozen peer's would, until a backlog of MAX_BACKLOG_BYTES cuts it); a FIN is passed on after the
+bytes before it, and the other direction carries on until its own (a half-close); a peer's RST
+resets the other side; a reset closes every connection with an RST (SO_LINGER 0) and refuses new
+ones for as long as asked.
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-MAX_QUEUED = 4096        # datagrams or chunks waiting for their release time; more are dropped, counted
+MAX_QUEUED = 4096        # datagrams waiting for their release time; more are dropped, counted
+MAX_BACKLOG_BYTES = 4 << 20  # bytes a TCP direction may hold back; past it the connection is cut, counted
 MAX_CONNECTIONS = 64     # TCP connections one relay carries at once
 CHUNK = 65536
 REORDER_HOLD_S = 0.03    # a reordered datagram is held this much longer: the next ones overtake it
@@ -231,7 +234,10 @@ class TcpRelay(_Relay):
         self._server.setblocking(False)
         self.listen = self._server.getsockname()
         self._pairs: dict[socket.socket, socket.socket] = {}
-        self._pending: dict[socket.socket, list[tuple[float, bytes]]] = {}  # per destination, in order
+        # per destination, in order: (release time, bytes), or (release time, None): its source's FIN
+        self._pending: dict[socket.socket, list[tuple[float, bytes | None]]] = {}
+        self._backlog: dict[socket.socket, int] = {}  # bytes held for each destination
+        self._shut: set[socket.socket] = set()         # destinations their source's FIN was passed to
         self._reset_requested = False
         self._refuse_until = 0.0
 
@@ -291,7 +297,7 @@ class TcpRelay(_Relay):
             s.setblocking(False)
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             sel.register(s, selectors.EVENT_READ, None)
-            self._pending[s] = []
+            self._pending[s], self._backlog[s] = [], 0
         self._pairs[near], self._pairs[far] = far, near
         self.counters["accepted"] += 1
 
@@ -300,18 +306,20 @@ class TcpRelay(_Relay):
             data = sock.recv(CHUNK)
         except (BlockingIOError, InterruptedError):
             return
-        except OSError:
-            data = b""
-        if not data:
-            self._close_pair(sel, sock, rst=False)
+        except OSError:  # reset by its peer: so is the other side
+            self._close_pair(sel, sock, rst=True)
             return
         dst = self._pairs[sock]
-        queue = self._pending[dst]
-        if len(queue) >= MAX_QUEUED:
+        if not data:  # a FIN: passed on after what is held for dst (a half-close; the other way goes on)
+            sel.unregister(sock)
+            self._pending[dst].append((time.monotonic() + self.faults.delay_s, None))
+            return
+        if self._backlog[dst] + len(data) > MAX_BACKLOG_BYTES:
             self.counters["overflow"] += 1  # a stalled peer's backlog: the connection is cut
             self._close_pair(sel, sock, rst=True)
             return
-        queue.append((time.monotonic() + self.faults.delay_s, data))
+        self._pending[dst].append((time.monotonic() + self.faults.delay_s, data))
+        self._backlog[dst] += len(data)
         self.counters["bytes_in"] += len(data)
 
     def _flush(self, sel) -> None:
@@ -319,8 +327,14 @@ class TcpRelay(_Relay):
             return
         now = time.monotonic()
         for dst, queue in list(self._pending.items()):
+            if dst not in self._pending:
+                continue  # closed with its pair in this pass
             while queue and queue[0][0] <= now:
                 release, data = queue[0]
+                if data is None:
+                    queue.pop(0)
+                    self._pass_fin(sel, dst)
+                    break
                 try:
                     sent = dst.send(data)
                 except (BlockingIOError, InterruptedError):
@@ -329,10 +343,22 @@ class TcpRelay(_Relay):
                     self._close_pair(sel, dst, rst=False)
                     break
                 self.counters["bytes_out"] += sent
+                self._backlog[dst] -= sent
                 if sent < len(data):
                     queue[0] = (release, data[sent:])
                     break
                 queue.pop(0)
+
+    def _pass_fin(self, sel, dst: socket.socket) -> None:
+        """Shut ``dst``'s sending side; once both ways are shut, the pair is closed."""
+        try:
+            dst.shutdown(socket.SHUT_WR)
+        except OSError:
+            self._close_pair(sel, dst, rst=False)
+            return
+        self._shut.add(dst)
+        if self._pairs.get(dst) in self._shut:
+            self._close_pair(sel, dst, rst=False)
 
     def _close_pair(self, sel, sock: socket.socket, rst: bool) -> None:
         other = self._pairs.pop(sock, None)
@@ -341,6 +367,8 @@ class TcpRelay(_Relay):
                 continue
             self._pairs.pop(s, None)
             self._pending.pop(s, None)
+            self._backlog.pop(s, None)
+            self._shut.discard(s)
             try:
                 sel.unregister(s)
             except (KeyError, ValueError):

@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from ground.faults import LinkFaults, TcpRelay, UdpRelay
+from ground.faults import MAX_BACKLOG_BYTES, LinkFaults, TcpRelay, UdpRelay
 from ground.ports import free_tcp_port, free_udp_ports
 
 
@@ -161,3 +161,45 @@ def test_tcp_relay_passes_bytes_delays_stalls_and_resets():
         assert up2.recv(10) == b"ok"
         again.close()
         up2.close()
+
+
+def test_tcp_relay_passes_a_half_close_after_the_bytes_before_it_and_the_other_way_goes_on():
+    with echo_server() as srv, TcpRelay(("127.0.0.1", 0), srv.getsockname(), faults=LinkFaults(delay_s=0.05)) as relay:
+        client = socket.create_connection(relay.listen, timeout=2.0)
+        upstream, _ = srv.accept()
+        upstream.settimeout(2.0)
+        client.sendall(b"request")
+        client.shutdown(socket.SHUT_WR)  # the client is done sending, and waits for the answer
+        got = b""
+        while (chunk := upstream.recv(100)) != b"":
+            got += chunk
+        assert got == b"request"  # every byte, then the FIN
+        upstream.sendall(b"answer")
+        upstream.shutdown(socket.SHUT_WR)
+        got = b""
+        while (chunk := client.recv(100)) != b"":
+            got += chunk
+        assert got == b"answer"
+        deadline = time.monotonic() + 2.0
+        while relay.connections and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert relay.connections == 0  # both ways shut: the pair is closed
+        client.close()
+        upstream.close()
+
+
+def test_tcp_relay_cuts_a_connection_whose_stalled_backlog_passes_its_bytes_limit():
+    with echo_server() as srv, TcpRelay(("127.0.0.1", 0), srv.getsockname(), faults=LinkFaults(stalled=True)) as relay:
+        client = socket.create_connection(relay.listen, timeout=2.0)
+        upstream, _ = srv.accept()
+        block = bytes(1 << 16)
+        with pytest.raises(OSError):  # reset (or a full buffer that never drains) once past the limit
+            for _ in range(4 * MAX_BACKLOG_BYTES // len(block)):
+                client.sendall(block)
+        deadline = time.monotonic() + 2.0
+        while relay.counters["overflow"] == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert relay.counters["overflow"] == 1
+        assert relay.counters["bytes_in"] <= MAX_BACKLOG_BYTES
+        client.close()
+        upstream.close()
