@@ -137,6 +137,7 @@ class Observer:
         self.in_collision: set[str] = set()
         self.collisions: list[dict] = []
         self.offboard_since = math.inf  # monotonic: since when the vehicle flies OFFBOARD
+        self.acks: list[tuple[float, int, int]] = []  # (t, command, result) of the vehicle's COMMAND_ACKs
         self.calm_since: float | None = 0.0  # since when no fault is active (None: one is)
 
     def on_vehicle(self, data: bytes) -> None:
@@ -155,6 +156,10 @@ class Observer:
                         self.mode = m.custom_mode
                         self.modes.append((now, m.custom_mode))
                         self.offboard_since = now if m.custom_mode == OFFBOARD else math.inf
+            elif kind == "COMMAND_ACK" and m.get_srcComponent() == 1:
+                with self.lock:
+                    self.acks.append((now, m.command, m.result))
+                    del self.acks[:-64]
             elif kind == "LOCAL_POSITION_NED":
                 with self.lock:
                     if self.counting is not None and self.counting[0] <= time.time() <= self.counting[1]:
@@ -355,6 +360,7 @@ class FaultRunner:
         self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._cmd_mav = M.MAVLink(_Out(self._cmd, stack.gcs_bind), 255, 190)
         self.bus = None
+        self.unacked: list[dict] = []  # failure injections the vehicle did not accept (refused or unanswered)
 
     def enable_failure_injection(self) -> None:
         from sitl.mavlink_endpoint import encode_param_int  # integer parameters travel bytewise, as PX4's
@@ -416,10 +422,26 @@ class FaultRunner:
             self._inject(M.FAILURE_TYPE_OK)
 
     def _inject(self, ftype: int) -> None:
+        """MAV_CMD_INJECT_FAILURE for the GPS, sent again while unanswered (3 tries, 0.5 s each); one
+        the vehicle does not accept is kept in :attr:`unacked`."""
         self.enable_failure_injection()  # again: a restarted vehicle has its defaults
         time.sleep(0.1)
-        self._cmd_mav.command_long_send(1, 1, M.MAV_CMD_INJECT_FAILURE, 0, M.FAILURE_UNIT_SENSOR_GPS, ftype, 0,
-                                        0, 0, 0, 0)
+        obs, result = self.stack.observer, None
+        for _ in range(3):
+            sent = time.monotonic()
+            self._cmd_mav.command_long_send(1, 1, M.MAV_CMD_INJECT_FAILURE, 0, M.FAILURE_UNIT_SENSOR_GPS, ftype, 0,
+                                            0, 0, 0, 0)
+            while result is None and time.monotonic() < sent + 0.5:
+                time.sleep(0.02)
+                with obs.lock:
+                    result = next((r for t, c, r in obs.acks if t >= sent and c == M.MAV_CMD_INJECT_FAILURE), None)
+            if result is not None:
+                break
+        if result != M.MAV_RESULT_ACCEPTED:
+            self.unacked.append({"t_s": round(time.monotonic() - self.stack.t0, 2), "failure_type": ftype,
+                                 "result": result})
+            log.warning("soak: GPS failure %d not accepted by the vehicle (%s)", ftype,
+                        "no answer" if result is None else f"result {result}")
 
     def _input(self, fn, seconds: float) -> None:
         t = threading.Thread(target=fn, args=(time.monotonic() + seconds,), daemon=True)
@@ -578,14 +600,15 @@ def run(duration_s: float, seed: int, out: Path, classes: tuple[str, ...] = KIND
                 step()
             except Exception:  # noqa: BLE001 - logged; the next step still runs
                 log.exception("soak: while stopping")
-    return report(stack, done, codes, sorted(unresponsive), duration_s, seed)
+    return report(stack, done, codes, sorted(unresponsive), duration_s, seed, runner.unacked)
 
 
 def _in_fault_window(now: float, done: list[dict], active: list) -> bool:
     return bool(active) or any(d["began"] <= now <= d["ended"] + QUIET_S for d in done)
 
 
-def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str], duration_s: float, seed: int) -> dict:
+def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str], duration_s: float, seed: int,
+           unacked: list[dict] = ()) -> dict:
     obs, t0 = stack.observer, stack.t0
     modes = list(obs.modes)
     faults, late = [], []
@@ -614,6 +637,7 @@ def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str],
         "collision_list": [{"t_s": round(c["t"] - t0, 2), "intruder": c["intruder"], "controllable": c["controllable"]}
                            for c in collisions],
         "failsafes_late": late,  # setpoints cut, and no failsafe within COM_OF_LOSS_T + 0.5 s
+        "injections_unaccepted": list(unacked),
         "memory_growth_pct": {}, "fd_growth": {}, "records_lost_s": None, "unresponsive": unresponsive,
         "exit_codes": codes,
     }
@@ -657,6 +681,7 @@ def markdown(r: dict) -> str:
              f"CMPC had control); unresponsive: {', '.join(r['unresponsive']) or 'none'}",
              f"* faults that cut the setpoints without a failsafe within {COM_OF_LOSS_T_S + FAILSAFE_SLACK_S:g} s: "
              f"{len(r['failsafes_late'])}",
+             f"* failure injections the vehicle did not accept: {len(r['injections_unaccepted'])}",
              f"* records the monitor lost: {r['records_lost_s']} s",
              "* memory growth after warm-up: "
              + ", ".join(f"{k} {v:+.1f} %" for k, v in r["memory_growth_pct"].items()),

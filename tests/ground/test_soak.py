@@ -84,3 +84,56 @@ def test_bad_options_are_refused_with_their_name(tmp_path):
     args.faults = "link-loss"
     with pytest.raises(soak.SoakError, match="earlier soak"):
         soak.main(args)
+
+
+@pytest.mark.parametrize("answer", ["second", "deny", "never"])
+def test_a_failure_injection_is_sent_again_until_answered_and_one_not_accepted_is_reported(answer):
+    """The vehicle's COMMAND_ACK comes back through the GCS tap (here: handed to the observer as the tap
+    would): the injection is sent again while unanswered, and a refusal or silence is kept."""
+    import socket
+    import threading
+    import time
+
+    from pymavlink.dialects.v20 import common as mav
+
+    from ground.ports import free_udp_ports
+
+    (port,) = free_udp_ports(1)
+    obs = Observer(None)
+    stack = types.SimpleNamespace(observer=obs, t0=time.monotonic(), gcs_bind=port)
+    vehicle_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle_sock.bind(("127.0.0.1", port))
+    vehicle_sock.settimeout(0.1)
+    vehicle = mav.MAVLink(None, 1, 1)
+    parser = mav.MAVLink(None, 1, 1)
+    commands, stop = [], threading.Event()
+
+    def serve():
+        while not stop.is_set():
+            try:
+                data = vehicle_sock.recv(1024)
+            except TimeoutError:
+                continue
+            for m in parser.parse_buffer(data) or []:
+                if m.get_type() != "COMMAND_LONG":
+                    continue
+                commands.append(m)
+                result = {"second": None if len(commands) == 1 else mav.MAV_RESULT_ACCEPTED,
+                          "deny": mav.MAV_RESULT_DENIED, "never": None}[answer]
+                if result is not None:
+                    obs.on_vehicle(vehicle.command_ack_encode(m.command, result).pack(vehicle))
+
+    server = threading.Thread(target=serve, daemon=True)
+    server.start()
+    runner = soak.FaultRunner(stack, 0)
+    try:
+        runner._inject(mav.FAILURE_TYPE_OFF)
+    finally:
+        stop.set()
+        server.join(timeout=2)
+        vehicle_sock.close()
+        runner.close()
+    assert all(c.command == mav.MAV_CMD_INJECT_FAILURE and c.param2 == mav.FAILURE_TYPE_OFF for c in commands)
+    assert len(commands) == {"second": 2, "deny": 1, "never": 3}[answer]
+    kept = {"second": [], "deny": [mav.MAV_RESULT_DENIED], "never": [None]}[answer]
+    assert [u["result"] for u in runner.unacked] == kept
