@@ -83,7 +83,6 @@ class CondensedLayout:
             self.zeta[(t - 1) * NX:t * NX] = drift
             for s in range(t):
                 gamma[(t - 1) * NX:t * NX, s * NU:(s + 1) * NU] = powers[t - 1 - s] @ model.B
-        self._hover_drive = (gamma @ np.tile(model.u_hover, N)).reshape(N, NX)  # hover inputs' share of x_t
         # E_h picks U_h out of v; S_h = Gamma E_h maps v to the states of horizon h
         self.E, self.S = [], []
         for h in range(K):
@@ -198,7 +197,7 @@ class CondensedLayout:
         x_max[:, 2] = floor_rel
         speed = None
         if np.isfinite(m.speed_max):
-            speed = m.speed_bounds((free_steps + self._hover_drive)[:, VEL_NE])
+            speed = m.speed_bounds(free_steps[:, VEL_NE])  # level commands: zero tilt, any thrust
             x_min[:, VEL_NE], x_max[:, VEL_NE] = -speed, speed
         bs, nb = self.bounded_states, len(self.bounded_states)
         states = slice(self.row_states, self.row_obs)

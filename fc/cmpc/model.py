@@ -63,19 +63,15 @@ class LinearModel:
         x_max[2] = max(x_max[2], float(x0[2]))
         return x_max
 
-    def speed_bounds(self, hover_vel: np.ndarray) -> np.ndarray:
+    def speed_bounds(self, level_vel: np.ndarray) -> np.ndarray:
         """(N, 2) the bound on |vel_n|, |vel_e| at steps 1..N for a plan whose response to level
-        hover commands has the horizontal velocities ``hover_vel`` (N, 2): the speed limit, or, where that
-        response is faster, its speed less BRAKE_M_S2 after BRAKE_LAG_S. Hover commands meet the
-        bound by definition, so it makes no plan impossible that was possible without it; braking
-        brings a vehicle that is faster down to the limit."""
-        t = np.arange(1, len(hover_vel) + 1)[:, None] * self.dt
-        shed = BRAKE_M_S2 * np.maximum(0.0, t - BRAKE_LAG_S)
-        return np.maximum(self.speed_max, np.abs(hover_vel) - shed)
+        commands has the horizontal velocities ``level_vel`` (N, 2): the speed limit, or, where that
+        response is faster, that response. Level commands meet it by definition (horizontal
+        acceleration depends on the tilt, not the thrust), so it never takes away the last plan; a
+        vehicle over the limit may not speed up, and slows as drag leaves it."""
+        return np.maximum(self.speed_max, np.abs(level_vel))
 
 
-BRAKE_M_S2 = 3.0   # what the speed bound asks a vehicle over it to shed: half its tilt's deceleration ...
-BRAKE_LAG_S = 0.3  # ... after twice the attitude's time constant (the tilt must turn first)
 VEL_NE = slice(3, 5)  # the velocities the speed limit bounds (north, east), as PX4's MPC_XY_VEL_MAX
 
 

@@ -249,9 +249,10 @@ class QpSolver:
 
     def solve(self, q, lo, hi, max_iter: int | None = None) -> QpResult:
         """One solve; ``max_iter`` lowers the workspace's iteration cap for this solve only. It
-        starts from the last solve's iterate; one that stops unsolved is solved again from zero
-        (the last QP's duals can be a start from which ADMM does not converge within the cap:
-        seen on recovery QPs of seven intruders that solve from zero in a third of it)."""
+        starts from the last solve's iterate; when that stops short of a usable solution (see
+        :meth:`_usable`), the QP is solved once more from zero: the last QP's duals can be a start
+        from which ADMM does not converge within the cap (seen on recovery QPs of seven intruders).
+        ``iters`` counts both runs."""
         t0 = time.perf_counter()
         cap = self.max_iter if max_iter is None else max(1, min(int(max_iter), self.max_iter))
         if cap != self._max_iter_set:
@@ -259,9 +260,18 @@ class QpSolver:
             self._max_iter_set = cap
         self._osqp.update(q=q, l=lo, u=hi)
         res = self._run()
-        if str(res.info.status) != "solved":
+        iters = int(res.info.iter)
+        status, x, y, obj = self._usable(res, q, lo, hi)
+        if x is None:
             self._osqp.warm_start(x=np.zeros(self.layout.n_var), y=np.zeros(self.layout.n_con))
             res = self._run()
+            iters += int(res.info.iter)
+            status, x, y, obj = self._usable(res, q, lo, hi)
+        return QpResult(status, x, y, obj, iters, time.perf_counter() - t0)
+
+    def _usable(self, res, q, lo, hi):
+        """(status, x, y, objective) of an OSQP result: converged, or stopped short at an iterate that
+        polishes to the optimum or meets every row within ACCEPT_RESIDUAL; else x = y = None."""
         status = str(res.info.status)
         x, y, obj = res.x, res.y, float(res.info.obj_val)
         ok = status == "solved"
@@ -272,9 +282,7 @@ class QpSolver:
                 x, y = polished
                 obj = float(0.5 * x @ (self.layout.P @ x) + q @ x)
             ok = self.residual(x, lo, hi) <= ACCEPT_RESIDUAL
-        elapsed = time.perf_counter() - t0
-        return QpResult(status, x.copy() if ok else None, y.copy() if ok else None,
-                        obj if ok else float("inf"), int(res.info.iter), elapsed)
+        return (status, x.copy(), y.copy(), obj) if ok else (status, None, None, float("inf"))
 
     def _run(self):
         if self._rho_moved:

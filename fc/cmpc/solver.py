@@ -156,11 +156,9 @@ class CmpcSolver:
 
     # --- one tick's QP --------------------------------------------------------------------
 
-    def tick_qp(self, problem: Problem, previous: Plan | None = None) -> TickQp:
+    def tick_qp(self, problem: Problem) -> TickQp:
         """The QP of ``problem`` in a frame centred on the ownship (positions relative to where it
-        is now). Relative to the ownship the same encounter solves the same at any altitude.
-        ``previous`` (the last plan) gives the ownship's motion along the horizon when
-        ``between_steps`` is on."""
+        is now). Relative to the ownship the same encounter solves the same at any altitude."""
         c, m = self.cfg, self.model
         n = len(problem.intruders) if self.obstacle_horizons else 0
         N = c.horizon_steps
@@ -177,9 +175,6 @@ class CmpcSolver:
         margin = c.safety_margin_m + self.reach_margin_m + (
             (math.sqrt(3.0) - 1.0) * r0 if c.clearance == "euclidean" else np.zeros(n))
         rad = radii(r0, margin, c.gamma, c.dt_s if c.gamma_time == "seconds" else 1.0, N)
-        if c.between_steps and n:
-            own = own_steps(x0, previous, self.obstacle_horizons, N, c.dt_s)
-            rad += between_steps_margin(r0, preds, own, math.sqrt(3.0) if c.clearance == "euclidean" else 1.0)
         # the floor, from here; a vehicle below it already may climb back but not sink (LinearModel.state_max)
         floor = max(float(m.x_max[2]), float(problem.x0[2])) - origin[2]
         return self.layout.tick(x0, m.x_ref(problem.goal_ned_m - origin), m.u_hover.copy(), floor, preds, rad,
@@ -201,7 +196,7 @@ class CmpcSolver:
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         t0 = time.perf_counter()
-        tick = self.tick_qp(problem, previous)
+        tick = self.tick_qp(problem)
         fast = self.cfg.fast_max_nodes
         budget = Budget(max_nodes=fast) if solver == "fast" else \
             Budget(max_nodes=self.cfg.exact_max_nodes, deadline=deadline, min_nodes=fast)
@@ -239,7 +234,7 @@ class CmpcSolver:
         costs least: for when no plan keeps out of them (see :mod:`fc.cmpc.recovery`). ``solver``
         only names the mode the plan reports."""
         t0 = time.perf_counter()
-        tick = self.tick_qp(problem, previous)
+        tick = self.tick_qp(problem)
         if not tick.n_intruders:
             return self.solve(problem, previous, solver, deadline)
         found = self.recovery.solve(tick, [f for f, _ in self.starts(tick, problem, previous)], deadline)
@@ -287,45 +282,6 @@ class CmpcSolver:
         return Plan(status=status, cost=math.inf, u0=tick.u_ref.copy(), x_ref=self.model.x_ref(problem.goal_ned_m),
                     u_ref=tick.u_ref, horizons=[],
                     stats=SolveStats(solver=mode, solve_ms=_ms(t0), nodes=nodes, gap=None))
-
-
-def own_steps(x0: np.ndarray, previous: Plan | None, obstacle_horizons: tuple[int, ...], steps: int,
-              dt: float) -> np.ndarray:
-    """(K_obs, N, 3): the ownship's displacement over step t -> t+1 along each obstacle horizon,
-    t = 0..N-1: the previous plan's path a step on (it was made a control period ago), its last
-    step repeated; without one (or of another shape), the present velocity held."""
-    out = np.empty((len(obstacle_horizons), steps, 3))
-    held = previous is not None and len(previous.horizons) > max(obstacle_horizons, default=-1)
-    for k, h in enumerate(obstacle_horizons):
-        path = previous.horizons[h].x[:, POS] if held else None
-        if path is None or len(path) != steps + 1 or steps < 2:
-            out[k] = x0[3:6] * dt
-            continue
-        d = np.diff(path[1:], axis=0)  # now's steps t -> t+1, t = 0..N-2
-        out[k, :-1], out[k, -1] = d, d[-1]
-    return out
-
-
-def between_steps_margin(r0: np.ndarray, preds: np.ndarray, own: np.ndarray, scale: float) -> np.ndarray:
-    """(n, N+1): what each radius gains so that r0 holds between two steps, not only at them.
-
-    Over a step the offset to an intruder moves by d (its predicted step less ours). If both ends of
-    that segment are r = sqrt(r0^2 + d^2/4) or more from the intruder, no point between is nearer
-    than r0 (the segment's closest point is within d/2 of one end). A step takes the larger d of the
-    two segments it ends; the radius gains ``scale`` (r - r0), the most over the horizons that hold
-    the intruder. ``scale`` is sqrt(3) for the Euclidean clearance (the L1 ball holds the ball of r).
-
-    Args:
-        r0: (n,) the radii summed; preds: (K_obs, n, N+1, 3) predicted positions; own: (K_obs, N, 3)
-            from :func:`own_steps`.
-    """
-    step = np.diff(preds, axis=2)  # (K_obs, n, N, 3): t -> t+1
-    rel = np.linalg.norm(step - own[:, None], axis=-1)  # (K_obs, n, N)
-    d = np.zeros(rel.shape[:2] + (rel.shape[2] + 1,))
-    d[..., :-1] = rel
-    d[..., 1:] = np.maximum(d[..., 1:], rel)  # step t ends segments t-1 and t
-    r = np.sqrt(r0[None, :, None] ** 2 + d ** 2 / 4.0)
-    return scale * (r - r0[None, :, None]).max(axis=0)
 
 
 def _ms(t0: float) -> float:

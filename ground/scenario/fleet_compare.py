@@ -210,8 +210,9 @@ def main(args) -> int:
     t0 = time.monotonic()
     records, failed, stopped = run(names, seeds, out, workers, args.resume, controller_config(args), bar)
     bar.done(f"{len(records)} of {total} runs", stopped=bool(stopped))
-    config = (args.config or "configs/cmpc.toml") + "".join(f" --set {o}" for o in args.overrides)
-    path = report(summarize(records), out, time.monotonic() - t0, config)
+    sets = "".join(f" --set {o}" for o in args.overrides)
+    chosen = (f" --config {args.config}" if args.config else "") + sets  # a resume must choose the same
+    path = report(summarize(records), out, time.monotonic() - t0, (args.config or "configs/cmpc.toml") + sets)
     print(f"report: {path} ({SUMMARY_FILE}, runs.jsonl, figures/)")
     return pool.finish(stopped, failed, len(records), total, out / "failures.jsonl",
-                       f"cmpc scenario fleet --resume --out {out}")
+                       f"cmpc scenario fleet --resume --out {out}{chosen}")

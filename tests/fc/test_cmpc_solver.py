@@ -12,11 +12,10 @@ from hypothesis import strategies as st
 from fc.cmpc.condensed import FACETS
 from fc.cmpc.config import load_cmpc_config
 from fc.cmpc.controller import Controller, horizons_for
-from fc.cmpc.model import BRAKE_LAG_S, BRAKE_M_S2
 from fc.cmpc.predictors import Intruder
 from fc.cmpc.qp import QpLayout, QpSolver
 from fc.cmpc.search import Budget
-from fc.cmpc.solver import CmpcSolver, Problem, between_steps_margin
+from fc.cmpc.solver import CmpcSolver, Problem
 from ground.bench.miqp_reference import scip_optimum
 
 BASE = load_cmpc_config()
@@ -277,7 +276,7 @@ def test_reachability_margin_is_the_one_step_reach_of_the_inputs():
     assert plan.horizons[0].obstacles[0].safety_margin_m == pytest.approx(expected)
 
 
-def test_a_speed_limit_holds_along_every_plan_and_a_faster_vehicle_is_braked_down_to_it():
+def test_a_speed_limit_holds_along_every_plan_and_a_faster_vehicle_never_speeds_up():
     limit = 2.0
     far = Problem(np.zeros(8), np.array([20.0, -15.0, 0.0]), HEADON.intruders)
     free = solver("cmpc").solve(far)
@@ -287,67 +286,33 @@ def test_a_speed_limit_holds_along_every_plan_and_a_faster_vehicle_is_braked_dow
         check_plan(s, plan, tol=5e-3)
         for h in plan.horizons:
             assert np.abs(h.x[1:, 3:5]).max() <= limit + 5e-3, h.name
-    # 6 m/s north, twice the limit and more: a plan still exists, and it brakes as the bound asks
-    fast = np.zeros(8)
-    fast[3] = 6.0
-    rushing = Problem(fast, np.array([20.0, 0.0, 0.0]), ())
-    plan = s.solve(rushing)
-    assert plan.found
-    vel = plan.horizons[0].x[1:, 3]
-    t = np.arange(1, len(vel) + 1) * s.cfg.dt_s
-    assert np.all(vel <= np.maximum(limit, 6.0 - BRAKE_M_S2 * np.maximum(0.0, t - BRAKE_LAG_S)) + 1e-6)
-    assert np.all(vel[t >= BRAKE_LAG_S + (6.0 - limit) / BRAKE_M_S2 + 1e-9] <= limit + 1e-6)
-    assert s.tick_qp(rushing).speed[0, 0] > limit  # the bound starts at what level commands give
+    # 6 m/s north, three times the limit, toward a far goal: every tick has a plan, and flown tick by
+    # tick (the model as the vehicle) the speed only falls, to the limit
+    ctl = Controller(BASE.replace({"max_speed_m_s": limit}), "cmpc")
+    x = np.zeros(8)
+    x[3] = 6.0
+    speeds = [6.0]
+    for _ in range(40):
+        d = ctl.step(x, x[:3] + np.array([30.0, 0.0, 0.0]))
+        assert d.fallback is None
+        x = ctl.model.step(x, d.u)
+        speeds.append(float(x[3]))
+    assert np.all(np.diff(speeds) <= 1e-6) and speeds[-1] <= limit + 1e-3
 
 
-def closest_between_steps(plan, sub=41):
-    """The least distance to any intruder along each horizon, its path and the intruder's
-    prediction joined by straight lines between the steps."""
-    least, s = np.inf, np.linspace(0.0, 1.0, sub)[:, None]
+def test_a_recovery_keeps_a_faster_vehicle_within_what_level_commands_leave_it():
+    s = solver("cmpc", max_speed_m_s=2.0)
+    x0 = np.zeros(8)
+    x0[3:5] = [4.0, -3.0]
+    inside = Problem(x0, np.array([10.0, 0.0, 0.0]),
+                     (Intruder("on-top", np.array([0.2, 0.0, 0.0]), np.zeros(3), 0.3, 2.0),))
+    tick = s.tick_qp(inside)
+    assert tick.speed[0, 0] > 3.5 and tick.speed[0, 1] > 2.5  # over the limit for the first steps
+    assert s.solve(inside).status == "infeasible"
+    plan = s.solve_recovery(inside)
+    assert plan.found and plan.intrusion_m > 0.0
     for h in plan.horizons:
-        for o in h.obstacles:
-            p, q = h.x[:, :3], o.predicted_ned_m
-            for t in range(len(p) - 1):
-                rel = (p[t] - q[t]) + s * ((p[t + 1] - p[t]) - (q[t + 1] - q[t]))
-                least = min(least, float(np.linalg.norm(rel, axis=1).min()))
-    return least
-
-
-def test_between_steps_keeps_r0_between_the_steps_of_a_fast_crossing():
-    """Fast crossings (closing at 5-13 m/s: 0.5-1.3 m a step): kept apart at the steps only, some
-    plans pass nearer than r0 between two of them; with between_steps none does."""
-    rng = np.random.default_rng(0)
-    problems = []
-    for _ in range(16):
-        x0 = np.zeros(8)
-        x0[3] = rng.uniform(2.0, 6.0)
-        bearing = rng.uniform(-0.6, 0.6)
-        v = rng.uniform(3.0, 7.0) * np.array([-math.cos(bearing), math.sin(bearing), 0.0])
-        at = np.array([4.0, rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2)])
-        problems.append(Problem(x0, np.array([12.0, 0.0, 0.0]), (Intruder("i1", at, v, 0.3, 8.0),)))
-    least = {}
-    for on in (False, True):
-        s = solver("cmpc", between_steps=on)
-        plans = [s.solve(p) for p in problems]
-        assert all(p.found for p in plans)
-        least[on] = [closest_between_steps(p) for p in plans]
-    assert min(least[False]) < 0.6 - 0.05  # the steps alone do not hold r0 between them ...
-    assert min(least[True]) >= 0.6 - 1e-6  # ... the grown radii do
-
-
-def test_between_steps_margin_is_the_segment_bound():
-    """Two ends of a segment of length d, each sqrt(r0^2 + d^2/4) from the centre: the segment's
-    closest point is r0 away at worst (the chord), so no less margin would do."""
-    r0 = np.array([0.6])
-    preds = np.zeros((1, 1, 3, 3))
-    preds[0, 0, :, 0] = [1.0, 0.5, 0.0]                    # the intruder 0.5 m a step toward -x ...
-    own = np.zeros((1, 2, 3))
-    own[0, :, 0] = 0.5                                      # ... and we 0.5 m toward +x: d = 1 m
-    margin = between_steps_margin(r0, preds, own, 1.0)
-    assert margin == pytest.approx(np.full((1, 3), math.sqrt(0.36 + 0.25) - 0.6))
-    assert between_steps_margin(r0, preds, own, math.sqrt(3.0)) == pytest.approx(math.sqrt(3.0) * margin)
-    still = np.zeros((1, 1, 3, 3))
-    assert between_steps_margin(r0, still, np.zeros((1, 2, 3)), 1.0) == pytest.approx(np.zeros((1, 3)))
+        assert np.all(np.abs(h.x[1:, 3:5]) <= tick.speed + 5e-3), h.name
 
 
 def test_plans_keep_above_the_floor_and_climb_back_from_below_it():
@@ -507,7 +472,8 @@ def test_a_qp_that_its_warm_start_keeps_from_converging_is_solved_again_from_zer
     workspace = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, cap, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
     workspace._osqp.warm_start(x=bad[0], y=bad[1])
     again = workspace.solve(q, lo, hi)
-    assert again.status == "solved" and again.iters == cold.iters and again.x == pytest.approx(cold.x, abs=1e-9)
+    assert again.status == "solved" and again.iters == cap + cold.iters  # the cut run, then the one from zero
+    assert again.x == pytest.approx(cold.x, abs=1e-9)
 
 
 def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():

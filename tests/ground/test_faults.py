@@ -193,9 +193,11 @@ def test_tcp_relay_cuts_a_connection_whose_stalled_backlog_passes_its_bytes_limi
         client = socket.create_connection(relay.listen, timeout=2.0)
         upstream, _ = srv.accept()
         block = bytes(1 << 16)
-        with pytest.raises(OSError):  # reset (or a full buffer that never drains) once past the limit
+        try:  # reset by the relay once past the limit (a send timeout would mean it never was)
             for _ in range(4 * MAX_BACKLOG_BYTES // len(block)):
                 client.sendall(block)
+        except (ConnectionResetError, BrokenPipeError):
+            pass
         deadline = time.monotonic() + 2.0
         while relay.counters["overflow"] == 0 and time.monotonic() < deadline:
             time.sleep(0.01)
