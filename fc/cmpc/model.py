@@ -67,12 +67,12 @@ class LinearModel:
         """(N, 2) the bound on |vel_n|, |vel_e| at steps 1..N for a plan whose response to level
         commands has the horizontal velocities ``level_vel`` (N, 2): the speed limit, or, where that
         response is faster, that response. Level commands meet it by definition (horizontal
-        acceleration depends on the tilt, not the thrust), so it never takes away the last plan; a
+        acceleration depends on the tilt, not the thrust), so it never rules out flying level; a
         vehicle over the limit may not speed up, and slows as drag leaves it."""
         return np.maximum(self.speed_max, np.abs(level_vel))
 
 
-VEL_NE = slice(3, 5)  # the velocities the speed limit bounds (north, east), as PX4's MPC_XY_VEL_MAX
+VEL_NE = slice(3, 5)  # the velocities the speed limit bounds, north and east, each on its own
 
 
 def continuous(cfg: CmpcConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
