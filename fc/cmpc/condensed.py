@@ -196,7 +196,7 @@ class CondensedLayout:
         x_min, x_max = np.tile(m.x_min, (N, 1)), np.tile(m.x_max, (N, 1))  # (N, NX): steps 1..N
         x_max[:, 2] = floor_rel
         speed = None
-        if np.isfinite(m.speed_max):
+        if m.speed_limited:
             speed = m.speed_bounds(free_steps[:, VEL_NE])  # level commands: zero tilt, any thrust
             x_min[:, VEL_NE], x_max[:, VEL_NE] = -speed, speed
         bs, nb = self.bounded_states, len(self.bounded_states)

@@ -45,7 +45,6 @@ class LinearModel:
     x_max: np.ndarray
     u_min: np.ndarray
     u_max: np.ndarray
-    speed_max: float = np.inf    # |vel_n|, |vel_e| (x_min/x_max hold it too)
 
     def x_ref(self, goal_ned_m) -> np.ndarray:
         """The reference state: at the goal, at rest, level."""
@@ -69,7 +68,11 @@ class LinearModel:
         response is faster, that response. Level commands meet it by definition (horizontal
         acceleration depends on the tilt, not the thrust), so it never rules out flying level; a
         vehicle over the limit may not speed up, and slows as drag leaves it."""
-        return np.maximum(self.speed_max, np.abs(level_vel))
+        return np.maximum(self.x_max[VEL_NE], np.abs(level_vel))
+
+    @property
+    def speed_limited(self) -> bool:
+        return bool(np.isfinite(self.x_max[VEL_NE]).any())
 
 
 VEL_NE = slice(3, 5)  # the velocities the speed limit bounds, north and east, each on its own
@@ -124,5 +127,4 @@ def build_model(cfg: CmpcConfig) -> LinearModel:
         x_max=np.array([inf, inf, -cfg.min_altitude_m] + [speed, speed, inf] + [tilt, tilt]),  # D <= -altitude
         u_min=np.array([-tilt_cmd, -tilt_cmd, cfg.thrust_min]),
         u_max=np.array([tilt_cmd, tilt_cmd, cfg.thrust_max]),
-        speed_max=speed,
     )

@@ -1,6 +1,7 @@
 """`cmpc sitl` flown by MAVSDK 4.x over real UDP, as a user's offboard program would."""
 
 import asyncio
+import contextlib
 import time
 
 import pytest
@@ -30,6 +31,16 @@ async def connect(url):
     return mavsdk, system
 
 
+@contextlib.asynccontextmanager
+async def autopilot(url):
+    """The autopilot on ``url``, its MAVSDK instance destroyed on the way out."""
+    mavsdk, system = await connect(url)
+    try:
+        yield system
+    finally:
+        mavsdk.destroy()
+
+
 async def first(gen, predicate=lambda _: True, timeout_s=15.0):
     async def scan():
         async for item in gen:
@@ -45,8 +56,7 @@ async def ned(tel):
 
 def test_connect_arm_takeoff_offboard_hold_land():
     async def flight(url):
-        mavsdk, system = await connect(url)
-        try:
+        async with autopilot(url) as system:
             tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
             param = ParamAsync(system)
             health = await first(tel.subscribe_health(),
@@ -89,8 +99,6 @@ def test_connect_arm_takeoff_offboard_hold_land():
             await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.LAND)
             await first(tel.subscribe_armed(), lambda a: not a, timeout_s=30)
             assert await first(tel.subscribe_in_air()) is False
-        finally:
-            mavsdk.destroy()
 
     with sitl_process(airborne=False, spawn="0,0,0") as sitl:
         run(flight(sitl.mavsdk_url), 90)
@@ -128,8 +136,7 @@ def test_offboard_position_setpoints_fly_to_a_point():
     from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw
 
     async def fly(url):
-        mavsdk, system = await connect(url)
-        try:
+        async with autopilot(url) as system:
             offboard, tel = OffboardAsync(system), TelemetryAsync(system)
             await first(tel.subscribe_health(), lambda h: h.is_local_position_ok)
             await offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -10.0, 0.0))
@@ -146,8 +153,6 @@ def test_offboard_position_setpoints_fly_to_a_point():
             await asyncio.sleep(4.0)
             v = (await ned(tel)).velocity
             assert v.east_m_s == pytest.approx(1.0, abs=0.1) and abs(v.down_m_s) < 0.1
-        finally:
-            mavsdk.destroy()
 
     with sitl_process() as sitl:
         run(fly(sitl.mavsdk_url), 60)
@@ -159,8 +164,7 @@ def test_mavsdk_failure_plugin_injects_a_gps_loss_the_vehicle_lands_on():
     from mavsdk.plugins.failure import FailureError, FailureResult, FailureType, FailureUnit
 
     async def fail_gps(url):
-        mavsdk, system = await connect(url)
-        try:
+        async with autopilot(url) as system:
             param, tel = ParamAsync(system), TelemetryAsync(system)
             await first(tel.subscribe_health(), lambda h: h.is_global_position_ok)
             with pytest.raises(FailureError) as refused:  # SYS_FAILURE_EN = 0, PX4's default
@@ -177,8 +181,6 @@ def test_mavsdk_failure_plugin_injects_a_gps_loss_the_vehicle_lands_on():
             with pytest.raises(FailureError) as unsupported:
                 await failure.inject(FailureUnit.SENSOR_BARO, FailureType.OFF, 0)
             assert unsupported.value.result is FailureResult.UNSUPPORTED
-        finally:
-            mavsdk.destroy()
 
     with sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
         run(fail_gps(sitl.mavsdk_url), 60)
