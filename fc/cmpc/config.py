@@ -14,6 +14,7 @@ from pathlib import Path
 from configschema import (
     Rule,
     check_document,
+    check_table,
     choice,
     flag,
     integer,
@@ -93,6 +94,13 @@ class CmpcConfig:
         """This configuration as a file :func:`load_cmpc_config` reads back to it."""
         values = dataclasses.asdict(self)
         return to_toml({section: {key: values[key] for key in rules} for section, rules in SCHEMA.items()})
+
+
+def check_overrides(table: object, path: Path | str, section: str, error: type[Exception]) -> dict[str, object]:
+    """Overrides written as a table (a scenario's ``[controller]``): any keys of configs/cmpc.toml,
+    each value checked by its key's rule; errors name ``path`` and ``section``."""
+    rules = {key: SCHEMA[sec][key] for key, sec in _SECTION_OF.items()}
+    return check_table(table, rules, path, section, error, optional=frozenset(rules))
 
 
 def parse_overrides(assignments: list[str], where: str = "--set") -> dict[str, object]:

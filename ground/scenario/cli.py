@@ -264,9 +264,11 @@ def _config_options(p: argparse.ArgumentParser) -> None:
                         "--set gamma_time=steps --set safety_margin_m=0)")
 
 
-def controller_config(args: argparse.Namespace) -> CmpcConfig:
-    """The controller configuration of --config and --set."""
+def controller_config(args: argparse.Namespace, scn: Scenario | None = None) -> CmpcConfig:
+    """The controller configuration a run flies: --config, then the scenario's [controller] keys,
+    then --set (so the command line has the last word)."""
     cfg = load_cmpc_config(args.config)
+    cfg = scn.controller_config(cfg) if scn is not None else cfg
     return cfg.replace(parse_overrides(args.overrides), "--set") if args.overrides else cfg
 
 
@@ -296,7 +298,7 @@ def main(args: argparse.Namespace) -> int:
         if args.traffic_source != "zenoh" and args.mode != "sitl":
             raise ScenarioError("--traffic-source needs --mode sitl (in fast mode there is no vehicle link)")
         bar = Progress(f"{scn.name} {variant.slug} ({args.mode})")
-        m = run_one(scn, variant, args.mode, out, args.seed, bar, http, args.solver, controller_config(args),
+        m = run_one(scn, variant, args.mode, out, args.seed, bar, http, args.solver, controller_config(args, scn),
                     args.traffic_source)
         bar.done()
         print(table([m]))

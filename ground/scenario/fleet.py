@@ -21,7 +21,7 @@ import numpy as np
 
 from broadcast import wire
 from fc.broadcaster import OwnshipBroadcaster
-from fc.cmpc.config import CmpcConfig, load_cmpc_config
+from fc.cmpc.config import CmpcConfig
 from fc.core import ControlCore, HeardPlan, attitude_command, plan_message
 from fc.frames import Origin, euler_to_quat
 from fc.tracks import TrackTable
@@ -87,13 +87,14 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
               cmpc_cfg: CmpcConfig | None = None, origin: Origin | None = None, seed: int = 0,
               solver: str | None = None, progress=None) -> FleetRun:
     """Fly every ownship of ``scn`` with ``variant``, in lockstep (``seed``: measurement noise and
-    the intruders' drops, as :func:`ground.scenario.lockstep.run_fast`)."""
+    the intruders' drops, as :func:`ground.scenario.lockstep.run_fast`); ``cmpc_cfg`` by default
+    configs/cmpc.toml under the scenario's [controller]."""
     if not scn.fleet:
         raise ScenarioError(f"{scn.name}: has one ownship: flown by the single-ownship runner")
     if len(scn.ownships) > 256:
         raise ScenarioError(f"{scn.name}: at most 256 ownships")
     vcfg = vehicle_cfg or load_vehicle_config()
-    cfg = cmpc_cfg or load_cmpc_config()
+    cfg = cmpc_cfg or scn.controller_config()
     origin = origin or Origin.load()
     aircraft = scn.aircraft()
     for a in aircraft if seed else ():

@@ -16,6 +16,7 @@ import math
 import statistics
 import time
 import traceback
+from collections.abc import Mapping
 from pathlib import Path
 
 from fc.cmpc.config import CmpcConfig
@@ -93,19 +94,21 @@ def _valid(rec: dict) -> FleetTask:
     return task
 
 
-def run(names: list[str], seeds: int, out: Path, workers: int, resume: bool, cfg: CmpcConfig | None = None,
-        progress=None) -> tuple[list[dict], int, str]:
-    """Fly what runs.jsonl does not hold yet with the controller configuration ``cfg`` (default
-    configs/cmpc.toml); (records, failed runs, how it stopped: "" | interrupted | terminated).
+def run(names: list[str], seeds: int, out: Path, workers: int, resume: bool,
+        configs: Mapping[str, CmpcConfig] | None = None, progress=None) -> tuple[list[dict], int, str]:
+    """Fly what runs.jsonl does not hold yet, each scenario with its controller configuration in
+    ``configs`` (default configs/cmpc.toml under the scenario's [controller]); (records, failed
+    runs, how it stopped: "" | interrupted | terminated).
     plan.json keeps the options, the configuration and the digests of what the runs read (the
     vehicle and field configurations, the scenarios), so a resumed comparison is the same one."""
-    from fc.cmpc.config import load_cmpc_config
     from ground.scenario.study import input_digests
     from ground.signals import Terminated
 
-    cfg = cfg or load_cmpc_config()
+    if configs is None:
+        configs = {n: scenarios.load(n).controller_config() for n in names}
     out.mkdir(parents=True, exist_ok=True)
-    plan = {"scenarios": names, "seeds": seeds, "inputs": input_digests(tuple(names)), "config": cfg.to_toml()}
+    plan = {"scenarios": names, "seeds": seeds, "inputs": input_digests(tuple(names)),
+            "config": {n: configs[n].to_toml() for n in names}}
     plan_path = out / PLAN_FILE
     if plan_path.exists() and not resume:
         raise ScenarioError(f"{out} holds a comparison already: --resume continues it, or choose another --out")
@@ -125,7 +128,7 @@ def run(names: list[str], seeds: int, out: Path, workers: int, resume: bool, cfg
     stopped, failed = "", 0
     with log:
         try:
-            for k, rec in pool.imap(_fly_item, [(t, str(out), cfg) for t in todo], workers):
+            for k, rec in pool.imap(_fly_item, [(t, str(out), configs[t.scenario]) for t in todo], workers):
                 if isinstance(rec, pool.WorkerDied) or "error" in rec:
                     failed += 1
                     log.fail(rec if isinstance(rec, dict) else {"task": dataclasses.asdict(todo[k]),
@@ -163,7 +166,9 @@ def summarize(records: list[dict]) -> list[dict]:
     return out
 
 
-def report(rows: list[dict], out: Path, wall_s: float, config: str = "configs/cmpc.toml") -> Path:
+def report(rows: list[dict], out: Path, wall_s: float, config: str = "configs/cmpc.toml",
+           settings: Mapping[str, dict] | None = None) -> Path:
+    """fleet.md and fleet.json; ``settings``: scenario -> its [controller] keys (over ``config``)."""
     def f(v, d=3):
         return "-" if v is None else f"{v:.{d}f}"
 
@@ -172,7 +177,9 @@ def report(rows: list[dict], out: Path, wall_s: float, config: str = "configs/cm
              "of wall time for what this invocation flew. Seed 0 without "
              "noise, seeds > 0 with measurement noise. NMAC: two aircraft closer than their radii summed; "
              "deadlock: an ownship away from its goal came no closer to it by 0.1 m in 5 s; path ratio: the "
-             "path flown over the straight line, averaged over the ownships.", "",
+             "path flown over the straight line, averaged over the ownships."
+             + "".join(f" {n} sets {', '.join(f'{k} = {v}' for k, v in kv.items())} in its [controller] "
+                       "(--set overrides it)." for n, kv in (settings or {}).items() if kv), "",
              "| scenario | controller | runs | runs with NMAC | NMAC pairs | deadlocks | all at goals | path ratio | "
              "to all goals s | least sep. m | fallbacks | real-time factor |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -208,11 +215,14 @@ def main(args) -> int:
     total = len(tasks(names, seeds))
     bar = BatchProgress("fleet")
     t0 = time.monotonic()
-    records, failed, stopped = run(names, seeds, out, workers, args.resume, controller_config(args), bar)
+    scns = {n: scenarios.load(n) for n in names}
+    configs = {n: controller_config(args, scn) for n, scn in scns.items()}
+    records, failed, stopped = run(names, seeds, out, workers, args.resume, configs, bar)
     bar.done(f"{len(records)} of {total} runs", stopped=bool(stopped))
     sets = "".join(f" --set {o}" for o in args.overrides)
     chosen = (f" --config {args.config}" if args.config else "") + sets  # a resume must choose the same
-    path = report(summarize(records), out, time.monotonic() - t0, (args.config or "configs/cmpc.toml") + sets)
+    path = report(summarize(records), out, time.monotonic() - t0, (args.config or "configs/cmpc.toml") + sets,
+                  {n: scn.controller for n, scn in scns.items()})
     print(f"report: {path} ({SUMMARY_FILE}, runs.jsonl, figures/)")
     return pool.finish(stopped, failed, len(records), total, out / "failures.jsonl",
                        f"cmpc scenario fleet --resume --out {out}{chosen}")

@@ -4,6 +4,8 @@
     [ownship]    start, goal                      (paper (x, y, z) -> (north, east, down) offsets, m)
       or [[ownships]]  id, start, goal            (several ownships, each with its own controller)
     [[controllers]]  label, controller, contingency   (top, then bottom in the figure)
+    [controller]     keys of configs/cmpc.toml this scenario flies with (optional, with [[ownships]]
+                     only); over --config, under --set
     [[intruders]]    as `cmpc traffic --scenario` reads them, positions relative to base_ned_m
                      (optional with [[ownships]])
 
@@ -13,12 +15,13 @@ Every key is checked (unknown, missing, wrong type, out of range) and an error n
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from configschema import check_keys, check_table, choice, number, read_toml, text, vector
+from fc.cmpc.config import CmpcConfig, check_overrides, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS
 from fc.options import OptionError
@@ -71,11 +74,17 @@ class Scenario:
     variants: tuple[Variant, ...]
     doc: dict
     ownships: tuple[Ownship, ...] = ()
+    controller: dict = field(default_factory=dict)  # [controller]: controller keys -> values
 
     @property
     def fleet(self) -> bool:
         """Several ownships ([[ownships]]), each flown by its own controller."""
         return "ownships" in self.doc
+
+    def controller_config(self, base: CmpcConfig | None = None) -> CmpcConfig:
+        """``base`` (default configs/cmpc.toml) with this scenario's [controller] keys."""
+        base = base or load_cmpc_config()
+        return base.replace(self.controller, f"{self.path}: [controller]") if self.controller else base
 
     def aircraft(self) -> list[Aircraft]:
         """Fresh intruders (their state changes as they fly)."""
@@ -148,7 +157,7 @@ def load(name_or_file: str) -> Scenario:
     fleet = "ownships" in doc
     own_section = "ownships" if fleet else "ownship"
     check_keys(doc, {"scenario", own_section, "controllers"} | (set() if fleet else {"intruders"}), path, "",
-               ScenarioError, kind="section", optional=frozenset({"intruders"}) if fleet else frozenset())
+               ScenarioError, kind="section", optional=frozenset({"intruders", "controller"} if fleet else ()))
     s = check_table(doc["scenario"], _SCENARIO, path, "scenario", ScenarioError,
                     optional=frozenset({"stop_when_goal_held_s"}))
     if fleet:
@@ -180,7 +189,8 @@ def load(name_or_file: str) -> Scenario:
                      for o in owns)
     scn = Scenario(path, s["name"], s["title"], s["paper"], s["claim"], base, base + np.array(own["start"]),
                    base + np.array(own["goal"]), s["duration_s"], s.get("stop_when_goal_held_s"),
-                   s["figure_window_s"], tuple(variants), doc, ownships)
+                   s["figure_window_s"], tuple(variants), doc, ownships,
+                   check_overrides(doc.get("controller", {}), path, "controller", ScenarioError))
     ground = load_vehicle_config().simulation.ground_down_m
     for i, o in enumerate(ownships):
         where = f"[[ownships]][{i}]" if fleet else "[ownship]"

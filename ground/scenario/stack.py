@@ -392,10 +392,15 @@ def run_fleet_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Or
     --instance i` for each (their own ports, system ids and aircraft ids), one router, the traffic
     of the intruders if any; this process is the ground station of them all (one GCS port, as
     QGroundControl with several vehicles), records every broadcast and, with ``monitor_http``, serves
-    the monitor's dashboard of them all. Raises :class:`StackError`."""
+    the monitor's dashboard of them all. ``config_file``: the controllers' TOML (default:
+    configs/cmpc.toml under the scenario's [controller], written to ``out_dir``). Raises
+    :class:`StackError`."""
     origin = origin or Origin.load()
     logs = out_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
+    if config_file is None and scn.controller:
+        config_file = out_dir / "cmpc.toml"
+        config_file.write_text(scn.controller_config().to_toml())
     tlog = out_dir / "flight.tlog"
     fc_logs = {o.id: out_dir / f"fc-{o.id}.jsonl" for o in scn.ownships}
     for stale in (tlog, out_dir / "traffic.jsonl", *fc_logs.values()):

@@ -48,6 +48,44 @@ def test_bad_fleet_files_are_refused_naming_the_key(tmp_path, change, message):
         scenario.load(str(path))
 
 
+def test_a_fleet_scenario_carries_its_controller_settings_under_the_command_line(tmp_path):
+    import argparse
+
+    from ground.scenario.cli import controller_config
+
+    s = scenario.load("swap-8")
+    assert s.controller == {"max_speed_m_s": 2.5} and s.controller_config().max_speed_m_s == 2.5
+    assert CFG.max_speed_m_s == 0.0  # configs/cmpc.toml itself has no limit
+
+    def args(*sets, config=None):
+        return argparse.Namespace(config=config, overrides=list(sets))
+
+    assert controller_config(args(), s).max_speed_m_s == 2.5
+    assert controller_config(args("max_speed_m_s=0"), s).max_speed_m_s == 0.0  # --set has the last word
+    other = tmp_path / "cmpc.toml"
+    other.write_text(CFG.replace({"max_speed_m_s": 4.0, "safety_margin_m": 0.2}).to_toml())
+    mine = controller_config(args(config=str(other)), s)
+    assert (mine.max_speed_m_s, mine.safety_margin_m) == (2.5, 0.2)  # the scenario's over the file's
+    assert controller_config(args(), scenario.load("headon")) == CFG
+
+
+@pytest.mark.parametrize(("section", "message"), [
+    ("[controller]\nmax_speed = 2.5\n", "\\[controller\\] max_speed: unknown key"),
+    ("[controller]\nmax_speed_m_s = -1.0\n", "\\[controller\\] max_speed_m_s: .*0"),
+    ("[controller]\nclearance = \"l2\"\n", "\\[controller\\] clearance"),
+])
+def test_bad_controller_settings_are_refused_naming_the_key(tmp_path, section, message):
+    text = scenario.resolve("swap-2").read_text()
+    start = text.index("[controller]")
+    text = text[:start] + section + text[text.index("[[ownships]]"):]
+    (tmp_path / "bad.toml").write_text(text)
+    with pytest.raises(ScenarioError, match=message):
+        scenario.load(str(tmp_path / "bad.toml"))
+    (tmp_path / "single.toml").write_text(scenario.resolve("headon").read_text() + "\n[controller]\nmax_speed_m_s = 2.5\n")
+    with pytest.raises(ScenarioError, match="controller: unknown section"):  # the paper's runs fly its tuning
+        scenario.load(str(tmp_path / "single.toml"))
+
+
 def test_the_cooperative_controller_needs_others_that_publish_plans(tmp_path):
     text = scenario.resolve("headon").read_text().replace('controller = "cmpc"\n', 'controller = "cmpc-cooperative"\n')
     (tmp_path / "single.toml").write_text(text)
@@ -106,6 +144,7 @@ def test_swap_2_the_cooperative_cmpc_flies_straighter_than_the_cmpc_that_does_no
                                "--out", str(tmp_path / controller)], capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr[-2000:]
         out[controller] = json.loads((tmp_path / controller / "metrics.json").read_text())
+        assert load_cmpc_config(tmp_path / controller / "cmpc.toml").max_speed_m_s == 2.5  # the scenario's own
         assert (tmp_path / controller / "trajectory.png").stat().st_size > 10_000
     coop, alone = out["cmpc-cooperative"], out["cmpc"]
     assert not coop["collided"] and not coop["deadlock"]
