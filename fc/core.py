@@ -49,9 +49,10 @@ class HeardPlan:
     @classmethod
     def from_message(cls, msg: wire.PlanMessage) -> HeardPlan | None:
         """What a cooperative controller takes of a published plan (None: nothing to fly around: no
-        nominal horizon, or a fallback, which is not what the aircraft flies now)."""
+        nominal horizon, or a fallback that is not a plan made this tick -- the previous plan's
+        contingency or hover; a recovery plan is one, made from the state as every plan is)."""
         nominal = msg.horizon("nominal")
-        if nominal is None or len(nominal) < 2 or msg.dt_s is None or msg.fallback is not None:
+        if nominal is None or len(nominal) < 2 or msg.dt_s is None or msg.fallback not in (None, "recovery"):
             return None
         return cls(msg.plan_t_us or msg.t_us, msg.dt_s, np.array(nominal, float), msg.controller == COOPERATIVE)
 
@@ -156,7 +157,7 @@ class ControlCore:
             return None
         lead_s = 0.0 if at_us is None else (at_us - plan.t0_us) * 1e-6
         return PublishedPlan(plan.pos_ned_m, plan.dt_s, lead_s,
-                             plan.cooperative and yields_to(aircraft_id, self.own_id))
+                             plan.cooperative and yields_to(aircraft_id, self.own_id), plan.cooperative)
 
 
 def _predicted(track, at_us: int | None) -> np.ndarray:

@@ -63,6 +63,7 @@ class CmpcConfig:
     clearance: str = "euclidean"
     reachability_margin: bool = False
     max_intruders: int = 8
+    vertical_sense_m: float = 0.0
     # [solver]
     solver: str = "exact"
     exact_gap: float = 1e-4
@@ -131,7 +132,7 @@ SCHEMA: dict[str, dict[str, Rule]] = {
     "obstacles": {"ownship_radius_m": number(0.0, 100.0), "gamma": number(1.0, 2.0),
                   "gamma_time": choice("seconds", "steps"), "safety_margin_m": number(0.0, 100.0),
                   "clearance": choice("euclidean", "l1"), "reachability_margin": flag(),
-                  "max_intruders": integer(1, 64)},
+                  "max_intruders": integer(1, 64), "vertical_sense_m": number(0.0, 100.0)},
     "solver": {"solver": choice("fast", "exact"), "exact_gap": number(0.0, 1.0),
                "fast_max_nodes": integer(1, 1_000_000), "exact_max_nodes": integer(1, 10_000_000),
                "settle_rounds": integer(1, 20),

@@ -16,13 +16,15 @@ import numpy as np
 @dataclass(frozen=True)
 class PublishedPlan:
     """Another aircraft's own nominal plan, as it published it: positions NED (m) at ``t0 + k dt_s``
-    (k = 0..M), seen ``lead_s`` after t0 (our horizon's t = 0 is ``t0 + lead_s``). ``yields``: it
-    gives way to us (the priority rule, :mod:`fc.core`), so our nominal horizon need not hold it."""
+    (k = 0..M), seen ``lead_s`` after t0 (our horizon's t = 0 is ``t0 + lead_s``). ``cooperative``:
+    its controller flies around our plan too; ``yields``: it gives way to us (the priority rule,
+    :mod:`fc.core`), so our nominal horizon need not hold it."""
 
     pos_ned_m: np.ndarray
     dt_s: float
     lead_s: float
     yields: bool = False
+    cooperative: bool = False
 
     def at(self, t_s: np.ndarray) -> np.ndarray:
         """Positions at times ``t_s`` after t0: interpolated, and past its end along its last step."""
@@ -44,6 +46,18 @@ class Intruder:
     radius_m: float
     max_speed_m_s: float
     plan: PublishedPlan | None = None
+
+
+def vertical_sense(intruder: Intruder) -> int:
+    """The side we pass a cooperative aircraft on, by the priority rule (as TCAS coordinates its
+    climb and descend advisories): +1 above it (it yields to us), -1 below it, 0 for an aircraft
+    that does not cooperate. The solver shifts the aircraft's region by
+    ``vertical_sense_m * sense`` down and grows it by as much: a superset of the region, larger
+    only on the other side."""
+    plan = intruder.plan
+    if plan is None or not plan.cooperative:
+        return 0
+    return 1 if plan.yields else -1
 
 
 class Predictor(Protocol):

@@ -24,7 +24,7 @@ import numpy as np
 from fc.cmpc.condensed import FACETS, CondensedLayout, TickQp, facet_of, radii, reachability_margin
 from fc.cmpc.config import CmpcConfig
 from fc.cmpc.model import NX, POS, LinearModel, build_model
-from fc.cmpc.predictors import Intruder, Predictor
+from fc.cmpc.predictors import FollowsPlan, Intruder, Predictor, vertical_sense
 from fc.cmpc.recovery import Recovery
 from fc.cmpc.search import Budget, Search, SearchResult
 
@@ -142,6 +142,8 @@ class CmpcSolver:
                                       tuple(h.weight for h in horizons), cfg.state_weights, cfg.input_weights)
         self.search = Search(self.layout, cfg.exact_gap)
         self.reach_margin_m = reachability_margin(self.model) if cfg.reachability_margin else 0.0
+        # the vertical sense between cooperative aircraft: only a controller that flies around plans
+        self.sense_m = cfg.vertical_sense_m if any(isinstance(h.predictor, FollowsPlan) for h in horizons) else 0.0
         self.recovery = Recovery(self)  # its OSQP workspaces: built when first needed (or by warm_up)
         self._q_diag, self._r_diag = np.asarray(cfg.state_weights, float), np.asarray(cfg.input_weights, float)
 
@@ -166,13 +168,17 @@ class CmpcSolver:
         x0 = np.array(problem.x0, float)
         x0[POS] = 0.0
         k_obs = len(self.obstacle_horizons)
+        # +1: we pass above this cooperative aircraft (its region grows downward), -1: below, 0: neither
+        sense = np.array([vertical_sense(i) for i in problem.intruders[:n]], float)
+        shift = np.zeros(3)
         preds = np.zeros((k_obs, n, N + 1, 3))
         for k, h in enumerate(self.obstacle_horizons):
             for j, intr in enumerate(problem.intruders[:n]):
                 p = self.horizons[h].predictor(intr, origin, N, c.dt_s)
-                preds[k, j] = UNHELD_OFFSET_M if p is None else p - origin
+                shift[2] = self.sense_m * sense[j]
+                preds[k, j] = UNHELD_OFFSET_M if p is None else p - origin + shift
         r0 = np.array([c.ownship_radius_m + i.radius_m for i in problem.intruders[:n]])
-        margin = c.safety_margin_m + self.reach_margin_m + (
+        margin = c.safety_margin_m + self.reach_margin_m + self.sense_m * np.abs(sense) + (
             (math.sqrt(3.0) - 1.0) * r0 if c.clearance == "euclidean" else np.zeros(n))
         rad = radii(r0, margin, c.gamma, c.dt_s if c.gamma_time == "seconds" else 1.0, N)
         # the floor, from here; a vehicle below it already may climb back but not sink (LinearModel.state_max)

@@ -114,6 +114,49 @@ def test_priority_by_id_decides_who_yields():
     assert not {i.id: i.plan for i in tick.intruders}["ownship-2"].yields
 
 
+def _head_on(me: str, other: str, x: float, v: float, cfg):
+    """``me`` at north ``x`` flying ``v`` m/s toward ``other`` (mirrored, level, its plan straight on)."""
+    core = ControlCore(cfg, "cmpc-cooperative", ("constant-velocity",), deadline_ms=None, own_id=me)
+    plan = HeardPlan(1_000_000, 0.1, np.array([[-x - v * 0.1 * k, 0.0, -10.0] for k in range(31)]), cooperative=True)
+    track = Track(other, 1_000_000, 1_000_000, np.array([-x, 0.0, -10.0]), np.array([-v, 0.0, 0.0]), 0.3, None)
+    tick = core.tick(np.array([x, 0, -10, v, 0, 0, 0, 0]), np.array([-x, 0, -10]), [track], at_us=1_000_000,
+                     plans={other: plan})
+    assert tick.decision.fallback is None
+    return {h.name: h.x[:, :3] for h in tick.decision.plan.horizons}, tick.decision.plan
+
+
+def test_cooperative_aircraft_pass_on_the_vertical_sides_their_priority_gives_them():
+    from fc.cmpc.predictors import Intruder, PublishedPlan, vertical_sense
+
+    def intruder(plan):
+        return Intruder("x", np.zeros(3), np.zeros(3), 0.3, 2.0, plan)
+
+    pts = np.zeros((31, 3))
+    assert vertical_sense(intruder(None)) == 0
+    assert vertical_sense(intruder(PublishedPlan(pts, 0.1, 0.0))) == 0  # does not cooperate: no agreed side
+    assert vertical_sense(intruder(PublishedPlan(pts, 0.1, 0.0, yields=True, cooperative=True))) == 1  # above it
+    assert vertical_sense(intruder(PublishedPlan(pts, 0.1, 0.0, cooperative=True))) == -1  # below the one first
+
+    # a symmetric head-on: without the rule both choose the same way out (the mirror); with it the
+    # one with priority keeps above and the other below, every horizon
+    passing = slice(8, 13)
+    for sense_m in (0.0, 1.0):
+        cfg = CFG.replace({"vertical_sense_m": sense_m})
+        first, plan0 = _head_on("ownship-0", "ownship-1", -3.0, 2.0, cfg)
+        second, _ = _head_on("ownship-1", "ownship-0", 3.0, -2.0, cfg)
+        gap = min(float(np.linalg.norm(a - b, axis=1).min()) for a in (p[passing] for p in first.values())
+                  for b in (q[passing] for q in second.values()))
+        if sense_m == 0.0:
+            assert gap < 2 * CFG.ownship_radius_m  # each planned where the other planned too
+            continue
+        assert gap > 2 * CFG.ownship_radius_m
+        assert max(p[passing, 2].max() for p in first.values()) < min(q[passing, 2].min() for q in second.values())
+        region = next(o for h in plan0.horizons for o in h.obstacles if h.name != "nominal")
+        assert region.safety_margin_m == pytest.approx(CFG.replace({"vertical_sense_m": 0.0}).safety_margin_m + 1.0
+                                                + (np.sqrt(3) - 1) * 0.6)  # grown by the sense ...
+        assert region.predicted_ned_m[0, 2] == pytest.approx(-10.0 + 1.0)  # ... about a centre moved down by as much
+
+
 @pytest.mark.parametrize("controller", ["mpc", "cmpc", "cmpc-cooperative"])
 def test_a_fallback_flies_a_horizon_that_holds_every_intruder(controller):
     from fc.cmpc.controller import Controller
@@ -213,5 +256,7 @@ def test_a_published_plan_is_flown_around_only_when_it_is_the_aircrafts_own_nomi
     assert heard.t0_us == 7 and heard.dt_s == 0.1 and heard.cooperative and heard.pos_ned_m.shape == (31, 3)
     assert not HeardPlan.from_message(msg(controller="cmpc")).cooperative
     assert HeardPlan.from_message(msg(fallback="previous-contingency", status="fallback")) is None
+    assert HeardPlan.from_message(msg(fallback="hover", status="fallback")) is None
+    assert HeardPlan.from_message(msg(fallback="recovery", status="fallback")).t0_us == 7  # made this tick
     assert HeardPlan.from_message(msg(horizons=(("constant-velocity", pts),))) is None  # an MPC's
     assert HeardPlan.from_message(msg(dt_s=None)) is None
