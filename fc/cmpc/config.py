@@ -63,7 +63,7 @@ class CmpcConfig:
     clearance: str = "euclidean"
     reachability_margin: bool = False
     max_intruders: int = 8
-    vertical_sense_m: float = 0.0
+    vertical_sense_m: float = 1.0
     # [solver]
     solver: str = "exact"
     exact_gap: float = 1e-4

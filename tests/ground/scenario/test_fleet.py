@@ -81,7 +81,8 @@ def test_bad_controller_settings_are_refused_naming_the_key(tmp_path, section, m
     (tmp_path / "bad.toml").write_text(text)
     with pytest.raises(ScenarioError, match=message):
         scenario.load(str(tmp_path / "bad.toml"))
-    (tmp_path / "single.toml").write_text(scenario.resolve("headon").read_text() + "\n[controller]\nmax_speed_m_s = 2.5\n")
+    single = scenario.resolve("headon").read_text() + "\n[controller]\nmax_speed_m_s = 2.5\n"
+    (tmp_path / "single.toml").write_text(single)
     with pytest.raises(ScenarioError, match="controller: unknown section"):  # the paper's runs fly its tuning
         scenario.load(str(tmp_path / "single.toml"))
 
