@@ -32,6 +32,8 @@ from fc.cmpc.model import predict
 from fc.cmpc.predictors import Intruder, PublishedPlan
 
 DEADLINE_MS = 90.0       # a solve later than this is not flown as is: its plan's next input is
+STEP_SLACK_MS = 5.0      # a recovery QP still running this long before the deadline is stopped (the rest:
+                         # choosing the fallback), so a slow recovery gives the fallback, on time
 MAX_PREDICTION_S = 0.1   # never extrapolate the measured state further than one control step
 MAX_TRACK_PREDICTION_S = 0.5  # ...nor a track further than a few of its reports (10 Hz senders)
 
@@ -139,7 +141,8 @@ class ControlCore:
                           for t in tracks)
         t0 = time.perf_counter()
         budget = None if self.deadline_ms is None else t0 + self.cfg.solve_budget_ms * 1e-3
-        decision = self.controller.step(x0, goal_ned_m, intruders, budget)
+        until = None if self.deadline_ms is None else t0 + (self.deadline_ms - STEP_SLACK_MS) * 1e-3
+        decision = self.controller.step(x0, goal_ned_m, intruders, budget, until)
         step_ms = (time.perf_counter() - t0) * 1e3
         overrun = self.deadline_ms is not None and step_ms > self.deadline_ms
         if overrun:  # fly the next input of the last plan (made this tick, but late), counted once

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import logging
 import math
 import select
@@ -119,6 +120,7 @@ class Sitl:
                 self._bus.subscribe(wire.traffic_selector(self.opts.ns),
                                     lambda key, payload: self.adsb.on_sample(key, payload, int(time.time() * 1e6)))
             self._announce()
+            gc.freeze()  # see fc.app: the start-up's objects are not walked by every full collection
             self._loop()
         finally:
             if self._bus is not None:

@@ -101,12 +101,13 @@ class Controller:
                                                                                      self.cfg.max_intruders))
 
     def step(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = (),
-             deadline: float | None = None) -> Decision:
+             deadline: float | None = None, until: float | None = None) -> Decision:
         """Plan from the measured state and decide the input. Intruders beyond ``max_intruders``
         are dropped, farthest first. ``deadline`` (``time.perf_counter()`` time; None: none): the
         exact search stops within a few QPs of it (once past fast's share), the recovery starts no
-        new QP after it. A state or goal that is not finite gets the fallback; an intruder that is
-        not finite is left out (both counted in :attr:`rejected`): no NaN reaches the solver."""
+        new QP after it; ``until`` (same clock): the recovery's QPs stop then, solved or not. A
+        state or goal that is not finite gets the fallback; an intruder that is not finite is left
+        out (both counted in :attr:`rejected`): no NaN reaches the solver."""
         x0, goal = np.asarray(x0, float), np.asarray(goal_ned_m, float)
         for kind, value in (("state", x0), ("goal", goal)):
             if not np.all(np.isfinite(value)):
@@ -124,17 +125,17 @@ class Controller:
         if plan.found and self._valid(plan.u0):
             self._previous, self._since_previous = plan, 0
             return Decision(self._clip(plan.u0), plan)
-        recovery = self._recover(problem, deadline)
+        recovery = self._recover(problem, deadline, until)
         if recovery is not None:  # its solve time: the failed plan's and its own
             stats = replace(recovery.plan.stats, solve_ms=(time.perf_counter() - t0) * 1e3)
             return replace(recovery, plan=replace(recovery.plan, stats=stats))
         return self.fallback(plan)
 
-    def _recover(self, problem: Problem, deadline: float | None = None) -> Decision | None:
+    def _recover(self, problem: Problem, deadline: float | None = None, until: float | None = None) -> Decision | None:
         """Inside an avoidance region (tracking error, a late report) the problem can be infeasible
         whatever the facets. Rather than fly old inputs toward the intruder, fly the plan that
         intrudes least over the horizon (so it gets out as fast as it can) and costs least after."""
-        plan = self.solver.solve_recovery(problem, self._previous, deadline, self.solver_name)
+        plan = self.solver.solve_recovery(problem, self._previous, deadline, self.solver_name, until)
         if not (plan.found and self._valid(plan.u0)):
             return None
         self.fallbacks += 1

@@ -39,6 +39,7 @@ from fc.cmpc.condensed import FACET_IS_LOWER, FACET_ROW, FACETS, ROWS_PER_STEP
 from fc.cmpc.model import NU, NX, LinearModel
 
 ACCEPT_RESIDUAL = 1e-3  # an unconverged iterate is usable if no constraint is off by more than this
+NO_TIME_LIMIT_S = 1e10  # OSQP's own default: no time limit (it takes positive values only)
 POLISH_DELTA = 1e-9     # the polish's KKT regularization (quasi-definite, as OSQP's) ...
 POLISH_REFINE = 3       # ... and its iterative refinement steps on the exact system
 POLISH_RESIDUAL = 1e-6  # a polished solution must meet every row within this (else the guess was wrong)
@@ -242,32 +243,47 @@ class QpSolver:
         self.layout = layout
         self.rho, self._rho_moved = rho, False
         self.max_iter = self._max_iter_set = max_iter
+        self._time_limit_set = NO_TIME_LIMIT_S
         self._osqp = osqp.OSQP()
         self._osqp.setup(layout.P, np.zeros(layout.n_var), layout.A, layout.l0.copy(), layout.u0.copy(),
                          eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter, polishing=polish, verbose=False,
                          warm_starting=True, rho=rho, adaptive_rho_tolerance=rho_tolerance)
 
-    def solve(self, q, lo, hi, max_iter: int | None = None) -> QpResult:
-        """One solve; ``max_iter`` lowers the workspace's iteration cap for this solve only. It
-        starts from the last solve's iterate; when that stops short of a usable solution (see
-        :meth:`_usable`), the QP is solved once more from zero: the last QP's duals can be a start
-        from which ADMM does not converge within the cap (seen on recovery QPs of seven intruders).
-        ``iters`` counts both runs."""
+    def solve(self, q, lo, hi, max_iter: int | None = None, until: float | None = None) -> QpResult:
+        """One solve; ``max_iter`` lowers the workspace's iteration cap for this solve only, ``until``
+        (``time.perf_counter()`` time) ends it then (OSQP's time limit; a solve with no time left is
+        not started). It starts from the last solve's iterate; when that stops short of a usable
+        solution (see :meth:`_usable`), the QP is solved once more from zero, time allowing: the
+        last QP's duals can be a start from which ADMM does not converge within the cap (seen on
+        recovery QPs of seven intruders). ``iters`` counts both runs."""
         t0 = time.perf_counter()
         cap = self.max_iter if max_iter is None else max(1, min(int(max_iter), self.max_iter))
         if cap != self._max_iter_set:
             self._osqp.update_settings(max_iter=cap)
             self._max_iter_set = cap
         self._osqp.update(q=q, l=lo, u=hi)
-        res = self._run()
-        iters = int(res.info.iter)
-        status, x, y, obj = self._usable(res, q, lo, hi)
-        if x is None:
-            self._osqp.warm_start(x=np.zeros(self.layout.n_var), y=np.zeros(self.layout.n_con))
+        status, x, y, obj, iters = "run time limit reached", None, None, float("inf"), 0
+        for first in (True, False):
+            if not self._limit_time(until):
+                break
+            if not first:
+                self._osqp.warm_start(x=np.zeros(self.layout.n_var), y=np.zeros(self.layout.n_con))
             res = self._run()
             iters += int(res.info.iter)
             status, x, y, obj = self._usable(res, q, lo, hi)
+            if x is not None:
+                break
         return QpResult(status, x, y, obj, iters, time.perf_counter() - t0)
+
+    def _limit_time(self, until: float | None) -> bool:
+        """Set OSQP's time limit to what is left before ``until``; False when nothing is left."""
+        limit = NO_TIME_LIMIT_S if until is None else until - time.perf_counter()
+        if limit <= 0.0:
+            return False
+        if limit != self._time_limit_set:
+            self._osqp.update_settings(time_limit=limit)
+            self._time_limit_set = limit
+        return True
 
     def _usable(self, res, q, lo, hi):
         """(status, x, y, objective) of an OSQP result: converged, or stopped short at an iterate that

@@ -35,9 +35,10 @@ class Recovery:
         for n in range(1, max_intruders + 1):
             self._workspace(n)
 
-    def solve(self, tick, starts: list[np.ndarray], deadline: float | None = None):
+    def solve(self, tick, starts: list[np.ndarray], deadline: float | None = None, until: float | None = None):
         """(inputs v, facets, deepest intrusion m) of the best candidate, or None. After ``deadline``
-        (``time.perf_counter()``) no new QP starts once one has been solved."""
+        (``time.perf_counter()``) no new QP starts once one has been solved; at ``until`` every QP
+        stops, solved or not (the tick's setpoint must not be late)."""
         lay, qp = self._workspace(tick.n_intruders)
         q0, const = lay.linear_cost(tick.x_ref, tick.u_ref)
         lo0, hi0 = lay.l0.copy(), lay.u0.copy()
@@ -52,7 +53,7 @@ class Recovery:
             q, lo, hi = q0.copy(), lo0.copy(), hi0.copy()
             lay.obstacle_bounds(lo, hi, facets, tick.rhs)
             lay.slack_cost(q, facets)
-            res = qp.solve(q, lo, hi)
+            res = qp.solve(q, lo, hi, until=until)
             if not res.solved:
                 return None
             pos = np.stack([res.x[lay.x_index(h, 1):lay.x_index(h, 1) + N * NX].reshape(N, NX)[:, POS]
@@ -60,7 +61,9 @@ class Recovery:
             return res.obj + const, pos, res.x, None
 
         def exhausted(tried: int) -> bool:
-            return tried >= MAX_QPS or (tried > 0 and deadline is not None and time.perf_counter() > deadline)
+            now = time.perf_counter()
+            return tried >= MAX_QPS or (tried > 0 and deadline is not None and now > deadline) or (
+                until is not None and now >= until)
 
         found, self.tried = settle([(f, 2) for f in starts], solve, tick.settled_facets, exhausted)
         if found is None:

@@ -235,7 +235,7 @@ class CmpcSolver:
         return out
 
     def solve_recovery(self, problem: Problem, previous: Plan | None = None, deadline: float | None = None,
-                       solver: str = "exact") -> Plan:
+                       solver: str = "exact", until: float | None = None) -> Plan:
         """The plan that intrudes least into the avoidance regions (summed over the horizon), then
         costs least: for when no plan keeps out of them (see :mod:`fc.cmpc.recovery`). ``solver``
         only names the mode the plan reports."""
@@ -243,7 +243,7 @@ class CmpcSolver:
         tick = self.tick_qp(problem)
         if not tick.n_intruders:
             return self.solve(problem, previous, solver, deadline)
-        found = self.recovery.solve(tick, [f for f, _ in self.starts(tick, problem, previous)], deadline)
+        found = self.recovery.solve(tick, [f for f, _ in self.starts(tick, problem, previous)], deadline, until)
         if found is None:
             return self._empty(problem, tick, "infeasible", solver, t0, self.recovery.tried)
         v, facets, intrusion = found

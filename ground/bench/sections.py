@@ -446,7 +446,36 @@ def bench_fc(cfg: VehicleConfig, quick: bool) -> Section:
     s.add("min_separation_m", "head-on passes: min centre distance m (collision below 0.6)",
           float(min(seps)) if seps else float("nan"), "{:.3f}")
     s.add("fallbacks", "fallback ticks", float(sum(r["fallback"] is not None for r in rows)), "{:.0f}")
+    _bench_gc_pause(s)
     return s
+
+
+def _bench_gc_pause(s: Section) -> None:
+    """A full garbage collection in a process holding a warmed controller (and MAVSDK's plugins, as
+    `cmpc fc` does), with start-up's objects left to the collector and frozen out of it."""
+    import gc
+
+    import mavsdk.asyncio.plugins.offboard  # noqa: F401 - what the fc holds too
+    import mavsdk.asyncio.plugins.telemetry  # noqa: F401
+
+    from fc.cmpc.config import load_cmpc_config
+    from fc.core import ControlCore
+
+    core = ControlCore(load_cmpc_config(), "cmpc", ("constant-velocity",))
+    core.controller.warm_up()
+
+    def full_ms() -> float:
+        return float(np.median([_timed(gc.collect) * 1e3 for _ in range(5)]))
+
+    kept = full_ms()
+    gc.freeze()
+    try:
+        frozen = full_ms()
+    finally:
+        gc.unfreeze()
+    s.add("gc_full_ms", "a full collection with start-up's objects: ms (the deadline is 90 ms)", kept, "{:.1f}")
+    s.add("gc_full_frozen_ms", "  ... frozen after start-up, as cmpc fc and cmpc sitl do: ms", frozen, "{:.2f}")
+    s.add("gc_ratio", "ratio: kept / frozen", kept / max(frozen, 1e-3), "{:.0f}x")
 
 
 CHROMIUM = "/usr/bin/chromium"  # Debian's; Playwright drives it (no browser download here)

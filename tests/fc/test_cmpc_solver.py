@@ -476,6 +476,30 @@ def test_a_qp_that_its_warm_start_keeps_from_converging_is_solved_again_from_zer
     assert again.x == pytest.approx(cold.x, abs=1e-9)
 
 
+def test_a_recovery_qp_stops_at_its_time_limit_and_the_tick_flies_the_fallback_on_time():
+    import time
+
+    s = solver("cmpc")
+    plan = s.solve(HEADON)
+    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.warm_start.facets)
+    workspace = QpSolver(lay, 1e-12, 1e-12, 10**7, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
+    late = workspace.solve(q, lo, hi, until=time.perf_counter() - 1e-3)
+    assert not late.solved and late.iters == 0  # no time left: not started
+    t0 = time.perf_counter()
+    cut = workspace.solve(q, lo, hi, until=t0 + 0.005)  # a tolerance it cannot reach in 5 ms
+    assert time.perf_counter() - t0 < 0.05 and cut.status == "run time limit reached"
+    free = workspace.solve(q, lo, hi, max_iter=3000)  # the next solve has no time limit: its cap ends it
+    assert free.status != "run time limit reached" and free.solve_s > 0.005
+    # a tick inside the region (every plan infeasible) with no time left for the recovery: the
+    # previous plan's contingency, not a late recovery
+    ctl = Controller(BASE, "cmpc")
+    assert ctl.step(HEADON.x0, HEADON.goal_ned_m, HEADON.intruders).fallback is None
+    inside = (Intruder("on-top", HEADON.x0[:3] + np.array([0.1, 0.0, 0.0]), np.zeros(3), 0.3, 2.0),)
+    d = ctl.step(HEADON.x0, HEADON.goal_ned_m, inside, until=time.perf_counter())
+    assert d.fallback == "previous-contingency"
+    assert ctl.step(HEADON.x0, HEADON.goal_ned_m, inside).fallback == "recovery"  # with time, the recovery
+
+
 def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
     """A QP cut at a few iterations comes back at its optimum (the active rows solved exactly), and a
     wrong guess of the active rows is refused rather than returned."""
