@@ -413,8 +413,7 @@ def run_fleet_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Or
     zport = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     origin_arg = f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
-    (gcs_to,) = free_udp_ports(1)
-    ports = free_udp_ports(3 * len(scn.ownships))  # all at once: none handed out twice before it is bound
+    gcs_to, *ports = free_udp_ports(1 + 3 * len(scn.ownships))  # all at once: none handed out twice
     procs = Processes(logs)
     bus = gcs = recorder = dashboard = None
     cpu: dict[str, float] = {}
