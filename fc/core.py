@@ -32,7 +32,7 @@ from fc.cmpc.model import predict
 from fc.cmpc.predictors import Intruder, PublishedPlan
 
 DEADLINE_MS = 90.0       # a solve later than this is not flown as is: its plan's next input is
-STEP_SLACK_MS = 5.0      # a recovery QP still running this long before the deadline is stopped (the rest:
+STEP_SLACK_MS = 15.0     # a recovery QP still running this long before the deadline is stopped (the rest:
                          # choosing the fallback), so a slow recovery gives the fallback, on time
 MAX_PREDICTION_S = 0.1   # never extrapolate the measured state further than one control step
 MAX_TRACK_PREDICTION_S = 0.5  # ...nor a track further than a few of its reports (10 Hz senders)

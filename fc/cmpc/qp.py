@@ -270,7 +270,7 @@ class QpSolver:
                 self._osqp.warm_start(x=np.zeros(self.layout.n_var), y=np.zeros(self.layout.n_con))
             res = self._run()
             iters += int(res.info.iter)
-            status, x, y, obj = self._usable(res, q, lo, hi)
+            status, x, y, obj = self._usable(res, q, lo, hi, until)
             if x is not None:
                 break
         return QpResult(status, x, y, obj, iters, time.perf_counter() - t0)
@@ -285,15 +285,17 @@ class QpSolver:
             self._time_limit_set = limit
         return True
 
-    def _usable(self, res, q, lo, hi):
+    def _usable(self, res, q, lo, hi, until: float | None = None):
         """(status, x, y, objective) of an OSQP result: converged, or stopped short at an iterate that
-        polishes to the optimum or meets every row within ACCEPT_RESIDUAL; else x = y = None."""
+        polishes to the optimum (not tried past ``until``: a polish takes a few ms) or meets every row
+        within ACCEPT_RESIDUAL; else x = y = None."""
         status = str(res.info.status)
         x, y, obj = res.x, res.y, float(res.info.obj_val)
         ok = status == "solved"
         if not ok and status in ("solved inaccurate", "maximum iterations reached", "run time limit reached") \
                 and x is not None and np.all(np.isfinite(x)) and np.all(np.isfinite(y)):
-            polished = self.polished(q, lo, hi, x, y)
+            late = until is not None and time.perf_counter() >= until
+            polished = None if late else self.polished(q, lo, hi, x, y)
             if polished is not None:
                 x, y = polished
                 obj = float(0.5 * x @ (self.layout.P @ x) + q @ x)

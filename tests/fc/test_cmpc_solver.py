@@ -488,6 +488,7 @@ def test_a_recovery_qp_stops_at_its_time_limit_and_the_tick_flies_the_fallback_o
     t0 = time.perf_counter()
     cut = workspace.solve(q, lo, hi, until=t0 + 0.005)  # a tolerance it cannot reach in 5 ms
     assert time.perf_counter() - t0 < 0.05 and cut.status == "run time limit reached"
+    workspace._osqp.warm_start(x=np.zeros(lay.n_var), y=np.zeros(lay.n_con))  # from zero: a long solve
     free = workspace.solve(q, lo, hi, max_iter=3000)  # the next solve has no time limit: its cap ends it
     assert free.status != "run time limit reached" and free.solve_s > 0.005
     # a tick inside the region (every plan infeasible) with no time left for the recovery: the
