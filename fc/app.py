@@ -135,16 +135,13 @@ class FlightController:
         self._next_tick_us: int | None = None  # next tick on the vehicle's clock
         self._tick_due = asyncio.Event()
         self._time_rate = 1.0                  # vehicle seconds per wall second (a --speed'ed SITL)
-        self._warm: asyncio.Task | None = None  # the controller's warm-up, in a thread
 
     # --- the process --------------------------------------------------------------------------
 
     async def run(self) -> int:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
-        # the QP workspaces build (CPU) while MAVSDK finds the vehicle (waiting on its heartbeat):
-        # a restarted fc is back in control that much sooner; awaited before the first setpoint
-        self._warm = asyncio.create_task(asyncio.to_thread(self.controller.warm_up))
+        self.controller.warm_up()
         self.bus.open()
         if self.opts.traffic_source != "mavlink":
             self.bus.subscribe(wire.traffic_selector(self.opts.ns), self._on_traffic)
@@ -177,7 +174,6 @@ class FlightController:
             await self._loop(system)
             return 0
         finally:
-            await asyncio.gather(self._warm, return_exceptions=True)  # a thread is not cancelled: let it end
             await self._shutdown(system=self._system)
             for t in tasks:
                 t.cancel()
@@ -281,7 +277,6 @@ class FlightController:
                     log.error("takeoff did not complete")
                     return False
                 await asyncio.sleep(0.1)
-        await self._warm
         return await self._start_offboard(system)
 
     async def _start_offboard(self, system) -> bool:
