@@ -170,6 +170,7 @@ class FlightController:
             # What start-up made (the QP workspaces, compiled kernels, MAVSDK's plugins) lives as long
             # as the process: kept out of the collector, a full collection walks only what came after
             # (measured: 50-65 ms with them, a tick's deadline is 90 ms; `cmpc bench --only fc`).
+            gc.collect()  # start-up's garbage first, so that none of it is kept for good
             gc.freeze()
             await self._loop(system)
             return 0

@@ -120,7 +120,8 @@ class Sitl:
                 self._bus.subscribe(wire.traffic_selector(self.opts.ns),
                                     lambda key, payload: self.adsb.on_sample(key, payload, int(time.time() * 1e6)))
             self._announce()
-            gc.freeze()  # see fc.app: the start-up's objects are not walked by every full collection
+            gc.collect()  # see fc.app: start-up's objects are not walked by every full collection
+            gc.freeze()
             self._loop()
         finally:
             if self._bus is not None:

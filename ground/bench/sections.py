@@ -817,14 +817,13 @@ def bench_fleet(cfg: VehicleConfig, quick: bool) -> Section:
     """Several ownships in lockstep: the cooperative CMPC, the CMPC and the MPC side by side on one
     swap (seed 0): NMAC pairs, the path over the straight line, the real-time factor. Over 50 seeds:
     `cmpc scenario fleet --scenarios swap-8 --seeds 50` (docs/benchmarks.md)."""
-    from fc.cmpc.config import load_cmpc_config
     from ground.scenario import metrics
     from ground.scenario import spec as scenarios
     from ground.scenario.fleet import run_fleet
 
     name = "swap-4" if quick else "swap-8"
     scn = scenarios.load(name)
-    ccfg = load_cmpc_config()
+    ccfg = scn.controller_config()  # with the scenario's [controller], as `cmpc scenario fleet` flies it
     s = Section(f"fleet: {name} in lockstep, seed 0, each controller (target: 0 NMAC for the cooperative CMPC)")
     ratios = {}
     for v in scn.variants:

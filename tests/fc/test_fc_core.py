@@ -37,3 +37,28 @@ def test_tracks_are_never_moved_back_nor_far(core):
     assert old.pos_ned_m == pytest.approx(np.array([1.0, 1.0, 0.0]) + MAX_TRACK_PREDICTION_S * np.array([1, -0.5, 0]))
     (asis,) = core.tick(HOVER, GOAL, [track(1_000_000)]).intruders  # no instant given: as reported
     assert asis.pos_ned_m == pytest.approx([1.0, 1.0, 0.0])
+
+
+def test_a_tick_with_a_deadline_gives_the_recovery_its_time_limit(monkeypatch):
+    """The search stops near the solve budget, the recovery's QPs STEP_SLACK_MS before the deadline;
+    lockstep ticks (no deadline) have neither."""
+    import time
+
+    from fc.core import STEP_SLACK_MS
+
+    cfg = load_cmpc_config()
+    seen = []
+    for deadline_ms in (90.0, None):
+        c = ControlCore(cfg, "cmpc", ("constant-velocity",), deadline_ms=deadline_ms)
+        step = c.controller.step
+
+        def spy(*args, step=step):
+            seen.append((time.perf_counter(), *args[-2:]))
+            return step(*args)
+
+        monkeypatch.setattr(c.controller, "step", spy)
+        c.tick(HOVER, GOAL, [track(1_000_000)], at_us=1_000_000)
+    (t, budget, until), (_, no_budget, no_until) = seen
+    assert budget - t == pytest.approx(cfg.solve_budget_ms * 1e-3, abs=5e-3)
+    assert until - t == pytest.approx((90.0 - STEP_SLACK_MS) * 1e-3, abs=5e-3)
+    assert no_budget is None and no_until is None

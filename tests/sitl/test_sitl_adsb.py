@@ -112,7 +112,9 @@ def test_remote_id_carries_the_aircraft_in_its_own_units():
             process("traffic", "--id", "intruder-3", "--behavior", "line", "--from", "0,10,-15", "--to", "-40,10,-14",
                     "--speed", "2", "--rate", "10", "--zenoh-connect", ep, "--ns", ns, "--duration", "6"):
         basic = gcs.wait_type("OPEN_DRONE_ID_BASIC_ID", 15.0)
-        loc = gcs.wait_type("OPEN_DRONE_ID_LOCATION", 5.0, since=basic.received_at)
+        # the intruder accelerates to its 2 m/s over its first second: a report from then on
+        loc = gcs.wait_type("OPEN_DRONE_ID_LOCATION", 8.0, lambda m: m.speed_horizontal >= 199,
+                            since=basic.received_at)
     assert bytes(basic.uas_id).rstrip(b"\0") == b"intruder-3" and basic.id_type == 1 and basic.ua_type == 2
     assert list(basic.id_or_mac) == list(loc.id_or_mac) and any(loc.id_or_mac[:6]) and not any(loc.id_or_mac[6:])
     pos = geodetic_to_ned(loc.latitude * 1e-7, loc.longitude * 1e-7, loc.altitude_geodetic, ORIGIN)
