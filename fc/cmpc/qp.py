@@ -275,6 +275,14 @@ class QpSolver:
                 break
         return QpResult(status, x, y, obj, iters, time.perf_counter() - t0)
 
+    def warm_up(self) -> None:
+        """Run the workspace once, then start the next solve from zero as a fresh one does: OSQP
+        counts its setup time into the first solve's time limit, which would cut a tick's first
+        recovery short."""
+        lay = self.layout
+        self.solve(np.zeros(lay.n_var), lay.l0, lay.u0, max_iter=25)
+        self._osqp.warm_start(x=np.zeros(lay.n_var), y=np.zeros(lay.n_con))
+
     def _limit_time(self, until: float | None) -> bool:
         """Set OSQP's time limit to what is left before ``until``; False when nothing is left."""
         limit = NO_TIME_LIMIT_S if until is None else until - time.perf_counter()

@@ -32,11 +32,9 @@ class Recovery:
         self.tried = 0  # QPs the last solve took
 
     def warm_up(self, max_intruders: int) -> None:
-        """Build the workspaces and solve each once: OSQP counts its setup time into the first solve's
-        time limit, which would cut a tick's first recovery of that many intruders short."""
+        """Build the workspaces and run each once (:meth:`QpSolver.warm_up`)."""
         for n in range(1, max_intruders + 1):
-            lay, qp = self._workspace(n)
-            qp.solve(np.zeros(lay.n_var), lay.l0, lay.u0, max_iter=25)
+            self._workspace(n)[1].warm_up()
 
     def solve(self, tick, starts: list[np.ndarray], deadline: float | None = None, until: float | None = None):
         """(inputs v, facets, deepest intrusion m) of the best candidate, or None. After ``deadline``

@@ -453,6 +453,10 @@ def test_a_qp_solves_the_same_whatever_the_workspace_solved_before():
     a, b = used.solve(q, lo, hi), fresh.solve(q, lo, hi)
     assert a.status == b.status == "solved"
     assert a.iters == b.iters and a.x == pytest.approx(b.x, abs=1e-9)
+    warmed = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
+    warmed.warm_up()  # run once at start-up: its first real solve is a fresh workspace's
+    c = warmed.solve(q, lo, hi)
+    assert c.iters == b.iters and c.x == pytest.approx(b.x, abs=1e-12)
 
 
 def test_a_qp_that_its_warm_start_keeps_from_converging_is_solved_again_from_zero():
