@@ -153,7 +153,7 @@ def test_cooperative_aircraft_pass_on_the_vertical_sides_their_priority_gives_th
         assert gap > 2 * CFG.ownship_radius_m
         assert max(p[passing, 2].max() for p in first.values()) < min(q[passing, 2].min() for q in second.values())
         region = next(o for h in plan0.horizons for o in h.obstacles if h.name != "nominal")
-        assert region.safety_margin_m == pytest.approx(CFG.replace({"vertical_sense_m": 0.0}).safety_margin_m + 1.0
+        assert region.safety_margin_m == pytest.approx(CFG.safety_margin_m + 1.0
                                                 + (np.sqrt(3) - 1) * 0.6)  # grown by the sense ...
         assert region.predicted_ned_m[0, 2] == pytest.approx(-10.0 + 1.0)  # ... about a centre moved down by as much
 
