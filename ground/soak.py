@@ -66,6 +66,7 @@ FAILSAFE_WINDOW_S = 3.0   # a mode change this long after a fault's end still co
 QUIET_S = 10.0            # unheard this long outside a fault window: unresponsive
 RESTART_WINDOW_S = 20.0   # a restarted vehicle is heard (in Hold) within this of its restart
 RESTART_AFTER_S = 2.0     # a process that crashed is started again this much later (no restart storm)
+SAMPLE_EVERY_S = 5.0      # memory and descriptors of every process
 SETTLED_S = 2.0           # a collision counts as controllable after the CMPC flew this long undisturbed
 OWN_RADIUS_M = 0.3
 ENCOUNTER_EVERY_S = 20.0  # an intruder starts across the hold point this often
@@ -118,16 +119,20 @@ def encounter(k: int, seed: int) -> tuple[str, list[float], list[float], float]:
     return f"intruder-{k}", a, b, round(speed, 2)
 
 
+def _parser() -> M.MAVLink:
+    mav = M.MAVLink(None, 255, 190)
+    mav.robust_parsing = True
+    return mav
+
+
 class Observer:
     """What the vehicle said (through the GCS tap) and what was heard on Zenoh, time-stamped."""
 
     def __init__(self, origin: Origin):
         self.origin = origin
-        self._mav = M.MAVLink(None, 255, 190)
-        self._mav.robust_parsing = True
+        self._mav = _parser()
         self.lock = threading.Lock()
         self.modes: list[tuple[float, int]] = []              # (t, custom_mode) at each change
-        self.heartbeat_t = 0.0
         self.mode = None
         self.positions = 0                                    # LOCAL_POSITION_NED seen while counting
         self.counting: tuple[float, float] | None = None      # (from, to) UNIX time: the soak proper
@@ -144,7 +149,7 @@ class Observer:
         try:
             msgs = self._mav.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 - a flood's garbage reaches the tap too
-            self._mav = M.MAVLink(None, 255, 190)
+            self._mav = _parser()
             return
         now = time.monotonic()
         for m in msgs:
@@ -572,7 +577,7 @@ def run(duration_s: float, seed: int, out: Path, classes: tuple[str, ...] = KIND
                 stack.fly_encounter(next_encounter)
                 next_encounter += 1
             stack.check()
-            if now - last_sample >= 10.0:
+            if now - last_sample >= SAMPLE_EVERY_S:
                 stack.sample()
                 last_sample = now
             if now - last_probe >= 5.0:
@@ -639,11 +644,12 @@ def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str],
         "failsafes_late": late,  # setpoints cut, and no failsafe within COM_OF_LOSS_T + 0.5 s
         "injections_unaccepted": list(unacked),
         "memory_growth_pct": {}, "fd_growth": {}, "records_lost_s": None, "unresponsive": unresponsive,
-        "exit_codes": codes,
+        "exit_codes": codes, "samples": {},  # per process, its longest run: [t s, RSS KiB, descriptors]
     }
     for name, runs in stack.runs.items():
         longest = max(runs, key=lambda r: len(r["samples"]))
         samples = [s for s in longest["samples"] if s[0] >= longest["start"] + WARM_UP_S] or longest["samples"]
+        result["samples"][name] = [[round(t - t0, 1), rss, fds] for t, rss, fds in longest["samples"]]
         if len(samples) >= 2:
             result["memory_growth_pct"][name] = round(100.0 * (samples[-1][1] - samples[0][1]) / samples[0][1], 1)
             result["fd_growth"][name] = samples[-1][2] - samples[0][2]
