@@ -1,4 +1,5 @@
-"""Intruder traffic over real Zenoh: `cmpc router` and `cmpc traffic` processes, a track table here."""
+"""Intruder traffic over real Zenoh: `cmpc router` and `cmpc traffic` processes, a track table here;
+what the stack's Zenoh configuration asks of the router."""
 
 import math
 import time
@@ -298,3 +299,35 @@ def test_the_mavlink_bridge_round_trips_a_recorded_adsb_stream_into_zenoh(tmp_pa
         assert s.vel_ned_m_s == pytest.approx((1.0, 0.5, -0.2), abs=0.006) and s.radius_m == 0.3
     assert "published 10, refused 2" in proc.stderr_text and "jump 1" in proc.stderr_text
     assert "pressure-altitude 1" in proc.stderr_text
+
+
+def _rss_shmem_kib(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("RssShmem:"):
+            return int(line.split()[1])
+    raise AssertionError("no RssShmem in /proc/<pid>/status")
+
+
+def test_a_plan_sized_message_passes_the_router_without_shared_memory():
+    """Zenoh puts a message over 3 KB into a shared-memory pool of the sender's, which the router and
+    every receiver map and keep mapped after the sender is gone (they grow with each restart of a
+    publisher); the stack's configuration turns it off."""
+    ns = unique_ns()
+    got = []
+    with router() as (ep, proc):
+        listener = ZenohBus(ns, connect=[ep]).open()
+        try:
+            listener.subscribe(wire.plan_selector(ns), lambda key, payload: got.append(len(payload)))
+            sender = ZenohBus(ns, connect=[ep]).open()
+            try:
+                payload = bytes(range(256)) * 20  # 5 KB: a plan with its contingencies
+                for _ in range(20):
+                    sender.put(wire.plan_key(ns, "fc-1"), payload)
+                    time.sleep(0.05)
+                wait_for(lambda: len(got) >= 10, 10, "the messages through the router")
+            finally:
+                sender.close()
+        finally:
+            listener.close()
+        assert set(got) == {len(payload)}
+        assert _rss_shmem_kib(proc.pid) == 0
