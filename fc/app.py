@@ -469,10 +469,10 @@ class FlightController:
             log.warning("could not command Hold: %s", e)
 
     def _summary(self) -> None:
-        s = np.array(self.core.solve_ms) if self.core.solve_ms else np.zeros(1)
+        s = self.core.solve_ms
         rejected = {k: v for k, v in self.tracks.counters().items() if k.startswith("rejected_")}
-        print(json.dumps({"ticks": self.core.ticks, "solve_ms_p50": float(np.percentile(s, 50)),
-                          "solve_ms_p99": float(np.percentile(s, 99)), "fallbacks": self.controller.fallbacks,
+        print(json.dumps({"ticks": self.core.ticks, "solve_ms_p50": round(s.percentile(50), 3),
+                          "solve_ms_p99": round(s.percentile(99), 3), "fallbacks": self.controller.fallbacks,
                           "overruns": self.core.overruns, "stale_ticks": self.stale_ticks,
                           "traffic_accepted": self.tracks.accepted,
                           "traffic_by_source": dict(self.tracks.accepted_by_source), "traffic_rejected": rejected,

@@ -19,6 +19,7 @@ Pure apart from timing its own solve (wall time, for the deadline); time is pass
 
 from __future__ import annotations
 
+import collections
 import math
 import time
 from dataclasses import dataclass
@@ -94,6 +95,38 @@ class Tick:
         return self.decision.u
 
 
+class SolveTimes:
+    """A run's solve times in constant memory (an fc may fly for days): the last few, whose median is
+    the typical one, and a histogram of all of them in bins 1 % wide from 1 us to 100 s, whose
+    percentiles are the run's within 1 %."""
+
+    LOW_MS, HIGH_MS, RATIO = 1e-3, 1e5, 1.01
+    RECENT = 20
+
+    def __init__(self):
+        self._bins = np.zeros(int(math.ceil(math.log(self.HIGH_MS / self.LOW_MS, self.RATIO))) + 1, np.int64)
+        self._recent: collections.deque = collections.deque(maxlen=self.RECENT)
+        self.count = 0
+
+    def add(self, ms: float) -> None:
+        if math.isfinite(ms):
+            self._recent.append(ms)
+        ms = min(max(ms, self.LOW_MS), self.HIGH_MS) if math.isfinite(ms) else self.HIGH_MS
+        self._bins[int(math.log(ms / self.LOW_MS, self.RATIO))] += 1
+        self.count += 1
+
+    def typical_ms(self) -> float:
+        """The median of the last few (0 before the first)."""
+        return float(np.median(self._recent)) if self._recent else 0.0
+
+    def percentile(self, q: float) -> float:
+        """The ``q``-th percentile of every solve so far, as its bin's geometric middle (0 before the first)."""
+        if not self.count:
+            return 0.0
+        k = int(np.searchsorted(np.cumsum(self._bins), max(1, math.ceil(q / 100.0 * self.count))))
+        return self.LOW_MS * self.RATIO ** (k + 0.5)
+
+
 class ControlCore:
     """The controller and what it needs between ticks (the input in force, solve times, counters).
 
@@ -116,14 +149,14 @@ class ControlCore:
         self.model = self.controller.model
         self.deadline_ms = deadline_ms
         self.u_applied = self.model.u_hover.copy()
-        self.solve_ms: list[float] = []
+        self.solve_ms = SolveTimes()
         self.overruns = 0
         self.ticks = 0
 
     def delay_s(self, telemetry_age_s: float, time_rate: float = 1.0) -> float:
         """How far ahead of the measurement this tick's command lands, in vehicle seconds: the
         measurement's age plus a typical solve time."""
-        typical_solve_s = float(np.median(self.solve_ms[-20:])) * 1e-3 if self.solve_ms else 0.0
+        typical_solve_s = self.solve_ms.typical_ms() * 1e-3
         return min((telemetry_age_s + typical_solve_s) * time_rate, MAX_PREDICTION_S)
 
     def tick(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0, at_us: int | None = None,
@@ -148,7 +181,7 @@ class ControlCore:
         if overrun:  # fly the next input of the last plan (made this tick, but late), counted once
             self.overruns += 1
             decision = self.controller.fallback(count=decision.fallback is None)
-        self.solve_ms.append(decision.plan.stats.solve_ms)
+        self.solve_ms.add(decision.plan.stats.solve_ms)
         self.u_applied = decision.u
         self.ticks += 1
         nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)

@@ -1,10 +1,12 @@
 """The fc's tick without I/O: intruders are planned against where they are when the command lands."""
 
+import math
+
 import numpy as np
 import pytest
 
 from fc.cmpc.config import load_cmpc_config
-from fc.core import MAX_TRACK_PREDICTION_S, ControlCore
+from fc.core import MAX_TRACK_PREDICTION_S, ControlCore, SolveTimes
 from fc.tracks import Track
 
 HOVER = np.zeros(8)
@@ -62,3 +64,20 @@ def test_a_tick_with_a_deadline_gives_the_recovery_its_time_limit(monkeypatch):
     assert budget - t == pytest.approx(cfg.solve_budget_ms * 1e-3, abs=5e-3)
     assert until - t == pytest.approx((90.0 - STEP_SLACK_MS) * 1e-3, abs=5e-3)
     assert no_budget is None and no_until is None
+
+
+def test_solve_times_keep_the_run_s_percentiles_in_constant_memory():
+    rng = np.random.default_rng(0)
+    times = np.exp(rng.normal(1.5, 0.8, 20_000))  # ms, a long tail as a B&B's
+    s = SolveTimes()
+    assert s.percentile(99) == 0.0 and s.typical_ms() == 0.0
+    size = s._bins.nbytes
+    for t in times:
+        s.add(float(t))
+    assert s.count == len(times) and s._bins.nbytes == size
+    for q in (50, 90, 99):
+        assert s.percentile(q) == pytest.approx(np.percentile(times, q), rel=0.011)
+    assert s.typical_ms() == pytest.approx(np.median(times[-SolveTimes.RECENT:]))
+    s.add(math.nan)  # counted in the top bin, not in the typical one
+    assert s.percentile(100) == pytest.approx(SolveTimes.HIGH_MS, rel=0.011)
+    assert s.typical_ms() == pytest.approx(np.median(times[-SolveTimes.RECENT:]))
