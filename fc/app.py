@@ -3,7 +3,7 @@
 Start-up follows MAVSDK's offboard examples: connect -> wait for the autopilot and a local
 position -> read the hover thrust -> take off if landed (or take over if airborne) -> send a first
 setpoint -> start offboard. Then :meth:`FlightController.tick` runs at 10 Hz of the vehicle's own
-clock (ODOMETRY.time_usec; wall time if the vehicle sends none), one visible order:
+clock (ATTITUDE.time_boot_ms; wall time if the vehicle sends none), one visible order:
 
     read telemetry -> track table -> CMPC (predict, fill QP, solve) -> plan or fallback
     -> attitude setpoint -> broadcast our state -> publish the plan -> log the tick
@@ -98,7 +98,7 @@ class Telemetry:
     t_position: float = -math.inf
     in_air: bool | None = None  # None until the vehicle has said (EXTENDED_SYS_STATE)
     flight_mode: str = "?"
-    vehicle_time_us: int | None = None  # the vehicle's clock (ODOMETRY.time_usec), if it sends one
+    vehicle_time_us: int | None = None  # the vehicle's clock (ATTITUDE.time_boot_ms), if it sends one
     rejected: int = 0  # position or attitude samples that were not numbers (an invalid estimate): not used
 
     def age_s(self, now: float) -> float:
@@ -201,6 +201,8 @@ class FlightController:
                 t.pos_ned_m, t.vel_ned_m_s = pos, vel
                 t.t_position = time.monotonic()
 
+        # The attitude carries the vehicle's clock too (time_boot_ms, 50 Hz). ODOMETRY's time_usec is
+        # finer, but a subscription to it in MAVSDK 4.1 leaks ~190 B a message (its covariances).
         async def attitude():
             async for e in tel.subscribe_attitude_euler():
                 euler = np.radians([e.roll_deg, e.pitch_deg, e.yaw_deg])
@@ -208,6 +210,10 @@ class FlightController:
                     t.rejected += 1
                     continue
                 t.euler_rad = euler
+                if e.timestamp_us > 0:
+                    t.vehicle_time_us = int(e.timestamp_us)
+                    if self._next_tick_us is not None and t.vehicle_time_us >= self._next_tick_us:
+                        self._tick_due.set()
 
         async def in_air():
             async for a in tel.subscribe_in_air():
@@ -217,13 +223,7 @@ class FlightController:
             async for m in tel.subscribe_flight_mode():
                 t.flight_mode = getattr(m, "name", str(m))
 
-        async def clock():
-            async for o in tel.subscribe_odometry():
-                t.vehicle_time_us = int(o.time_usec)
-                if self._next_tick_us is not None and t.vehicle_time_us >= self._next_tick_us:
-                    self._tick_due.set()
-
-        return [asyncio.create_task(f()) for f in (position, attitude, in_air, mode, clock)]
+        return [asyncio.create_task(f()) for f in (position, attitude, in_air, mode)]
 
     async def _adsb_traffic(self, system) -> None:
         """Traffic from the vehicle's ADS-B receiver into the track table."""
@@ -300,7 +300,7 @@ class FlightController:
         return True
 
     async def _loop(self, system) -> None:
-        """Tick every PERIOD_S of the vehicle's time (ODOMETRY.time_usec), or of wall time when the
+        """Tick every PERIOD_S of the vehicle's time (ATTITUDE.time_boot_ms), or of wall time when the
         vehicle sends no clock; a slot that was missed is skipped, not made up in a burst."""
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
 
