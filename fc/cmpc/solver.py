@@ -168,7 +168,7 @@ class CmpcSolver:
         x0 = np.array(problem.x0, float)
         x0[POS] = 0.0
         k_obs = len(self.obstacle_horizons)
-        # +1: we pass above this cooperative aircraft (its region grows downward), -1: below, 0: neither
+        # +1: we pass above this cooperative aircraft (its region moves down and grows), -1: below, 0: neither
         sense = np.array([vertical_sense(i) for i in problem.intruders[:n]], float)
         shift = np.zeros(3)
         preds = np.zeros((k_obs, n, N + 1, 3))
