@@ -23,7 +23,9 @@ Definitions:
 * a crash: a process that exits without being told to (it is restarted);
 * unresponsive: a process not heard (sitl: heartbeat; fc: plan; traffic: report; router: TCP
   connect; monitor: HTTP) for 10 s outside a fault window (its start to 10 s after its end);
-* memory and descriptors: each process's longest-lived run, from 60 s after its start to the end;
+* memory and descriptors: each process's longest-lived run, from 60 s after its start to the end,
+  sampled every 5 s; growth is the least of its last minute against the least of its first (a
+  connection open at one sample, a flood's burst being read, is not growth);
 * records lost: LOCAL_POSITION_NED the vehicle sent that the monitor's tlog lacks, in seconds.
 """
 
@@ -67,6 +69,7 @@ QUIET_S = 10.0            # unheard this long outside a fault window: unresponsi
 RESTART_WINDOW_S = 20.0   # a restarted vehicle is heard (in Hold) within this of its restart
 RESTART_AFTER_S = 2.0     # a process that crashed is started again this much later (no restart storm)
 SAMPLE_EVERY_S = 5.0      # memory and descriptors of every process
+GROWTH_WINDOW_S = 60.0    # growth: the least of the last this long against the least of the first
 SETTLED_S = 2.0           # a collision counts as controllable after the CMPC flew this long undisturbed
 OWN_RADIUS_M = 0.3
 ENCOUNTER_EVERY_S = 20.0  # an intruder starts across the hold point this often
@@ -651,8 +654,11 @@ def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str],
         samples = [s for s in longest["samples"] if s[0] >= longest["start"] + WARM_UP_S] or longest["samples"]
         result["samples"][name] = [[round(t - t0, 1), rss, fds] for t, rss, fds in longest["samples"]]
         if len(samples) >= 2:
-            result["memory_growth_pct"][name] = round(100.0 * (samples[-1][1] - samples[0][1]) / samples[0][1], 1)
-            result["fd_growth"][name] = samples[-1][2] - samples[0][2]
+            first = [s for s in samples if s[0] < samples[0][0] + GROWTH_WINDOW_S]
+            last = [s for s in samples if s[0] > samples[-1][0] - GROWTH_WINDOW_S]
+            rss0, rss1 = min(s[1] for s in first), min(s[1] for s in last)
+            result["memory_growth_pct"][name] = round(100.0 * (rss1 - rss0) / rss0, 1)
+            result["fd_growth"][name] = min(s[2] for s in last) - min(s[2] for s in first)
     if obs.counting is not None:
         result["records_lost_s"] = _records_lost_s(sorted(stack.out.glob("recording-*/flight.tlog")),
                                                    obs.positions, obs.counting)

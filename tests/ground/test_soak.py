@@ -137,3 +137,20 @@ def test_a_failure_injection_is_sent_again_until_answered_and_one_not_accepted_i
     assert len(commands) == {"second": 2, "deny": 1, "never": 3}[answer]
     kept = {"second": [], "deny": [mav.MAV_RESULT_DENIED], "never": [None]}[answer]
     assert [u["result"] for u in runner.unacked] == kept
+
+
+def test_growth_is_read_from_the_least_of_the_first_and_last_minutes_after_warm_up():
+    stack = stack_with([])
+    start = 100.0
+    # a router whose descriptors blink with passing connections, and whose memory climbs steadily
+    router = [(start + t, 50_000 + 10 * t, 20 + (k % 3 == 0)) for k, t in enumerate(range(0, 600, 5))]
+    # a monitor that holds steady but for a flood's burst in its last sample
+    monitor = [(start + t, 60_000 + (9_000 if t == 595 else 0), 30) for t in range(0, 600, 5)]
+    stack.runs = {"router": [{"pid": 1, "start": start, "samples": router}],
+                  "monitor": [{"pid": 2, "start": start, "samples": [(start, 1, 1)]},
+                              {"pid": 3, "start": start, "samples": monitor}]}
+    r = report(stack, [], {}, [], 600.0, 0)
+    assert r["fd_growth"] == {"router": 0, "monitor": 0}
+    # the least of 60..115 s is 50,600 KiB, of 540..595 s 55,400
+    assert r["memory_growth_pct"] == {"router": pytest.approx(100 * 4_800 / 50_600, abs=0.05), "monitor": 0.0}
+    assert len(r["samples"]["router"]) == len(router) and r["samples"]["monitor"][0] == [0.0, 60_000, 30]
