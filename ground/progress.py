@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 import time
 
+ETA_FROM = 0.01  # no time left is estimated from less than this much done: it would be noise
+
 
 class Progress:
     """``progress(fraction)`` as work goes on, ``done(text)`` at the end. On a terminal one line is
@@ -38,7 +40,7 @@ class Progress:
         self.stream.flush()
 
     def _eta(self, fraction: float) -> str:
-        if not self.eta or fraction <= 0.0:
+        if not self.eta or fraction < ETA_FROM:
             return ""
         elapsed = time.monotonic() - self.started
         return f", {duration_text(elapsed * (1 - fraction) / fraction)} left"
