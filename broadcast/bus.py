@@ -1,8 +1,9 @@
 """The Zenoh bus of one process: a session, publishers declared once, subscribers with callbacks.
 
 Zenoh 1.x has no asyncio API: subscriber callbacks run on Zenoh's own threads, so they must only
-hand data over (e.g. to a track table, which locks). Multicast scouting is forced
-off whatever the configuration file says.
+hand data over (e.g. to a track table, which locks). Multicast scouting and shared memory are
+forced off whatever the configuration file says: nothing is sent to a multicast address, and no
+receiver keeps a dead sender's shared-memory pool mapped (Zenoh 1.10 does; docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ def zenoh_config(mode: str = "peer", connect: list[str] | None = None, listen: l
     if listen is not None:
         cfg.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     return cfg
 
 

@@ -98,7 +98,7 @@ class Telemetry:
     t_position: float = -math.inf
     in_air: bool | None = None  # None until the vehicle has said (EXTENDED_SYS_STATE)
     flight_mode: str = "?"
-    vehicle_time_us: int | None = None  # the vehicle's clock (ATTITUDE.time_boot_ms), if it sends one
+    vehicle_time_us: int | None = None  # the vehicle's clock (ATTITUDE.time_boot_ms x 1000), if it sends one
     rejected: int = 0  # position or attitude samples that were not numbers (an invalid estimate): not used
 
     def age_s(self, now: float) -> float:
@@ -205,15 +205,15 @@ class FlightController:
         # finer, but a subscription to it in MAVSDK 4.1 leaks ~190 B a message (its covariances).
         async def attitude():
             async for e in tel.subscribe_attitude_euler():
+                if e.timestamp_us > 0:  # the clock runs on whether or not the angles are usable
+                    t.vehicle_time_us = int(e.timestamp_us)
+                    if self._next_tick_us is not None and t.vehicle_time_us >= self._next_tick_us:
+                        self._tick_due.set()
                 euler = np.radians([e.roll_deg, e.pitch_deg, e.yaw_deg])
                 if not np.all(np.isfinite(euler)):
                     t.rejected += 1
                     continue
                 t.euler_rad = euler
-                if e.timestamp_us > 0:
-                    t.vehicle_time_us = int(e.timestamp_us)
-                    if self._next_tick_us is not None and t.vehicle_time_us >= self._next_tick_us:
-                        self._tick_due.set()
 
         async def in_air():
             async for a in tel.subscribe_in_air():
@@ -316,7 +316,8 @@ class FlightController:
             vt = self.telemetry.vehicle_time_us
             if vt is not None:
                 now = time.monotonic()
-                if last_clock is not None and now > last_clock[1]:
+                # a clock that went back (a restarted vehicle, time_boot_ms's wrap) gives no rate
+                if last_clock is not None and now > last_clock[1] and vt >= last_clock[0]:
                     rate = (vt - last_clock[0]) * 1e-6 / (now - last_clock[1])
                     self._time_rate = float(np.clip(0.8 * self._time_rate + 0.2 * rate, 0.05, 200.0))
                 last_clock = (vt, now)

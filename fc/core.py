@@ -97,8 +97,9 @@ class Tick:
 
 class SolveTimes:
     """A run's solve times in constant memory (an fc may fly for days): the last few, whose median is
-    the typical one, and a histogram of all of them in bins 1 % wide from 1 us to 100 s, whose
-    percentiles are the run's within 1 %."""
+    the typical one, and a histogram of all of them in bins 1 % wide from 1 us to 100 s (below and
+    beyond in the end bins; NaN in the top one), whose nearest-rank percentiles are the run's within
+    0.5 %."""
 
     LOW_MS, HIGH_MS, RATIO = 1e-3, 1e5, 1.01
     RECENT = 20

@@ -12,7 +12,7 @@ After a warm-up, one fault every ``SLOT_S`` (every class once in a shuffled orde
 random), each held for its class's duration; all from ``--seed``. Written into ``--out``:
 ``soak.json`` (the contract in DESIGN/docs: faults with outcome and recovery, crashes, collisions,
 memory and descriptor growth, records lost, unresponsive processes) and ``soak.md``; the processes'
-logs, the fc's tick logs and the monitor's recording beside them.
+memory samples (``samples.csv``), logs, the fc's tick logs and the monitor's recording beside them.
 
 Definitions:
 * a failsafe: the vehicle leaves OFFBOARD during a fault or within 3 s of its end; ``recovered_s``:
@@ -24,8 +24,9 @@ Definitions:
 * unresponsive: a process not heard (sitl: heartbeat; fc: plan; traffic: report; router: TCP
   connect; monitor: HTTP) for 10 s outside a fault window (its start to 10 s after its end);
 * memory and descriptors: each process's longest-lived run, from 60 s after its start to the end,
-  sampled every 5 s; growth is the least of its last minute against the least of its first (a
-  connection open at one sample, a flood's burst being read, is not growth);
+  sampled every 5 s (``samples.csv``); growth is the least of its last minute against the least of
+  its first (a connection open at one sample, a flood's burst being read, is not growth; a run
+  shorter than 4 minutes: its last quarter against its first);
 * records lost: LOCAL_POSITION_NED the vehicle sent that the monitor's tlog lacks, in seconds.
 """
 
@@ -65,10 +66,12 @@ HOLD_NED = (0.0, 0.0, -10.0)
 SLOT_S = 25.0             # one fault per slot
 WARM_UP_S = 60.0          # before the first fault (and the baseline of memory and descriptors)
 FAILSAFE_WINDOW_S = 3.0   # a mode change this long after a fault's end still counts as its failsafe
+START_TIMEOUT_S = 180.0   # for the stack to fly before the soak proper begins
 QUIET_S = 10.0            # unheard this long outside a fault window: unresponsive
 RESTART_WINDOW_S = 20.0   # a restarted vehicle is heard (in Hold) within this of its restart
 RESTART_AFTER_S = 2.0     # a process that crashed is started again this much later (no restart storm)
-SAMPLE_EVERY_S = 5.0      # memory and descriptors of every process
+SAMPLE_EVERY_S = 5.0      # memory and descriptors of every process (less often past MAX_SAMPLES a soak)
+MAX_SAMPLES = 2000
 GROWTH_WINDOW_S = 60.0    # growth: the least of the last this long against the least of the first
 SETTLED_S = 2.0           # a collision counts as controllable after the CMPC flew this long undisturbed
 OWN_RADIUS_M = 0.3
@@ -90,6 +93,10 @@ FAILSAFE_SLACK_S = 0.5    # the target: a failsafe within COM_OF_LOSS_T + this
 
 class SoakError(OptionError):
     """A bad option of `cmpc soak`."""
+
+
+class StartError(RuntimeError):
+    """The stack did not come up: nothing to soak."""
 
 
 @dataclass(frozen=True)
@@ -553,9 +560,12 @@ def run(duration_s: float, seed: int, out: Path, classes: tuple[str, ...] = KIND
         bus.subscribe(wire.traffic_selector(stack.ns), obs.on_traffic)
         bus.subscribe(wire.plan_selector(stack.ns), obs.on_plan)
         runner.bus = bus
-        time.sleep(3.0)
+        _wait_until_flying(stack)
+        log.info("the stack flies: %.0f s of faults begin", duration_s)
         runner.enable_failure_injection()
         stack.t0 = t0 = time.monotonic()
+        if progress is not None:
+            progress.started = t0  # the time left is the soak's, not the start-up's
         obs.counting = (time.time(), math.inf)
         pending, active = list(faults), []
         last_sample = last_probe = 0.0
@@ -580,7 +590,7 @@ def run(duration_s: float, seed: int, out: Path, classes: tuple[str, ...] = KIND
                 stack.fly_encounter(next_encounter)
                 next_encounter += 1
             stack.check()
-            if now - last_sample >= SAMPLE_EVERY_S:
+            if now - last_sample >= max(SAMPLE_EVERY_S, duration_s / MAX_SAMPLES):
                 stack.sample()
                 last_sample = now
             if now - last_probe >= 5.0:
@@ -608,7 +618,37 @@ def run(duration_s: float, seed: int, out: Path, classes: tuple[str, ...] = KIND
                 step()
             except Exception:  # noqa: BLE001 - logged; the next step still runs
                 log.exception("soak: while stopping")
+    write_samples(stack, out / "samples.csv")
     return report(stack, done, codes, sorted(unresponsive), duration_s, seed, runner.unacked)
+
+
+def write_samples(stack: Stack, path: Path) -> None:
+    """Every process's memory and descriptors, each run apart: what the growth is read from."""
+    with open(path, "w") as f:
+        f.write("t_s,process,run,pid,rss_kib,fds\n")
+        for name, runs in stack.runs.items():
+            for k, r in enumerate(runs, 1):
+                for t, rss, fds in r["samples"]:
+                    f.write(f"{t - stack.t0:.1f},{name},{k},{r['pid']},{rss},{fds}\n")
+
+
+def _wait_until_flying(stack: Stack) -> None:
+    """Until the vehicle flies Offboard, the fc's plans and the beacon are heard and the monitor
+    answers (a first start compiles what a later one loads: up to a minute); StartError after
+    START_TIMEOUT_S, naming what was missing."""
+    obs, deadline = stack.observer, time.monotonic() + START_TIMEOUT_S
+    while True:
+        with obs.lock:
+            missing = [what for what, ok in (("the vehicle in Offboard", obs.mode == OFFBOARD),
+                                             ("the fc's plans", obs.heard["fc"] > 0),
+                                             ("the beacon's reports", obs.heard["traffic"] > 0)) if not ok]
+        if not missing and _heard_ok("monitor", stack):
+            return
+        stack.check()
+        if time.monotonic() > deadline:
+            raise StartError(f"the stack did not start within {START_TIMEOUT_S:.0f} s: no "
+                            + ", ".join(missing or ["answer from the monitor"]) + f" (logs in {stack.out})")
+        time.sleep(0.2)
 
 
 def _in_fault_window(now: float, done: list[dict], active: list) -> bool:
@@ -647,15 +687,15 @@ def report(stack: Stack, done: list[dict], codes: dict, unresponsive: list[str],
         "failsafes_late": late,  # setpoints cut, and no failsafe within COM_OF_LOSS_T + 0.5 s
         "injections_unaccepted": list(unacked),
         "memory_growth_pct": {}, "fd_growth": {}, "records_lost_s": None, "unresponsive": unresponsive,
-        "exit_codes": codes, "samples": {},  # per process, its longest run: [t s, RSS KiB, descriptors]
+        "exit_codes": codes,
     }
     for name, runs in stack.runs.items():
         longest = max(runs, key=lambda r: len(r["samples"]))
         samples = [s for s in longest["samples"] if s[0] >= longest["start"] + WARM_UP_S] or longest["samples"]
-        result["samples"][name] = [[round(t - t0, 1), rss, fds] for t, rss, fds in longest["samples"]]
         if len(samples) >= 2:
-            first = [s for s in samples if s[0] < samples[0][0] + GROWTH_WINDOW_S]
-            last = [s for s in samples if s[0] > samples[-1][0] - GROWTH_WINDOW_S]
+            window = min(GROWTH_WINDOW_S, (samples[-1][0] - samples[0][0]) / 4)  # a short run: its quarters
+            first = [s for s in samples if s[0] < samples[0][0] + window]
+            last = [s for s in samples if s[0] > samples[-1][0] - window]
             rss0, rss1 = min(s[1] for s in first), min(s[1] for s in last)
             result["memory_growth_pct"][name] = round(100.0 * (rss1 - rss0) / rss0, 1)
             result["fd_growth"][name] = min(s[2] for s in last) - min(s[2] for s in first)
@@ -750,7 +790,11 @@ def main(args: argparse.Namespace) -> int:
                     "(every class needs %.0f s)", args.duration, slots, len(classes) - slots, len(classes),
                     WARM_UP_S + SLOT_S * (len(classes) + 0.5))
     progress = Progress("soak", eta=True, lines=20)
-    result = run(args.duration, args.seed, out, classes, progress)
+    try:
+        result = run(args.duration, args.seed, out, classes, progress)
+    except StartError as e:
+        log.error("%s", e)
+        return 1
     (out / "soak.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
     (out / "soak.md").write_text(markdown(result))
     progress.done(f"{out / 'soak.md'}: {result['crashes']} crashes, {result['collisions']} collisions, "

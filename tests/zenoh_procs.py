@@ -38,10 +38,10 @@ def process(*args: str, timeout_s: float = 5.0):
 
 
 @contextlib.contextmanager
-def router():
+def router(*args: str):
     port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    with process("router", "--listen", endpoint) as proc:
+    with process("router", "--listen", endpoint, *args) as proc:
         deadline = time.monotonic() + 15.0
         while True:  # wait until it listens
             with socket.socket() as s:

@@ -71,13 +71,21 @@ def test_solve_times_keep_the_run_s_percentiles_in_constant_memory():
     times = np.exp(rng.normal(1.5, 0.8, 20_000))  # ms, a long tail as a B&B's
     s = SolveTimes()
     assert s.percentile(99) == 0.0 and s.typical_ms() == 0.0
-    size = s._bins.nbytes
     for t in times:
         s.add(float(t))
-    assert s.count == len(times) and s._bins.nbytes == size
+    assert s.count == len(times) and len(s._recent) == SolveTimes.RECENT
     for q in (50, 90, 99):
         assert s.percentile(q) == pytest.approx(np.percentile(times, q), rel=0.011)
     assert s.typical_ms() == pytest.approx(np.median(times[-SolveTimes.RECENT:]))
     s.add(math.nan)  # counted in the top bin, not in the typical one
     assert s.percentile(100) == pytest.approx(SolveTimes.HIGH_MS, rel=0.011)
     assert s.typical_ms() == pytest.approx(np.median(times[-SolveTimes.RECENT:]))
+
+
+def test_solve_times_at_their_ends():
+    s = SolveTimes()
+    for ms in (0.0, 3.0, 3.0, 1e9):  # a fallback's 0 ms, two solves, one beyond the top bin
+        s.add(ms)
+    assert s.percentile(0) == pytest.approx(SolveTimes.LOW_MS, rel=0.006)
+    assert s.percentile(50) == pytest.approx(3.0, rel=0.006)  # nearest rank: the 2nd of 4
+    assert s.percentile(99) == pytest.approx(SolveTimes.HIGH_MS, rel=0.006)

@@ -139,7 +139,7 @@ def test_a_failure_injection_is_sent_again_until_answered_and_one_not_accepted_i
     assert [u["result"] for u in runner.unacked] == kept
 
 
-def test_growth_is_read_from_the_least_of_the_first_and_last_minutes_after_warm_up():
+def test_growth_is_read_from_the_least_of_the_first_and_last_minutes_after_warm_up(tmp_path):
     stack = stack_with([])
     start = 100.0
     # a router whose descriptors blink with passing connections, and whose memory climbs steadily
@@ -153,4 +153,9 @@ def test_growth_is_read_from_the_least_of_the_first_and_last_minutes_after_warm_
     assert r["fd_growth"] == {"router": 0, "monitor": 0}
     # the least of 60..115 s is 50,600 KiB, of 540..595 s 55,400
     assert r["memory_growth_pct"] == {"router": pytest.approx(100 * 4_800 / 50_600, abs=0.05), "monitor": 0.0}
-    assert len(r["samples"]["router"]) == len(router) and r["samples"]["monitor"][0] == [0.0, 60_000, 30]
+    # two minutes after warm-up: the least of its last quarter (150..175 s) against its first (60..85 s)
+    stack.runs = {"fc": [{"pid": 4, "start": start, "samples": [(start + t, 1000 + t, 30) for t in range(0, 180, 5)]}]}
+    assert report(stack, [], {}, [], 180.0, 0)["memory_growth_pct"] == {"fc": pytest.approx(100 * 90 / 1060, abs=0.05)}
+    soak.write_samples(types.SimpleNamespace(runs=stack.runs, t0=100.0), tmp_path / "samples.csv")
+    lines = (tmp_path / "samples.csv").read_text().splitlines()
+    assert lines[0] == "t_s,process,run,pid,rss_kib,fds" and lines[1] == "0.0,fc,1,4,1000,30" and len(lines) == 37

@@ -308,17 +308,20 @@ def _rss_shmem_kib(pid: int) -> int:
     raise AssertionError("no RssShmem in /proc/<pid>/status")
 
 
-def test_a_plan_sized_message_passes_the_router_without_shared_memory():
+def test_a_plan_sized_message_passes_the_router_without_shared_memory(tmp_path):
     """Zenoh puts a message over 3 KB into a shared-memory pool of the sender's, which the router and
     every receiver map and keep mapped after the sender is gone (they grow with each restart of a
-    publisher); the stack's configuration turns it off."""
+    publisher). The stack's sessions turn it off, even for a configuration file that turns it on."""
     ns = unique_ns()
+    config = tmp_path / "zenoh.json5"
+    config.write_text('{ mode: "peer", scouting: { multicast: { enabled: false } }, '
+                      'transport: { shared_memory: { enabled: true } } }')
     got = []
-    with router() as (ep, proc):
-        listener = ZenohBus(ns, connect=[ep]).open()
+    with router("--zenoh-config", str(config)) as (ep, proc):
+        listener = ZenohBus(ns, connect=[ep], config_path=config).open()
         try:
             listener.subscribe(wire.plan_selector(ns), lambda key, payload: got.append(len(payload)))
-            sender = ZenohBus(ns, connect=[ep]).open()
+            sender = ZenohBus(ns, connect=[ep], config_path=config).open()
             try:
                 payload = bytes(range(256)) * 20  # 5 KB: a plan with its contingencies
                 for _ in range(20):
