@@ -141,7 +141,6 @@ class FlightController:
     async def run(self) -> int:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
-        self.controller.warm_up()
         self.bus.open()
         if self.opts.traffic_source != "mavlink":
             self.bus.subscribe(wire.traffic_selector(self.opts.ns), self._on_traffic)
@@ -156,6 +155,9 @@ class FlightController:
         tasks: list[asyncio.Task] = []
         try:
             await mavsdk.add_any_connection(self.opts.url)
+            # MAVSDK discovers the vehicle on its own threads, at the vehicle's next heartbeat (up to
+            # a second), while the controller builds its workspaces (0.4 s)
+            self.controller.warm_up()
             log.info("waiting for a vehicle on %s", self.opts.url)
             system = await mavsdk.first_autopilot(timeout_s=self.opts.connect_timeout_s)
             if system is None:

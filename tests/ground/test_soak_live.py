@@ -26,7 +26,8 @@ def test_a_two_minute_soak_fails_safe_on_an_fc_kill_and_takes_the_vehicle_back(t
     # the vehicle failed safe to Hold (COM_OF_LOSS_T is 1 s) and the restarted fc took it back
     assert fault["outcome"].startswith("left offboard: Hold after ") and fault["recovered_s"] is not None
     assert r["records_lost_s"] is not None and r["records_lost_s"] <= 1.0
-    assert set(r["memory_growth_pct"]) == set(r["fd_growth"]) == PROCESSES
+    # growth is read after a minute's warm-up: the processes that lived that long (not a killed fc's runs)
+    assert set(r["memory_growth_pct"]) == set(r["fd_growth"]) >= PROCESSES - {"fc"}
     with open(out / "samples.csv") as f:
         rows = list(csv.DictReader(f))
     assert {row["process"] for row in rows} == PROCESSES
