@@ -3,8 +3,8 @@
 `cmpc fc` runs :meth:`ControlCore.tick` every 0.1 s on telemetry from MAVSDK; the lockstep scenario
 runner runs the same tick on the simulated vehicle's state, so both fly the same controller:
 
-    measured state -> latency compensation -> intruders from the track table -> CMPC (stops within
-    a few QPs of the solve budget) -> deadline check (late: the plan's next input instead of its first)
+    measured state -> latency compensation -> intruders from the track table -> CMPC (stops at its
+    node budget, or within a few QPs of its time budget) -> deadline check (late: the plan's next input instead of its first)
     -> attitude command
 
 Cooperation (``cmpc-cooperative``): the plans other aircraft publish reach the tick with the
@@ -137,7 +137,8 @@ class ControlCore:
         contingencies: predictor names of the contingency horizons.
         deadline_ms: a step slower than this is replaced by the fallback, and the search stops
             within a few QPs of ``solve_budget_ms``; ``None``: neither (lockstep runs, which must not depend
-            on the machine's load).
+            on the machine's load). Either way the search solves ``solve_budget_nodes`` QPs at most,
+            so lockstep flies the plans the processes fly on a machine that keeps up.
         solver: ``exact`` or ``fast`` (default: the configuration's).
         own_id: our aircraft id, for the priority rule of the cooperative controller.
     """
@@ -176,7 +177,7 @@ class ControlCore:
         t0 = time.perf_counter()
         budget = None if self.deadline_ms is None else t0 + self.cfg.solve_budget_ms * 1e-3
         until = None if self.deadline_ms is None else t0 + (self.deadline_ms - STEP_SLACK_MS) * 1e-3
-        decision = self.controller.step(x0, goal_ned_m, intruders, budget, until)
+        decision = self.controller.step(x0, goal_ned_m, intruders, budget, until, self.cfg.solve_budget_nodes or None)
         step_ms = (time.perf_counter() - t0) * 1e3
         overrun = self.deadline_ms is not None and step_ms > self.deadline_ms
         if overrun:  # fly the next input of the last plan (made this tick, but late), counted once

@@ -48,25 +48,39 @@ def dryden_scales(altitude_m: float, w20_m_s: float) -> tuple[float, float, floa
 class Wind:
     """The wind at the vehicle, advanced in fixed steps of ``dt_s``."""
 
+    BLOCK = 256  # steps of noise drawn at once (the same stream as one draw a step)
+
     def __init__(self, cfg: WindConfig, altitude_m: float, dt_s: float):
         self.cfg, self.dt_s = cfg, dt_s
         self.mean = mean_wind_ned(cfg.speed_m_s, cfg.direction_deg)
         along = self.mean[:2] / cfg.speed_m_s if cfg.speed_m_s > 0 else np.array([1.0, 0.0])
-        self._axes = np.array([[along[0], along[1], 0.0], [-along[1], along[0], 0.0], [0.0, 0.0, 1.0]]).T
+        self._along = (float(along[0]), float(along[1]))
         self._rng = np.random.default_rng(cfg.seed)
         airspeed = max(cfg.speed_m_s, MIN_AIRSPEED_M_S)
         l_uv, l_w, s_uv, s_w = dryden_scales(altitude_m, cfg.turbulence_w20_m_s)
         self._u = _FirstOrder(l_uv / airspeed, s_uv, dt_s, self._rng)
         self._v = _SecondOrder(l_uv / airspeed, s_uv, dt_s, self._rng)
         self._w = _SecondOrder(l_w / airspeed, s_w, dt_s, self._rng)
+        self._noise = np.empty((0, 3))
+        self._next = 0
         self.turbulence = np.array([self._u.y, self._v.output(), self._w.output()])  # u, v, w
+        self._air = self._wind()
 
     def step(self) -> np.ndarray:
         """Advance one ``dt_s``; the air's velocity (NED, m/s) over the next step."""
         if self.cfg.turbulence_w20_m_s > 0.0:
-            n = self._rng.standard_normal(3)
+            if self._next == len(self._noise):
+                self._noise, self._next = self._rng.standard_normal((self.BLOCK, 3)).tolist(), 0
+            n = self._noise[self._next]
+            self._next += 1
             self.turbulence = np.array([self._u.step(n[0]), self._v.step(n[1]), self._w.step(n[2])])
-        return self.mean + self._axes @ self.turbulence
+            self._air = self._wind()
+        return self._air.copy()
+
+    def _wind(self) -> np.ndarray:
+        (an, ae), (u, v, w) = self._along, self.turbulence.tolist()
+        m = self.mean
+        return np.array([m[0] + an * u - ae * v, m[1] + ae * u + an * v, m[2] + w])
 
 
 class _FirstOrder:
@@ -89,18 +103,20 @@ class _SecondOrder:
     def __init__(self, t_s: float, sigma: float, dt_s: float, rng: np.random.Generator):
         a = math.exp(-dt_s / t_s)
         b = dt_s / t_s * a
-        self.A = np.array([[a, 0.0], [b, a]])
-        self.B = np.array([1.0 - a, 1.0 - a - b])
-        self.C = np.array([math.sqrt(3.0), 1.0 - math.sqrt(3.0)])
+        A = np.array([[a, 0.0], [b, a]])
+        B = np.array([1.0 - a, 1.0 - a - b])
+        C = np.array([math.sqrt(3.0), 1.0 - math.sqrt(3.0)])
         # stationary covariance: P = A P A' + B B'
-        kron = np.eye(4) - np.kron(self.A, self.A)
-        P = np.linalg.solve(kron, np.outer(self.B, self.B).ravel()).reshape(2, 2)
-        self.scale = sigma / math.sqrt(float(self.C @ P @ self.C)) if sigma > 0 else 0.0
-        self.x = np.linalg.cholesky(P) @ rng.standard_normal(2)  # stationary from the start
+        kron = np.eye(4) - np.kron(A, A)
+        P = np.linalg.solve(kron, np.outer(B, B).ravel()).reshape(2, 2)
+        self.scale = sigma / math.sqrt(float(C @ P @ C)) if sigma > 0 else 0.0
+        self._a, self._b, self._b0, self._b1 = a, b, float(B[0]), float(B[1])
+        self._c0, self._c1 = float(C[0]), float(C[1])
+        self.x0, self.x1 = (np.linalg.cholesky(P) @ rng.standard_normal(2)).tolist()  # stationary from the start
 
     def step(self, n: float) -> float:
-        self.x = self.A @ self.x + self.B * n
+        self.x0, self.x1 = self._a * self.x0 + self._b0 * n, self._b * self.x0 + self._a * self.x1 + self._b1 * n
         return self.output()
 
     def output(self) -> float:
-        return self.scale * float(self.C @ self.x)
+        return self.scale * (self._c0 * self.x0 + self._c1 * self.x1)

@@ -40,14 +40,14 @@ N_FACETS = len(FACETS)
 ROWS_PER_STEP = N_FACETS // 2  # facet f and facet 7 - f (= -a_f) share row min(f, 7 - f)
 FACET_ROW = np.minimum(np.arange(N_FACETS), N_FACETS - 1 - np.arange(N_FACETS))
 FACET_IS_LOWER = np.arange(N_FACETS) < ROWS_PER_STEP  # a_f . p >= rhs; else -a_f . p <= -rhs
+_FACET_BITS = np.array([4, 2, 1], np.int64)  # a facet's index: north bit 4, east bit 2, down bit 1
 HESSIAN_RIDGE = 1e-9  # added to H (relative to its largest diagonal) when a zero weight leaves it singular
 
 
 def facet_of(offset: np.ndarray) -> np.ndarray:
     """Index of the facet whose half-space contains ``offset`` deepest (sign pattern; 0 -> +1).
     Works on (..., 3) arrays."""
-    signs = offset < 0  # True where the facet's sign is -1
-    return (signs[..., 0] * 4 + signs[..., 1] * 2 + signs[..., 2]).astype(np.int64)
+    return (np.asarray(offset) < 0) @ _FACET_BITS  # True where the facet's sign is -1
 
 
 class CondensedLayout:
@@ -150,12 +150,18 @@ class CondensedLayout:
         ubar_of_w = np.hstack([np.zeros((N * NU, 2 * NX)), tile_u, np.zeros((N * NU, 1))])
         f_of_w = f_x @ dx_of_w - f_u @ ubar_of_w
         x_star_of_w = -sla.cho_solve(self._chol, f_of_w)
-        self._maps = {
+        maps = {
             "free": free_of_w, "dx": dx_of_w, "ubar": ubar_of_w, "f": f_of_w, "x_star": x_star_of_w,
             "d": (a @ x_star_of_w) * self.scale[:, None],
             "p_star": self.spos @ x_star_of_w  # + the free response's positions, once per obstacle horizon
             + np.tile(free_of_w.reshape(N, NX, -1)[:, POS].reshape(N * 3, -1), (k_obs, 1)),
         }
+        # one product a tick: the maps stacked, each a slice of the result
+        self._maps = np.ascontiguousarray(np.vstack(list(maps.values())))
+        ends = np.cumsum([len(v) for v in maps.values()])
+        self._slices = {k: slice(e - len(v), e) for (k, v), e in zip(maps.items(), ends, strict=True)}
+        self._x_min = np.tile(model.x_min, (N, 1))  # (N, NX): steps 1..N
+        self._x_max = np.tile(model.x_max, (N, 1))
 
     def input_index(self, h: int, t: int) -> int:
         """First index of u_{h,t} in v (t = 0 is shared by every horizon)."""
@@ -186,14 +192,15 @@ class CondensedLayout:
             origin: (3,) NED position of the frame's origin (the ownship at x_0).
             r0, margin: (n,) each intruder's collision radius and the margin added to it.
         """
-        N, m, maps = self.N, self.model, self._maps
+        N, m, at = self.N, self.model, self._slices
         w = np.concatenate([x0_rel, x_ref_rel, u_ref, [1.0]])
-        free_steps = (maps["free"] @ w).reshape(N, NX)
-        dx, u_bar = maps["dx"] @ w, maps["ubar"] @ w
-        f, x_star = maps["f"] @ w, maps["x_star"] @ w
+        maps = self._maps @ w
+        free_steps = maps[at["free"]].reshape(N, NX)
+        dx, u_bar = maps[at["dx"]], maps[at["ubar"]]
+        f, x_star = maps[at["f"]], maps[at["x_star"]]
         const = float(self.weights.sum() * (dx @ (self._q_bar * dx) + u_bar @ (self._r_bar * u_bar)))
         lo, hi = self._lo0.copy(), self._hi0.copy()
-        x_min, x_max = np.tile(m.x_min, (N, 1)), np.tile(m.x_max, (N, 1))  # (N, NX): steps 1..N
+        x_min, x_max = self._x_min.copy(), self._x_max.copy()
         x_max[:, 2] = floor_rel
         speed = None
         if m.speed_limited:
@@ -211,13 +218,17 @@ class CondensedLayout:
         # only for the rows switched on (the obstacle rows of fixed facets, mostly)
         live_blocks = np.flatnonzero(~cannot_bind.reshape(nb, -1).all(axis=1))
         dense_end = self.row_states + (int(live_blocks[-1]) + 1) * self.K * N if live_blocks.size else self.row_states
-        n = predictions.shape[1]
-        # rhs[k, j, t-1, f] = a_f . o_{k,j,t} + R_{j,t}, and what it asks of a_f . (S v)
-        rhs = np.einsum("kjtd,fd->kjtf", predictions[:, :, 1:], FACETS) + radii[None, :, 1:, None]
-        rhs_v = rhs - np.einsum("td,fd->tf", free_steps[:, POS], FACETS)[None, None]
-        implied = implied_regions(predictions[:, :, 1:], radii[:, 1:])
+        k_obs, n = predictions.shape[:2]
+        if k_obs and n:
+            # rhs[k, j, t-1, f] = a_f . o_{k,j,t} + R_{j,t}, and what it asks of a_f . (S v)
+            rhs = np.einsum("kjtd,fd->kjtf", predictions[:, :, 1:], FACETS) + radii[None, :, 1:, None]
+            rhs_v = np.ascontiguousarray(rhs - np.einsum("td,fd->tf", free_steps[:, POS], FACETS)[None, None])
+            implied = implied_regions(predictions[:, :, 1:], radii[:, 1:])
+        else:
+            rhs = rhs_v = np.zeros((k_obs, n, N, N_FACETS))
+            implied = np.zeros((k_obs, n, N), bool)
         return TickQp(self, f, const, x_star, float(0.5 * f @ x_star), lo * self.scale, hi * self.scale,
-                      maps["d"] @ w, predictions, radii, rhs, np.ascontiguousarray(rhs_v), maps["p_star"] @ w,
+                      maps[at["d"]], predictions, radii, rhs, rhs_v, maps[at["p_star"]],
                       x0_rel, n, x_ref_rel, u_ref, floor_rel, origin, r0, margin, implied, dense_end, speed)
 
 

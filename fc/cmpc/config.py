@@ -71,6 +71,7 @@ class CmpcConfig:
     exact_max_nodes: int = 50_000
     settle_rounds: int = 4
     solve_budget_ms: float = 60.0
+    solve_budget_nodes: int = 600
     eps_abs: float = 5e-4
     eps_rel: float = 5e-4
     max_iter: int = 1200
@@ -136,7 +137,8 @@ SCHEMA: dict[str, dict[str, Rule]] = {
     "solver": {"solver": choice("fast", "exact"), "exact_gap": number(0.0, 1.0),
                "fast_max_nodes": integer(1, 1_000_000), "exact_max_nodes": integer(1, 10_000_000),
                "settle_rounds": integer(1, 20),
-               "solve_budget_ms": number(1.0, 10_000.0), "eps_abs": number(1e-10, 1.0), "eps_rel": number(1e-10, 1.0),
+               "solve_budget_ms": number(1.0, 10_000.0), "solve_budget_nodes": integer(0, 10_000_000),
+               "eps_abs": number(1e-10, 1.0), "eps_rel": number(1e-10, 1.0),
                "max_iter": integer(10, 1_000_000), "osqp_rho": number(1e-6, 1e6),
                "osqp_rho_tolerance": number(1.0, 1e6), "ballistic_max_speed_m_s": number(0.0, 100.0)},
 }
@@ -158,6 +160,8 @@ def _validated(values: dict, source: str) -> CmpcConfig:
         raise ConfigError(f"{source}: thrust_min must be below thrust_max")
     if cfg.exact_max_nodes < cfg.fast_max_nodes:
         raise ConfigError(f"{source}: exact_max_nodes must be at least fast_max_nodes (exact is never cut shorter)")
+    if cfg.solve_budget_nodes and not cfg.fast_max_nodes <= cfg.solve_budget_nodes <= cfg.exact_max_nodes:
+        raise ConfigError(f"{source}: solve_budget_nodes must be 0 (none) or within [fast_max_nodes, exact_max_nodes]")
     if not cfg.thrust_min <= cfg.hover_thrust <= cfg.thrust_max:
         raise ConfigError(f"{source}: hover thrust {cfg.hover_thrust:g} is outside [thrust_min, thrust_max]")
     return cfg

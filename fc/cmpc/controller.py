@@ -101,11 +101,12 @@ class Controller:
                                                                                      self.cfg.max_intruders))
 
     def step(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = (),
-             deadline: float | None = None, until: float | None = None) -> Decision:
+             deadline: float | None = None, until: float | None = None, max_nodes: int | None = None) -> Decision:
         """Plan from the measured state and decide the input. Intruders beyond ``max_intruders``
         are dropped, farthest first. ``deadline`` (``time.perf_counter()`` time; None: none): the
         exact search stops within a few QPs of it (once past fast's share), the recovery starts no
-        new QP after it; ``until`` (same clock): the recovery's QPs stop then, solved or not. A
+        new QP after it; ``until`` (same clock): the recovery's QPs stop then, solved or not;
+        ``max_nodes``: the exact search's QPs at most (None: ``exact_max_nodes``). A
         state or goal that is not finite gets the fallback; an intruder that is not finite is left
         out (both counted in :attr:`rejected`): no NaN reaches the solver."""
         x0, goal = np.asarray(x0, float), np.asarray(goal_ned_m, float)
@@ -121,7 +122,7 @@ class Controller:
         problem = Problem(x0, goal, intruders)
         t0 = time.perf_counter()
         prev = self._previous if self._since_previous == 0 else None
-        plan = self.solver.solve(problem, prev, self.solver_name, deadline)
+        plan = self.solver.solve(problem, prev, self.solver_name, deadline, max_nodes)
         if plan.found and self._valid(plan.u0):
             self._previous, self._since_previous = plan, 0
             return Decision(self._clip(plan.u0), plan)

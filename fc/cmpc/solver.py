@@ -5,8 +5,9 @@
 
 ``fast`` and ``exact`` are one search with two budgets (:data:`SOLVERS`): ``fast`` stops after
 ``fast_max_nodes`` QPs (deterministic: the same plan on any machine); ``exact`` goes on until the
-plan is certified optimal within ``exact_gap``, until its deadline or ``exact_max_nodes`` -- but
-never stops before the fast search would, so it is never worse. Every plan carries its proven optimality gap.
+plan is certified optimal within ``exact_gap``, until its node budget (in the loop
+``solve_budget_nodes``, else ``exact_max_nodes``) or its deadline -- but never stops before the
+fast search would, so it is never worse. Every plan carries its proven optimality gap.
 
 When no plan keeps out of the avoidance regions (the vehicle is already inside one, say),
 :meth:`CmpcSolver.solve_recovery` gives the one that intrudes least (:mod:`fc.cmpc.recovery`).
@@ -15,6 +16,7 @@ Pure: arrays in, :class:`Plan` out; the clock is read only through the deadline.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -135,11 +137,10 @@ class CmpcSolver:
         if not horizons:
             raise ValueError("at least one horizon is needed")
         self.cfg = cfg
-        self.model: LinearModel = build_model(cfg)
         self.horizons = list(horizons)
         self.obstacle_horizons = tuple(h for h, spec in enumerate(horizons) if spec.predictor is not None)
-        self.layout = CondensedLayout(self.model, len(horizons), cfg.horizon_steps, self.obstacle_horizons,
-                                      tuple(h.weight for h in horizons), cfg.state_weights, cfg.input_weights)
+        self.layout = _layout(cfg, len(horizons), self.obstacle_horizons, tuple(h.weight for h in horizons))
+        self.model: LinearModel = self.layout.model
         self.search = Search(self.layout, cfg.exact_gap)
         self.reach_margin_m = reachability_margin(self.model) if cfg.reachability_margin else 0.0
         # the vertical sense between cooperative aircraft: only a controller that flies around plans
@@ -189,14 +190,15 @@ class CmpcSolver:
     # --- the search -----------------------------------------------------------------------
 
     def solve(self, problem: Problem, previous: Plan | None = None, solver: str = "exact",
-              deadline: float | None = None) -> Plan:
+              deadline: float | None = None, max_nodes: int | None = None) -> Plan:
         """The best plan the ``solver``'s budget finds (see the module), from ``previous`` a step on.
 
         Args:
             previous: the last plan: its facets moved a step are the first start.
             solver: ``fast`` or ``exact``.
             deadline: ``exact`` only: a ``time.perf_counter()`` time after which the search stops
-                at its next clock check (every few QPs, once past fast's share; None: until
+                at its next clock check (every few QPs, once past fast's share; None: no clock).
+            max_nodes: ``exact`` only: QPs at most (the loop's ``solve_budget_nodes``; None: until
                 certified or ``exact_max_nodes``).
         """
         if solver not in SOLVERS:
@@ -204,8 +206,9 @@ class CmpcSolver:
         t0 = time.perf_counter()
         tick = self.tick_qp(problem)
         fast = self.cfg.fast_max_nodes
+        limit = self.cfg.exact_max_nodes if max_nodes is None else max(fast, min(max_nodes, self.cfg.exact_max_nodes))
         budget = Budget(max_nodes=fast) if solver == "fast" else \
-            Budget(max_nodes=self.cfg.exact_max_nodes, deadline=deadline, min_nodes=fast)
+            Budget(max_nodes=limit, deadline=deadline, min_nodes=fast)
         result = self.search.run(tick, self.starts(tick, problem, previous), budget)
         return self._plan(problem, tick, result, solver, t0)
 
@@ -288,6 +291,15 @@ class CmpcSolver:
         return Plan(status=status, cost=math.inf, u0=tick.u_ref.copy(), x_ref=self.model.x_ref(problem.goal_ned_m),
                     u_ref=tick.u_ref, horizons=[],
                     stats=SolveStats(solver=mode, solve_ms=_ms(t0), nodes=nodes, gap=None))
+
+
+@functools.lru_cache(maxsize=32)
+def _layout(cfg: CmpcConfig, n_horizons: int, obstacle_horizons: tuple[int, ...],
+            weights: tuple[float, ...]) -> CondensedLayout:
+    """The constant QP of one controller structure, built once per process (~20 ms: a batch of
+    lockstep runs builds its controllers anew for every run); nothing writes to a layout."""
+    return CondensedLayout(build_model(cfg), n_horizons, cfg.horizon_steps, obstacle_horizons, weights,
+                           cfg.state_weights, cfg.input_weights)
 
 
 def _ms(t0: float) -> float:

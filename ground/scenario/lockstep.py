@@ -65,7 +65,9 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     core = ControlCore(cfg, variant.controller, (variant.contingency,), deadline_ms=None, solver=solver)
     tracks = TrackTable(origin, own_id=OWN_ID)
     aircraft = scn.aircraft()
-    core.controller.warm_up(len(aircraft))  # the workspaces this encounter can use
+    # No warm-up: nothing waits on a lockstep tick, and a workspace built when first needed solves as
+    # a warmed one does. A controller that holds no intruder (none) is not handed the reports.
+    hears = bool(core.controller.solver.obstacle_horizons)
     for a in aircraft if seed else ():  # a seed moves every intruder's noise and drops together
         a.broadcast.rng = np.random.default_rng(a.broadcast.rng.integers(2**32) + seed)
     traffic = TrafficSim(aircraft)
@@ -112,7 +114,8 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
         if k == n_steps:
             break
         for a, pos, vel in traffic.step(t_s, targets):  # reports at t, then intruders advance
-            tracks.offer(*encode_report(a, pos, vel, t_us, origin, NS), t_us)
+            if hears:
+                tracks.offer(*encode_report(a, pos, vel, t_us, origin, NS), t_us)
         vehicle.step(physics_per_step)
         autopilot.update(vehicle.clock.t_us)
         if progress is not None and k % 50 == 0 and k >= 0:

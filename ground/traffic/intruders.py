@@ -19,17 +19,20 @@ ARRIVE_M = 0.05  # within this of a point, it counts as reached
 
 
 def _limit(v: np.ndarray, norm: float) -> np.ndarray:
-    n = float(np.linalg.norm(v))
+    x, y, z = v.tolist()
+    n = math.sqrt(x * x + y * y + z * z)
     return v if n <= norm or n == 0.0 else v * (norm / n)
 
 
 def toward(pos, target, speed: float, max_accel: float) -> np.ndarray:
     """Velocity toward ``target`` at ``speed``, slowing so as to stop there with ``max_accel``."""
-    offset = np.asarray(target, float) - pos
-    dist = float(np.linalg.norm(offset))
+    (px, py, pz), (tx, ty, tz) = np.asarray(pos, float).tolist(), np.asarray(target, float).tolist()
+    x, y, z = tx - px, ty - py, tz - pz
+    dist = math.sqrt(x * x + y * y + z * z)  # scalar arithmetic: this runs 50 times a second per aircraft
     if dist < 1e-9:
         return np.zeros(3)
-    return offset / dist * min(speed, math.sqrt(2.0 * max_accel * dist))
+    k = min(speed, math.sqrt(2.0 * max_accel * dist)) / dist
+    return np.array([x * k, y * k, z * k])
 
 
 class Line:
@@ -74,9 +77,10 @@ class Pursuit:
     def desired_velocity(self, t_s, pos, target, max_accel):
         if target is None:
             return toward(pos, self.start, self.speed, max_accel)
-        offset = np.asarray(target, float) - pos
-        dist = float(np.linalg.norm(offset))
-        return np.zeros(3) if dist < 1e-9 else offset / dist * self.speed
+        (tx, ty, tz), (px, py, pz) = np.asarray(target, float).tolist(), pos.tolist()
+        x, y, z = tx - px, ty - py, tz - pz
+        dist = math.sqrt(x * x + y * y + z * z)
+        return np.zeros(3) if dist < 1e-9 else np.array([x, y, z]) * (self.speed / dist)
 
 
 class Hold:
@@ -152,11 +156,18 @@ class SimulatedIntruder:
         if isinstance(self.behavior, Replay):
             self.pos, self.vel = self.behavior.state_at(t_s + dt)
             return
-        want = _limit(self.behavior.desired_velocity(t_s, self.pos, target_pos, self.max_accel_m_s2),
-                      self.max_speed_m_s)
-        new_vel = self.vel + _limit(want - self.vel, self.max_accel_m_s2 * dt)
-        self.pos = self.pos + 0.5 * (self.vel + new_vel) * dt
-        self.vel = new_vel
+        wx, wy, wz = _limit(self.behavior.desired_velocity(t_s, self.pos, target_pos, self.max_accel_m_s2),
+                            self.max_speed_m_s).tolist()
+        vx, vy, vz = self.vel.tolist()
+        ax, ay, az = wx - vx, wy - vy, wz - vz
+        change, most = math.sqrt(ax * ax + ay * ay + az * az), self.max_accel_m_s2 * dt
+        if change > most:
+            ax, ay, az = ax * (most / change), ay * (most / change), az * (most / change)
+        nx, ny, nz = vx + ax, vy + ay, vz + az
+        px, py, pz = self.pos.tolist()
+        h = 0.5 * dt
+        self.pos = np.array([px + (vx + nx) * h, py + (vy + ny) * h, pz + (vz + nz) * h])
+        self.vel = np.array([nx, ny, nz])
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,7 @@ def test_tracks_are_never_moved_back_nor_far(core):
 
 def test_a_tick_with_a_deadline_gives_the_recovery_its_time_limit(monkeypatch):
     """The search stops near the solve budget, the recovery's QPs STEP_SLACK_MS before the deadline;
-    lockstep ticks (no deadline) have neither."""
+    lockstep ticks (no deadline) have neither. Both have the node budget."""
     import time
 
     from fc.core import STEP_SLACK_MS
@@ -55,15 +55,16 @@ def test_a_tick_with_a_deadline_gives_the_recovery_its_time_limit(monkeypatch):
         step = c.controller.step
 
         def spy(*args, step=step):
-            seen.append((time.perf_counter(), *args[-2:]))
+            seen.append((time.perf_counter(), *args[-3:]))
             return step(*args)
 
         monkeypatch.setattr(c.controller, "step", spy)
         c.tick(HOVER, GOAL, [track(1_000_000)], at_us=1_000_000)
-    (t, budget, until), (_, no_budget, no_until) = seen
+    (t, budget, until, nodes), (_, no_budget, no_until, lockstep_nodes) = seen
     assert budget - t == pytest.approx(cfg.solve_budget_ms * 1e-3, abs=5e-3)
     assert until - t == pytest.approx((90.0 - STEP_SLACK_MS) * 1e-3, abs=5e-3)
     assert no_budget is None and no_until is None
+    assert nodes == lockstep_nodes == cfg.solve_budget_nodes > 0
 
 
 def test_solve_times_keep_the_run_s_percentiles_in_constant_memory():
