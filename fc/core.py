@@ -4,8 +4,8 @@
 runner runs the same tick on the simulated vehicle's state, so both fly the same controller:
 
     measured state -> latency compensation -> intruders from the track table -> CMPC (stops at its
-    node budget, or within a few QPs of its time budget) -> deadline check (late: the plan's next input instead of its first)
-    -> attitude command
+    node budget, or within a few QPs of its time budget) -> deadline check (late: the plan's next
+    input instead of its first) -> attitude command
 
 Cooperation (``cmpc-cooperative``): the plans other aircraft publish reach the tick with the
 tracks; each becomes the track's :class:`fc.cmpc.predictors.PublishedPlan`, re-timed to the tick.
