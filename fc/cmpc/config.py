@@ -72,11 +72,6 @@ class CmpcConfig:
     settle_rounds: int = 4
     solve_budget_ms: float = 60.0
     solve_budget_nodes: int = 600
-    eps_abs: float = 5e-4
-    eps_rel: float = 5e-4
-    max_iter: int = 1200
-    osqp_rho: float = 10.0
-    osqp_rho_tolerance: float = 20.0
     ballistic_max_speed_m_s: float = 2.0
 
     @property
@@ -86,6 +81,7 @@ class CmpcConfig:
     def replace(self, overrides: Mapping[str, object], where: str = "config") -> CmpcConfig:
         """A copy with ``overrides`` (flat key -> value) applied and validated."""
         values = dataclasses.asdict(self)
+        _refuse_retired(overrides, where)
         for key, value in overrides.items():
             if key not in values:
                 raise ConfigError(f"{where}: {key}: unknown key")
@@ -102,6 +98,8 @@ def check_overrides(table: object, path: Path | str, section: str, error: type[E
     """Overrides written as a table (a scenario's ``[controller]``): any keys of configs/cmpc.toml,
     each value checked by its key's rule; errors name ``path`` and ``section``."""
     rules = {key: SCHEMA[sec][key] for key, sec in _SECTION_OF.items()}
+    if isinstance(table, dict):
+        _refuse_retired(table, f"{path}: [{section}]")
     return check_table(table, rules, path, section, error, optional=frozenset(rules))
 
 
@@ -112,6 +110,7 @@ def parse_overrides(assignments: list[str], where: str = "--set") -> dict[str, o
     for text in assignments:
         key, value = parse_assignment(text, where, ConfigError)
         section, _, name = key.rpartition(".")
+        _refuse_retired([name], where)
         if name not in _SECTION_OF:
             raise ConfigError(f"{where} {key}: unknown key (the keys of configs/cmpc.toml)")
         if section and section != _SECTION_OF[name]:
@@ -138,17 +137,28 @@ SCHEMA: dict[str, dict[str, Rule]] = {
                "fast_max_nodes": integer(1, 1_000_000), "exact_max_nodes": integer(1, 10_000_000),
                "settle_rounds": integer(1, 20),
                "solve_budget_ms": number(1.0, 10_000.0), "solve_budget_nodes": integer(0, 10_000_000),
-               "eps_abs": number(1e-10, 1.0), "eps_rel": number(1e-10, 1.0),
-               "max_iter": integer(10, 1_000_000), "osqp_rho": number(1e-6, 1e6),
-               "osqp_rho_tolerance": number(1.0, 1e6), "ballistic_max_speed_m_s": number(0.0, 100.0)},
+               "ballistic_max_speed_m_s": number(0.0, 100.0)},
 }
 _SECTION_OF = {key: section for section, rules in SCHEMA.items() for key in rules}
+# keys an earlier build read, and why they are gone: a file that still sets one is told so
+RETIRED = {key: "retired: the recovery is solved exactly by the search's dual active-set solver, not OSQP; "
+                "remove the key" for key in ("eps_abs", "eps_rel", "max_iter", "osqp_rho", "osqp_rho_tolerance")}
+
+
+def _refuse_retired(keys, where_: str) -> None:
+    for key in keys:
+        if key in RETIRED:
+            raise ConfigError(f"{where_}: {key}: {RETIRED[key]}")
 
 
 def load_cmpc_config(path: str | Path | None = None) -> CmpcConfig:
     """Read and validate a controller TOML file (default ``configs/cmpc.toml``)."""
     path = Path(path) if path is not None else DEFAULT_CMPC_CONFIG
-    sections = check_document(read_toml(path, ConfigError), SCHEMA, path, ConfigError)
+    doc = read_toml(path, ConfigError)
+    for section, table in doc.items():
+        if isinstance(table, dict):
+            _refuse_retired(table, f"{path}: [{section}]")
+    sections = check_document(doc, SCHEMA, path, ConfigError)
     return _validated({k: v for table in sections.values() for k, v in table.items()}, str(path))
 
 

@@ -40,6 +40,9 @@ class Section:
         self.rows.append((label, fmt.format(value)))
 
 
+OSQP_RHO, OSQP_RHO_TOLERANCE = 10.0, 20.0  # OSQP's start and adaptation on these QPs: 3-5x faster than its defaults
+
+
 def _timed(fn: Callable[[], None]) -> float:
     t0 = time.perf_counter()
     fn()
@@ -732,13 +735,13 @@ def _bench_node(s: Section, ccfg, quick: bool) -> None:
     sparse.obstacle_bounds(slo, shi, child, tick.rhs)
     bare = osqp.OSQP()
     bare.setup(sparse.P, q, sparse.A, plo, phi_, eps_abs=1e-5, eps_rel=1e-5, max_iter=20000, polishing=False,
-               verbose=False, rho=ccfg.osqp_rho, adaptive_rho_tolerance=ccfg.osqp_rho_tolerance)
+               verbose=False, rho=OSQP_RHO, adaptive_rho_tolerance=OSQP_RHO_TOLERANCE)
     res = bare.solve(raise_error=False)
     zx, zy = res.x.copy(), res.y.copy()
 
     def osqp_warm():
         bare.update(l=slo, u=shi)
-        bare.update_settings(rho=ccfg.osqp_rho)
+        bare.update_settings(rho=OSQP_RHO)
         bare.warm_start(x=zx, y=zy)
         return bare.solve(raise_error=False)
 

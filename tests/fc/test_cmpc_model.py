@@ -62,10 +62,13 @@ def test_bad_configs_name_the_key(tmp_path, ccfg):
                           ("gamma = 1.1", "", r"\[obstacles\] gamma: missing key"),
                           ('clearance = "euclidean"', 'clearance = "l2"', "clearance: expected one of"),
                           ("horizon_steps = 30", "horizon_steps = 30.5", "horizon_steps: expected an integer"),
-                          ("dt_s = 0.1", "dt_s = 0.1\nfoo = 1", r"\[model\] foo: unknown key")]:
+                          ("dt_s = 0.1", "dt_s = 0.1\nfoo = 1", r"\[model\] foo: unknown key"),
+                          ("exact_gap = 1e-4", "exact_gap = 1e-4\neps_abs = 5e-4", r"\[solver\]: eps_abs: retired")]:
         path = tmp_path / "c.toml"
         path.write_text(text.replace(old, new, 1))
         with pytest.raises(ConfigError, match=msg):
             load_cmpc_config(path)
     with pytest.raises(ConfigError, match="unknown key"):
         ccfg.replace({"nope": 1})
+    with pytest.raises(ConfigError, match="osqp_rho: retired"):
+        ccfg.replace({"osqp_rho": 10.0})

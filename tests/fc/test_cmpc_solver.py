@@ -13,7 +13,7 @@ from fc.cmpc.condensed import FACETS
 from fc.cmpc.config import load_cmpc_config
 from fc.cmpc.controller import Controller, horizons_for
 from fc.cmpc.predictors import Intruder
-from fc.cmpc.qp import QpLayout, QpSolver
+from fc.cmpc.qp import QpLayout
 from fc.cmpc.search import Budget
 from fc.cmpc.solver import CmpcSolver, Problem
 from ground.bench.miqp_reference import scip_optimum
@@ -422,79 +422,69 @@ def test_an_encounter_solves_the_same_wherever_it_happens():
         a, b = here.solve(up, a), there.solve(moved(up), b)
 
 
-# --- the recovery's OSQP workspace ---------------------------------------------------------------
+# --- the recovery and the sparse reference layout -------------------------------------------
 
-def _sparse_qp(s, problem, facets):
-    """The sparse OSQP layout of ``problem`` with ``facets`` (the recovery's QP without slacks)."""
-    tick = s.tick_qp(problem)
+def test_the_sparse_layout_solved_by_osqp_is_the_condensed_qp():
+    """The reference formulation the benchmarks give OSQP (states kept as variables) has the
+    condensed QP's optimum for the same facets."""
+    import osqp
+
+    s = solver("cmpc")
+    plan = s.solve(HEADON)
+    tick = s.tick_qp(HEADON)
     c = s.cfg
-    lay = QpLayout(s.model, len(s.horizons), c.horizon_steps, s.obstacle_horizons, len(problem.intruders),
+    lay = QpLayout(s.model, len(s.horizons), c.horizon_steps, s.obstacle_horizons, len(HEADON.intruders),
                    tuple(h.weight for h in s.horizons), c.state_weights, c.input_weights)
-    q, _ = lay.linear_cost(tick.x_ref, tick.u_ref)
+    q, const = lay.linear_cost(tick.x_ref, tick.u_ref)
     lo, hi = lay.l0.copy(), lay.u0.copy()
     lay.dynamics_bounds(lo, hi, tick.x0)
     lay.state_upper(hi, 2, tick.floor)
-    lay.obstacle_bounds(lo, hi, facets, tick.rhs)
-    return lay, q, lo, hi
+    lay.obstacle_bounds(lo, hi, plan.warm_start.facets, tick.rhs)
+    qp = osqp.OSQP()
+    qp.setup(lay.P, q, lay.A, lo, hi, eps_abs=1e-9, eps_rel=1e-9, max_iter=200_000, polishing=True, verbose=False)
+    res = qp.solve(raise_error=False)
+    assert str(res.info.status) == "solved"
+    assert res.info.obj_val + const == pytest.approx(plan.cost, rel=1e-6)
 
 
-def test_a_qp_solves_the_same_whatever_the_workspace_solved_before():
-    """OSQP adapts its step size rho within a solve; the next solve starts at the configured rho
-    again, so a QP takes the same iterations in a used workspace as in a fresh one."""
+def test_a_recovery_is_the_exact_optimum_of_its_soft_qp():
+    """The soft QP solved by the dual active set: every row met, and the optimum OSQP finds for it."""
+    from fc.cmpc.recovery import soft_layout
+
     s = solver("cmpc")
-    plan = s.solve(HEADON)
-    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.warm_start.facets)
     inside = Problem(np.zeros(8), np.array([1.0, 0.0, 0.0]),
-                     (Intruder("on-top", np.array([0.1, 0.0, 0.0]), np.zeros(3), 0.3, 2.0),))
-    _, q_in, lo_in, hi_in = _sparse_qp(s, inside, plan.warm_start.facets)
-    used = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
-    fresh = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
-    used.solve(q_in, lo_in, hi_in)  # infeasible: its last iterations move rho far from the configured one
-    a, b = used.solve(q, lo, hi), fresh.solve(q, lo, hi)
-    assert a.status == b.status == "solved"
-    assert a.iters == b.iters and a.x == pytest.approx(b.x, abs=1e-9)
-    warmed = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
-    warmed.warm_up()  # run once at start-up: its first real solve is a fresh workspace's
-    c = warmed.solve(q, lo, hi)
-    assert c.iters == b.iters and c.x == pytest.approx(b.x, abs=1e-12)
+                     (Intruder("on-top", np.array([0.3, 0.0, 0.0]), np.zeros(3), 0.3, 2.0),))
+    tick = s.tick_qp(inside)
+    soft = soft_layout(s.layout)
+    st = soft.tick(tick)
+    facets = s.starts(tick, inside, None)[0][0]
+    cost, pos, z, _ = soft.solve(st, facets)
+    lo = soft._lo / soft.scale
+    rows = soft.A @ z
+    assert np.all(rows >= np.where(np.isfinite(lo), lo, -np.inf) - 1e-7)
+    assert np.all(rows <= st.hi / soft.scale + 1e-7)
+    slack = z[soft.n:].reshape(soft.k_obs, soft.N)
+    assert slack.max() > 0.2  # it starts inside: it must intrude
+    # the same QP by OSQP (an independent method), to a tight tolerance: the same optimum
+    import osqp
+    import scipy.sparse as sp
+
+    lay = s.layout
+    H = sp.block_diag([lay.H, 2 * soft.quadratic * sp.identity(soft.ns)]).tocsc()
+    f = np.concatenate([tick.f, np.full(soft.ns, soft.penalty)])
+    assert 0.5 * z @ (H @ z) + f @ z + tick.const == pytest.approx(cost, rel=1e-9)
+    ref = osqp.OSQP()
+    ref.setup(H, f, sp.csc_matrix(soft.A), np.where(np.isfinite(lo), lo, -1e20), np.minimum(st.hi / soft.scale, 1e20),
+              eps_abs=1e-10, eps_rel=1e-10, max_iter=500_000, polishing=True, verbose=False)
+    res = ref.solve(raise_error=False)
+    assert str(res.info.status) == "solved"
+    assert res.info.obj_val + tick.const == pytest.approx(cost, rel=1e-7)
+    assert res.x[:soft.n] == pytest.approx(z[:soft.n], abs=1e-4)
 
 
-def test_a_qp_that_its_warm_start_keeps_from_converging_is_solved_again_from_zero():
-    s = solver("cmpc")
-    plan = s.solve(HEADON)
-    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.warm_start.facets)
-    fresh = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
-    cold = fresh.solve(q, lo, hi)
-    assert cold.status == "solved"
-    cap = cold.iters + 25
-    rng = np.random.default_rng(0)
-    bad = (rng.normal(0.0, 1e3, lay.n_var), rng.normal(0.0, 1e3, lay.n_con))  # another QP's iterate, far off
-    raw = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, cap, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
-    raw._osqp.update(q=q, l=lo, u=hi)
-    raw._osqp.warm_start(x=bad[0], y=bad[1])
-    assert str(raw._osqp.solve(raise_error=False).info.status) != "solved"  # from there: not within the cap
-    workspace = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, cap, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
-    workspace._osqp.warm_start(x=bad[0], y=bad[1])
-    again = workspace.solve(q, lo, hi)
-    assert again.status == "solved" and again.iters == cap + cold.iters  # the cut run, then the one from zero
-    assert again.x == pytest.approx(cold.x, abs=1e-9)
-
-
-def test_a_recovery_qp_stops_at_its_time_limit_and_the_tick_flies_the_fallback_on_time():
+def test_a_recovery_with_no_time_left_gives_the_previous_contingency():
     import time
 
-    s = solver("cmpc")
-    plan = s.solve(HEADON)
-    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.warm_start.facets)
-    workspace = QpSolver(lay, 1e-12, 1e-12, 10**7, False, BASE.osqp_rho, BASE.osqp_rho_tolerance)
-    late = workspace.solve(q, lo, hi, until=time.perf_counter() - 1e-3)
-    assert not late.solved and late.iters == 0  # no time left: not started
-    t0 = time.perf_counter()
-    cut = workspace.solve(q, lo, hi, until=t0 + 0.005)  # a tolerance it cannot reach in 5 ms
-    assert time.perf_counter() - t0 < 0.05 and cut.status == "run time limit reached"
-    workspace._osqp.warm_start(x=np.zeros(lay.n_var), y=np.zeros(lay.n_con))  # from zero: a long solve
-    free = workspace.solve(q, lo, hi, max_iter=3000)  # the next solve has no time limit: its cap ends it
-    assert free.status != "run time limit reached" and free.solve_s > 0.005
     # a tick inside the region (every plan infeasible) with no time left for the recovery: the
     # previous plan's contingency, not a late recovery
     ctl = Controller(BASE, "cmpc")
@@ -504,38 +494,6 @@ def test_a_recovery_qp_stops_at_its_time_limit_and_the_tick_flies_the_fallback_o
     assert d.fallback == "previous-contingency"
     assert ctl.step(HEADON.x0, HEADON.goal_ned_m, inside).fallback == "recovery"  # with time, the recovery
 
-
-def test_an_iterate_osqp_stopped_short_on_is_polished_to_the_optimum():
-    """A QP cut at a few iterations comes back at its optimum (the active rows solved exactly), and a
-    wrong guess of the active rows is refused rather than returned."""
-    s = solver("cmpc")
-    plan = s.solve(HEADON)
-    lay, q, lo, hi = _sparse_qp(s, HEADON, plan.warm_start.facets)
-    workspace = QpSolver(lay, BASE.eps_abs, BASE.eps_rel, BASE.max_iter, False, BASE.osqp_rho,
-                         BASE.osqp_rho_tolerance)
-    cut = workspace.solve(q, lo, hi, max_iter=50)
-    assert cut.status != "solved" and cut.solved  # stopped short, polished
-    exact = QpSolver(lay, 1e-9, 1e-9, 100_000, True, BASE.osqp_rho, BASE.osqp_rho_tolerance).solve(q, lo, hi)
-    assert exact.status == "solved"
-    assert cut.obj == pytest.approx(exact.obj, rel=1e-6) and cut.x == pytest.approx(exact.x, abs=1e-5)
-    assert workspace.residual(cut.x, lo, hi) <= 1e-6
-    assert cut.y == pytest.approx(exact.y, abs=1e-3)
-    # the same optimum as the condensed QP's exact solve of these facets
-    assert cut.obj + lay.linear_cost(s.tick_qp(HEADON).x_ref, s.tick_qp(HEADON).u_ref)[1] == pytest.approx(
-        plan.cost, rel=1e-5)
-    # from iterates near the optimum, the guess of the active rows is right or wrong by chance: a
-    # polish comes back only as the optimum (with this seed, both happen)
-    rng = np.random.default_rng(1)
-    outcomes = []
-    for _ in range(20):
-        noise = 10 ** rng.uniform(-6, -1)
-        got = workspace.polished(q, lo, hi, exact.x + rng.normal(0, noise, exact.x.shape),
-                                  exact.y + rng.normal(0, noise, exact.y.shape))
-        outcomes.append(got is not None)
-        if got is not None:
-            assert workspace.residual(got[0], lo, hi) <= 1e-6
-            assert 0.5 * got[0] @ (lay.P @ got[0]) + q @ got[0] == pytest.approx(exact.obj, rel=1e-6)
-    assert any(outcomes) and not all(outcomes)
 
 
 def test_a_tree_that_outgrows_its_storage_grows_and_finds_the_same_optimum():
