@@ -109,7 +109,8 @@ class FlightController:
     def __init__(self, opts: FcOptions):
         self.opts = opts
         self.cfg = load_cmpc_config(opts.config_file)
-        self.core = ControlCore(self.cfg, opts.controller, (opts.contingency,), solver=opts.solver, own_id=opts.id)
+        self.core = ControlCore(self.cfg, opts.controller, tuple(opts.contingency.split(",")), solver=opts.solver,
+                                own_id=opts.id)
         self.controller = self.core.controller
         self.origin = opts.origin or Origin.load()
         self.tracks = TrackTable(self.origin, own_id=opts.id, fleet_key=opts.fleet_key,
@@ -494,14 +495,26 @@ def _adsb_report(a) -> adsb.AdsbReport:
         altitude_type=int(a.altitude_type.value))
 
 
+def _contingencies(text: str) -> str:
+    """``--contingency``: one hypothesis or several joined by commas, each known and named once."""
+    names = [n.strip() for n in text.split(",")]
+    bad = [n for n in names if n not in PREDICTORS]
+    if bad or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"expected one or more of {', '.join(sorted(PREDICTORS))}, joined by "
+                                         f"commas, each once; got {text!r}")
+    return ",".join(names)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--instance", type=int, default=0, metavar="I", help="vehicle instance (default 0)")
     p.add_argument("--config", metavar="FILE", help="controller TOML (default configs/cmpc.toml)")
     p.add_argument("--controller", choices=CONTROLLERS, default="cmpc",
                    help="cmpc (default), mpc, none, or cmpc-cooperative (the others' published plans in its "
                         "nominal horizon, priority by id)")
-    p.add_argument("--contingency", choices=sorted(PREDICTORS), default="constant-velocity",
-                   help="what the contingency horizon assumes of intruders (default constant-velocity)")
+    p.add_argument("--contingency", type=_contingencies, default="constant-velocity", metavar="NAME[,NAME]",
+                   help="what the contingency horizon assumes of intruders: one of "
+                        f"{', '.join(sorted(PREDICTORS))}, or several joined by commas for one contingency "
+                        "horizon each (default constant-velocity)")
     p.add_argument("--solver", choices=SOLVERS,
                    help="exact: the certified optimum each tick, the best found by the tick's budget when the "
                         "search runs out of time (its gap said); fast: the same search cut at a fixed number of "

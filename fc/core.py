@@ -170,10 +170,7 @@ class ControlCore:
         tick that just missed a 50 Hz report sees the same intruder as one that just got it.
         ``plans``: id -> :class:`HeardPlan`, the plans the tracks' aircraft published."""
         x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s)
-        plans = plans or {}
-        intruders = tuple(Intruder(t.id, _predicted(t, at_us), t.vel_ned_m_s, t.radius_m,
-                                   self.cfg.ballistic_max_speed_m_s, self._published(plans.get(t.id), t.id, at_us))
-                          for t in tracks)
+        intruders = self._intruders(tracks, at_us, plans or {})
         t0 = time.perf_counter()
         budget = None if self.deadline_ms is None else t0 + self.cfg.solve_budget_ms * 1e-3
         until = None if self.deadline_ms is None else t0 + (self.deadline_ms - STEP_SLACK_MS) * 1e-3
@@ -189,6 +186,17 @@ class ControlCore:
         nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)
         return Tick(x0, intruders, decision, step_ms, overrun, nearest, np.asarray(goal_ned_m, float))
 
+
+    def trial(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0, at_us: int | None = None):
+        """The plan :meth:`tick` would search for now (:meth:`fc.cmpc.controller.Controller.trial`),
+        changing nothing."""
+        x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s)
+        return self.controller.trial(x0, goal_ned_m, self._intruders(tracks, at_us, {}),
+                                     self.cfg.solve_budget_nodes or None)
+
+    def _intruders(self, tracks, at_us: int | None, plans: dict) -> tuple[Intruder, ...]:
+        return tuple(Intruder(t.id, _predicted(t, at_us), t.vel_ned_m_s, t.radius_m, self.cfg.ballistic_max_speed_m_s,
+                              self._published(plans.get(t.id), t.id, at_us), t.future) for t in tracks)
 
     def _published(self, plan: HeardPlan | None, aircraft_id: str, at_us: int | None) -> PublishedPlan | None:
         if plan is None:

@@ -24,7 +24,9 @@ class Track:
     vel_ned_m_s: np.ndarray
     radius_m: float
     seq: int | None
-    source: str = "zenoh"     # zenoh | adsb
+    source: str = "zenoh"     # zenoh | adsb | truth
+    future: np.ndarray | None = None  # (M+1, 3) NED positions at the controller's steps from received_us,
+                                      # where the truth is known (lockstep's oracle); None: a report
 
 
 class TrackTable(ReportTable):

@@ -28,7 +28,7 @@ import numpy as np
 
 from fc.cmpc.config import CmpcConfig
 from fc.cmpc.model import NU
-from fc.cmpc.predictors import FOLLOWS_PLAN, PREDICTORS, Intruder
+from fc.cmpc.predictors import FOLLOWS_PLAN, PREDICTORS, TRUTH, Intruder
 from fc.cmpc.solver import SOLVERS, CmpcSolver, HorizonSpec, Plan, Problem, SolveStats
 
 CONTROLLERS = ("none", "mpc", "cmpc", "cmpc-cooperative")
@@ -38,7 +38,8 @@ def horizons_for(controller: str, contingencies: tuple[str, ...], cfg: CmpcConfi
     """The horizons of a controller; ``contingencies`` name predictors (see :data:`PREDICTORS`)."""
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
-    unknown = [c for c in contingencies if c not in PREDICTORS]
+    known = PREDICTORS | {TRUTH.name: TRUTH}  # the truth: where the caller hands each intruder its future
+    unknown = [c for c in contingencies if c not in known]
     if unknown:
         raise ValueError(f"unknown contingency {unknown[0]!r}: expected one of {', '.join(PREDICTORS)}")
     if controller == "none":
@@ -46,10 +47,10 @@ def horizons_for(controller: str, contingencies: tuple[str, ...], cfg: CmpcConfi
     if not contingencies:
         raise ValueError(f"controller {controller!r} needs at least one contingency hypothesis")
     if controller == "mpc":
-        return [HorizonSpec(contingencies[0], cfg.nominal_weight, PREDICTORS[contingencies[0]])]
+        return [HorizonSpec(contingencies[0], cfg.nominal_weight, known[contingencies[0]])]
     nominal = FOLLOWS_PLAN if controller == "cmpc-cooperative" else None
     return [HorizonSpec("nominal", cfg.nominal_weight, nominal)] + [
-        HorizonSpec(c, cfg.contingency_weight, PREDICTORS[c]) for c in contingencies]
+        HorizonSpec(c, cfg.contingency_weight, known[c]) for c in contingencies]
 
 
 @dataclass(frozen=True)
@@ -131,6 +132,16 @@ class Controller:
             stats = replace(recovery.plan.stats, solve_ms=(time.perf_counter() - t0) * 1e3)
             return replace(recovery, plan=replace(recovery.plan, stats=stats))
         return self.fallback(plan)
+
+    def trial(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = (),
+              max_nodes: int | None = None) -> Plan:
+        """The plan :meth:`step` would search for, changing nothing: no fallback, no counters, the
+        next tick starts as if this had not run (the oracle refines a pursuer's predicted path on it)."""
+        x0 = np.asarray(x0, float)
+        finite = tuple(i for i in intruders if _finite(i))
+        problem = Problem(x0, np.asarray(goal_ned_m, float), self._nearest(x0, finite))
+        prev = self._previous if self._since_previous == 0 else None
+        return self.solver.solve(problem, prev, self.solver_name, None, max_nodes)
 
     def _recover(self, problem: Problem, deadline: float | None = None, until: float | None = None) -> Decision | None:
         """Inside an avoidance region (tracking error, a late report) the problem can be infeasible

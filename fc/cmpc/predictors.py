@@ -38,7 +38,8 @@ class PublishedPlan:
 @dataclass(frozen=True)
 class Intruder:
     """An intruder as the controller sees it: NED position (m) and velocity (m/s), radius (m), the
-    maximum speed assumed by the ballistic hypothesis (m/s) and, if it publishes one, its plan."""
+    maximum speed assumed by the ballistic hypothesis (m/s), if it publishes one, its plan and,
+    where the truth is known (the oracle of a lockstep run), its future."""
 
     id: str
     pos_ned_m: np.ndarray
@@ -46,6 +47,7 @@ class Intruder:
     radius_m: float
     max_speed_m_s: float
     plan: PublishedPlan | None = None
+    future: np.ndarray | None = None  # (M+1, 3) its true positions at the horizon's steps, where known
 
 
 def vertical_sense(intruder: Intruder) -> int:
@@ -94,6 +96,26 @@ class Ballistic:
         return intruder.pos_ned_m[None, :] + travelled[:, None] * (offset / dist)[None, :]
 
 
+class Truth:
+    """The intruder's true future, where the caller knows it (``Intruder.future``: the oracle of a
+    lockstep run, which flies the traffic forward); past its end, or without one, constant velocity
+    from its last known step."""
+
+    name = "truth"
+
+    def __call__(self, intruder, own_pos_ned_m, steps, dt):
+        future = intruder.future
+        if future is None or len(future) == 0:
+            return ConstantVelocity()(intruder, own_pos_ned_m, steps, dt)
+        out = np.empty((steps + 1, 3))
+        known = min(len(future), steps + 1)
+        out[:known] = future[:known]
+        if known < steps + 1:
+            last_vel = (future[-1] - future[-2]) / dt if len(future) > 1 else intruder.vel_ned_m_s
+            out[known:] = future[-1] + np.arange(1, steps + 2 - known)[:, None] * dt * last_vel
+        return out
+
+
 class FollowsPlan:
     """The cooperative hypothesis: an aircraft that publishes a plan flies it. Its nominal plan is
     re-timed to our horizon by its time stamp; one that yields to us is not held. The plan is not
@@ -122,4 +144,5 @@ class FollowsPlan:
 
 
 PREDICTORS: dict[str, Predictor] = {p.name: p for p in (ConstantVelocity(), Ballistic())}  # the contingencies
+TRUTH = Truth()  # the oracle's: only a lockstep run knows the future it reads
 FOLLOWS_PLAN = FollowsPlan()  # the cooperative controller's nominal hypothesis

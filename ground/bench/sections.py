@@ -785,35 +785,9 @@ def _exact_instances() -> list:
 
 
 def bench_campaign(cfg: VehicleConfig, quick: bool) -> Section:
-    """Campaign throughput: encounters per core-hour per controller, and 2 workers against 1, side by side."""
-    import os
-    import tempfile
-    from pathlib import Path
+    from ground.bench.campaign import bench_campaign
 
-    from fc.cmpc.config import load_cmpc_config
-    from ground.campaign import report
-    from ground.campaign import run as campaign
-
-    s = Section("campaign: the same encounters flown by 1 and 2 local workers (target: 2 workers >= 1.8x one)")
-    n = 6 if quick else 40  # enough that starting the workers (~2 s each) is a small share
-    c = campaign.new_campaign(None, 0, n, campaign.CONTROLLERS, "constant-velocity", load_cmpc_config())
-    walls = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for workers in (1, 2):
-            out = Path(tmp) / f"w{workers}"
-            campaign.prepare(out, c, resume=False)
-            t0 = time.perf_counter()
-            outcome = campaign.run(c, out, workers)
-            walls[workers] = time.perf_counter() - t0
-            if workers == 1:
-                rates = report.summarize(outcome.records, c.controllers)["encounters_per_core_hour"]
-    for ctl, rate in rates.items():
-        s.add(f"{ctl}_encounters_per_core_hour", f"{ctl}: encounters per core-hour", rate, "{:,.0f}")
-    s.add("wall_1_worker_s", f"{n} encounters x {len(c.controllers)} controllers, 1 worker: wall s", walls[1], "{:.1f}")
-    s.add("wall_2_workers_s", "the same, 2 workers: wall s", walls[2], "{:.1f}")
-    s.add("speedup_2_workers", f"2 workers / 1 (this machine has {os.cpu_count()} cores)", walls[1] / walls[2],
-          "{:.2f}x")
-    return s
+    return bench_campaign(cfg, quick)
 
 
 def bench_fleet(cfg: VehicleConfig, quick: bool) -> Section:

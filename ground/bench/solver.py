@@ -39,7 +39,7 @@ def _record_paper(cfg, quick: bool) -> list[tuple[str, str, tuple, list]]:
             ticks = []
             run_fast(scn, variant, cmpc_cfg=cfg, solver="exact",
                      on_tick=lambda t, ticks=ticks: ticks.append(Problem(t.x0, t.goal_ned_m, t.intruders)))
-            runs.append((name, variant.controller, (variant.contingency,), ticks))
+            runs.append((name, variant.controller, variant.contingencies, ticks))
     return runs
 
 

@@ -29,10 +29,36 @@ from ground.campaign.model import Encounter, OwnPath, load_model, model_from_tex
 from sitl.config import DEFAULT_VEHICLE_CONFIG, Wind, vehicle_config_from_text
 
 log = logging.getLogger("cmpc.campaign")
-CONTROLLERS = ("none", "mpc", "cmpc")
+
+
+@dataclass(frozen=True)
+class Flown:
+    """A campaign controller: the offboard controller it flies and the hypotheses of its contingency
+    horizons (None: the campaign's ``--contingency``), or the truth instead of its reports (the oracle)."""
+
+    name: str
+    controller: str
+    contingency: str | None
+    about: str
+    oracle: bool = False
+
+
+FLOWN = {f.name: f for f in (
+    Flown("none", "none", None, "no avoidance: the ownship flies to its goal"),
+    Flown("mpc", "mpc", None, "the paper's MPC, one horizon holding the intruders under the campaign's hypothesis"),
+    Flown("cmpc", "cmpc", None, "the paper's CMPC: a nominal horizon, a contingency under the campaign's hypothesis"),
+    Flown("cmpc-ballistic", "cmpc", "ballistic", "the CMPC whose contingency is the paper's ballistic adversary"),
+    Flown("cmpc-3h", "cmpc", "constant-velocity,ballistic",
+          "the CMPC with three horizons: nominal, constant velocity and ballistic contingencies"),
+    Flown("oracle", "cmpc", "truth", "the CMPC given the truth: every intruder's true state and true future "
+          "(a pursuer's by its guidance law against the ownship's plan), no noise, latency or drops", oracle=True),
+)}
+CONTROLLERS = tuple(FLOWN)
 RUNS_FILE, PLAN_FILE, FAILURES_FILE = "runs.jsonl", "plan.json", "failures.jsonl"
 TIMING_KEYS = ("wall_s", "solve_ms_p99")  # wall-clock fields: they vary from run to run
-LOWC_HORIZONTAL_M, LOWC_VERTICAL_M = 2.0, 1.0  # the well-clear volume, scaled to small UAS
+# Loss of well clear: closer than the avoidance region the controllers plan around, r0 + s at the
+# default margin (docs/campaign.md says why not a scaled crewed-aviation volume).
+WELL_CLEAR_MARGIN_M = 0.15
 GOAL_TOLERANCE_M = 0.5  # "at the goal" in a campaign: wind holds the vehicle up to ~0.5 m downwind of it
 
 
@@ -117,10 +143,12 @@ def new_campaign(model_file: str | None, seed: int, encounters: int, controllers
 # --- flying ----------------------------------------------------------------------------------
 
 def scenario_of(enc: Encounter, model_file: str, controller: str, contingency: str):
-    """The encounter as a scenario the lockstep runner flies, and the variant of ``controller``."""
+    """The encounter as a scenario the lockstep runner flies, and the variant of campaign controller
+    ``controller`` (``contingency``: the campaign's hypothesis)."""
     from ground.scenario.spec import Scenario, Variant
 
-    variant = Variant(controller, controller, contingency)
+    flown = FLOWN[controller]
+    variant = Variant(controller, flown.controller, flown.contingency or contingency)
     scn = Scenario(Path(model_file), f"encounter-{enc.index}", f"encounter {enc.index} (seed {enc.seed})", "", "loops",
                    enc.start_ned_m, enc.start_ned_m, enc.goal_ned_m, enc.duration_s, None, enc.duration_s,
                    (variant,), {"intruders": enc.intruders})
@@ -167,16 +195,15 @@ def encounter(c: Campaign, index: int):
 
 @functools.lru_cache(maxsize=64)
 def _own_path(vehicle_text: str, duration_s: float, start: tuple, goal: tuple, cmpc_json: str) -> OwnPath:
-    """The ownship flown without avoidance, wind or intruders (a far, still aircraft stands in for the
-    traffic the runner needs): deterministic, so it is the same in every worker."""
+    """The ownship flown without avoidance, wind or intruders: deterministic, so it is the same in
+    every worker; cached per worker (an encounter's controllers fly in one worker, and every hold
+    encounter has the same path)."""
     from ground.scenario.lockstep import run_fast
     from ground.scenario.spec import Scenario, Variant
 
-    far = (np.array(start) + [1000.0, 0.0, 0.0]).tolist()
     variant = Variant("none", "none", "constant-velocity")
     scn = Scenario(Path("own-path"), "own-path", "own path", "", "loops", np.array(start), np.array(start),
-                   np.array(goal), duration_s, None, duration_s, (variant,),
-                   {"intruders": [{"id": "far", "behavior": "hold", "at": far, "radius_m": 0.3}]})
+                   np.array(goal), duration_s, None, duration_s, (variant,), {})
     cfg = CmpcConfig().replace(json.loads(cmpc_json), "plan.json cmpc")
     calm = dataclasses.replace(vehicle_config_from_text(vehicle_text, "vehicle"), wind=Wind())
     traj = run_fast(scn, variant, vehicle_cfg=calm, cmpc_cfg=cfg, solver=cfg.solver).trajectory
@@ -204,7 +231,7 @@ def fly_encounter(c: Campaign, enc: Encounter, controller: str, t0: float | None
     w = enc.wind
     vcfg = dataclasses.replace(c.vehicle, wind=Wind(w["speed_m_s"], w["direction_deg"], w["turbulence_w20_m_s"],
                                                     w["seed"]))
-    run = run_fast(scn, variant, vehicle_cfg=vcfg, cmpc_cfg=cfg, solver=cfg.solver)
+    run = run_fast(scn, variant, vehicle_cfg=vcfg, cmpc_cfg=cfg, solver=cfg.solver, oracle=FLOWN[controller].oracle)
     wall = time.perf_counter() - t0
     traj = run.trajectory
     m = metrics.compute(traj, vcfg.airframe.collision_radius_m, scenario=scn.name, controller=variant.slug,
@@ -229,13 +256,10 @@ def closest_approach(rel: np.ndarray) -> np.ndarray:
 def record(c: Campaign, enc: Encounter, controller: str, traj, m: dict, own_radius_m: float, wall_s: float) -> dict:
     """The output contract's record of one flown (encounter, controller)."""
     rel = traj.intruder_pos - traj.own_pos[:, None, :]
-    horizontal = np.linalg.norm(rel[..., :2], axis=2)
-    vertical = np.abs(rel[..., 2])
-    known = ~np.isnan(horizontal)
-    lowc = bool(np.any((horizontal < LOWC_HORIZONTAL_M) & (vertical < LOWC_VERTICAL_M) & known))
     closest = closest_approach(rel)
     combined = own_radius_m + traj.intruder_radius_m
     seen = ~np.isnan(closest)
+    lowc = bool(np.any(closest[seen] < combined[seen] + WELL_CLEAR_MARGIN_M))
     to_goal = np.linalg.norm(traj.own_pos - traj.goal, axis=1)
     transit = enc.params["task"] == "transit"
     return {"encounter": enc.index, "controller": controller, "seed": c.seed, "params": enc.params,
@@ -383,4 +407,5 @@ def _ray(items: list[tuple], address: str, batch: int):
             ray.cancel(ref, force=True)
 
 
-__all__ = ["Campaign", "CONTROLLERS", "TIMING_KEYS", "run", "prepare", "new_campaign", "read_runs", "fly", "replay"]
+__all__ = ["Campaign", "CONTROLLERS", "FLOWN", "TIMING_KEYS", "run", "prepare", "new_campaign", "read_runs", "fly",
+           "replay"]

@@ -66,7 +66,7 @@ class _Flown:
         self.vehicle = Vehicle(vcfg, own.start_ned_m, airborne=True)
         self.vehicle.warm_up()
         self.autopilot = Autopilot(self.vehicle)
-        self.core = ControlCore(cfg, variant.controller, (variant.contingency,), deadline_ms=None, solver=solver,
+        self.core = ControlCore(cfg, variant.controller, variant.contingencies, deadline_ms=None, solver=solver,
                                 own_id=own.id)
         self.core.controller.warm_up(others)
         self.tracks = TrackTable(origin, own_id=own.id, max_tracks=max(32, others + 1))

@@ -23,7 +23,7 @@ import numpy as np
 from fc.cmpc.config import CmpcConfig, load_cmpc_config
 from fc.core import ControlCore, attitude_command
 from fc.frames import Origin, euler_to_quat
-from fc.tracks import TrackTable
+from fc.tracks import Track, TrackTable
 from ground.scenario.metrics import Trajectory, goal_held_since
 from ground.scenario.spec import OWN_ID, Scenario, ScenarioError, Variant
 from ground.traffic.sim import LEAD_IN_S, STEP_S, TrafficSim, encode_report
@@ -33,6 +33,8 @@ from sitl.vehicle import Vehicle
 
 NS = "lockstep"
 CONTROL_PERIOD_S = 0.1
+ORACLE_ROUNDS = 3        # the oracle re-predicts a pursuer against its own plan at most this often a tick
+ORACLE_SETTLED_M = 0.01  # ... and stops once the predicted path moves less than this
 
 
 @dataclass
@@ -48,10 +50,11 @@ class FastRun:
 
 def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | None = None,
              cmpc_cfg: CmpcConfig | None = None, origin: Origin | None = None, seed: int = 0,
-             solver: str | None = None, progress=None, on_tick=None) -> FastRun:
+             solver: str | None = None, progress=None, on_tick=None, oracle: bool = False) -> FastRun:
     """Fly ``scn`` with ``variant`` in lockstep; ``progress(fraction)`` is called now and then,
     ``on_tick(tick)`` with every controller tick (:class:`fc.core.Tick`). ``solver``: ``exact`` or
-    ``fast`` (default: the configuration's)."""
+    ``fast`` (default: the configuration's). ``oracle``: the controller is handed the truth instead
+    of its track table (:func:`true_tracks`), for the perfect-information bound."""
     if scn.fleet:
         raise ScenarioError(f"{scn.name}: several ownships: flown by ground.scenario.fleet")
     vcfg = vehicle_cfg or load_vehicle_config()
@@ -62,12 +65,12 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     vehicle = Vehicle(vcfg, scn.start_ned_m, airborne=True)
     vehicle.warm_up()
     autopilot = Autopilot(vehicle)
-    core = ControlCore(cfg, variant.controller, (variant.contingency,), deadline_ms=None, solver=solver)
+    core = ControlCore(cfg, variant.controller, variant.contingencies, deadline_ms=None, solver=solver)
     tracks = TrackTable(origin, own_id=OWN_ID)
     aircraft = scn.aircraft()
     # No warm-up: nothing waits on a lockstep tick, and a workspace built when first needed solves as
     # a warmed one does. A controller that holds no intruder (none) is not handed the reports.
-    hears = bool(core.controller.solver.obstacle_horizons)
+    hears = bool(core.controller.solver.obstacle_horizons) and not oracle
     for a in aircraft if seed else ():  # a seed moves every intruder's noise and drops together
         a.broadcast.rng = np.random.default_rng(a.broadcast.rng.integers(2**32) + seed)
     traffic = TrafficSim(aircraft)
@@ -92,21 +95,23 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     # are reported waiting at theirs (the lead-in of `cmpc traffic --start-at`), then both go at
     # t = 0. Times: the vehicle's clock (from the lead-in's start) stamps the tracks; t_s is t.
     lead_in = round(LEAD_IN_S / STEP_S)
+    tick = None
     for k in range(-lead_in, n_steps + 1):
         t_s, t_us = k * STEP_S, vehicle.clock.t_us
         goal = scn.goal_ned_m if k >= 0 else scn.start_ned_m
         truth = [(a.intruder.pos.copy(), a.intruder.vel.copy()) for a in aircraft]
-        tick = None
         if k % steps_per_tick == 0:
             s = vehicle.measure()
-            tick = core.tick(np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad[:2]]), goal,
-                             tracks.snapshot(t_us), at_us=t_us)
+            measured = np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad[:2]])
+            seen = true_tracks(traffic, t_s, t_us, measured, goal, tick, core) if oracle else tracks.snapshot(t_us)
+            tick = core.tick(measured, goal, seen, at_us=t_us)
             command(t_us, tick.u)
             if on_tick is not None:
                 on_tick(tick)
             targets[OWN_ID] = tick.x0[:3].copy()  # our broadcast, for pursuers
         if k >= 0:
-            rec.add(t_s, vehicle.position, vehicle.velocity, goal, truth, tick, core.u_applied, autopilot.mode.name)
+            rec.add(t_s, vehicle.position, vehicle.velocity, goal, truth, tick if k % steps_per_tick == 0 else None,
+                    core.u_applied, autopilot.mode.name)
             if scn.stop_when_goal_held_s is not None and k % steps_per_tick == 0:
                 held = goal_held_since(rec.trajectory())
                 if held is not None and t_s - held >= scn.stop_when_goal_held_s:
@@ -123,6 +128,44 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     wall = time.perf_counter() - wall0
     traj = rec.trajectory()
     return FastRun(traj, wall, float(traj.t_s[-1]) + lead_in * STEP_S)
+
+
+def true_tracks(traffic: TrafficSim, t_s: float, t_us: int, measured: np.ndarray, goal, last,
+                core: ControlCore) -> list[Track]:
+    """What the oracle is handed instead of reports: every aircraft's true state now and its true
+    future over the horizon (no noise, latency or drops). A scripted intruder's future is flown
+    forward by its own behaviour. A pursuer's depends on the ownship's: it is flown by its true
+    guidance law and limits against the ownship's plan -- the horizon that holds the intruders, the
+    way out the ownship would fly -- first the last tick's (a step on), then this tick's own plan
+    against that prediction, up to :data:`ORACLE_ROUNDS` times or until the path settles (1 cm)."""
+    cfg = core.cfg
+    own = measured[:3]
+    held = core.controller.solver.obstacle_horizons
+
+    def path_of(plan, skip: int) -> np.ndarray:
+        if plan is None or not plan.horizons or not held:
+            return np.repeat(own[None, :], 2, axis=0)
+        return np.vstack([own, plan.horizons[held[-1]].x[1 + skip:, :3]])
+
+    def tracks_of(path) -> list[Track]:
+        futures = traffic.futures(t_s, cfg.horizon_steps, cfg.dt_s, path)
+        return [Track(a.intruder.id, t_us, t_us, a.intruder.pos.copy(), a.intruder.vel.copy(), a.intruder.radius_m,
+                      None, "truth", f) for a, f in zip(traffic.aircraft, futures, strict=True)]
+
+    made_last_tick = last is not None and last.decision.fallback in (None, "recovery")
+    out = tracks_of(path_of(last.decision.plan if made_last_tick else None, 1))
+    if not traffic.target_ids:
+        return out
+    for _ in range(ORACLE_ROUNDS):
+        plan = core.trial(measured, goal, out, at_us=t_us)
+        if not plan.found:
+            break
+        again = tracks_of(path_of(plan, 0))
+        settled = all(np.abs(a.future - b.future).max() < ORACLE_SETTLED_M for a, b in zip(out, again, strict=True))
+        out = again
+        if settled:
+            break
+    return out
 
 
 def physics_steps(vcfg: VehicleConfig) -> int:

@@ -50,6 +50,12 @@ class Variant:
     def slug(self) -> str:
         return f"{self.controller}-{self.contingency}"
 
+    @property
+    def contingencies(self) -> tuple[str, ...]:
+        """The hypotheses of its contingency horizons: ``contingency`` names one, or several joined
+        by commas (``constant-velocity,ballistic``: a CMPC with three horizons)."""
+        return tuple(self.contingency.split(","))
+
 
 @dataclass(frozen=True)
 class Ownship:

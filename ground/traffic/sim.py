@@ -4,6 +4,7 @@ fly the same traffic."""
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -50,6 +51,31 @@ class TrafficSim:
             if t_s >= -1e-9:
                 a.intruder.step(t_s, STEP_S, targets.get(getattr(a.intruder.behavior, "target_id", None)))
         return reports
+
+    def futures(self, t_s: float, steps: int, dt_s: float, target_path: np.ndarray | None = None) -> list[np.ndarray]:
+        """Each aircraft's true positions at ``t_s + i dt_s``, i = 0..steps (``(steps + 1, 3)`` each),
+        flown forward on copies by the same kinematics and behaviours as :meth:`step`. A pursuer
+        chases ``target_path[i]`` over step i (its target's broadcast positions to come, e.g. a
+        plan's; held at its last row), or holds where it is without one."""
+        sub = round(dt_s / STEP_S)
+        out = []
+        for a in self.aircraft:
+            x = copy.deepcopy(a.intruder)
+            chases = isinstance(x.behavior, Pursuit)
+            pos = np.empty((steps + 1, 3))
+            pos[0] = x.pos
+            t = t_s
+            for i in range(steps):
+                target = None
+                if chases and target_path is not None:
+                    target = target_path[min(i, len(target_path) - 1)]
+                for _ in range(sub):
+                    if t >= -1e-9:  # nothing moves in a lead-in
+                        x.step(t, STEP_S, target)
+                    t += STEP_S
+                pos[i + 1] = x.pos
+            out.append(pos)
+        return out
 
     def totals(self) -> tuple[int, int]:
         return sum(a.broadcast.sent for a in self.aircraft), sum(a.broadcast.dropped for a in self.aircraft)
