@@ -43,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="encounters per Ray task, each flown with every controller (default 8)")
     r.add_argument("--out", metavar="DIR", required=True, help="output directory")
     r.add_argument("--resume", action="store_true", help="continue the campaign in --out")
+    r.add_argument("--add-controllers", metavar="LIST",
+                   help="with --resume: fly these controllers too, on the same encounters (the records kept pair "
+                        "with them)")
     rep = sub.add_parser("report", help="summary.json, report.md and miss_cdf.png of a campaign",
                          description="Per controller P(NMAC) and P(LoWC) with 95 % Wilson intervals, risk ratios "
                                      "with paired-bootstrap 95 % intervals, the NMACs per bin of each sampled "
@@ -100,7 +103,11 @@ def _run(args: argparse.Namespace) -> int:
         defined = campaign.new_campaign(args.model, 0 if args.seed is None else args.seed,
                                         100 if args.encounters is None else args.encounters, controllers,
                                         args.contingency or "constant-velocity", cfg)
+    if args.add_controllers is not None and not args.resume:
+        raise CampaignError("--add-controllers continues a campaign: give --resume too")
     held = campaign.prepare(out, defined, args.resume)
+    if args.add_controllers is not None:
+        held = campaign.add_controllers(out, held, tuple(c.strip() for c in args.add_controllers.split(",")))
     if not args.resume:
         (out / "command.txt").write_text(_command_line(args) + "\n")
     bar = BatchProgress("campaign")

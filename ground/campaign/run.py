@@ -318,6 +318,18 @@ def prepare(out: Path, campaign: Campaign | None, resume: bool) -> Campaign:
     return campaign
 
 
+def add_controllers(out: Path, held: Campaign, extra: tuple[str, ...]) -> Campaign:
+    """``held`` flying ``extra`` controllers too (its plan.json rewritten): a record is a function of
+    (model, seed, encounter, controller) only, so the ones flown stay valid and pair with the new."""
+    bad = [c for c in extra if c not in CONTROLLERS]
+    if bad or not extra:
+        raise CampaignError(f"--add-controllers: expected some of {','.join(CONTROLLERS)}, got {','.join(extra)}")
+    new = tuple(c for c in extra if c not in held.controllers)
+    grown = dataclasses.replace(held, controllers=held.controllers + new)
+    (out / PLAN_FILE).write_text(json.dumps(grown.to_json(), indent=2) + "\n")
+    return grown
+
+
 @dataclass
 class Outcome:
     records: list[dict]
