@@ -16,11 +16,13 @@ import math
 import select
 import signal
 import time
+import types
 from collections import Counter
 from dataclasses import dataclass
 
 from broadcast import adsb, remote_id, wire
 from broadcast.options import add_zenoh_arguments, fleet_key_from_args
+from sitl import traffic_avoidance as daa
 from sitl.adsb_receiver import AdsbOptions, AdsbReceiver
 from sitl.autopilot import Autopilot
 from sitl.config import ConfigError, FieldOrigin, Wind, load_field_origin, load_vehicle_config, parse_origin
@@ -198,6 +200,9 @@ class Sitl:
         if self.endpoint.failures.now.receiver_off:
             return
         now_us, pos = int(time.time() * 1e6), self.vehicle.position
+        for state, tslc_s in self.adsb.due("autopilot", now_us, pos):  # the onboard traffic avoidance's feed
+            report = adsb.report_from_message(types.SimpleNamespace(**adsb.message_fields(state, tslc_s)))
+            self.autopilot.hear_traffic(daa.heard(report, state.id, self.adsb.origin, self.vehicle.clock.t_us))
         for link in self.links:
             for state, tslc_s in self.adsb.due(link.name, now_us, pos):
                 link.mav.adsb_vehicle_send(**adsb.message_fields(state, tslc_s))

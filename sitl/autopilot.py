@@ -14,7 +14,14 @@ PX4 behaviours reproduced:
 * without a position (``SENSOR_GPS`` failed, :mod:`sitl.failures`) Hold, Position and Takeoff are
   refused, and a vehicle flying one of them (or Offboard on position setpoints) fails safe to Land;
 * arming is refused in the air and during a failsafe; disarming is refused in the air unless forced;
-  an armed vehicle that never takes off disarms after ``COM_DISARM_PRFLT``.
+  an armed vehicle that never takes off disarms after ``COM_DISARM_PRFLT``;
+* go-to (``MAV_CMD_DO_REPOSITION``): Hold flies to the point on PX4's auto trajectory (cruise at
+  ``MPC_XY_CRUISE``, accelerating at ``MPC_ACC_HOR``, braking so as to stop there, as PX4's
+  jerk-limited profile does, the jerk itself not modelled) and holds it; Return (AUTO.RTL) climbs
+  to ``RTL_RETURN_ALT`` above home, flies home, descends to ``RTL_DESCEND_ALT`` and lands;
+* traffic avoidance from the ADS-B the vehicle hears (:mod:`sitl.traffic_avoidance`): PX4's
+  ``NAV_TRAFF_AVOID`` (warn, Return, Land, Hold), and ArduPilot's ``AVD_*`` (its AVOID_ADSB velocity
+  escape flown as a sub-state of Hold: PX4 has no such mode), each off unless its parameters say so.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sitl import traffic_avoidance as daa
 from sitl.params import OBL_ACT_LAND
 from sitl.vehicle import (
     SetpointError,
@@ -37,6 +45,8 @@ from sitl.vehicle import (
 OFFBOARD_FRESH_US = 500_000  # OFFBOARD needs a setpoint this recent to engage
 LAND_DETECT_US = 300_000     # resting on the ground this long counts as landed
 TAKEOFF_DONE_M = 0.1         # within this of the takeoff altitude, takeoff is complete
+ARRIVED_M = 0.05             # a go-to or Return leg within this of its point (and slowed) is done
+PX4_NAVIGATOR_US = 50_000    # PX4's navigator checks traffic at about 20 Hz
 FORCE_MAGIC = 21196          # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces (dis)arming
 
 
@@ -66,6 +76,7 @@ class Mode(enum.Enum):
     HOLD = (4, 3)
     TAKEOFF = (4, 2)
     LAND = (4, 6)
+    RTL = (4, 5)
     OFFBOARD = (6, 0)
 
     @property
@@ -76,7 +87,7 @@ class Mode(enum.Enum):
 
     @property
     def label(self) -> str:
-        return {"POSCTL": "Position", "HOLD": "Hold", "TAKEOFF": "Takeoff", "LAND": "Land",
+        return {"POSCTL": "Position", "HOLD": "Hold", "TAKEOFF": "Takeoff", "LAND": "Land", "RTL": "Return",
                 "OFFBOARD": "Offboard"}[self.name]
 
     @classmethod
@@ -97,7 +108,7 @@ class LandedState(enum.IntEnum):
     LANDING = 4
 
 
-NEEDS_POSITION = frozenset({Mode.HOLD, Mode.POSCTL, Mode.TAKEOFF})
+NEEDS_POSITION = frozenset({Mode.HOLD, Mode.POSCTL, Mode.TAKEOFF, Mode.RTL})
 
 
 @dataclass(frozen=True)
@@ -134,6 +145,14 @@ class Autopilot:
         self._takeoff_sp_d = 0.0
         self._takeoff_yaw = 0.0
         self._last_update_us = t_us
+        self._route: list[np.ndarray] = []   # Hold's go-to point, or Return's legs still to fly
+        self._traj_p = self._traj_v = None    # the auto trajectory's point and velocity (NED)
+        self._heard: list[daa.Traffic] = []  # ADS-B heard since the navigator's last check
+        self._px4_daa = daa.Px4TrafficAvoidance()
+        self._ap_daa = daa.ArduPilotAvoidance()
+        self._next_navigator_us = self._next_avoidance_us = t_us
+        self._escape: tuple[np.ndarray, int] | None = None  # ArduPilot's AVOID_ADSB velocity and when set
+        self._before_escape: tuple[Mode, list] | None = None
         self._enter(Mode.HOLD, t_us, announce=False)
 
     # --- parameters -------------------------------------------------------------------------
@@ -200,6 +219,8 @@ class Autopilot:
             return self.takeoff(t_us)
         if mode is Mode.LAND:
             return self.land(t_us)
+        if mode is Mode.RTL:
+            return self.rtl(t_us)
         self._enter(mode, t_us)
         return Result.ACCEPTED
 
@@ -224,6 +245,39 @@ class Autopilot:
     def land(self, t_us: int) -> Result:
         self._enter(Mode.LAND, t_us)
         return Result.ACCEPTED
+
+    def goto(self, t_us: int, target_ned_m, change_mode: bool = True) -> Result:
+        """MAV_CMD_DO_REPOSITION: fly to ``target_ned_m`` (NaN axes: where the vehicle is) in Hold and
+        hold there. As PX4 main: the commander switches to Hold only when asked (``change_mode``;
+        otherwise it answers UNSUPPORTED), and the navigator flies the point when the vehicle is in Hold."""
+        if not self.armed or self.vehicle.landed:
+            return self._reject("Reposition denied: not flying", Result.DENIED)
+        target = np.array(target_ned_m, float)
+        if target.shape != (3,) or not np.all(np.isfinite(np.where(np.isnan(target), 0.0, target))):
+            return self._reject("Reposition denied: not a point", Result.DENIED)
+        target = np.where(np.isnan(target), self.vehicle.position, target)
+        if change_mode and self.mode is not Mode.HOLD:
+            if not self.position_valid:
+                return self._reject("Switching to Hold is currently not possible: no local position")
+            self._enter(Mode.HOLD, t_us)
+        if self.mode is Mode.HOLD:
+            self._start_route([target])
+        return Result.ACCEPTED if change_mode else Result.UNSUPPORTED
+
+    def rtl(self, t_us: int) -> Result:
+        """Return: climb to RTL_RETURN_ALT above home if below it, fly home, descend to RTL_DESCEND_ALT
+        above home, land."""
+        if not self.position_valid:
+            return self._reject("Return is currently not possible: no local position")
+        if not self.armed or self.vehicle.landed:
+            return self._reject("Return denied: not flying", Result.DENIED)
+        self._enter(Mode.RTL, t_us)
+        return Result.ACCEPTED
+
+    def hear_traffic(self, traffic: daa.Traffic) -> None:
+        """An aircraft the vehicle's ADS-B receiver heard (for the onboard traffic avoidance)."""
+        if len(self._heard) < 256:
+            self._heard.append(traffic)
 
     # --- offboard setpoints -----------------------------------------------------------------
 
@@ -271,6 +325,9 @@ class Autopilot:
             self.failsafe = True
         if self.mode is Mode.TAKEOFF:
             self._takeoff_progress(t_us, dt)
+        self._avoid_traffic(t_us)
+        if self.mode in (Mode.HOLD, Mode.RTL) and self.armed and not self.vehicle.landed:
+            self._fly_auto(t_us, dt)
         self._land_detector(t_us)
 
     def lose_position(self, t_us: int) -> None:
@@ -335,6 +392,9 @@ class Autopilot:
                 self._say(Severity.INFO, f"Mode: {mode.label}")
         self.mode = mode
         self.failsafe = False
+        self._route, self._escape = [], None
+        if mode is Mode.RTL:
+            self._start_route(self._return_legs())
         self._apply_mode(t_us)
 
     def _apply_mode(self, t_us: int) -> None:
@@ -345,7 +405,7 @@ class Autopilot:
         elif v.landed and self.mode is not Mode.TAKEOFF:
             yaw = v.euler[2]
             v.set_attitude_target([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)], 0.0)  # idle
-        elif self.mode in (Mode.HOLD, Mode.POSCTL):
+        elif self.mode in (Mode.HOLD, Mode.POSCTL, Mode.RTL):
             v.set_position_target(v.position, yaw_rad=None)
         elif self.mode is Mode.LAND:
             pos = v.position
@@ -353,9 +413,164 @@ class Autopilot:
         elif self.mode is Mode.TAKEOFF:
             self._takeoff_progress(t_us, 0.0)
 
+    # --- auto flight: go-to and Return ---------------------------------------------------------
+
+    def _start_route(self, legs: list[np.ndarray]) -> None:
+        self._route = [np.asarray(p, float) for p in legs]
+        self._traj_p, self._traj_v = self.vehicle.position, self.vehicle.velocity
+
+    def _return_legs(self) -> list[np.ndarray]:
+        home, pos = self.home_ned_m, self.vehicle.position
+        climb_d = home[2] - self.param("RTL_RETURN_ALT")
+        descend_d = home[2] - self.param("RTL_DESCEND_ALT")
+        top = min(pos[2], climb_d)  # NED down: never lower than it is
+        return [np.array([pos[0], pos[1], top]), np.array([home[0], home[1], top]),
+                np.array([home[0], home[1], max(top, descend_d)])]
+
+    def _fly_auto(self, t_us: int, dt: float) -> None:
+        """PX4's auto trajectory toward the route's next point (Hold's go-to, Return's legs); a leg
+        reached hands over to the next, Return's last to Land."""
+        if self._escape is not None:
+            self._fly_escape(t_us)
+            return
+        if not self._route:
+            if self.mode is Mode.RTL:
+                self._enter(Mode.LAND, t_us, announce=False)
+            return
+        target = self._route[0]
+        p, v = self._traj_p, self._traj_v
+        offset = target - p
+        xy, z = math.hypot(offset[0], offset[1]), abs(offset[2])
+        up = offset[2] < 0
+        v_xy = min(min(self.param("MPC_XY_CRUISE"), self.param("MPC_XY_VEL_MAX")),
+                   max_speed_from_distance(self.param("MPC_JERK_AUTO"), self.param("MPC_ACC_HOR"), xy))
+        acc_z = self.param("MPC_ACC_UP_MAX") if up else self.param("MPC_ACC_DOWN_MAX")
+        v_z = min(self.param("MPC_Z_V_AUTO_UP") if up else self.param("MPC_Z_V_AUTO_DN"),
+                  max_speed_from_distance(self.param("MPC_JERK_AUTO"), acc_z, z))
+        dist = math.hypot(xy, z)
+        want = np.zeros(3)
+        if dist > 1e-9:
+            want = offset / dist * math.hypot(v_xy, v_z)
+            h = math.hypot(want[0], want[1])
+            if h > v_xy:
+                want[:2] *= v_xy / h
+            want[2] = max(-v_z, min(v_z, want[2]))
+        # PX4 slows its trajectory's time while the vehicle lags behind it (MPC_XY_ERR_MAX, 2 m by default)
+        lag = p - self.vehicle.position
+        behind = float(lag @ v) > 0.0
+        dt = dt * (1.0 - min(float(np.linalg.norm(lag)) / 2.0, 1.0) if behind else 1.0)
+        change = want - v
+        a_xy = self.param("MPC_ACC_HOR") * dt
+        h = math.hypot(change[0], change[1])
+        if h > a_xy:
+            change[:2] *= a_xy / h
+        change[2] = max(-acc_z * dt, min(acc_z * dt, change[2]))
+        v = v + change
+        p = p + v * dt
+        if float(np.linalg.norm(target - p)) < ARRIVED_M and float(np.linalg.norm(v)) < 0.1:
+            p, v = target.copy(), np.zeros(3)
+            self._route = self._route[1:]
+        self._traj_p, self._traj_v = p, v
+        self.vehicle.set_position_target(p, v, yaw_rad=None)
+
+    # --- traffic avoidance ------------------------------------------------------------------
+
+    def _avoid_traffic(self, t_us: int) -> None:
+        """The onboard traffic checks: PX4's navigator on every report heard (~20 Hz), ArduPilot's
+        AP_Avoidance at 10 Hz. Neither acts on the ground."""
+        params = self.vehicle.params
+        pos, vel = self.vehicle.position, self.vehicle.velocity
+        flying = self.armed and not self.vehicle.landed
+        if t_us >= self._next_navigator_us:
+            self._next_navigator_us = t_us + PX4_NAVIGATOR_US
+            for traffic in self._heard:
+                event = self._px4_daa.report(traffic, pos, vel, params, t_us)
+                if event is not None:
+                    self._say(Severity.WARNING if event.action else Severity.NOTICE, event.text)
+                    if event.action is not None and flying:
+                        self._px4_action(event.action, t_us)
+            self._px4_daa.expire(t_us)
+            if params["AVD_ENABLE"]:
+                for traffic in self._heard:
+                    self._ap_daa.heard(traffic, params)
+            self._heard = []
+        if params["AVD_ENABLE"] and t_us >= self._next_avoidance_us:
+            self._next_avoidance_us = t_us + daa.AP_PERIOD_US
+            self._ardupilot(t_us, pos, vel, params, flying)
+
+    def _px4_action(self, action: int, t_us: int) -> None:
+        if action == daa.PX4_RETURN and self.mode is not Mode.RTL:
+            self.rtl(t_us)
+        elif action == daa.PX4_LAND and self.mode is not Mode.LAND:
+            self.land(t_us)
+        elif action == daa.PX4_HOLD:  # stops at its braking point (PX4 main: DO_SET_MODE AUTO_LOITER)
+            v = self.vehicle.velocity
+            speed = math.hypot(v[0], v[1])
+            ahead = speed * (speed / (2.0 * self.param("MPC_ACC_HOR")) + 0.6)
+            stop = self.vehicle.position + (np.array([v[0], v[1], 0.0]) / speed * ahead if speed > 1e-3 else 0.0)
+            self._enter(Mode.HOLD, t_us)
+            self._start_route([stop])
+
+    def _ardupilot(self, t_us: int, pos, vel, params: dict, flying: bool) -> None:
+        state, threat, left_high = self._ap_daa.update(pos, vel, params, t_us)
+        if left_high and self._ap_daa.active:
+            self._ap_daa.active = False
+            self._ardupilot_recovery(int(params["AVD_F_RCVRY"]), t_us)
+        action = int(params["AVD_F_ACTION"])
+        if state != daa.HIGH or threat is None or threat.level != daa.HIGH or action <= 1 or not flying:
+            return
+        first = not self._ap_daa.active
+        if first:
+            self._ap_daa.active = True
+            self._before_escape = (self.mode, [p.copy() for p in self._route])
+            self._say(Severity.WARNING, f"ADS-B threat {threat.traffic.id}: avoiding (AVD_F_ACTION {action})")
+        if action == daa.AP_RTL:
+            if first:
+                self.rtl(t_us)
+            return
+        if action == daa.AP_HOVER:
+            if first:
+                self._enter(Mode.HOLD, t_us, announce=False)
+            return
+        escape = daa.ArduPilotAvoidance.escape(action, pos, threat.traffic, params, self.home_ned_m[2])
+        if escape is None:
+            return
+        if self.mode is not Mode.HOLD:
+            self._enter(Mode.HOLD, t_us, announce=False)
+        self._escape = (escape, t_us)
+
+    def _ardupilot_recovery(self, recovery: int, t_us: int) -> None:
+        self._say(Severity.INFO, "ADS-B threat cleared")
+        mode, route = self._before_escape or (Mode.HOLD, [])
+        self._escape = None
+        if recovery == 1:  # resume the previous mode (and its go-to)
+            self._enter(mode, t_us, announce=False)
+            if mode is Mode.HOLD and route:
+                self._start_route(route)
+        elif recovery == 2:
+            self.rtl(t_us)
+        else:  # stay in AVOID_ADSB (3: resume only an AUTO mission, which a go-to is not): Guided holds
+            # the last velocity until GUID_TIMEOUT, then stops
+            self._route = []
+            self._escape = (self.vehicle.velocity, t_us)
+
+    def _fly_escape(self, t_us: int) -> None:
+        velocity, since_us = self._escape
+        if t_us - since_us > self.param("GUID_TIMEOUT") * 1e6:
+            velocity = np.zeros(3)
+        self.vehicle.set_position_target([math.nan] * 3, velocity, yaw_rad=None)
+
     def _reject(self, text: str, result: Result = Result.TEMPORARILY_REJECTED) -> Result:
         self._say(Severity.WARNING if result is Result.TEMPORARILY_REJECTED else Severity.NOTICE, text)
         return result
 
     def _say(self, severity: Severity, text: str) -> None:
         self.events.append(Event(severity, text))
+
+
+def max_speed_from_distance(jerk: float, accel: float, distance: float, final_speed: float = 0.0) -> float:
+    """PX4's computeMaxSpeedFromDistance: the speed from which a jerk- and acceleration-limited stop
+    ends at ``final_speed`` within ``distance``."""
+    b = 4.0 * accel * accel / jerk
+    c = -2.0 * accel * distance - final_speed * final_speed
+    return max(0.5 * (-b + math.sqrt(b * b - 4.0 * c)), final_speed)

@@ -183,7 +183,7 @@ def _build(cls: type, table: object, path: Path, section: str):
     return cls(**check_table(table, rules, path, section, ConfigError))
 
 
-PX4_DEFAULTS = {"SYS_FAILURE_EN": 0}  # parameters a vehicle file may leave out (PX4's default then)
+PX4_DEFAULTS = {name: spec.default for name, spec in PARAMS.items() if spec.default is not None}  # may be left out
 
 
 def _read_px4(table: object, path: Path) -> dict[str, float]:

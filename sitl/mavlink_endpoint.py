@@ -142,7 +142,10 @@ class MavlinkEndpoint:
             params += [msg.x, msg.y, msg.z]
         else:
             params += [msg.param5, msg.param6, msg.param7]
-        result = self._command(link, msg.command, params, t_us)
+        if msg.command == M.MAV_CMD_DO_REPOSITION:
+            result = self._reposition(params, msg.get_type() == "COMMAND_INT", t_us)
+        else:
+            result = self._command(link, msg.command, params, t_us)
         if result is Result.UNSUPPORTED:
             link.counters["rx_unsupported_command"] += 1
         link.mav.command_ack_send(msg.command, int(result), target_system=msg.get_srcSystem(),
@@ -166,6 +169,8 @@ class MavlinkEndpoint:
             return ap.takeoff(t_us, target)
         if command == M.MAV_CMD_NAV_LAND:
             return ap.land(t_us)
+        if command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return ap.rtl(t_us)
         if command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_interval(link, p[0], p[1])
         if command == M.MAV_CMD_REQUEST_MESSAGE:
@@ -177,6 +182,30 @@ class MavlinkEndpoint:
         if command == M.MAV_CMD_INJECT_FAILURE:
             return self.failures.inject(t_us, p[0], p[1], p[2])
         return Result.UNSUPPORTED
+
+    def _reposition(self, p: list[float], scaled: bool, t_us: int) -> Result:
+        """MAV_CMD_DO_REPOSITION (MAVSDK's goto_location): param1 speed (not taken: the cruise
+        speed flies), param2 bit 0 switch to Hold, param5/6 latitude and longitude (degrees, or
+        degrees x 1e7 in COMMAND_INT), param7 altitude AMSL (m); a missing one (NaN, or INT32_MAX
+        in COMMAND_INT) keeps the vehicle's own."""
+        flags = p[1]
+        if not math.isfinite(flags) or int(flags) & ~1:
+            return Result.UNSUPPORTED  # PX4 refuses any flag but "change mode"
+        lat, lon, alt = p[4], p[5], p[6]
+        if scaled:
+            lat, lon = (math.nan if v == 2**31 - 1 else v * 1e-7 for v in (lat, lon))
+        here = self.autopilot.vehicle.position
+        if math.isfinite(lat) and math.isfinite(lon):
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                return Result.DENIED
+            n, e, _ = pymap3d.geodetic2ned(lat, lon, self.origin.alt_m, self.origin.lat_deg, self.origin.lon_deg,
+                                           self.origin.alt_m)
+        else:
+            n, e = here[0], here[1]
+        d = -(alt - self.origin.alt_m) if math.isfinite(alt) else here[2]
+        if not all(math.isfinite(v) for v in (n, e, d)) or max(abs(n), abs(e), abs(d)) > 1e6:
+            return Result.DENIED
+        return self.autopilot.goto(t_us, [n, e, d], change_mode=bool(int(flags) & 1))
 
     def _set_interval(self, link: Link, msg_id: float, interval: float) -> Result:
         if not (math.isfinite(msg_id) and math.isfinite(interval)):

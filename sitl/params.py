@@ -12,14 +12,16 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class ParamSpec:
-    """One PX4 parameter: unit (PX4's), inclusive range, a one-line description, and its MAVLink
-    type: ``float`` (MAV_PARAM_TYPE_REAL32) or ``int`` (MAV_PARAM_TYPE_INT32)."""
+    """One parameter: unit (its autopilot's), inclusive range, a one-line description, its MAVLink
+    type: ``float`` (MAV_PARAM_TYPE_REAL32) or ``int`` (MAV_PARAM_TYPE_INT32), and the default a
+    vehicle file may leave it at (None: the file must give it)."""
 
     unit: str
     min: float
     max: float
     description: str
     type: str = "float"
+    default: float | None = None
 
 
 def _rate_loop(axis: str, prefix: str, lim: str) -> dict[str, ParamSpec]:
@@ -65,7 +67,48 @@ PARAMS: dict[str, ParamSpec] = {
     "COM_OBL_RC_ACT": ParamSpec("", 0, 7, "Offboard loss failsafe mode (4 Land, 5 Hold; others: Hold)", "int"),
     "COM_DISARM_LAND": ParamSpec("s", -1.0, 20.0, "Auto-disarm delay after landing (-1: never)"),
     "COM_DISARM_PRFLT": ParamSpec("s", -1.0, 20.0, "Auto-disarm if not taking off after arming (-1: never)"),
-    "SYS_FAILURE_EN": ParamSpec("", 0, 1, "Failure injection (MAV_CMD_INJECT_FAILURE): 0 denied, 1 enabled", "int"),
+    "SYS_FAILURE_EN": ParamSpec("", 0, 1, "Failure injection (MAV_CMD_INJECT_FAILURE): 0 denied, 1 enabled", "int",
+                                0),
+    # Go-to (MAV_CMD_DO_REPOSITION in Hold) and Return: PX4's auto trajectory limits, its defaults
+    "MPC_XY_CRUISE": ParamSpec("m/s", 3.0, 20.0, "Horizontal cruise speed of auto modes (go-to, Return)", default=5.0),
+    "MPC_ACC_HOR": ParamSpec("m/s^2", 2.0, 15.0, "Horizontal acceleration of auto modes", default=3.0),
+    "MPC_JERK_AUTO": ParamSpec("m/s^3", 1.0, 80.0, "Jerk limit of auto modes (shapes braking)", default=4.0),
+    "MPC_Z_V_AUTO_UP": ParamSpec("m/s", 0.5, 8.0, "Ascent speed of auto modes", default=3.0),
+    "MPC_Z_V_AUTO_DN": ParamSpec("m/s", 0.5, 4.0, "Descent speed of auto modes", default=1.5),
+    "MPC_ACC_UP_MAX": ParamSpec("m/s^2", 2.0, 15.0, "Upward acceleration of auto modes", default=4.0),
+    "MPC_ACC_DOWN_MAX": ParamSpec("m/s^2", 2.0, 15.0, "Downward acceleration of auto modes", default=3.0),
+    "RTL_RETURN_ALT": ParamSpec("m", 0.0, 1000.0, "Return altitude above home", default=60.0),
+    "RTL_DESCEND_ALT": ParamSpec("m", 2.0, 500.0, "Return: altitude above home to descend to before landing",
+                                 default=30.0),
+    # PX4's traffic avoidance (navigator, AdsbConflict): PX4 bounds A_HOR below at 500 m and A_VER at
+    # 10 m; the simulator also takes small-UAS distances (docs/campaign.md)
+    "NAV_TRAFF_AVOID": ParamSpec("", 0, 4, "Traffic avoidance: 0 off, 1 warn, 2 Return, 3 Land, 4 Hold", "int", 1),
+    "NAV_TRAFF_A_HOR": ParamSpec("m", 0.1, 1e5, "Traffic avoidance: crosstrack distance to the traffic's track",
+                                 default=500.0),
+    "NAV_TRAFF_A_VER": ParamSpec("m", 0.1, 1e4, "Traffic avoidance: vertical separation", default=500.0),
+    "NAV_TRAFF_COLL_T": ParamSpec("s", 1, 900_000_000, "Traffic avoidance: estimated time until collision",
+                                  "int", 60),
+    # ArduPilot's AP_Avoidance (ADS-B avoidance of a copter), under ArduPilot's names, units and
+    # defaults, for comparison on the same vehicle: it acts when AVD_ENABLE is 1
+    "AVD_ENABLE": ParamSpec("", 0, 1, "ArduPilot avoidance: enable", "int", 0),
+    "AVD_F_ACTION": ParamSpec("", 0, 6, "ArduPilot avoidance, fail action: 0 none, 1 report, 2 climb or descend, "
+                              "3 move horizontally, 4 move perpendicularly (3D), 5 RTL, 6 hover", "int", 1),
+    "AVD_F_RCVRY": ParamSpec("", 0, 3, "ArduPilot avoidance, recovery: 0 stay, 1 resume previous mode, 2 RTL, "
+                             "3 resume if in auto", "int", 2),
+    "AVD_OBS_MAX": ParamSpec("", 1, 127, "ArduPilot avoidance: obstacles kept", "int", 20),
+    "AVD_W_TIME": ParamSpec("s", 0, 127, "ArduPilot avoidance: warning time horizon", "int", 30),
+    "AVD_F_TIME": ParamSpec("s", 0, 127, "ArduPilot avoidance: fail time horizon", "int", 30),
+    "AVD_W_DIST_XY": ParamSpec("m", 0.0, 1e5, "ArduPilot avoidance: warning horizontal miss distance", default=300.0),
+    "AVD_F_DIST_XY": ParamSpec("m", 0, 32767, "ArduPilot avoidance: fail horizontal miss distance", "int", 100),
+    "AVD_W_DIST_Z": ParamSpec("m", 0.0, 1e5, "ArduPilot avoidance: warning vertical miss distance", default=300.0),
+    "AVD_F_DIST_Z": ParamSpec("m", 0, 32767, "ArduPilot avoidance: fail vertical miss distance", "int", 100),
+    "WPNAV_SPEED": ParamSpec("cm/s", 10.0, 2000.0, "ArduPilot: horizontal speed (the avoidance's escape)",
+                             default=1000.0),
+    "WPNAV_SPEED_UP": ParamSpec("cm/s", 10.0, 1000.0, "ArduPilot: climb speed", default=250.0),
+    "WPNAV_SPEED_DN": ParamSpec("cm/s", 10.0, 500.0, "ArduPilot: descent speed", default=150.0),
+    "RTL_ALT": ParamSpec("cm", 30.0, 300000.0, "ArduPilot: RTL altitude; the avoidance never descends below it",
+                         default=1500.0),
+    "GUID_TIMEOUT": ParamSpec("s", 0.1, 5.0, "ArduPilot: guided velocity target timeout", default=3.0),
 }
 
 # COM_OBL_RC_ACT value (PX4's enum) for Land; every other value means Hold (PX4's 5) here.

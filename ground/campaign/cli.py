@@ -51,7 +51,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                      "with paired-bootstrap 95 % intervals, the NMACs per bin of each sampled "
                                      "parameter, the closest encounters and the throughput.")
     rep.add_argument("dir", metavar="DIR")
-    rec = sub.add_parser("records", help="print a campaign's records as JSON lines")
+    rec = sub.add_parser("records", help="print a campaign's records as JSON lines",
+                         description="Every record of the campaign in DIR, one JSON line each; with an oracle in "
+                                     "the campaign, each also says whether the oracle had an NMAC in its encounter "
+                                     "(oracle_nmac).")
     rec.add_argument("dir", metavar="DIR")
     rp = sub.add_parser("replay", help="fly one encounter of a campaign again, with its figure",
                         description="Fly encounter INDEX of the campaign in DIR with each of its controllers, compare "
@@ -71,8 +74,16 @@ def main(args: argparse.Namespace) -> int:
     order = {t: k for k, t in enumerate(held.tasks())}
     records = sorted((r for r in records if campaign.key(r) in order), key=lambda r: order[campaign.key(r)])
     if args.action == "records":
-        for r in records:
-            sys.stdout.write(json.dumps(r) + "\n")
+        from ground.campaign.report import oracle_avoided
+
+        avoided = oracle_avoided(records)  # each record says whether the oracle avoided its encounter
+        try:
+            for r in records:
+                known = avoided.get(int(r["encounter"]))
+                sys.stdout.write(json.dumps(r | ({} if known is None else {"oracle_nmac": not known})) + "\n")
+            sys.stdout.flush()
+        except BrokenPipeError:  # a reader that has read enough (| head)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     if args.action == "report":
         from ground.campaign import report

@@ -1,9 +1,12 @@
 """`cmpc campaign report`: rates, risk ratios and where the avoidance fails (pure but for the figure).
 
     records -> per controller P(NMAC), P(LoWC) with 95 % Wilson intervals
-            -> risk ratios (cmpc/none, mpc/none, cmpc/mpc) with 95 % intervals: a paired bootstrap over
-               encounters (each resample keeps an encounter's controllers together)
-            -> the risk ratio per bin of each sampled parameter, the worst encounters, throughput
+            -> risk ratios with 95 % intervals from a paired bootstrap over encounters (each resample
+               keeps an encounter's controllers together): each controller against none, the CMPC
+               against the MPC and against each autopilot's own avoidance, each against the oracle
+            -> the same against none over the encounters the oracle avoids (its NMACs stand for the
+               encounters this vehicle cannot avoid)
+            -> NMACs per bin of each sampled parameter, the closest encounters, throughput
             -> summary.json, report.md, miss_cdf.png
 
 A risk ratio is P(event | A) / P(event | B) over the same encounters. With no event under B it is
@@ -19,13 +22,24 @@ from pathlib import Path
 
 import numpy as np
 
+from ground.campaign.run import WELL_CLEAR_MARGIN_M
 from ground.progress import duration_text
 
 Z95 = 1.959963984540054
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 20261218
-RATIOS = (("cmpc", "none"), ("mpc", "none"), ("cmpc", "mpc"))
 WORST = 10
+AUTOPILOTS = ("px4-", "ap-")  # the autopilots' own avoidance: the campaign controllers named so
+
+
+def ratios_of(controllers: tuple[str, ...]) -> list[tuple[str, str]]:
+    """The risk ratios a report gives for ``controllers`` (those whose two sides were flown)."""
+    out = [(c, "none") for c in controllers if c != "none"]
+    if "cmpc" in controllers:
+        out += [("cmpc", c) for c in controllers if c == "mpc" or c.startswith(AUTOPILOTS)]
+    if "oracle" in controllers:
+        out += [(c, "oracle") for c in controllers if c not in ("oracle", "none")]
+    return [(a, b) for a, b in out if a in controllers and b in controllers]
 
 
 def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -70,11 +84,16 @@ def paired(records: list[dict], controllers: tuple[str, ...]) -> dict[int, dict[
     return {k: v for k, v in sorted(by.items()) if all(c in v for c in controllers)}
 
 
+def oracle_avoided(records: list[dict]) -> dict[int, bool]:
+    """encounter -> whether the oracle flew it without an NMAC (for the encounters it flew)."""
+    return {int(r["encounter"]): not r["nmac"] for r in records if r["controller"] == "oracle"}
+
+
 def summarize(records: list[dict], controllers: tuple[str, ...]) -> dict:
     """summary.json (the output contract)."""
     pairs = paired(records, controllers)
-    out: dict = {"encounters": len(pairs), "controllers": {}, "risk_ratios": {}, "encounters_per_core_hour": {},
-                 "notes": []}
+    out: dict = {"encounters": len(pairs), "controllers": {}, "risk_ratios": {}, "risk_ratios_oracle_avoided": {},
+                 "encounters_per_core_hour": {}, "notes": []}
     for c in controllers:
         rows = [p[c] for p in pairs.values()]
         n = len(rows)
@@ -84,31 +103,67 @@ def summarize(records: list[dict], controllers: tuple[str, ...]) -> dict:
                                  "p_lowc": lowc / n if n else None, "p_lowc_ci95": list(wilson(lowc, n))}
         wall = sum(r["wall_s"] for r in rows)
         out["encounters_per_core_hour"][c] = n / (wall / 3600.0) if wall > 0 else None
-    for r, (a, b) in enumerate(RATIOS):
-        if a not in controllers or b not in controllers:
-            continue
-        ev = {}
-        for e, event in enumerate(("nmac", "lowc")):
-            rng = np.random.default_rng([BOOTSTRAP_SEED, r, e])  # each interval its own stream
-            xa = np.array([p[a][event] for p in pairs.values()], float)
-            xb = np.array([p[b][event] for p in pairs.values()], float)
-            ev[event] = risk_ratio(xa, xb, rng)
-        out["risk_ratios"][f"{a}/{b}"] = {"nmac": ev["nmac"]["ratio"], "nmac_ci95": ev["nmac"]["ci95"],
-                                          "lowc": ev["lowc"]["ratio"], "lowc_ci95": ev["lowc"]["ci95"],
-                                          "events": {k: v["events"] for k, v in ev.items()}}
-        for event, v in ev.items():
-            if v["note"]:
-                out["notes"].append(f"{a}/{b} {event}: {v['note']}")
+    avoidable = oracle_avoided(records)
+    subsets = [("risk_ratios", ratios_of(controllers), list(pairs.values()))]
+    if "oracle" in controllers:
+        out["oracle_avoided"] = sum(avoidable[k] for k in pairs)
+        subsets.append(("risk_ratios_oracle_avoided", [(c, "none") for c in controllers if c not in ("none", "oracle")],
+                        [p for k, p in pairs.items() if avoidable[k]]))
+    for s, (key, ratios, rows) in enumerate(subsets):
+        for r, (a, b) in enumerate(ratios):
+            ev = {}
+            for e, event in enumerate(("nmac", "lowc")):
+                rng = np.random.default_rng([BOOTSTRAP_SEED, s, r, e])  # each interval its own stream
+                xa = np.array([p[a][event] for p in rows], float)
+                xb = np.array([p[b][event] for p in rows], float)
+                ev[event] = risk_ratio(xa, xb, rng)
+            out[key][f"{a}/{b}"] = {"nmac": ev["nmac"]["ratio"], "nmac_ci95": ev["nmac"]["ci95"],
+                                    "lowc": ev["lowc"]["ratio"], "lowc_ci95": ev["lowc"]["ci95"],
+                                    "events": {k: v["events"] for k, v in ev.items()}}
+            for event, v in ev.items():
+                if v["note"]:
+                    where = " (encounters the oracle avoids)" if s else ""
+                    out["notes"].append(f"{a}/{b} {event}{where}: {v['note']}")
+    out["pursued"] = _pursued(pairs, controllers)
+    out["cost"] = _cost(pairs, controllers)
     return out
 
 
-def by_parameter(records: list[dict], controllers: tuple[str, ...], a: str = "cmpc", b: str = "none",
-                 bins: int = 4) -> list[dict]:
+def _pursued(pairs: dict[int, dict[str, dict]], controllers: tuple[str, ...]) -> dict:
+    """NMACs of each controller in the encounters with at least one pursuing intruder, and without."""
+    out = {}
+    for name, want in (("with_pursuer", True), ("without_pursuer", False)):
+        rows = [p for p in pairs.values() if _has_pursuer(next(iter(p.values()))["params"]) == want]
+        out[name] = {"encounters": len(rows)} | {c: sum(p[c]["nmac"] for p in rows) for c in controllers}
+    return out
+
+
+def _has_pursuer(params: dict) -> bool:
+    return any(params.get(f"i{j}_behavior") == "pursuit" for j in range(1, params["intruders"] + 1))
+
+
+def _cost(pairs: dict[int, dict[str, dict]], controllers: tuple[str, ...]) -> dict:
+    """What avoiding cost, per controller, over the encounters no controller had an NMAC in: the mean
+    goal deviation, and the median time to goal of the transits that reached it (with how many did)."""
+    clean = [p for p in pairs.values() if not any(r["nmac"] for r in p.values())]
+    out = {"encounters": len(clean)}
+    for c in controllers:
+        dev = [p[c]["mean_goal_deviation_m"] for p in clean if p[c]["mean_goal_deviation_m"] is not None]
+        transits = [p[c] for p in clean if p[c]["params"]["task"] == "transit"]
+        times = [r["time_to_goal_s"] for r in transits if r["time_to_goal_s"] is not None]
+        out[c] = {"mean_goal_deviation_m": float(np.mean(dev)) if dev else None,
+                  "time_to_goal_s_median": float(np.median(times)) if times else None,
+                  "transits_reaching_goal": [len(times), len(transits)]}
+    return out
+
+
+def by_parameter(records: list[dict], controllers: tuple[str, ...], bins: int = 4) -> list[dict]:
     """Per sampled parameter (the encounter's, and its first intruder's), per bin (quartiles of a
-    number, or each value): encounters, the NMACs of ``a`` and ``b`` and their ratio."""
+    number, or each value): encounters and each controller's NMACs."""
     pairs = paired(records, controllers)
-    if a not in controllers or b not in controllers or not pairs:
+    if not pairs:
         return []
+    a = controllers[0]
     names = sorted({k for p in pairs.values() for k in p[a]["params"]
                     if not (k[0] == "i" and k[1:2].isdigit() and not k.startswith("i1_"))})  # the first intruder's
     out = []
@@ -130,9 +185,8 @@ def by_parameter(records: list[dict], controllers: tuple[str, ...], a: str = "cm
                 return None if v is None else labels.index(str(v))
         for i, label in enumerate(labels):
             sel = [p for p, v in zip(pairs.values(), values, strict=True) if bin_of(v) == i]
-            ka, kb = sum(p[a]["nmac"] for p in sel), sum(p[b]["nmac"] for p in sel)
-            out.append({"parameter": name, "bin": label, "n": len(sel), f"nmac_{a}": ka, f"nmac_{b}": kb,
-                        "ratio": ka / kb if kb else None})
+            out.append({"parameter": name, "bin": label, "n": len(sel)}
+                       | {f"nmac_{c}": sum(p[c]["nmac"] for p in sel) for c in controllers})
     return out
 
 
@@ -153,9 +207,9 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
     lines = [f"# Encounter campaign: {summary['encounters']} encounters x {', '.join(controllers)}", "",
              f"Made by `{command}` (model `{campaign['model_file']}`, seed {campaign['seed']}, contingency "
              f"`{campaign['contingency']}`)" + (f"; {duration_text(elapsed_s)} of flying." if elapsed_s else "."), "",
-             "NMAC: centre distance below the two radii summed. LoWC (loss of well clear): within "
-             "2 m horizontally and 1 m vertically at once. Intervals: 95 %, Wilson for rates, a paired "
-             "bootstrap over encounters for risk ratios.", "",
+             f"NMAC: centre distance below the two radii summed. LoWC (loss of well clear): closer than the "
+             f"radii summed plus {WELL_CLEAR_MARGIN_M:g} m (the region the controllers plan around). Intervals: "
+             "95 %, Wilson for rates, a paired bootstrap over encounters for risk ratios.", "",
              "| controller | encounters | NMAC | P(NMAC) [95 %] | LoWC | P(LoWC) [95 %] | encounters per core-hour |",
              "|---|---|---|---|---|---|---|"]
     for c, s in summary["controllers"].items():
@@ -165,26 +219,51 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
     lines += ["", "## Risk ratios", "", "| ratio | NMAC [95 %] | LoWC [95 %] |", "|---|---|---|"]
     for name, r in summary["risk_ratios"].items():
         lines.append(f"| {name} | {_ratio(r['nmac'], r['nmac_ci95'])} | {_ratio(r['lowc'], r['lowc_ci95'])} |")
+    if summary["risk_ratios_oracle_avoided"]:
+        lines += ["", f"### Over the {summary['oracle_avoided']} encounters the oracle avoids", "",
+                  "| ratio | NMAC [95 %] | LoWC [95 %] |", "|---|---|---|"]
+        for name, r in summary["risk_ratios_oracle_avoided"].items():
+            lines.append(f"| {name} | {_ratio(r['nmac'], r['nmac_ci95'])} | {_ratio(r['lowc'], r['lowc_ci95'])} |")
     lines += [f"* {n}" for n in summary["notes"]]
+    pursued = summary["pursued"]
+    lines += ["", "## Pursuers", "", "| controller | NMAC with a pursuer | NMAC without |", "|---|---|---|"]
+    lines += [f"| {c} | {pursued['with_pursuer'][c]} of {pursued['with_pursuer']['encounters']} | "
+              f"{pursued['without_pursuer'][c]} of {pursued['without_pursuer']['encounters']} |" for c in controllers]
+    cost = summary["cost"]
+    lines += ["", f"## What avoiding costs (the {cost['encounters']} encounters without an NMAC for any controller)",
+              "", "| controller | mean goal deviation m | median time to goal s | transits reaching the goal |",
+              "|---|---|---|---|"]
+    for c in controllers:
+        reached, transits = cost[c]["transits_reaching_goal"]
+        lines.append(f"| {c} | {_number(cost[c]['mean_goal_deviation_m'])} | "
+                     f"{_number(cost[c]['time_to_goal_s_median'])} | {reached} of {transits} |")
     if cdf:
         lines += ["", "## Miss distances", "", "![miss distance CDF](miss_cdf.png)", "",
                   "The closest centre distance of each encounter, per controller (the NMAC line at the radii "
                   "summed)."]
     if bins:
-        lines += ["", "## Where the CMPC fails: NMACs per bin of each sampled parameter", "",
-                  "| parameter | bin | encounters | NMAC cmpc | NMAC none | ratio |", "|---|---|---|---|---|---|"]
-        lines += [f"| {b['parameter']} | {b['bin']} | {b['n']} | {b['nmac_cmpc']} | {b['nmac_none']} | "
-                  f"{_number(b['ratio'])} |" for b in bins]
+        lines += ["", "## Where each fails: NMACs per bin of each sampled parameter", "",
+                  "| parameter | bin | encounters | " + " | ".join(controllers) + " |",
+                  "|---|---|---|" + "---|" * len(controllers)]
+        for b in bins:
+            lines.append(f"| {b['parameter']} | {b['bin']} | {b['n']} | "
+                         + " | ".join(str(b[f"nmac_{c}"]) for c in controllers) + " |")
     bad = worst(records, "cmpc" if "cmpc" in controllers else controllers[-1])
     if bad:
+        avoidable = oracle_avoided(records)
         lines += ["", f"## The closest encounters of `{bad[0]['controller']}`", "",
-                  "| encounter | NMAC | min separation m | clearance m | intruders | task | replay |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| encounter | NMAC | min separation m | clearance m | intruders | task | oracle | replay |",
+                  "|---|---|---|---|---|---|---|---|"]
         lines += [f"| {r['encounter']} | {'**yes**' if r['nmac'] else 'no'} | {r['min_separation_m']:.3f} | "
                   f"{r['min_clearance_m']:+.3f} | {r['params']['intruders']} | {r['params']['task']} | "
-                  f"`cmpc campaign replay {out} {r['encounter']}` |" for r in bad]
+                  f"{_oracle(avoidable.get(r['encounter']))} | `cmpc campaign replay {out} {r['encounter']}` |"
+                  for r in bad]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     return out / "report.md"
+
+
+def _oracle(avoided: bool | None) -> str:
+    return "-" if avoided is None else "avoids" if avoided else "NMAC"
 
 
 def _cdf_png(path: Path, records: list[dict], controllers: tuple[str, ...]) -> bool:
@@ -232,4 +311,4 @@ def _ratio(r, ci) -> str:
     return f"{r:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
 
 
-__all__ = ["wilson", "risk_ratio", "summarize", "by_parameter", "worst", "write"]
+__all__ = ["wilson", "risk_ratio", "summarize", "by_parameter", "worst", "write", "oracle_avoided", "ratios_of"]

@@ -41,7 +41,16 @@ class Flown:
     contingency: str | None
     about: str
     oracle: bool = False
+    autopilot: dict | None = None  # no offboard controller: the vehicle's own go-to and traffic avoidance, these
+                                   # parameters set (as over MAVLink)
 
+
+# The autopilots' threat tests scaled to these encounters (docs/campaign.md): their distances by 1/50
+# (traffic they were made for is picked up at 0.5 to 1 km, ours at 5 to 15 m), their times by 1/10
+# (their horizons, 30 to 60 s, against CPAs 3 to 8 s ahead); each off while the other flies.
+PX4 = {"AVD_ENABLE": 0, "NAV_TRAFF_A_HOR": 10.0, "NAV_TRAFF_A_VER": 10.0, "NAV_TRAFF_COLL_T": 6}
+ARDUPILOT = {"NAV_TRAFF_AVOID": 0, "AVD_ENABLE": 1, "AVD_F_RCVRY": 1, "AVD_W_TIME": 3, "AVD_F_TIME": 3,
+             "AVD_W_DIST_XY": 6.0, "AVD_F_DIST_XY": 2, "AVD_W_DIST_Z": 6.0, "AVD_F_DIST_Z": 2}
 
 FLOWN = {f.name: f for f in (
     Flown("none", "none", None, "no avoidance: the ownship flies to its goal"),
@@ -52,6 +61,16 @@ FLOWN = {f.name: f for f in (
           "the CMPC with three horizons: nominal, constant velocity and ballistic contingencies"),
     Flown("oracle", "cmpc", "truth", "the CMPC given the truth: every intruder's true state and true future "
           "(a pursuer's by its guidance law against the ownship's plan), no noise, latency or drops", oracle=True),
+    Flown("px4-hold", "none", None, "PX4's own go-to and traffic avoidance, NAV_TRAFF_AVOID 4: position hold",
+          autopilot=PX4 | {"NAV_TRAFF_AVOID": 4}),
+    Flown("px4-land", "none", None, "PX4's own go-to and traffic avoidance, NAV_TRAFF_AVOID 3: land",
+          autopilot=PX4 | {"NAV_TRAFF_AVOID": 3}),
+    Flown("px4-rtl", "none", None, "PX4's own go-to and traffic avoidance, NAV_TRAFF_AVOID 2: return",
+          autopilot=PX4 | {"NAV_TRAFF_AVOID": 2}),
+    Flown("ap-vertical", "none", None, "ArduPilot's AP_Avoidance on the same go-to, AVD_F_ACTION 2: climb or "
+          "descend, then resume (AVD_F_RCVRY 1)", autopilot=ARDUPILOT | {"AVD_F_ACTION": 2}),
+    Flown("ap-perpendicular", "none", None, "ArduPilot's AP_Avoidance on the same go-to, AVD_F_ACTION 4: move "
+          "perpendicularly in 3-D, then resume (AVD_F_RCVRY 1)", autopilot=ARDUPILOT | {"AVD_F_ACTION": 4}),
 )}
 CONTROLLERS = tuple(FLOWN)
 RUNS_FILE, PLAN_FILE, FAILURES_FILE = "runs.jsonl", "plan.json", "failures.jsonl"
@@ -231,7 +250,9 @@ def fly_encounter(c: Campaign, enc: Encounter, controller: str, t0: float | None
     w = enc.wind
     vcfg = dataclasses.replace(c.vehicle, wind=Wind(w["speed_m_s"], w["direction_deg"], w["turbulence_w20_m_s"],
                                                     w["seed"]))
-    run = run_fast(scn, variant, vehicle_cfg=vcfg, cmpc_cfg=cfg, solver=cfg.solver, oracle=FLOWN[controller].oracle)
+    flown = FLOWN[controller]
+    run = run_fast(scn, variant, vehicle_cfg=vcfg, cmpc_cfg=cfg, solver=cfg.solver, oracle=flown.oracle,
+                   autopilot_params=flown.autopilot)
     wall = time.perf_counter() - t0
     traj = run.trajectory
     m = metrics.compute(traj, vcfg.airframe.collision_radius_m, scenario=scn.name, controller=variant.slug,

@@ -16,10 +16,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import types
 from dataclasses import dataclass
 
 import numpy as np
 
+from broadcast import adsb, wire
 from fc.cmpc.config import CmpcConfig, load_cmpc_config
 from fc.core import ControlCore, attitude_command
 from fc.frames import Origin, euler_to_quat
@@ -27,8 +29,9 @@ from fc.tracks import Track, TrackTable
 from ground.scenario.metrics import Trajectory, goal_held_since
 from ground.scenario.spec import OWN_ID, Scenario, ScenarioError, Variant
 from ground.traffic.sim import LEAD_IN_S, STEP_S, TrafficSim, encode_report
+from sitl import traffic_avoidance as daa
 from sitl.autopilot import Autopilot, Mode
-from sitl.config import VehicleConfig, load_vehicle_config
+from sitl.config import FieldOrigin, VehicleConfig, load_vehicle_config
 from sitl.vehicle import Vehicle
 
 NS = "lockstep"
@@ -50,11 +53,16 @@ class FastRun:
 
 def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | None = None,
              cmpc_cfg: CmpcConfig | None = None, origin: Origin | None = None, seed: int = 0,
-             solver: str | None = None, progress=None, on_tick=None, oracle: bool = False) -> FastRun:
+             solver: str | None = None, progress=None, on_tick=None, oracle: bool = False,
+             autopilot_params: dict | None = None) -> FastRun:
     """Fly ``scn`` with ``variant`` in lockstep; ``progress(fraction)`` is called now and then,
     ``on_tick(tick)`` with every controller tick (:class:`fc.core.Tick`). ``solver``: ``exact`` or
     ``fast`` (default: the configuration's). ``oracle``: the controller is handed the truth instead
-    of its track table (:func:`true_tracks`), for the perfect-information bound."""
+    of its track table (:func:`true_tracks`), for the perfect-information bound.
+    ``autopilot_params``: no offboard controller; the vehicle, these parameters set (as over
+    MAVLink), flies to the goal itself (a go-to at t = 0) and hears the traffic as ADS-B through its
+    receiver (every report passed on, as ``cmpc sitl --adsb --adsb-rate 10`` does), for its own
+    traffic avoidance (:mod:`sitl.traffic_avoidance`)."""
     if scn.fleet:
         raise ScenarioError(f"{scn.name}: several ownships: flown by ground.scenario.fleet")
     vcfg = vehicle_cfg or load_vehicle_config()
@@ -65,12 +73,16 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     vehicle = Vehicle(vcfg, scn.start_ned_m, airborne=True)
     vehicle.warm_up()
     autopilot = Autopilot(vehicle)
+    autonomous = autopilot_params is not None
+    for name, value in (autopilot_params or {}).items():
+        vehicle.set_param(name, value)
     core = ControlCore(cfg, variant.controller, variant.contingencies, deadline_ms=None, solver=solver)
     tracks = TrackTable(origin, own_id=OWN_ID)
     aircraft = scn.aircraft()
     # No warm-up: nothing waits on a lockstep tick, and a workspace built when first needed solves as
     # a warmed one does. A controller that holds no intruder (none) is not handed the reports.
-    hears = bool(core.controller.solver.obstacle_horizons) and not oracle
+    hears = bool(core.controller.solver.obstacle_horizons) and not (oracle or autonomous)
+    field = FieldOrigin(origin.lat_deg, origin.lon_deg, origin.alt_m)
     for a in aircraft if seed else ():  # a seed moves every intruder's noise and drops together
         a.broadcast.rng = np.random.default_rng(a.broadcast.rng.integers(2**32) + seed)
     traffic = TrafficSim(aircraft)
@@ -81,10 +93,10 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
         q = euler_to_quat(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
         autopilot.offboard_attitude(t_us, q, thrust)
 
-    # the fc's start-up: a first setpoint, then OFFBOARD
-    command(0, core.model.u_hover)
-    main, sub = Mode.OFFBOARD.value
-    autopilot.set_mode(0, main, sub)
+    if not autonomous:  # the fc's start-up: a first setpoint, then OFFBOARD
+        command(0, core.model.u_hover)
+        main, sub = Mode.OFFBOARD.value
+        autopilot.set_mode(0, main, sub)
     physics_per_step = physics_steps(vcfg)
     steps_per_tick = round(CONTROL_PERIOD_S / STEP_S)
     n_steps = int(round(scn.duration_s / STEP_S))
@@ -100,7 +112,11 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
         t_s, t_us = k * STEP_S, vehicle.clock.t_us
         goal = scn.goal_ned_m if k >= 0 else scn.start_ned_m
         truth = [(a.intruder.pos.copy(), a.intruder.vel.copy()) for a in aircraft]
-        if k % steps_per_tick == 0:
+        if autonomous and k % steps_per_tick == 0:
+            if k == 0:
+                autopilot.goto(t_us, scn.goal_ned_m)
+            targets[OWN_ID] = vehicle.measure().pos_ned_m  # its broadcast, for pursuers
+        elif k % steps_per_tick == 0:
             s = vehicle.measure()
             measured = np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad[:2]])
             seen = true_tracks(traffic, t_s, t_us, measured, goal, tick, core) if oracle else tracks.snapshot(t_us)
@@ -110,8 +126,8 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
                 on_tick(tick)
             targets[OWN_ID] = tick.x0[:3].copy()  # our broadcast, for pursuers
         if k >= 0:
-            rec.add(t_s, vehicle.position, vehicle.velocity, goal, truth, tick if k % steps_per_tick == 0 else None,
-                    core.u_applied, autopilot.mode.name)
+            rec.add(t_s, vehicle.position, vehicle.velocity, goal, truth,
+                    tick if k % steps_per_tick == 0 and not autonomous else None, core.u_applied, autopilot.mode.name)
             if scn.stop_when_goal_held_s is not None and k % steps_per_tick == 0:
                 held = goal_held_since(rec.trajectory())
                 if held is not None and t_s - held >= scn.stop_when_goal_held_s:
@@ -121,6 +137,8 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
         for a, pos, vel in traffic.step(t_s, targets):  # reports at t, then intruders advance
             if hears:
                 tracks.offer(*encode_report(a, pos, vel, t_us, origin, NS), t_us)
+            elif autonomous:
+                autopilot.hear_traffic(as_adsb(encode_report(a, pos, vel, t_us, origin, NS)[1], field, t_us))
         vehicle.step(physics_per_step)
         autopilot.update(vehicle.clock.t_us)
         if progress is not None and k % 50 == 0 and k >= 0:
@@ -128,6 +146,13 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     wall = time.perf_counter() - wall0
     traj = rec.trajectory()
     return FastRun(traj, wall, float(traj.t_s[-1]) + lead_in * STEP_S)
+
+
+def as_adsb(payload: bytes, field: FieldOrigin, t_us: int) -> daa.Traffic:
+    """A traffic report as the vehicle's receiver passes it on, ADSB_VEHICLE's units and all."""
+    state = wire.decode_traffic(payload)
+    report = adsb.report_from_message(types.SimpleNamespace(**adsb.message_fields(state)))
+    return daa.heard(report, state.id, field, t_us)
 
 
 def true_tracks(traffic: TrafficSim, t_s: float, t_us: int, measured: np.ndarray, goal, last,

@@ -167,8 +167,12 @@ def _records(out):
     return sorted(recs, key=lambda r: (r["encounter"], r["controller"]))
 
 
+# the paper's, a contingency variant, the oracle and both autopilots' own avoidance
+FLOWN = "none,cmpc,cmpc-3h,oracle,px4-rtl,ap-perpendicular"
+
+
 def _campaign(out, *extra, timeout=600):
-    return subprocess.run([*CMPC, "campaign", "run", "--encounters", "4", "--controllers", "none,cmpc", "--seed", "3",
+    return subprocess.run([*CMPC, "campaign", "run", "--encounters", "4", "--controllers", FLOWN, "--seed", "3",
                            "--out", str(out), *extra], capture_output=True, text=True, timeout=timeout)
 
 
@@ -177,17 +181,20 @@ def test_a_campaign_gives_the_same_records_on_one_worker_two_and_after_a_sigterm
     one = _campaign(tmp_path / "one", "--workers", "1")
     assert one.returncode == 0, one.stderr
     summary = json.loads((tmp_path / "one" / "summary.json").read_text())
-    assert summary["encounters"] == 4 and set(summary["controllers"]) == {"none", "cmpc"}
-    assert set(summary["risk_ratios"]) == {"cmpc/none"} and summary["encounters_per_core_hour"]["cmpc"] > 0
+    flown = FLOWN.split(",")
+    assert summary["encounters"] == 4 and list(summary["controllers"]) == flown
+    assert {"cmpc/none", "cmpc/px4-rtl", "cmpc/ap-perpendicular", "cmpc/oracle", "px4-rtl/none"} <= \
+        set(summary["risk_ratios"])
+    assert "cmpc/none" in summary["risk_ratios_oracle_avoided"] and summary["encounters_per_core_hour"]["cmpc"] > 0
     assert (tmp_path / "one" / "report.md").read_text().startswith("# Encounter campaign: 4 encounters")
 
-    args = ["campaign", "run", "--encounters", "4", "--controllers", "none,cmpc", "--seed", "3", "--workers", "2",
+    args = ["campaign", "run", "--encounters", "4", "--controllers", FLOWN, "--seed", "3", "--workers", "2",
             "--out", str(tmp_path / "two")]
     runs = tmp_path / "two" / "runs.jsonl"
     code, err = stop_batch_after(args, runs, 2, signal.SIGTERM)
     assert code == 143, err
     kept = runs.read_text().splitlines()
-    assert 2 <= len(kept) < 8 and "--resume" in err
+    assert 2 <= len(kept) < 4 * len(flown) and "--resume" in err
     again = subprocess.run([*CMPC, "campaign", "run", "--resume", "--workers", "2", "--out", str(tmp_path / "two")],
                            capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
@@ -196,13 +203,15 @@ def test_a_campaign_gives_the_same_records_on_one_worker_two_and_after_a_sigterm
 
     printed = subprocess.run([*CMPC, "campaign", "records", str(tmp_path / "two")], capture_output=True, text=True,
                              timeout=60)
-    assert printed.returncode == 0 and len(printed.stdout.splitlines()) == 8
-    assert [(json.loads(x)["encounter"], json.loads(x)["controller"]) for x in printed.stdout.splitlines()][:2] == \
-        [(0, "none"), (0, "cmpc")]
+    lines = [json.loads(x) for x in printed.stdout.splitlines()]
+    assert printed.returncode == 0 and len(lines) == 4 * len(flown)
+    assert [(x["encounter"], x["controller"]) for x in lines][:2] == [(0, "none"), (0, "cmpc")]
+    oracle = {x["encounter"]: x["nmac"] for x in lines if x["controller"] == "oracle"}
+    assert all(x["oracle_nmac"] == oracle[x["encounter"]] for x in lines)  # each record says what the oracle did
     replay = subprocess.run([*CMPC, "campaign", "replay", str(tmp_path / "one"), "2"], capture_output=True,
                             text=True, timeout=300)
     assert replay.returncode == 0, replay.stderr
-    assert replay.stdout.count("same as recorded") == 2
+    assert replay.stdout.count("same as recorded") == len(flown)
     assert (tmp_path / "one" / "replay-2" / "encounter.png").stat().st_size > 10_000
 
 
@@ -213,3 +222,58 @@ def test_a_campaign_on_a_local_ray_cluster_gives_the_same_records(tmp_path):
     ray = _campaign(tmp_path / "ray", "--ray", "local", "--batch", "3")
     assert one.returncode == 0 and ray.returncode == 0, ray.stderr
     assert _records(tmp_path / "one") == _records(tmp_path / "ray")
+
+
+def test_the_cached_unmitigated_path_is_the_flight_without_avoidance_wind_or_traffic():
+    from fc.cmpc.config import load_cmpc_config
+    from ground.campaign import run as campaign
+    from ground.scenario.lockstep import run_fast
+    from ground.scenario.spec import Scenario, Variant
+    from sitl.config import Wind, load_vehicle_config
+
+    c = campaign.new_campaign(None, 4, 3, ("none",), "constant-velocity", load_cmpc_config())
+    start, goal = (0.0, 0.0, -10.0), (4.0, -3.0, -10.0)
+    cached = campaign._own_path(c.vehicle_text, c.model.duration_s, start, goal, c.cmpc_json)
+    assert campaign._own_path(c.vehicle_text, c.model.duration_s, start, goal, c.cmpc_json) is cached  # once
+    far = {"id": "far", "behavior": "hold", "at": [1000.0, 0.0, -10.0], "radius_m": 0.3}  # traffic nowhere near
+    v = Variant("none", "none", "constant-velocity")
+    scn = Scenario(MODEL.path, "p", "", "", "loops", np.array(start), np.array(start), np.array(goal),
+                   c.model.duration_s, None, c.model.duration_s, (v,), {"intruders": [far]})
+    calm = dataclasses.replace(load_vehicle_config(), wind=Wind())
+    flown = run_fast(scn, v, vehicle_cfg=calm, cmpc_cfg=c.controller_config).trajectory
+    assert np.array_equal(flown.t_s, cached.t_s) and np.abs(flown.own_pos - cached.pos).max() < 1e-9
+
+
+def test_the_report_compares_each_with_none_the_cmpc_with_the_others_and_each_with_the_oracle():
+    flown = ("none", "mpc", "cmpc", "oracle", "px4-rtl", "ap-vertical")
+    assert report.ratios_of(flown) == [
+        ("mpc", "none"), ("cmpc", "none"), ("oracle", "none"), ("px4-rtl", "none"), ("ap-vertical", "none"),
+        ("cmpc", "mpc"), ("cmpc", "px4-rtl"), ("cmpc", "ap-vertical"),
+        ("mpc", "oracle"), ("cmpc", "oracle"), ("px4-rtl", "oracle"), ("ap-vertical", "oracle")]
+    # 40 encounters: none collides in 20, the cmpc in 8 of them, the oracle in 4 of those
+    recs = []
+    for k in range(40):
+        for c, hit in (("none", k < 20), ("cmpc", k < 8), ("oracle", k < 4)):
+            recs.append({"encounter": k, "controller": c, "nmac": hit, "lowc": hit, "wall_s": 0.1,
+                         "params": {"task": "hold", "intruders": 1, "i1_behavior": "line"},
+                         "mean_goal_deviation_m": 0.0, "time_to_goal_s": None})
+    s = report.summarize(recs, ("none", "cmpc", "oracle"))
+    assert s["oracle_avoided"] == 36
+    assert s["risk_ratios"]["cmpc/none"]["nmac"] == pytest.approx(8 / 20)
+    assert s["risk_ratios"]["cmpc/oracle"]["nmac"] == pytest.approx(8 / 4)
+    assert s["risk_ratios_oracle_avoided"]["cmpc/none"]["nmac"] == pytest.approx(4 / 16)
+    assert s["pursued"]["without_pursuer"]["cmpc"] == 8 and s["cost"]["encounters"] == 20
+
+
+def test_a_campaign_takes_more_controllers_on_the_encounters_it_holds(tmp_path):
+    from fc.cmpc.config import load_cmpc_config
+    from ground.campaign import run as campaign
+    from ground.campaign.run import CampaignError
+
+    c = campaign.new_campaign(None, 4, 3, ("none", "cmpc"), "constant-velocity", load_cmpc_config())
+    campaign.prepare(tmp_path, c, resume=False)
+    grown = campaign.add_controllers(tmp_path, c, ("oracle", "cmpc"))
+    assert grown.controllers == ("none", "cmpc", "oracle")
+    assert campaign.prepare(tmp_path, None, resume=True) == grown
+    with pytest.raises(CampaignError, match="--add-controllers"):
+        campaign.add_controllers(tmp_path, grown, ("nope",))
