@@ -194,7 +194,7 @@ class MavlinkEndpoint:
         lat, lon, alt = p[4], p[5], p[6]
         if scaled:
             lat, lon = (math.nan if v == 2**31 - 1 else v * 1e-7 for v in (lat, lon))
-        here = self.autopilot.vehicle.position
+        here = self.ap.vehicle.position
         if math.isfinite(lat) and math.isfinite(lon):
             if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
                 return Result.DENIED
@@ -205,7 +205,7 @@ class MavlinkEndpoint:
         d = -(alt - self.origin.alt_m) if math.isfinite(alt) else here[2]
         if not all(math.isfinite(v) for v in (n, e, d)) or max(abs(n), abs(e), abs(d)) > 1e6:
             return Result.DENIED
-        return self.autopilot.goto(t_us, [n, e, d], change_mode=bool(int(flags) & 1))
+        return self.ap.goto(t_us, [n, e, d], change_mode=bool(int(flags) & 1))
 
     def _set_interval(self, link: Link, msg_id: float, interval: float) -> Result:
         if not (math.isfinite(msg_id) and math.isfinite(interval)):

@@ -119,10 +119,9 @@ class Px4TrafficAvoidance:
             return Event(f"Traffic conflict resolved: {t.id}") if mode else None
         if not warn or mode == 0:
             return None
-        text = f"Traffic alert {t.id}! Separation distance {cross:.1f} m, heading {math.degrees(t.course_rad):.0f}"
         act = mode if mode in (PX4_RETURN, PX4_LAND, PX4_HOLD) else None
-        suffix = {PX4_RETURN: ", returning home", PX4_LAND: ", landing", PX4_HOLD: ", holding position"}
-        return Event(text + suffix.get(mode, ""), act)
+        suffix = {PX4_RETURN: ", returning", PX4_LAND: ", landing", PX4_HOLD: ", holding"}.get(mode, "")
+        return Event(f"Traffic alert {t.id[:16]}! {cross:.1f} m off{suffix}", act)  # a STATUSTEXT: 50 chars
 
     def expire(self, now_us: int) -> None:
         self.conflicts = [c for c in self.conflicts if now_us - c[1] <= PX4_LIFETIME_US]

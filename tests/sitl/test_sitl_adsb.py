@@ -1,6 +1,7 @@
 """`cmpc sitl --adsb`: traffic heard on Zenoh reaches both MAVLink links as ADSB_VEHICLE, in the
 message's own units, and MAVSDK's Transponder plugin reads it; over real processes."""
 
+import math
 import time
 
 import pytest
@@ -124,3 +125,35 @@ def test_remote_id_carries_the_aircraft_in_its_own_units():
     assert loc.speed_vertical == pytest.approx(-5, abs=1)  # cm/s, positive up: it descends (D grows)
     assert loc.altitude_barometric == -1000 and loc.height == -1000  # unknown
     assert abs((time.time() % 3600) - loc.timestamp) < 2.0 or abs((time.time() % 3600) - loc.timestamp) > 3598
+
+
+def _int_param(value: int) -> float:
+    """PX4's byte-wise encoding of an integer parameter in PARAM_SET's float."""
+    import struct
+
+    return struct.unpack("<f", struct.pack("<i", value))[0]
+
+
+def test_px4_traffic_avoidance_set_over_mavlink_lands_the_vehicle_on_its_goto():
+    """As on PX4: NAV_TRAFF_* set by a GCS, a go-to (MAV_CMD_DO_REPOSITION), an intruder heard on the
+    vehicle's ADS-B receiver crossing its track: the vehicle warns and lands."""
+    from pymavlink.dialects.v20 import common as M  # noqa: N812 - pymavlink's module, named as MAVLink's docs do
+
+    from fc.frames import ned_to_geodetic
+
+    ns = unique_ns()
+    with router() as (ep, _), sitl_process(*adsb_args(ep, ns)) as v, GroundStation(v.gcs) as gcs:
+        gcs.wait_heartbeat()
+        for name, value in (("NAV_TRAFF_A_HOR", 10.0), ("NAV_TRAFF_A_VER", 10.0)):
+            assert gcs.param_set(name, value).param_value == pytest.approx(value)
+        for name, value in (("NAV_TRAFF_COLL_T", 6), ("NAV_TRAFF_AVOID", 3)):
+            assert gcs.param_set(name, _int_param(value), M.MAV_PARAM_TYPE_INT32).get_type() == "PARAM_VALUE"
+        lat, lon, alt = ned_to_geodetic([8.0, 0.0, -10.0], ORIGIN)
+        assert gcs.command(M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, lon, alt) == M.MAV_RESULT_ACCEPTED
+        moving = gcs.wait_type("LOCAL_POSITION_NED", 10.0, lambda m: m.vx > 0.5)
+        assert moving.x > 0.0
+        with process("traffic", "--id", "crossing", "--behavior", "line", "--from", "6,-12,-10", "--to", "6,12,-10",
+                     "--speed", "3", "--rate", "10", "--zenoh-connect", ep, "--ns", ns, "--duration", "10"):
+            gcs.wait_mode(4, 6, timeout_s=15.0)  # AUTO.LAND
+        texts = gcs.statustexts
+        assert any("Traffic alert" in t and "landing" in t for t in texts), texts
