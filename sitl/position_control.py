@@ -43,8 +43,9 @@ class PositionControl:
         """
         k = self._px4
         p_gain = np.array([k["MPC_XY_P"], k["MPC_XY_P"], k["MPC_Z_P"]])
-        pos_err = np.nan_to_num(np.asarray(pos_sp, float) - pos, nan=0.0)
-        vel_sp = np.nan_to_num(np.asarray(vel_ff, float), nan=0.0) + p_gain * pos_err
+        pos_err = np.asarray(pos_sp, float) - pos
+        vel_ff = np.asarray(vel_ff, float)
+        vel_sp = np.where(np.isnan(vel_ff), 0.0, vel_ff) + p_gain * np.where(np.isnan(pos_err), 0.0, pos_err)
         xy = math.hypot(vel_sp[0], vel_sp[1])
         if xy > k["MPC_XY_VEL_MAX"]:
             vel_sp[:2] *= k["MPC_XY_VEL_MAX"] / xy
@@ -115,12 +116,19 @@ def thrust_to_attitude(thr_sp: np.ndarray, yaw_sp: float) -> tuple[np.ndarray, f
     norm = float(np.linalg.norm(thr_sp))
     body_z = -thr_sp / norm if norm > 1e-9 else np.array([0.0, 0.0, 1.0])
     y_c = np.array([-math.sin(yaw_sp), math.cos(yaw_sp), 0.0])
-    body_x = np.cross(y_c, body_z)
+    body_x = _cross(y_c, body_z)
     if body_z[2] < 0.0:
         body_x = -body_x  # inverted flight keeps the nose on the heading
     if np.linalg.norm(body_x) < 1e-9:
         body_x = np.array([1.0, 0.0, 0.0])
     body_x /= np.linalg.norm(body_x)
-    body_y = np.cross(body_z, body_x)
-    r = np.column_stack([body_x, body_y, body_z])
+    body_y = _cross(body_z, body_x)
+    r = np.empty((3, 3))
+    r[:, 0], r[:, 1], r[:, 2] = body_x, body_y, body_z
     return quat.from_dcm(r), norm
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors (numpy's cross costs ~20 us a call here, at 100 Hz)."""
+    (a0, a1, a2), (b0, b1, b2) = a.tolist(), b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
