@@ -23,6 +23,7 @@ from ground import pool
 from ground.progress import BatchProgress, Progress
 from ground.scenario import claims, figures, metrics
 from ground.scenario import spec as scenarios
+from ground.scenario.flown import COMPARATORS, FLOWN, Flown
 from ground.scenario.spec import Scenario, ScenarioError, Variant
 from ground.signals import unwind_on_sigterm
 
@@ -35,9 +36,10 @@ TABLE_KEYS = (("collided", "collided"), ("min_separation_m", "min sep. m"), ("ti
 
 def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0, progress=None,
             monitor_http: tuple[str, int] | None = None, solver: str | None = None,
-            cfg: CmpcConfig | None = None, traffic_source: str = "zenoh") -> dict:
+            cfg: CmpcConfig | None = None, traffic_source: str = "zenoh", flown: Flown | None = None) -> dict:
     """Fly one run with the controller configuration ``cfg`` (default configs/cmpc.toml) and write its
-    outputs, the configuration flown among them (cmpc.toml); returns the metrics."""
+    outputs, the configuration flown among them (cmpc.toml); returns the metrics. ``flown``: a
+    lockstep comparator (:mod:`ground.scenario.flown`) in the variant's place."""
     out.mkdir(parents=True, exist_ok=True)
     cfg = cfg or load_cmpc_config()
     solver = solver or cfg.solver
@@ -50,7 +52,8 @@ def run_one(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int = 0
     if mode == "fast":
         from ground.scenario.lockstep import run_fast
 
-        run = run_fast(scn, variant, cmpc_cfg=cfg, seed=seed, solver=solver, progress=progress)
+        run = run_fast(scn, variant, cmpc_cfg=cfg, seed=seed, solver=solver, progress=progress,
+                       oracle=bool(flown and flown.oracle), autopilot_params=flown.autopilot if flown else None)
         traj = run.trajectory
         extra = {"real_time_factor": run.real_time_factor, "seed": seed}
     else:
@@ -184,8 +187,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                        description="Fly one scenario and write metrics.json, trajectory.csv, trajectory.png "
                                    "(and flight.tlog in sitl mode) into --out.")
     r.add_argument("scenario", metavar="NAME|FILE", help="a name from `cmpc scenario list`, or a TOML file")
-    r.add_argument("--controller", choices=CONTROLLERS,
-                   help="which controller (default: the scenario's last, i.e. the CMPC)")
+    r.add_argument("--controller", choices=CONTROLLERS + COMPARATORS,
+                   help="which controller (default: the scenario's last, i.e. the CMPC); fast mode also flies "
+                        f"{', '.join(COMPARATORS)} (the oracle and the autopilots' own avoidance, as "
+                        "`cmpc campaign` does)")
     r.add_argument("--contingency", choices=sorted(PREDICTORS),
                    help="its hypothesis (default: as the scenario compares it)")
     _common(r, "runs/<scenario>-<controller>-<contingency>-<mode>")
@@ -285,8 +290,14 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if args.action == "run":
         scn = scenarios.load(args.scenario)
-        variant = scn.variant(args.controller, args.contingency)
-        out = Path(args.out or f"runs/{scn.name}-{variant.slug}-{args.mode}")
+        flown = FLOWN.get(args.controller) if args.controller in COMPARATORS else None
+        if flown is not None and args.mode != "fast":
+            raise ScenarioError(f"--controller {flown.name} flies in fast mode only (over the processes: the oracle "
+                                "has no truth to read; the autopilots' avoidance is `cmpc sitl --adsb` with its "
+                                "parameters set over MAVLink)")
+        variant = (Variant(flown.name, flown.controller, flown.contingency or args.contingency or "constant-velocity")
+                   if flown is not None else scn.variant(args.controller, args.contingency))
+        out = Path(args.out or f"runs/{scn.name}-{flown.name if flown else variant.slug}-{args.mode}")
         http = None
         if args.monitor:
             from ground.monitor.app import parse_http
@@ -299,7 +310,7 @@ def main(args: argparse.Namespace) -> int:
             raise ScenarioError("--traffic-source needs --mode sitl (in fast mode there is no vehicle link)")
         bar = Progress(f"{scn.name} {variant.slug} ({args.mode})")
         m = run_one(scn, variant, args.mode, out, args.seed, bar, http, args.solver, controller_config(args, scn),
-                    args.traffic_source)
+                    args.traffic_source, flown)
         bar.done()
         print(table([m]))
         print(f"report: {out / 'report.md'} (metrics.json, trajectory.csv, trajectory.png"

@@ -147,6 +147,19 @@ def test_cli_run_writes_the_outputs_and_rejects_unknown_names(tmp_path):
         assert bad.returncode == 2 and words in bad.stderr, bad.stderr
 
 
+def test_cli_run_flies_the_comparators_in_fast_mode_only(tmp_path):
+    """The oracle and an autopilot's own avoidance as named controllers of `cmpc scenario run`."""
+    out = tmp_path / "px4"
+    r = subprocess.run([*CMPC, "scenario", "run", "headon", "--controller", "px4-land", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["label"] == "px4-land" and not m["collided"] and m["ticks"] == 0  # no offboard controller ticked
+    bad = subprocess.run([*CMPC, "scenario", "run", "headon", "--controller", "oracle", "--mode", "sitl"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "fast mode only" in bad.stderr
+
+
 def test_paper_report_states_each_claim(tmp_path):
     out = tmp_path / "paper"
     r = subprocess.run([*CMPC, "scenario", "paper", "--only", "hold-pass", "--solver", "fast", "--out", str(out)],
