@@ -208,7 +208,8 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
              f"Made by `{command}` (model `{campaign['model_file']}`, seed {campaign['seed']}, contingency "
              f"`{campaign['contingency']}`)" + (f"; {duration_text(elapsed_s)} of flying." if elapsed_s else "."), "",
              f"NMAC: centre distance below the two radii summed. LoWC (loss of well clear): closer than the "
-             f"radii summed plus {WELL_CLEAR_MARGIN_M:g} m (the region the controllers plan around). Intervals: "
+             f"radii summed plus {WELL_CLEAR_MARGIN_M:g} m (the controllers' default margin, as a centre distance). "
+             "Intervals: "
              "95 %, Wilson for rates, a paired bootstrap over encounters for risk ratios.", "",
              "| controller | encounters | NMAC | P(NMAC) [95 %] | LoWC | P(LoWC) [95 %] | encounters per core-hour |",
              "|---|---|---|---|---|---|---|"]

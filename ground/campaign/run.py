@@ -35,8 +35,8 @@ log = logging.getLogger("cmpc.campaign")
 CONTROLLERS = tuple(FLOWN)
 RUNS_FILE, PLAN_FILE, FAILURES_FILE = "runs.jsonl", "plan.json", "failures.jsonl"
 TIMING_KEYS = ("wall_s", "solve_ms_p99")  # wall-clock fields: they vary from run to run
-# Loss of well clear: closer than the avoidance region the controllers plan around, r0 + s at the
-# default margin (docs/campaign.md says why not a scaled crewed-aviation volume).
+# Loss of well clear: closer than the radii summed plus the controllers' default margin s, as a centre
+# distance (docs/decisions.md says why, and why not a scaled crewed-aviation volume).
 WELL_CLEAR_MARGIN_M = 0.15
 GOAL_TOLERANCE_M = 0.5  # "at the goal" in a campaign: wind holds the vehicle up to ~0.5 m downwind of it
 
