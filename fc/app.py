@@ -38,7 +38,7 @@ from broadcast.options import add_zenoh_arguments, fleet_key_from_args
 from fc.broadcaster import OwnshipBroadcaster
 from fc.cmpc.config import ConfigError, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
-from fc.cmpc.predictors import PREDICTORS
+from fc.cmpc.predictors import PREDICTORS, contingency_names
 from fc.cmpc.solver import SOLVERS
 from fc.core import ControlCore, HeardPlan, attitude_command, plan_message
 from fc.frames import Origin
@@ -496,13 +496,10 @@ def _adsb_report(a) -> adsb.AdsbReport:
 
 
 def _contingencies(text: str) -> str:
-    """``--contingency``: one hypothesis or several joined by commas, each known and named once."""
-    names = [n.strip() for n in text.split(",")]
-    bad = [n for n in names if n not in PREDICTORS]
-    if bad or len(set(names)) != len(names):
-        raise argparse.ArgumentTypeError(f"expected one or more of {', '.join(sorted(PREDICTORS))}, joined by "
-                                         f"commas, each once; got {text!r}")
-    return ",".join(names)
+    try:
+        return contingency_names(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -186,10 +186,9 @@ class ControlCore:
         nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)
         return Tick(x0, intruders, decision, step_ms, overrun, nearest, np.asarray(goal_ned_m, float))
 
-
     def trial(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0, at_us: int | None = None):
-        """The plan :meth:`tick` would search for now (:meth:`fc.cmpc.controller.Controller.trial`),
-        changing nothing."""
+        """The plan :meth:`tick` would search for now, without other aircraft's published plans
+        (:meth:`fc.cmpc.controller.Controller.trial`), changing nothing."""
         x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s)
         return self.controller.trial(x0, goal_ned_m, self._intruders(tracks, at_us, {}),
                                      self.cfg.solve_budget_nodes or None)

@@ -26,7 +26,8 @@ class Track:
     seq: int | None
     source: str = "zenoh"     # zenoh | adsb | truth
     future: np.ndarray | None = None  # (M+1, 3) NED positions at the controller's steps from received_us,
-                                      # where the truth is known (lockstep's oracle); None: a report
+                                      # where the truth is known (lockstep's oracle, which takes it at the
+                                      # tick's own instant: received_us = the tick's); None: a report
 
 
 class TrackTable(ReportTable):

@@ -15,7 +15,7 @@ def main() -> None:
     from fc.cmpc.controller import Controller
 
     t0 = time.perf_counter()
-    Controller(load_cmpc_config(), "cmpc", ("constant-velocity", "ballistic")).warm_up(2)
+    Controller(load_cmpc_config(), "cmpc", ("constant-velocity", "ballistic")).warm_up()
     print(f"cmpc: solver kernels compiled and cached in {time.perf_counter() - t0:.0f} s")
 
 

@@ -62,6 +62,7 @@ class AdsbReceiver:
         self._passed: dict[str, Heard] = {}              # aircraft -> the report links get now
         self._interval_us: dict[str, int] = {}           # link -> period per aircraft
         self._last_sent: dict[tuple[str, str], tuple[int, int]] = {}  # (link, aircraft) -> (t_us, sent at)
+        self._onboard_seen: dict[str, int] = {}          # aircraft -> the report the autopilot got last
 
     def on_sample(self, key: str, payload: bytes, now_us: int) -> None:
         """A Zenoh sample (on Zenoh's thread: the table locks)."""
@@ -99,6 +100,24 @@ class AdsbReceiver:
                 continue
             out.append((s, (now_us - heard.received_us) * 1e-6))
             self.counters["sent"] += 1
+        return out
+
+    def onboard(self, now_us: int, vehicle_ned_m) -> list[tuple[TrafficState, float]]:
+        """Each report passed on (after the latency) once, for the vehicle's own traffic avoidance, with
+        its time since heard (s): within range, but not through the links' drops, rates or counters."""
+        self._advance(now_us)
+        out = []
+        for aid, heard in self._passed.items():
+            if self._onboard_seen.get(aid) == heard.t_us:
+                continue
+            self._onboard_seen[aid] = heard.t_us
+            s = heard.state
+            n, e, d = pymap3d.geodetic2ned(s.lat_deg, s.lon_deg, s.alt_m, self.origin.lat_deg, self.origin.lon_deg,
+                                           self.origin.alt_m)
+            if math.dist((n, e, d), tuple(vehicle_ned_m)) <= self.opts.range_m:
+                out.append((s, (now_us - heard.received_us) * 1e-6))
+        for aid in [a for a in self._onboard_seen if a not in self._passed]:
+            del self._onboard_seen[aid]
         return out
 
     def _advance(self, now_us: int) -> None:

@@ -200,9 +200,10 @@ class Sitl:
         if self.endpoint.failures.now.receiver_off:
             return
         now_us, pos = int(time.time() * 1e6), self.vehicle.position
-        for state, tslc_s in self.adsb.due("autopilot", now_us, pos):  # the onboard traffic avoidance's feed
-            report = adsb.report_from_message(types.SimpleNamespace(**adsb.message_fields(state, tslc_s)))
-            self.autopilot.hear_traffic(daa.heard(report, state.id, self.adsb.origin, self.vehicle.clock.t_us))
+        for state, age_s in self.adsb.onboard(now_us, pos):  # the onboard traffic avoidance's feed
+            report = adsb.report_from_message(types.SimpleNamespace(**adsb.message_fields(state, 0.0)))
+            heard_us = self.vehicle.clock.t_us - int(age_s * self.opts.speed * 1e6)  # its age on the vehicle's clock
+            self.autopilot.hear_traffic(daa.heard(report, state.id, self.adsb.origin, heard_us))
         for link in self.links:
             for state, tslc_s in self.adsb.due(link.name, now_us, pos):
                 link.mav.adsb_vehicle_send(**adsb.message_fields(state, tslc_s))

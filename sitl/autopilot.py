@@ -146,6 +146,7 @@ class Autopilot:
         self._takeoff_yaw = 0.0
         self._last_update_us = t_us
         self._route: list[np.ndarray] = []   # Hold's go-to point, or Return's legs still to fly
+        self._cruise_m_s: float | None = None  # a go-to's own speed (None: MPC_XY_CRUISE)
         self._traj_p = self._traj_v = None    # the auto trajectory's point and velocity (NED)
         self._heard: list[daa.Traffic] = []  # ADS-B heard since the navigator's last check
         self._px4_daa = daa.Px4TrafficAvoidance()
@@ -153,6 +154,7 @@ class Autopilot:
         self._next_navigator_us = self._next_avoidance_us = t_us
         self._escape: tuple[np.ndarray, int] | None = None  # ArduPilot's AVOID_ADSB velocity and when set
         self._before_escape: tuple[Mode, list] | None = None
+        self._avoidance_owns = False  # the mode is the one ArduPilot's avoidance set (ModeReason::AVOIDANCE)
         self._enter(Mode.HOLD, t_us, announce=False)
 
     # --- parameters -------------------------------------------------------------------------
@@ -175,6 +177,11 @@ class Autopilot:
         if self.mode is Mode.LAND:
             return LandedState.LANDING
         return LandedState.IN_AIR
+
+    @property
+    def avoiding(self) -> bool:
+        """The onboard traffic avoidance holds the vehicle in a mode of its own (ArduPilot's)."""
+        return self._avoidance_owns
 
     def offboard_fresh(self, t_us: int) -> bool:
         return self._offboard_t_us is not None and t_us - self._offboard_t_us <= OFFBOARD_FRESH_US
@@ -246,10 +253,11 @@ class Autopilot:
         self._enter(Mode.LAND, t_us)
         return Result.ACCEPTED
 
-    def goto(self, t_us: int, target_ned_m, change_mode: bool = True) -> Result:
+    def goto(self, t_us: int, target_ned_m, change_mode: bool = True, speed_m_s: float | None = None) -> Result:
         """MAV_CMD_DO_REPOSITION: fly to ``target_ned_m`` (NaN axes: where the vehicle is) in Hold and
-        hold there. As PX4 main: the commander switches to Hold only when asked (``change_mode``;
-        otherwise it answers UNSUPPORTED), and the navigator flies the point when the vehicle is in Hold."""
+        hold there, at ``speed_m_s`` (default MPC_XY_CRUISE). As PX4 main: the commander switches to
+        Hold only when asked (``change_mode``; otherwise it answers UNSUPPORTED), and the navigator
+        flies the point when the vehicle is in Hold."""
         if not self.armed or self.vehicle.landed:
             return self._reject("Reposition denied: not flying", Result.DENIED)
         target = np.array(target_ned_m, float)
@@ -261,8 +269,21 @@ class Autopilot:
                 return self._reject("Switching to Hold is currently not possible: no local position")
             self._enter(Mode.HOLD, t_us)
         if self.mode is Mode.HOLD:
+            self._escape, self._avoidance_owns = None, False  # an operator's go-to ends an avoidance's hold
             self._start_route([target])
+            self._cruise_m_s = speed_m_s
         return Result.ACCEPTED if change_mode else Result.UNSUPPORTED
+
+    def braking_point(self) -> np.ndarray:
+        """Where the vehicle stops if it brakes now, as PX4's Loiter places its hold point:
+        v (v / (2 MPC_ACC_HOR) + 0.6) ahead along its course, at its altitude."""
+        v = self.vehicle.velocity
+        speed = math.hypot(v[0], v[1])
+        pos = self.vehicle.position
+        if speed < 1e-3:
+            return pos
+        ahead = speed * (speed / (2.0 * self.param("MPC_ACC_HOR")) + 0.6)
+        return pos + np.array([v[0], v[1], 0.0]) / speed * ahead
 
     def rtl(self, t_us: int) -> Result:
         """Return: climb to RTL_RETURN_ALT above home if below it, fly home, descend to RTL_DESCEND_ALT
@@ -392,7 +413,8 @@ class Autopilot:
                 self._say(Severity.INFO, f"Mode: {mode.label}")
         self.mode = mode
         self.failsafe = False
-        self._route, self._escape = [], None
+        self._route, self._escape, self._cruise_m_s = [], None, None
+        self._avoidance_owns = False  # a mode the ArduPilot avoidance set says so after this
         if mode is Mode.RTL:
             self._start_route(self._return_legs())
         self._apply_mode(t_us)
@@ -442,7 +464,7 @@ class Autopilot:
         offset = target - p
         xy, z = math.hypot(offset[0], offset[1]), abs(offset[2])
         up = offset[2] < 0
-        v_xy = min(min(self.param("MPC_XY_CRUISE"), self.param("MPC_XY_VEL_MAX")),
+        v_xy = min(min(self._cruise_m_s or self.param("MPC_XY_CRUISE"), self.param("MPC_XY_VEL_MAX")),
                    max_speed_from_distance(self.param("MPC_JERK_AUTO"), self.param("MPC_ACC_HOR"), xy))
         acc_z = self.param("MPC_ACC_UP_MAX") if up else self.param("MPC_ACC_DOWN_MAX")
         v_z = min(self.param("MPC_Z_V_AUTO_UP") if up else self.param("MPC_Z_V_AUTO_DN"),
@@ -477,19 +499,16 @@ class Autopilot:
 
     def _avoid_traffic(self, t_us: int) -> None:
         """The onboard traffic checks: PX4's navigator on every report heard (~20 Hz), ArduPilot's
-        AP_Avoidance at 10 Hz. Neither acts on the ground."""
+        AP_Avoidance at 10 Hz."""
         params = self.vehicle.params
         pos, vel = self.vehicle.position, self.vehicle.velocity
         flying = self.armed and not self.vehicle.landed
         if t_us >= self._next_navigator_us:
-            self._next_navigator_us = t_us + PX4_NAVIGATOR_US
+            self._next_navigator_us += PX4_NAVIGATOR_US * max(1, -(-(t_us - self._next_navigator_us) //
+                                                                    PX4_NAVIGATOR_US))
             for traffic in self._heard:
-                event = self._px4_daa.report(traffic, pos, vel, params, t_us)
-                if event is not None:
-                    self._say(Severity.WARNING if event.action else Severity.NOTICE, event.text)
-                    if event.action is not None and flying:
-                        self._px4_action(event.action, t_us)
-            self._px4_daa.expire(t_us)
+                self._px4_event(self._px4_daa.report(traffic, pos, vel, params, t_us), flying, t_us)
+            self._px4_event(self._px4_daa.expire(t_us), flying, t_us)
             if params["AVD_ENABLE"]:
                 for traffic in self._heard:
                     self._ap_daa.heard(traffic, params)
@@ -498,61 +517,76 @@ class Autopilot:
             self._next_avoidance_us = t_us + daa.AP_PERIOD_US
             self._ardupilot(t_us, pos, vel, params, flying)
 
-    def _px4_action(self, action: int, t_us: int) -> None:
-        if action == daa.PX4_RETURN and self.mode is not Mode.RTL:
+    def _px4_event(self, event: daa.Event | None, flying: bool, t_us: int) -> None:
+        """PX4's DaaActionPolicy: say it; command the action only in the air, and only if it is more
+        severe than what the vehicle flies (Takeoff < Hold < Return < Land; Offboard never)."""
+        if event is None:
+            return
+        self._say(Severity.WARNING if event.action else Severity.NOTICE, event.text)
+        flies = {Mode.TAKEOFF: 0, Mode.HOLD: 2, Mode.RTL: 3, Mode.LAND: 4, Mode.POSCTL: 4}.get(self.mode, 6)
+        if event.action is None or not flying or daa.PX4_SEVERITY[event.action] <= flies:
+            return
+        if event.action == daa.PX4_RETURN:
             self.rtl(t_us)
-        elif action == daa.PX4_LAND and self.mode is not Mode.LAND:
+        elif event.action == daa.PX4_LAND:
             self.land(t_us)
-        elif action == daa.PX4_HOLD:  # stops at its braking point (PX4 main: DO_SET_MODE AUTO_LOITER)
-            v = self.vehicle.velocity
-            speed = math.hypot(v[0], v[1])
-            ahead = speed * (speed / (2.0 * self.param("MPC_ACC_HOR")) + 0.6)
-            stop = self.vehicle.position + (np.array([v[0], v[1], 0.0]) / speed * ahead if speed > 1e-3 else 0.0)
+        else:  # Hold (from Takeoff): at the braking point, as PX4's Loiter does
+            stop = self.braking_point()
             self._enter(Mode.HOLD, t_us)
             self._start_route([stop])
 
     def _ardupilot(self, t_us: int, pos, vel, params: dict, flying: bool) -> None:
+        """AP_Avoidance::handle_avoidance_local and AP_Avoidance_Copter's handler: the escape while the
+        state is HIGH, re-commanded each cycle while the vehicle is still in the mode the avoidance set
+        (an operator's mode change ends it), none while landing; the recovery on leaving HIGH."""
         state, threat, left_high = self._ap_daa.update(pos, vel, params, t_us)
         if left_high and self._ap_daa.active:
             self._ap_daa.active = False
-            self._ardupilot_recovery(int(params["AVD_F_RCVRY"]), t_us)
+            self._say(Severity.INFO, "ADS-B threat cleared")
+            if self._avoidance_owns:  # the mode is still the avoidance's: ModeReason::AVOIDANCE
+                self._ardupilot_recovery(int(params["AVD_F_RCVRY"]), t_us)
         action = int(params["AVD_F_ACTION"])
-        if state != daa.HIGH or threat is None or threat.level != daa.HIGH or action <= 1 or not flying:
+        if state != daa.HIGH or threat is None or threat.level != daa.HIGH or action <= 1:
             return
-        first = not self._ap_daa.active
-        if first:
+        if self.mode is Mode.LAND:
+            return  # no action while landing
+        if not flying:
+            if self.armed:  # a landed, armed copter is disarmed instead
+                self.disarm(t_us, force=True, reason="ADS-B avoidance")
+            return
+        if not self._ap_daa.active:  # the first call of this event: its one mode change
             self._ap_daa.active = True
             self._before_escape = (self.mode, [p.copy() for p in self._route])
-            self._say(Severity.WARNING, f"ADS-B threat {threat.traffic.id}: avoiding (AVD_F_ACTION {action})")
-        if action == daa.AP_RTL:
-            if first:
+            self._say(Severity.WARNING, f"ADS-B threat {threat.traffic.id[:16]}: avoiding")
+            if action == daa.AP_RTL:
                 self.rtl(t_us)
-            return
-        if action == daa.AP_HOVER:
-            if first:
+            else:  # AVOID_ADSB (a velocity escape, braking until one is set) or, for Hover, Loiter
                 self._enter(Mode.HOLD, t_us, announce=False)
-            return
+                if action != daa.AP_HOVER:
+                    self._escape = (np.zeros(3), t_us)
+            self._avoidance_owns = True
+            return self._ardupilot_escape(action, pos, threat, params, t_us)
+        if self._avoidance_owns:
+            self._ardupilot_escape(action, pos, threat, params, t_us)
+
+    def _ardupilot_escape(self, action: int, pos, threat, params: dict, t_us: int) -> None:
         escape = daa.ArduPilotAvoidance.escape(action, pos, threat.traffic, params, self.home_ned_m[2])
-        if escape is None:
-            return
-        if self.mode is not Mode.HOLD:
-            self._enter(Mode.HOLD, t_us, announce=False)
-        self._escape = (escape, t_us)
+        if escape is not None and self._escape is not None:  # none this cycle: the last one goes on
+            self._escape = (escape, t_us)
 
     def _ardupilot_recovery(self, recovery: int, t_us: int) -> None:
-        self._say(Severity.INFO, "ADS-B threat cleared")
         mode, route = self._before_escape or (Mode.HOLD, [])
-        self._escape = None
-        if recovery == 1:  # resume the previous mode (and its go-to)
-            self._enter(mode, t_us, announce=False)
-            if mode is Mode.HOLD and route:
+        if recovery == 1:  # the previous mode (and its go-to), else Return, else Land
+            main, sub = mode.value
+            if self.set_mode(t_us, main, sub) is not Result.ACCEPTED and self.rtl(t_us) is not Result.ACCEPTED:
+                self.land(t_us)
+            elif self.mode is Mode.HOLD and route:
                 self._start_route(route)
         elif recovery == 2:
-            self.rtl(t_us)
-        else:  # stay in AVOID_ADSB (3: resume only an AUTO mission, which a go-to is not): Guided holds
-            # the last velocity until GUID_TIMEOUT, then stops
-            self._route = []
-            self._escape = (self.vehicle.velocity, t_us)
+            if self.rtl(t_us) is not Result.ACCEPTED:
+                self.land(t_us)
+        # else stay (3: resume only an AUTO mission, which a go-to is not): Guided keeps its last velocity
+        # until GUID_TIMEOUT after it was commanded, then stops
 
     def _fly_escape(self, t_us: int) -> None:
         velocity, since_us = self._escape

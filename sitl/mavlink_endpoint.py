@@ -143,7 +143,7 @@ class MavlinkEndpoint:
         else:
             params += [msg.param5, msg.param6, msg.param7]
         if msg.command == M.MAV_CMD_DO_REPOSITION:
-            result = self._reposition(params, msg.get_type() == "COMMAND_INT", t_us)
+            result = self._reposition(params, msg.frame if msg.get_type() == "COMMAND_INT" else None, t_us)
         else:
             result = self._command(link, msg.command, params, t_us)
         if result is Result.UNSUPPORTED:
@@ -183,18 +183,25 @@ class MavlinkEndpoint:
             return self.failures.inject(t_us, p[0], p[1], p[2])
         return Result.UNSUPPORTED
 
-    def _reposition(self, p: list[float], scaled: bool, t_us: int) -> Result:
-        """MAV_CMD_DO_REPOSITION (MAVSDK's goto_location): param1 speed (not taken: the cruise
-        speed flies), param2 bit 0 switch to Hold, param5/6 latitude and longitude (degrees, or
-        degrees x 1e7 in COMMAND_INT), param7 altitude AMSL (m); a missing one (NaN, or INT32_MAX
-        in COMMAND_INT) keeps the vehicle's own."""
+    def _reposition(self, p: list[float], frame: int | None, t_us: int) -> Result:
+        """MAV_CMD_DO_REPOSITION (MAVSDK's goto_location): param1 speed (m/s; <= 0 or NaN: the cruise
+        speed), param2 bit 0 switch to Hold, param5/6 latitude and longitude (degrees, or degrees x 1e7
+        in COMMAND_INT), param7 altitude (AMSL; in a GLOBAL_RELATIVE_ALT frame above home). A missing
+        coordinate (NaN, or INT32_MAX in COMMAND_INT) keeps the vehicle's own; all missing: a pause, at
+        the braking point (as PX4)."""
         flags = p[1]
         if not math.isfinite(flags) or int(flags) & ~1:
             return Result.UNSUPPORTED  # PX4 refuses any flag but "change mode"
+        relative = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+        if frame is not None and frame not in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT, *relative):
+            return Result.UNSUPPORTED
         lat, lon, alt = p[4], p[5], p[6]
-        if scaled:
+        if frame is not None:
             lat, lon = (math.nan if v == 2**31 - 1 else v * 1e-7 for v in (lat, lon))
-        here = self.ap.vehicle.position
+        ap = self.ap
+        here = ap.vehicle.position
+        if not any(math.isfinite(v) for v in (lat, lon, alt)):
+            return ap.goto(t_us, ap.braking_point(), change_mode=bool(int(flags) & 1))
         if math.isfinite(lat) and math.isfinite(lon):
             if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
                 return Result.DENIED
@@ -202,10 +209,14 @@ class MavlinkEndpoint:
                                            self.origin.alt_m)
         else:
             n, e = here[0], here[1]
-        d = -(alt - self.origin.alt_m) if math.isfinite(alt) else here[2]
+        if not math.isfinite(alt):
+            d = here[2]
+        else:
+            d = ap.home_ned_m[2] - alt if frame in relative else -(alt - self.origin.alt_m)
         if not all(math.isfinite(v) for v in (n, e, d)) or max(abs(n), abs(e), abs(d)) > 1e6:
             return Result.DENIED
-        return self.ap.goto(t_us, [n, e, d], change_mode=bool(int(flags) & 1))
+        speed = p[0] if math.isfinite(p[0]) and 0.0 < p[0] <= 100.0 else None
+        return ap.goto(t_us, [n, e, d], change_mode=bool(int(flags) & 1), speed_m_s=speed)
 
     def _set_interval(self, link: Link, msg_id: float, interval: float) -> Result:
         if not (math.isfinite(msg_id) and math.isfinite(interval)):

@@ -70,7 +70,8 @@ PARAMS: dict[str, ParamSpec] = {
     "SYS_FAILURE_EN": ParamSpec("", 0, 1, "Failure injection (MAV_CMD_INJECT_FAILURE): 0 denied, 1 enabled", "int",
                                 0),
     # Go-to (MAV_CMD_DO_REPOSITION in Hold) and Return: PX4's auto trajectory limits, its defaults
-    "MPC_XY_CRUISE": ParamSpec("m/s", 3.0, 20.0, "Horizontal cruise speed of auto modes (go-to, Return)", default=5.0),
+    "MPC_XY_CRUISE": ParamSpec("m/s", 0.5, 20.0, "Horizontal cruise speed of auto modes (go-to, Return); PX4's "
+                               "minimum is 3 m/s", default=5.0),
     "MPC_ACC_HOR": ParamSpec("m/s^2", 2.0, 15.0, "Horizontal acceleration of auto modes", default=3.0),
     "MPC_JERK_AUTO": ParamSpec("m/s^3", 1.0, 80.0, "Jerk limit of auto modes (shapes braking)", default=4.0),
     "MPC_Z_V_AUTO_UP": ParamSpec("m/s", 0.5, 8.0, "Ascent speed of auto modes", default=3.0),
@@ -80,8 +81,8 @@ PARAMS: dict[str, ParamSpec] = {
     "RTL_RETURN_ALT": ParamSpec("m", 0.0, 1000.0, "Return altitude above home", default=60.0),
     "RTL_DESCEND_ALT": ParamSpec("m", 2.0, 500.0, "Return: altitude above home to descend to before landing",
                                  default=30.0),
-    # PX4's traffic avoidance (navigator, AdsbConflict): PX4 bounds A_HOR below at 500 m and A_VER at
-    # 10 m; the simulator also takes small-UAS distances (docs/campaign.md)
+    # PX4's traffic avoidance (navigator, DetectAndAvoid): PX4 bounds A_HOR below at 500 m and A_VER at
+    # 10 m; the simulator also takes small-UAS distances (docs/decisions.md)
     "NAV_TRAFF_AVOID": ParamSpec("", 0, 4, "Traffic avoidance: 0 off, 1 warn, 2 Return, 3 Land, 4 Hold", "int", 1),
     "NAV_TRAFF_A_HOR": ParamSpec("m", 0.1, 1e5, "Traffic avoidance: crosstrack distance to the traffic's track",
                                  default=500.0),

@@ -3,13 +3,16 @@
 Two autopilots' own logic, by their parameter names and units, for comparison with the offboard
 CMPC on one vehicle model; the :class:`~sitl.autopilot.Autopilot` carries out what they decide.
 
-* **PX4** (``NAV_TRAFF_*``, navigator's ``AdsbConflict`` as in PX4 v1.16, with the vertical
-  threshold of PR #25783): a report is a conflict when the vehicle is within ``NAV_TRAFF_A_HOR``
-  of the traffic's track line (crosstrack distance to the infinite line along its course), within
-  ``NAV_TRAFF_A_VER`` of its altitude, and the 3-D distance over the two speeds summed (the
-  closing speed if they flew at each other) is below ``NAV_TRAFF_COLL_T``. A new conflicting
-  aircraft (up to 10 kept) gets the action at once, again every 60 s while it lasts; its first
-  report out of conflict removes it; an entry expires after 120 s.
+* **PX4** (``NAV_TRAFF_*``, as PX4 main's DetectAndAvoid in its crosstrack mode, 2026): a report
+  is a conflict when the vehicle is within ``NAV_TRAFF_A_HOR`` of the traffic's track line
+  (crosstrack distance to the infinite line along its course), within ``NAV_TRAFF_A_VER`` of its
+  altitude, and the 3-D distance over the two speeds summed (the closing speed if they flew at each
+  other) is below ``NAV_TRAFF_COLL_T``. Up to 5 conflicts are tracked (a closer one displaces the
+  farthest), each until its first report out of conflict or 20 s unheard. The action is decided once,
+  when the most urgent conflict rises from none, and commanded only if it is more severe than what
+  the vehicle flies (Takeoff < Hold < Return < Land; never in Offboard, never on the ground: PX4's
+  DaaActionPolicy). PX4 v1.14-1.16 differ: they act on every new conflict and again every 60 s,
+  from any mode, and their Hold does nothing (the commander refuses NAV_LOITER_UNLIM).
 * **ArduPilot** (``AVD_*``, ``AP_Avoidance`` with a copter's handler): at 10 Hz each obstacle heard
   in the last 5 s is projected with both velocities held: HIGH when its closest horizontal approach
   within ``AVD_F_TIME`` (plus the report's age) is below ``AVD_F_DIST_XY``, LOW within the warning
@@ -31,11 +34,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# PX4 AdsbConflict
-PX4_MAX_TRAFFIC = 10
-PX4_REMIND_US = 60_000_000
-PX4_LIFETIME_US = 120_000_000
-PX4_WARN, PX4_RETURN, PX4_LAND, PX4_HOLD = 1, 2, 3, 4
+# PX4 DetectAndAvoid (crosstrack)
+PX4_MAX_TRAFFIC = 5               # kDaaMaxTraffic
+PX4_TRAFFIC_TIMEOUT_US = 20_000_000  # DAA_TRAFF_TOUT
+PX4_WARN, PX4_RETURN, PX4_LAND, PX4_HOLD = 1, 2, 3, 4  # NAV_TRAFF_AVOID
+# DaaActionPolicy's ladder: an action is commanded only above what the vehicle flies
+PX4_SEVERITY = {PX4_WARN: 1, PX4_HOLD: 2, PX4_RETURN: 3, PX4_LAND: 4}
 # ArduPilot AP_Avoidance
 AP_MAX_AGE_US = 5_000_000
 AP_RECOVERY_US = 2_000_000        # the state falls no sooner than this after its last change
@@ -95,36 +99,42 @@ def px4_conflict(own_pos: np.ndarray, own_vel: np.ndarray, t: Traffic, a_hor_m: 
 
 
 class Px4TrafficAvoidance:
-    """PX4's navigator traffic check: one call per report heard, with the vehicle's state then."""
+    """PX4's traffic check: one call per report heard, with the vehicle's state then. It says when the
+    most urgent conflict rises from none (an :class:`Event` with NAV_TRAFF_AVOID's action, which the
+    autopilot commands if it escalates) and when the last one is resolved."""
 
     def __init__(self):
-        self.conflicts: list[list] = []   # [aircraft id, time of its last warning]
+        self.conflicts: dict[str, tuple[int, float]] = {}  # aircraft id -> (last heard, 3-D distance)
 
     def report(self, t: Traffic, own_pos, own_vel, params: dict, now_us: int) -> Event | None:
         mode = int(params["NAV_TRAFF_AVOID"])
+        before = bool(self.conflicts)
         conflict, cross = px4_conflict(own_pos, own_vel, t, params["NAV_TRAFF_A_HOR"], params["NAV_TRAFF_A_VER"],
                                        params["NAV_TRAFF_COLL_T"])
-        held = next((c for c in self.conflicts if c[0] == t.id), None)
-        warn = False
-        if held is None and conflict:
-            if len(self.conflicts) >= PX4_MAX_TRAFFIC:
-                return None  # the buffer is full: no action (PX4 v1.15 on)
-            self.conflicts.append([t.id, now_us])
-            warn = True
-        elif held is not None and conflict and now_us > held[1] + PX4_REMIND_US:
-            held[1] = now_us
-            warn = True
-        elif held is not None and not conflict:
-            self.conflicts.remove(held)
-            return Event(f"Traffic conflict resolved: {t.id}") if mode else None
-        if not warn or mode == 0:
+        distance = float(np.linalg.norm(np.asarray(own_pos, float) - t.pos_ned_m))
+        if conflict:
+            if t.id not in self.conflicts and len(self.conflicts) >= PX4_MAX_TRAFFIC:
+                farthest = max(self.conflicts, key=lambda k: self.conflicts[k][1])
+                if self.conflicts[farthest][1] <= distance:
+                    return None  # less urgent than every one tracked
+                del self.conflicts[farthest]
+            self.conflicts[t.id] = (now_us, distance)
+        else:
+            self.conflicts.pop(t.id, None)
+        if mode == 0 or bool(self.conflicts) == before:
             return None
-        act = mode if mode in (PX4_RETURN, PX4_LAND, PX4_HOLD) else None
+        if not self.conflicts:
+            return Event(f"Traffic conflict resolved: {t.id[:24]}")
         suffix = {PX4_RETURN: ", returning", PX4_LAND: ", landing", PX4_HOLD: ", holding"}.get(mode, "")
-        return Event(f"Traffic alert {t.id[:16]}! {cross:.1f} m off{suffix}", act)  # a STATUSTEXT: 50 chars
+        # STATUSTEXT carries 50 characters
+        return Event(f"Traffic alert {t.id[:12]}! {min(cross, 9999.0):.1f} m off{suffix}",
+                     mode if mode in PX4_SEVERITY and mode != PX4_WARN else None)
 
-    def expire(self, now_us: int) -> None:
-        self.conflicts = [c for c in self.conflicts if now_us - c[1] <= PX4_LIFETIME_US]
+    def expire(self, now_us: int) -> Event | None:
+        """Forget conflicts not heard for DAA_TRAFF_TOUT."""
+        before = bool(self.conflicts)
+        self.conflicts = {k: v for k, v in self.conflicts.items() if now_us - v[0] <= PX4_TRAFFIC_TIMEOUT_US}
+        return Event("Traffic conflicts expired") if before and not self.conflicts else None
 
 
 def ap_closest_approach_ne(own_pos, own_vel, obs_pos, obs_vel, horizon_s: float) -> float:

@@ -41,7 +41,8 @@ def horizons_for(controller: str, contingencies: tuple[str, ...], cfg: CmpcConfi
     known = PREDICTORS | {TRUTH.name: TRUTH}  # the truth: where the caller hands each intruder its future
     unknown = [c for c in contingencies if c not in known]
     if unknown:
-        raise ValueError(f"unknown contingency {unknown[0]!r}: expected one of {', '.join(PREDICTORS)}")
+        raise ValueError(f"unknown contingency {unknown[0]!r}: expected one of {', '.join(PREDICTORS)} (or "
+                         f"{TRUTH.name}, where the caller hands each intruder its future)")
     if controller == "none":
         return [HorizonSpec("nominal", cfg.nominal_weight, None)]
     if not contingencies:
@@ -96,10 +97,9 @@ class Controller:
         specs = self.solver.horizons
         self._contingency = next((h for h in self.solver.obstacle_horizons if specs[h].name != "nominal"), 0)
 
-    def warm_up(self, max_intruders: int | None = None) -> None:
-        """Build the QP workspaces for up to ``max_intruders`` (default: the configured maximum)."""
-        self.solver.warm_up(self.cfg.max_intruders if max_intruders is None else min(max_intruders,
-                                                                                     self.cfg.max_intruders))
+    def warm_up(self) -> None:
+        """Compile the kernels and build the QP workspaces now (:meth:`CmpcSolver.warm_up`)."""
+        self.solver.warm_up()
 
     def step(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = (),
              deadline: float | None = None, until: float | None = None, max_nodes: int | None = None) -> Decision:
@@ -195,4 +195,5 @@ class Controller:
 
 def _finite(i: Intruder) -> bool:
     return bool(np.all(np.isfinite(i.pos_ned_m)) and np.all(np.isfinite(i.vel_ned_m_s))
-                and np.isfinite(i.radius_m) and np.isfinite(i.max_speed_m_s))
+                and np.isfinite(i.radius_m) and np.isfinite(i.max_speed_m_s)
+                and (i.future is None or np.all(np.isfinite(i.future))))

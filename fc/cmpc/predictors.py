@@ -146,3 +146,14 @@ class FollowsPlan:
 PREDICTORS: dict[str, Predictor] = {p.name: p for p in (ConstantVelocity(), Ballistic())}  # the contingencies
 TRUTH = Truth()  # the oracle's: only a lockstep run knows the future it reads
 FOLLOWS_PLAN = FollowsPlan()  # the cooperative controller's nominal hypothesis
+
+
+def contingency_names(text: str) -> str:
+    """A command line's hypotheses: one name of :data:`PREDICTORS`, or several joined by commas (one
+    contingency horizon each), each once; normalized (``"constant-velocity,ballistic"``)."""
+    names = [n.strip() for n in str(text).split(",")]
+    bad = [n for n in names if n not in PREDICTORS]
+    if bad or len(set(names)) != len(names):
+        raise ValueError(f"expected one or more of {', '.join(sorted(PREDICTORS))}, joined by commas, each once; "
+                         f"got {text!r}")
+    return ",".join(names)

@@ -47,7 +47,6 @@ class SoftLayout:
         self.base, self.N, self.k_obs = base, N, k_obs
         self.n, self.ns = n, k_obs * N
         nv = n + self.ns
-        self.row_slack = n
         self.row_states = n + self.ns
         n_states = base.row_obs - base.row_states
         self.row_obs = self.row_states + n_states
@@ -73,8 +72,6 @@ class SoftLayout:
         spos = np.hstack([base.spos, np.zeros((base.spos.shape[0], self.ns))])
         self.pos_of_row = np.ascontiguousarray(self.hi_at @ spos.T)
         self.s_star = -penalty / (2.0 * quadratic)  # the slacks' unconstrained optimum (their bound holds them at 0)
-        self.ws = dualqp.Workspace(self.m, nv)
-        self._lo, self._hi = np.empty(self.m), np.empty(self.m)
 
     def tick(self, tick) -> SoftTick:
         """This tick's data: the unconstrained optimum, its row values, the bounds without facets."""
@@ -86,33 +83,18 @@ class SoftLayout:
         states = slice(base.row_states, base.row_obs)
         lo[self.row_states:self.row_obs] = tick.lo[states] / base.scale[states]
         hi[self.row_states:self.row_obs] = tick.hi[states] / base.scale[states]
-        # the hard rows' right-hand sides as lower bounds of the facet rows, (K_obs, n, N, 8)
         j_star = tick.j_star + self.ns * (self.quadratic * self.s_star ** 2 + self.penalty * self.s_star)
         return SoftTick(x_star, (self.A @ x_star) * self.scale, lo * self.scale, hi * self.scale,
                         tick.rhs_v, j_star + tick.const, tick.p_star)
 
-    def solve(self, st: SoftTick, facets: np.ndarray, warm=None):
-        """(cost, positions (K_obs, N, 3), z, working set) of the soft QP with ``facets`` (complete),
-        or None if the solver gives up."""
-        lo, hi, N = self._lo, self._hi, self.N
+    def bounds(self, st: SoftTick, facets: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Scaled (lo, hi) of the soft QP with ``facets`` (complete) switched on, written in place:
+        facet f of an intruder at step (k, t) bounds row (k, t, f) below by its right-hand side."""
         lo[:], hi[:] = st.lo, st.hi
         k, j, t = np.nonzero(facets >= 0)
         f = facets[k, j, t]
-        rows = self.row_obs + ((k * N + t) * N_FACETS + f)
+        rows = self.row_obs + ((k * self.N + t) * N_FACETS + f)
         np.maximum.at(lo, rows, st.rhs_v[k, j, t, f] * self.scale[rows])
-        ws = self.ws
-        if warm is None:
-            ws.clear()
-        else:
-            ws.load(*warm)
-        status, value, _ = ws.solve(self.G, st.d, lo, hi, math.inf, NODE_MAX_ITER, self.m)
-        if status != dualqp.OPTIMAL:
-            return None
-        kk = ws.n_active
-        z = np.empty(self.n + self.ns)
-        dualqp.primal(st.x_star, self.hi_at, ws.W, ws.lam, kk, z)
-        pos = st.p_star - self.pos_of_row[ws.W[:kk]].T @ ws.lam[:kk]
-        return value + st.offset, pos.reshape(self.k_obs, N, 3), z, ws.working_set()
 
 
 class SoftTick:
@@ -128,25 +110,55 @@ class SoftTick:
 
 @functools.lru_cache(maxsize=32)
 def soft_layout(base: CondensedLayout) -> SoftLayout:
-    """The soft layout of ``base``, built once per process (layouts are shared and never written)."""
+    """The soft layout of ``base``, built once per process (shared and never written, as ``base``)."""
     return SoftLayout(base, *PENALTY)
 
 
 class Recovery:
-    """The recovery of one :class:`fc.cmpc.solver.CmpcSolver`."""
+    """The recovery of one :class:`fc.cmpc.solver.CmpcSolver`: its soft layout (shared, read only)
+    and its own solver workspace."""
 
     def __init__(self, solver):
         self.solver = solver
         self.tried = 0  # QPs the last solve took
+        self._ws = self._lo = self._hi = None
 
-    def warm_up(self, max_intruders: int) -> None:
-        """Build the soft layout now, not in the first tick that needs it."""
-        soft_layout(self.solver.layout)
+    def warm_up(self) -> None:
+        """Build the soft layout and the workspace now, not in the first tick that needs them."""
+        self._workspace()
+
+    def _workspace(self) -> SoftLayout:
+        soft = soft_layout(self.solver.layout)
+        if self._ws is None:
+            self._ws = dualqp.Workspace(soft.m, soft.n + soft.ns)
+            self._lo, self._hi = np.empty(soft.m), np.empty(soft.m)
+        return soft
+
+    def _solve(self, soft: SoftLayout, st: SoftTick, facets: np.ndarray, warm=None):
+        """(cost, positions (K_obs, N, 3), z, working set) of the soft QP with ``facets``, or None if the
+        solver gives up; a warm start that runs out of iterations is tried once more from scratch."""
+        lo, hi, ws = self._lo, self._hi, self._ws
+        soft.bounds(st, facets, lo, hi)
+        for start in (warm, None) if warm is not None else (None,):
+            if start is None:
+                ws.clear()
+            else:
+                ws.load(*start)
+            status, value, _ = ws.solve(soft.G, st.d, lo, hi, math.inf, NODE_MAX_ITER, soft.m)
+            if status != dualqp.ITERATION_LIMIT:
+                break
+        if status != dualqp.OPTIMAL:
+            return None
+        k = ws.n_active
+        z = np.empty(soft.n + soft.ns)
+        dualqp.primal(st.x_star, soft.hi_at, ws.W, ws.lam, k, z)
+        pos = st.p_star - soft.pos_of_row[ws.W[:k]].T @ ws.lam[:k]
+        return value + st.offset, pos.reshape(soft.k_obs, soft.N, 3), z, ws.working_set()
 
     def solve(self, tick, starts: list[np.ndarray], deadline: float | None = None, until: float | None = None):
         """(inputs v, facets, deepest intrusion m) of the best candidate, or None. After ``deadline``
         (``time.perf_counter()``) no new QP starts once one has been solved, and none after ``until``."""
-        soft = soft_layout(self.solver.layout)
+        soft = self._workspace()
         st = soft.tick(tick)
 
         def exhausted(tried: int) -> bool:
@@ -154,7 +166,7 @@ class Recovery:
             return tried >= MAX_QPS or (tried > 0 and deadline is not None and now > deadline) or (
                 until is not None and now >= until)
 
-        found, self.tried = settle([(f, ROUNDS) for f in starts], lambda f, warm: soft.solve(st, f, warm),
+        found, self.tried = settle([(f, ROUNDS) for f in starts], lambda f, warm: self._solve(soft, st, f, warm),
                                    tick.settled_facets, exhausted)
         if found is None:
             return None

@@ -145,17 +145,17 @@ class CmpcSolver:
         self.reach_margin_m = reachability_margin(self.model) if cfg.reachability_margin else 0.0
         # the vertical sense between cooperative aircraft: only a controller that flies around plans
         self.sense_m = cfg.vertical_sense_m if any(isinstance(h.predictor, FollowsPlan) for h in horizons) else 0.0
-        self.recovery = Recovery(self)  # its OSQP workspaces: built when first needed (or by warm_up)
+        self.recovery = Recovery(self)  # its soft layout and workspace: built when first needed (or by warm_up)
         self._q_diag, self._r_diag = np.asarray(cfg.state_weights, float), np.asarray(cfg.input_weights, float)
 
-    def warm_up(self, max_intruders: int) -> None:
-        """Compile the search's kernels and build the recovery's workspaces for 1..max_intruders now,
-        not in the first ticks that need them."""
+    def warm_up(self) -> None:
+        """Compile the search's kernels and build the recovery's layout and workspace now, not in the
+        first ticks that need them."""
         x0 = np.zeros(NX)
         ahead = Intruder("warm-up", np.array([1.0, 1.0, 0.0]), np.zeros(3), 0.3, 1.0)
         self.solve(Problem(x0, np.array([2.0, 2.0, 0.0]), (ahead,) if self.obstacle_horizons else ()))
         if self.obstacle_horizons:
-            self.recovery.warm_up(max_intruders)
+            self.recovery.warm_up()
 
     # --- one tick's QP --------------------------------------------------------------------
 

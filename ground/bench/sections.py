@@ -238,7 +238,7 @@ def bench_cmpc(cfg: VehicleConfig, quick: bool) -> Section:
         ours_t, ours_nodes, scip_t, cplex_t, cplex_nodes, agree, gaps = [], [], [], [], [], [], []
         for problem in instances:
             ctl = Controller(ccfg, name, conts)
-            ctl.warm_up(1)
+            ctl.warm_up()
             fast = ctl.solver.solve(problem, solver="fast")
             t0 = time.perf_counter()
             exact = ctl.solver.solve(problem)

@@ -85,7 +85,7 @@ def bench_exact_loop(vcfg, quick: bool) -> Section:
         key = (controller, conts, c)
         if key not in solvers:
             solvers[key] = CmpcSolver(c, horizons_for(controller, conts, c))
-            solvers[key].warm_up(1)
+            solvers[key].warm_up()
         return solvers[key]
 
     by_k: dict[int, list] = {1: [], 2: []}

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -35,10 +36,12 @@ AUTOPILOTS = ("px4-", "ap-")  # the autopilots' own avoidance: the campaign cont
 def ratios_of(controllers: tuple[str, ...]) -> list[tuple[str, str]]:
     """The risk ratios a report gives for ``controllers`` (those whose two sides were flown)."""
     out = [(c, "none") for c in controllers if c != "none"]
+    if "goto" in controllers:  # the autopilots against their own unmitigated flight too
+        out += [(c, "goto") for c in controllers if c.startswith(AUTOPILOTS)]
     if "cmpc" in controllers:
         out += [("cmpc", c) for c in controllers if c == "mpc" or c.startswith(AUTOPILOTS)]
     if "oracle" in controllers:
-        out += [(c, "oracle") for c in controllers if c not in ("oracle", "none")]
+        out += [(c, "oracle") for c in controllers if c not in ("oracle", "none", "goto")]
     return [(a, b) for a, b in out if a in controllers and b in controllers]
 
 
@@ -107,13 +110,16 @@ def summarize(records: list[dict], controllers: tuple[str, ...]) -> dict:
     subsets = [("risk_ratios", ratios_of(controllers), list(pairs.values()))]
     if "oracle" in controllers:
         out["oracle_avoided"] = sum(avoidable[k] for k in pairs)
-        subsets.append(("risk_ratios_oracle_avoided", [(c, "none") for c in controllers if c not in ("none", "oracle")],
-                        [p for k, p in pairs.items() if avoidable[k]]))
+        if "none" in controllers:
+            subsets.append(("risk_ratios_oracle_avoided",
+                            [(c, "none") for c in controllers if c not in ("none", "oracle")],
+                            [p for k, p in pairs.items() if avoidable[k]]))
     for s, (key, ratios, rows) in enumerate(subsets):
-        for r, (a, b) in enumerate(ratios):
+        for a, b in ratios:
             ev = {}
             for e, event in enumerate(("nmac", "lowc")):
-                rng = np.random.default_rng([BOOTSTRAP_SEED, s, r, e])  # each interval its own stream
+                # each interval its own stream, named by its ratio: one does not move when others are added
+                rng = np.random.default_rng([BOOTSTRAP_SEED, s, zlib.crc32(f"{a}/{b}".encode()), e])
                 xa = np.array([p[a][event] for p in rows], float)
                 xb = np.array([p[b][event] for p in rows], float)
                 ev[event] = risk_ratio(xa, xb, rng)

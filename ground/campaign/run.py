@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fc.cmpc.config import CmpcConfig
+from fc.cmpc.config import RETIRED, CmpcConfig
 from fc.options import OptionError
 from ground import pool
 from ground.campaign.model import Encounter, OwnPath, load_model, model_from_text, sample
@@ -64,6 +64,11 @@ class Campaign:
 
     @classmethod
     def from_json(cls, doc: dict) -> Campaign:
+        retired = sorted(set(doc["cmpc"]) & set(RETIRED))
+        if retired:
+            raise CampaignError(f"plan.json: made by an earlier build (its controller configuration has "
+                                f"{', '.join(retired)}, retired since): this build would not fly its encounters "
+                                "as they were flown; start a new campaign")
         cfg = CmpcConfig().replace(doc["cmpc"], "plan.json cmpc")  # checked; lists read as vectors
         out = cls(str(doc["model_file"]), str(doc["model_sha256"]), str(doc["model_text"]), int(doc["seed"]),
                   int(doc["encounters"]), tuple(doc["controllers"]), str(doc["contingency"]), dataclasses.asdict(cfg),

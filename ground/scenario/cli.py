@@ -17,7 +17,7 @@ from pathlib import Path
 
 from fc.cmpc.config import CmpcConfig, load_cmpc_config, parse_overrides
 from fc.cmpc.controller import CONTROLLERS
-from fc.cmpc.predictors import PREDICTORS
+from fc.cmpc.predictors import PREDICTORS, contingency_names
 from fc.cmpc.solver import SOLVERS
 from ground import pool
 from ground.progress import BatchProgress, Progress
@@ -191,8 +191,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="which controller (default: the scenario's last, i.e. the CMPC); fast mode also flies "
                         f"{', '.join(COMPARATORS)} (the oracle and the autopilots' own avoidance, as "
                         "`cmpc campaign` does)")
-    r.add_argument("--contingency", choices=sorted(PREDICTORS),
-                   help="its hypothesis (default: as the scenario compares it)")
+    r.add_argument("--contingency", type=_contingencies, metavar="NAME[,NAME]",
+                   help=f"its hypothesis, one of {', '.join(sorted(PREDICTORS))}, or several joined by commas for "
+                        "one contingency horizon each (default: as the scenario compares it)")
     _common(r, "runs/<scenario>-<controller>-<contingency>-<mode>")
     r.add_argument("--monitor", metavar="HOST:PORT",
                    help="sitl mode: watch the run live on the monitor's dashboard at http://HOST:PORT/ "
@@ -248,6 +249,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     help="also replace the study section of FILE (between <!-- study:begin --> and "
                          "<!-- study:end -->), e.g. README.md")
     _config_options(st)
+
+
+def _contingencies(text: str) -> str:
+    try:
+        return contingency_names(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _common(p: argparse.ArgumentParser, default_out: str) -> None:

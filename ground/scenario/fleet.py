@@ -68,7 +68,7 @@ class _Flown:
         self.autopilot = Autopilot(self.vehicle)
         self.core = ControlCore(cfg, variant.controller, variant.contingencies, deadline_ms=None, solver=solver,
                                 own_id=own.id)
-        self.core.controller.warm_up(others)
+        self.core.controller.warm_up()
         self.tracks = TrackTable(origin, own_id=own.id, max_tracks=max(32, others + 1))
         self.hover_thrust = self.vehicle.params["MPC_THR_HOVER"]
         self.broadcaster = OwnshipBroadcaster(air, own.id, origin, cfg.ownship_radius_m)

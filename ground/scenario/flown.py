@@ -1,7 +1,7 @@
 """What flies a run, by name: the offboard controllers, the oracle, and the autopilots' own avoidance.
 
-The campaign flies each of these on every encounter; `cmpc scenario run --controller NAME` flies one
-on a scenario. The comparators that are not an offboard controller fly in lockstep only: over the
+The campaign flies each of these on every encounter; `cmpc scenario run --controller NAME` flies the
+paper's controllers and the comparators on a scenario. The comparators fly in lockstep only: over the
 processes the oracle has no truth to read, and the autopilots' avoidance is `cmpc sitl --adsb` with
 its parameters set over MAVLink (docs/usage.md).
 """
@@ -28,10 +28,12 @@ class Flown:
 
 # The autopilots' threat tests scaled to these encounters (docs/decisions.md): their distances by 1/50
 # (traffic they were made for is picked up at 0.5 to 1 km, ours at 5 to 15 m), their times by 1/10
-# (their horizons, 30 to 60 s, against CPAs 3 to 8 s ahead); each off while the other flies.
-PX4 = {"AVD_ENABLE": 0, "NAV_TRAFF_A_HOR": 10.0, "NAV_TRAFF_A_VER": 10.0, "NAV_TRAFF_COLL_T": 6}
-ARDUPILOT = {"NAV_TRAFF_AVOID": 0, "AVD_ENABLE": 1, "AVD_F_RCVRY": 1, "AVD_W_TIME": 3, "AVD_F_TIME": 3,
-             "AVD_W_DIST_XY": 6.0, "AVD_F_DIST_XY": 2, "AVD_W_DIST_Z": 6.0, "AVD_F_DIST_Z": 2}
+# (their horizons, 30 to 60 s, against CPAs 3 to 8 s ahead); the go-to's cruise and ArduPilot's escape
+# at 2 m/s, about what the CMPC flies; each autopilot's avoidance off while the other's flies.
+GOTO = {"NAV_TRAFF_AVOID": 0, "AVD_ENABLE": 0, "MPC_XY_CRUISE": 2.0}
+PX4 = GOTO | {"NAV_TRAFF_A_HOR": 10.0, "NAV_TRAFF_A_VER": 10.0, "NAV_TRAFF_COLL_T": 6}
+ARDUPILOT = GOTO | {"AVD_ENABLE": 1, "AVD_F_RCVRY": 1, "AVD_W_TIME": 3, "AVD_F_TIME": 3, "AVD_W_DIST_XY": 6.0,
+                    "AVD_F_DIST_XY": 2, "AVD_W_DIST_Z": 6.0, "AVD_F_DIST_Z": 2, "WPNAV_SPEED": 200.0}
 
 FLOWN = {f.name: f for f in (
     Flown("none", "none", None, "no avoidance: the ownship flies to its goal"),
@@ -42,16 +44,18 @@ FLOWN = {f.name: f for f in (
           "the CMPC with three horizons: nominal, constant velocity and ballistic contingencies"),
     Flown("oracle", "cmpc", "truth", "the CMPC given the truth: every intruder's true state and true future "
           "(a pursuer's by its guidance law against the ownship's plan), no noise, latency or drops", oracle=True),
-    Flown("px4-hold", "none", None, "PX4's own go-to and traffic avoidance, NAV_TRAFF_AVOID 4: position hold",
-          autopilot=PX4 | {"NAV_TRAFF_AVOID": 4}),
-    Flown("px4-land", "none", None, "PX4's own go-to and traffic avoidance, NAV_TRAFF_AVOID 3: land",
+    Flown("goto", "none", None, "the vehicle's own go-to (MAV_CMD_DO_REPOSITION) with no avoidance: the "
+          "unmitigated flight of the autopilots' rows", autopilot=GOTO),
+    Flown("px4-land", "none", None, "the go-to with PX4's traffic avoidance, NAV_TRAFF_AVOID 3: land",
           autopilot=PX4 | {"NAV_TRAFF_AVOID": 3}),
-    Flown("px4-rtl", "none", None, "PX4's own go-to and traffic avoidance, NAV_TRAFF_AVOID 2: return",
+    Flown("px4-rtl", "none", None, "the go-to with PX4's traffic avoidance, NAV_TRAFF_AVOID 2: return",
           autopilot=PX4 | {"NAV_TRAFF_AVOID": 2}),
-    Flown("ap-vertical", "none", None, "ArduPilot's AP_Avoidance on the same go-to, AVD_F_ACTION 2: climb or "
+    Flown("ap-vertical", "none", None, "the go-to with ArduPilot's AP_Avoidance, AVD_F_ACTION 2: climb or "
           "descend, then resume (AVD_F_RCVRY 1)", autopilot=ARDUPILOT | {"AVD_F_ACTION": 2}),
-    Flown("ap-perpendicular", "none", None, "ArduPilot's AP_Avoidance on the same go-to, AVD_F_ACTION 4: move "
+    Flown("ap-perpendicular", "none", None, "the go-to with ArduPilot's AP_Avoidance, AVD_F_ACTION 4: move "
           "perpendicularly in 3-D, then resume (AVD_F_RCVRY 1)", autopilot=ARDUPILOT | {"AVD_F_ACTION": 4}),
 )}
 
 COMPARATORS = tuple(name for name, f in FLOWN.items() if f.oracle or f.autopilot is not None)  # lockstep only
+# PX4 main does not act on NAV_TRAFF_AVOID 4 (Hold) in a go-to: the vehicle flies it in Hold already, and its
+# DaaActionPolicy commands only what is more severe; so no px4-hold here (docs/decisions.md).

@@ -113,7 +113,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
         goal = scn.goal_ned_m if k >= 0 else scn.start_ned_m
         truth = [(a.intruder.pos.copy(), a.intruder.vel.copy()) for a in aircraft]
         if autonomous and k % steps_per_tick == 0:
-            if k == 0:
+            if k == 0 and autopilot.mode is Mode.HOLD and not autopilot.avoiding:  # unless it avoids already
                 autopilot.goto(t_us, scn.goal_ned_m)
             targets[OWN_ID] = vehicle.measure().pos_ned_m  # its broadcast, for pursuers
         elif k % steps_per_tick == 0:
@@ -172,8 +172,10 @@ def true_tracks(traffic: TrafficSim, t_s: float, t_us: int, measured: np.ndarray
             return np.repeat(own[None, :], 2, axis=0)
         return np.vstack([own, plan.horizons[held[-1]].x[1 + skip:, :3]])
 
-    def tracks_of(path) -> list[Track]:
-        futures = traffic.futures(t_s, cfg.horizon_steps, cfg.dt_s, path)
+    def tracks_of(path, known=None) -> list[Track]:
+        futures = traffic.futures(t_s, cfg.horizon_steps, cfg.dt_s, path, pursuers_only=known is not None)
+        if known is not None:  # the scripted ones do not depend on our plan
+            futures = [f if f is not None else k.future for f, k in zip(futures, known, strict=True)]
         return [Track(a.intruder.id, t_us, t_us, a.intruder.pos.copy(), a.intruder.vel.copy(), a.intruder.radius_m,
                       None, "truth", f) for a, f in zip(traffic.aircraft, futures, strict=True)]
 
@@ -185,7 +187,7 @@ def true_tracks(traffic: TrafficSim, t_s: float, t_us: int, measured: np.ndarray
         plan = core.trial(measured, goal, out, at_us=t_us)
         if not plan.found:
             break
-        again = tracks_of(path_of(plan, 0))
+        again = tracks_of(path_of(plan, 0), out)
         settled = all(np.abs(a.future - b.future).max() < ORACLE_SETTLED_M for a, b in zip(out, again, strict=True))
         out = again
         if settled:

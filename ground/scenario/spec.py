@@ -48,7 +48,7 @@ class Variant:
 
     @property
     def slug(self) -> str:
-        return f"{self.controller}-{self.contingency}"
+        return f"{self.controller}-{self.contingency.replace(',', '+')}"
 
     @property
     def contingencies(self) -> tuple[str, ...]:

@@ -52,16 +52,22 @@ class TrafficSim:
                 a.intruder.step(t_s, STEP_S, targets.get(getattr(a.intruder.behavior, "target_id", None)))
         return reports
 
-    def futures(self, t_s: float, steps: int, dt_s: float, target_path: np.ndarray | None = None) -> list[np.ndarray]:
+    def futures(self, t_s: float, steps: int, dt_s: float, target_path: np.ndarray | None = None,
+                pursuers_only: bool = False) -> list[np.ndarray | None]:
         """Each aircraft's true positions at ``t_s + i dt_s``, i = 0..steps (``(steps + 1, 3)`` each),
         flown forward on copies by the same kinematics and behaviours as :meth:`step`. A pursuer
         chases ``target_path[i]`` over step i (its target's broadcast positions to come, e.g. a
-        plan's; held at its last row), or holds where it is without one."""
+        plan's; held at its last row); without one it does what it does without a target report
+        (flies back to its start). ``pursuers_only``: the others' futures are None (they do not
+        depend on the target's)."""
         sub = round(dt_s / STEP_S)
         out = []
         for a in self.aircraft:
+            chases = isinstance(a.intruder.behavior, Pursuit)
+            if pursuers_only and not chases:
+                out.append(None)
+                continue
             x = copy.deepcopy(a.intruder)
-            chases = isinstance(x.behavior, Pursuit)
             pos = np.empty((steps + 1, 3))
             pos[0] = x.pos
             t = t_s

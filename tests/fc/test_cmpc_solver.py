@@ -449,17 +449,16 @@ def test_the_sparse_layout_solved_by_osqp_is_the_condensed_qp():
 
 def test_a_recovery_is_the_exact_optimum_of_its_soft_qp():
     """The soft QP solved by the dual active set: every row met, and the optimum OSQP finds for it."""
-    from fc.cmpc.recovery import soft_layout
-
     s = solver("cmpc")
     inside = Problem(np.zeros(8), np.array([1.0, 0.0, 0.0]),
                      (Intruder("on-top", np.array([0.3, 0.0, 0.0]), np.zeros(3), 0.3, 2.0),))
     tick = s.tick_qp(inside)
-    soft = soft_layout(s.layout)
+    recovery = s.recovery
+    soft = recovery._workspace()
     st = soft.tick(tick)
     facets = s.starts(tick, inside, None)[0][0]
-    cost, pos, z, _ = soft.solve(st, facets)
-    lo = soft._lo / soft.scale
+    cost, pos, z, _ = recovery._solve(soft, st, facets)
+    lo = recovery._lo / soft.scale
     rows = soft.A @ z
     assert np.all(rows >= np.where(np.isfinite(lo), lo, -np.inf) - 1e-7)
     assert np.all(rows <= st.hi / soft.scale + 1e-7)

@@ -38,19 +38,31 @@ def test_px4_conflicts_at_its_crosstrack_distance_and_not_beyond():
     assert daa.px4_conflict(OWN, STILL, traffic([1.0, -5.0, -10.0], 270.0, 3.0), 10.0, 10.0, 6)[0]
 
 
-def test_px4_acts_on_a_new_conflict_reminds_after_60_s_and_resolves():
+def test_px4_acts_once_as_a_conflict_rises_and_again_after_it_is_resolved():
     p = daa.Px4TrafficAvoidance()
     near, far = traffic([2.0, -10.0, -10.0], 90.0, 3.0), traffic([12.0, -10.0, -10.0], 90.0, 3.0)
     assert p.report(far, OWN, STILL, PX4, 0) is None
     first = p.report(near, OWN, STILL, PX4, 100_000)
-    assert first.action == daa.PX4_LAND and "landing" in first.text
-    assert p.report(near, OWN, STILL, PX4, 200_000) is None             # once, not every report
-    assert p.report(near, OWN, STILL, PX4, 60_200_001).action == daa.PX4_LAND  # reminded after 60 s
-    resolved = p.report(far, OWN, STILL, PX4, 60_300_000)
-    assert resolved.action is None and "resolved" in resolved.text
-    assert p.report(near, OWN, STILL, PX4, 60_400_000).action == daa.PX4_LAND
+    assert first.action == daa.PX4_LAND and "landing" in first.text and len(first.text) <= 50  # one STATUSTEXT
+    assert p.report(near, OWN, STILL, PX4, 200_000) is None                  # once, not every report
+    assert p.report(traffic([3.0, -10.0, -10.0], 90.0, 3.0, aid="t2"), OWN, STILL, PX4, 250_000) is None  # still HIGH
+    assert p.report(far, OWN, STILL, PX4, 300_000) is None                   # t2 still in conflict
+    assert "resolved" in p.report(traffic([12.0, -10.0, -10.0], 90.0, 3.0, aid="t2"), OWN, STILL, PX4,
+                                  350_000).text
+    assert p.report(near, OWN, STILL, PX4, 400_000).action == daa.PX4_LAND    # rises again
+    assert "expired" in p.expire(400_000 + daa.PX4_TRAFFIC_TIMEOUT_US + 1).text
     warn_only = daa.Px4TrafficAvoidance().report(near, OWN, STILL, PX4 | {"NAV_TRAFF_AVOID": 1}, 0)
     assert warn_only.action is None and "Traffic alert" in warn_only.text
+
+
+def test_px4_tracks_five_conflicts_the_most_urgent_first():
+    p = daa.Px4TrafficAvoidance()
+    for k in range(5):
+        p.report(traffic([2.0 + k, -10.0, -10.0], 90.0, 3.0, aid=f"t{k}"), OWN, STILL, PX4, 0)
+    p.report(traffic([8.0, -10.0, -10.0], 90.0, 3.0, aid="farther"), OWN, STILL, PX4, 0)
+    assert "farther" not in p.conflicts and len(p.conflicts) == 5
+    p.report(traffic([0.5, -10.0, -10.0], 90.0, 3.0, aid="closer"), OWN, STILL, PX4, 0)
+    assert "closer" in p.conflicts and "t4" not in p.conflicts
 
 
 def _flying(**params) -> tuple[Vehicle, Autopilot]:
@@ -85,7 +97,7 @@ def test_a_goto_flies_to_its_point_on_px4_s_auto_trajectory_and_holds_it():
 def test_the_vehicle_lands_on_a_px4_conflict_and_not_on_traffic_just_clear_of_it():
     v, ap = _flying(**PX4)
     ap.goto(v.clock.t_us, [6.0, 0.0, -10.0])
-    clear = traffic([10.1 + 0.5, -10.0, -10.0], 90.0, 3.0)  # > A_HOR from its line wherever we are by then
+    clear = traffic([-10.1, -10.0, -10.0], 90.0, 3.0)  # its line > A_HOR from every point of the go-to
     _fly(v, ap, 1.0, lambda: ap.hear_traffic(daa.Traffic(clear.id, v.clock.t_us, clear.pos_ned_m, clear.course_rad,
                                                          3.0, 0.0)))
     assert ap.mode is Mode.HOLD
@@ -99,8 +111,38 @@ def test_the_vehicle_lands_on_a_px4_conflict_and_not_on_traffic_just_clear_of_it
     assert ap2.mode is Mode.RTL and v2.velocity[2] < -1.0  # climbing to RTL_RETURN_ALT
 
 
+def test_px4_commands_only_what_is_more_severe_than_what_the_vehicle_flies():
+    """PX4's DaaActionPolicy: Hold during a go-to (flown in Hold) does nothing but warn; nothing
+    overrides Offboard; Return flies its legs: up, home, down, and lands there."""
+    near = traffic([3.0, -10.0, -10.0], 90.0, 3.0)
+
+    def hear(ap, v):
+        ap.hear_traffic(daa.Traffic(near.id, v.clock.t_us, near.pos_ned_m, near.course_rad, 3.0, 0.0))
+
+    v, ap = _flying(**(PX4 | {"NAV_TRAFF_AVOID": 4}))
+    ap.goto(v.clock.t_us, [6.0, 0.0, -10.0])
+    hear(ap, v)
+    _fly(v, ap, 4.0)
+    assert ap.mode is Mode.HOLD and v.position[0] > 3.0  # the go-to goes on
+    assert any("holding" in e.text for e in ap.events)
+    v, ap = _flying(**PX4)
+    ap.offboard_attitude(v.clock.t_us, [1.0, 0.0, 0.0, 0.0], 0.25)
+    assert ap.set_mode(v.clock.t_us, *Mode.OFFBOARD.value) is Result.ACCEPTED
+    hear(ap, v)
+    _fly(v, ap, 0.2, lambda: ap.offboard_attitude(v.clock.t_us, [1.0, 0.0, 0.0, 0.0], 0.25))
+    assert ap.mode is Mode.OFFBOARD and any("landing" in e.text for e in ap.events)
+    v, ap = _flying(**(PX4 | {"NAV_TRAFF_AVOID": 2, "RTL_RETURN_ALT": 12.0, "RTL_DESCEND_ALT": 11.0}))
+    ap.goto(v.clock.t_us, [4.0, 0.0, -10.0])
+    _fly(v, ap, 3.0)
+    hear(ap, v)
+    tops = []
+    _fly(v, ap, 25.0, lambda: tops.append(-v.position[2]))
+    assert max(tops) == pytest.approx(12.0, abs=0.15)           # up to RTL_RETURN_ALT above home
+    assert ap.mode is Mode.LAND and np.linalg.norm(v.position[:2]) < 0.2  # home, landing
+
+
 def test_ardupilot_is_high_just_inside_its_fail_distance_and_low_just_outside():
-    """An obstacle westbound at 2 m/s, 5 m ahead: closest approach at 2.5 s, inside AVD_F_TIME; its
+    """An obstacle southbound at 2 m/s, 5 m north: closest approach at 2.5 s, inside AVD_F_TIME; its
     miss distance just inside AVD_F_DIST_XY is HIGH, just outside LOW; 2.5 m above, LOW (vertical)."""
     a = daa.ArduPilotAvoidance()
     for miss, level in ((1.9, daa.HIGH), (2.1, daa.LOW)):
@@ -138,7 +180,7 @@ def test_ardupilot_escapes_and_then_resumes_its_goto():
     v, ap = _flying(**(AP | {"NAV_TRAFF_AVOID": 0}))
     ap.goto(v.clock.t_us, [8.0, 0.0, -10.0])
     threat = traffic([6.0, 0.5, -10.0], 180.0, 2.0)
-    def heard():  # westbound at 2 m/s
+    def heard():  # southbound at 2 m/s
         moved = threat.pos_ned_m - [2.0 * v.clock.t_us * 1e-6, 0.0, 0.0]
         ap.hear_traffic(daa.Traffic("t1", v.clock.t_us, moved, threat.course_rad, 2.0, 0.0))
 
@@ -147,3 +189,23 @@ def test_ardupilot_escapes_and_then_resumes_its_goto():
     _fly(v, ap, 20.0)  # nothing heard: the threat ages out, the state falls, the go-to resumes
     assert any("cleared" in e.text for e in ap.events)
     assert np.linalg.norm(v.position - [8.0, 0.0, -10.0]) < 0.2
+
+
+def test_ardupilot_leaves_a_landing_alone_and_an_operator_s_mode_too():
+    threat = traffic([4.0, 0.5, -10.0], 180.0, 2.0)
+
+    def heard(ap, v):
+        moved = threat.pos_ned_m - [2.0 * v.clock.t_us * 1e-6, 0.0, 0.0]
+        ap.hear_traffic(daa.Traffic("t1", v.clock.t_us, moved, threat.course_rad, 2.0, 0.0))
+
+    v, ap = _flying(**(AP | {"NAV_TRAFF_AVOID": 0}))
+    ap.land(v.clock.t_us)
+    _fly(v, ap, 1.0, lambda: heard(ap, v))
+    assert ap.mode is Mode.LAND and not any("avoiding" in e.text for e in ap.events)
+    v, ap = _flying(**(AP | {"NAV_TRAFF_AVOID": 0}))
+    _fly(v, ap, 0.5, lambda: heard(ap, v))
+    assert any("avoiding" in e.text for e in ap.events)
+    ap.set_mode(v.clock.t_us, *Mode.POSCTL.value)  # the operator takes over
+    _fly(v, ap, 1.0, lambda: heard(ap, v))
+    _fly(v, ap, 10.0)
+    assert ap.mode is Mode.POSCTL  # neither overridden while the threat lasts nor recovered after

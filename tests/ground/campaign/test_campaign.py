@@ -263,6 +263,10 @@ def test_the_report_compares_each_with_none_the_cmpc_with_the_others_and_each_wi
     assert s["risk_ratios"]["cmpc/oracle"]["nmac"] == pytest.approx(8 / 4)
     assert s["risk_ratios_oracle_avoided"]["cmpc/none"]["nmac"] == pytest.approx(4 / 16)
     assert s["pursued"]["without_pursuer"]["cmpc"] == 8 and s["cost"]["encounters"] == 20
+    alone = report.summarize([r for r in recs if r["controller"] != "none"], ("cmpc", "oracle"))  # no `none` flown
+    assert set(alone["risk_ratios"]) == {"cmpc/oracle"} and not alone["risk_ratios_oracle_avoided"]
+    # an interval does not move when other controllers join the campaign
+    assert alone["risk_ratios"]["cmpc/oracle"] == s["risk_ratios"]["cmpc/oracle"]
 
 
 def test_a_campaign_takes_more_controllers_on_the_encounters_it_holds(tmp_path):
