@@ -155,6 +155,7 @@ class Autopilot:
         self._escape: tuple[np.ndarray, int] | None = None  # ArduPilot's AVOID_ADSB velocity and when set
         self._before_escape: tuple[Mode, list] | None = None
         self._avoidance_owns = False  # the mode is the one ArduPilot's avoidance set (ModeReason::AVOIDANCE)
+        self.avoidance_actions = 0    # what the onboard traffic avoidance commanded: PX4's actions, ArduPilot's events
         self._enter(Mode.HOLD, t_us, announce=False)
 
     # --- parameters -------------------------------------------------------------------------
@@ -526,6 +527,7 @@ class Autopilot:
         flies = {Mode.TAKEOFF: 0, Mode.HOLD: 2, Mode.RTL: 3, Mode.LAND: 4, Mode.POSCTL: 4}.get(self.mode, 6)
         if event.action is None or not flying or daa.PX4_SEVERITY[event.action] <= flies:
             return
+        self.avoidance_actions += 1
         if event.action == daa.PX4_RETURN:
             self.rtl(t_us)
         elif event.action == daa.PX4_LAND:
@@ -556,6 +558,7 @@ class Autopilot:
             return
         if not self._ap_daa.active:  # the first call of this event: its one mode change
             self._ap_daa.active = True
+            self.avoidance_actions += 1
             self._before_escape = (self.mode, [p.copy() for p in self._route])
             self._say(Severity.WARNING, f"ADS-B threat {threat.traffic.id[:16]}: avoiding")
             if action == daa.AP_RTL:

@@ -132,6 +132,8 @@ def summarize(records: list[dict], controllers: tuple[str, ...]) -> dict:
                     out["notes"].append(f"{a}/{b} {event}{where}: {v['note']}")
     out["pursued"] = _pursued(pairs, controllers)
     out["cost"] = _cost(pairs, controllers)
+    out["acted"] = {c: sum(p[c]["avoidance_actions"] > 0 for p in pairs.values()) for c in controllers
+                    if all("avoidance_actions" in p[c] for p in pairs.values())}  # the autopilots' own avoidance
     return out
 
 
@@ -236,6 +238,10 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
     lines += ["", "## Pursuers", "", "| controller | NMAC with a pursuer | NMAC without |", "|---|---|---|"]
     lines += [f"| {c} | {pursued['with_pursuer'][c]} of {pursued['with_pursuer']['encounters']} | "
               f"{pursued['without_pursuer'][c]} of {pursued['without_pursuer']['encounters']} |" for c in controllers]
+    if summary["acted"]:
+        lines += ["", "## How often the autopilots' own avoidance acted", "",
+                  "| controller | encounters it acted in |", "|---|---|"]
+        lines += [f"| {c} | {n} of {summary['encounters']} |" for c, n in summary["acted"].items()]
     cost = summary["cost"]
     lines += ["", f"## What avoiding costs (the {cost['encounters']} encounters without an NMAC for any controller)",
               "", "| controller | mean goal deviation m | median time to goal s | transits reaching the goal |",

@@ -222,7 +222,10 @@ def fly_encounter(c: Campaign, enc: Encounter, controller: str, t0: float | None
     traj = run.trajectory
     m = metrics.compute(traj, vcfg.airframe.collision_radius_m, scenario=scn.name, controller=variant.slug,
                         mode="fast", solver=cfg.solver)
-    return record(c, enc, controller, traj, m, vcfg.airframe.collision_radius_m, wall), traj
+    rec = record(c, enc, controller, traj, m, vcfg.airframe.collision_radius_m, wall)
+    if flown.autopilot is not None:  # the vehicle's own avoidance: how often it acted
+        rec["avoidance_actions"] = run.avoidance_actions
+    return rec, traj
 
 
 def closest_approach(rel: np.ndarray) -> np.ndarray:

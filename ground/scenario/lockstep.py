@@ -45,6 +45,7 @@ class FastRun:
     trajectory: Trajectory
     wall_s: float             # wall time of the flight loop
     sim_s: float              # simulated time it flew (the lead-in included)
+    avoidance_actions: int = 0  # what the vehicle's own traffic avoidance did (its mode changes, escapes)
 
     @property
     def real_time_factor(self) -> float:
@@ -145,7 +146,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
             progress(k / n_steps)
     wall = time.perf_counter() - wall0
     traj = rec.trajectory()
-    return FastRun(traj, wall, float(traj.t_s[-1]) + lead_in * STEP_S)
+    return FastRun(traj, wall, float(traj.t_s[-1]) + lead_in * STEP_S, autopilot.avoidance_actions)
 
 
 def as_adsb(payload: bytes, field: FieldOrigin, t_us: int) -> daa.Traffic:
