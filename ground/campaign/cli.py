@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ground import pool
 from ground.campaign import run as campaign
-from ground.campaign.run import CONTROLLERS, CampaignError
+from ground.campaign.run import CONTROLLERS, FLOWN, CampaignError
 from ground.progress import BatchProgress
 from ground.signals import unwind_on_sigterm
 
@@ -24,7 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         description="Sample encounters 0..N-1 from the encounter model (configs/encounters.toml) with the seed and "
                     "fly each with every controller (the same encounter for each: paired), in lockstep, on a local "
                     "process pool or a Ray cluster. Each record is appended to DIR/runs.jsonl as it ends; Ctrl-C "
-                    "or SIGTERM keeps what finished and --resume flies only what is missing. Then writes the report.")
+                    "or SIGTERM keeps what finished and --resume flies only what is missing. Then writes the report. "
+                    "The controllers: " + "; ".join(f"{f.name}: {f.about}" for f in FLOWN.values()) + ".")
     r.add_argument("--encounters", type=int, metavar="N", help="how many encounters (default 100)")
     r.add_argument("--seed", type=int, metavar="S", help="the campaign's seed (default 0)")
     r.add_argument("--controllers", metavar="LIST", help=f"comma-separated, of {','.join(CONTROLLERS)} (default all)")
