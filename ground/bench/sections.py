@@ -687,7 +687,7 @@ def _bench_node(s: Section, ccfg, quick: bool) -> None:
     from fc.cmpc.solver import CmpcSolver, Problem
 
     sv = CmpcSolver(ccfg, horizons_for("cmpc", ("constant-velocity",), ccfg))
-    sv.warm_up(1)
+    sv.warm_up()
     problem = Problem(np.zeros(8), np.array([2.0, 2.0, 0.0]), tuple(converging_intruders(1)))
     plan = sv.solve(problem)
     tick, lay, node = sv.tick_qp(problem), sv.layout, sv.search.node
