@@ -157,7 +157,8 @@ def _replay(out: Path, held, records: list[dict], index: int, dest: Path) -> int
         print(f"{controller:5s} min separation {rec['min_separation_m']:.3f} m, NMAC {rec['nmac']}, LoWC "
               f"{rec['lowc']}, fallbacks {rec['fallbacks']}: {agree}")
     enc = campaign.encounter(held, index)
-    figures.pair_png(dest / "encounter.png", trajs, enc.start_ned_m, enc.duration_s)
+    radii = held.controller_config.ownship_radius_m + enc.intruders[0]["radius_m"]
+    figures.compare_png(dest / "encounter.png", trajs, enc.start_ned_m, radii, f"encounter {index} (seed {held.seed})")
     (dest / "encounter.json").write_text(json.dumps({"encounter": index, "seed": held.seed, "params": enc.params,
                                                      "intruders": enc.intruders, "wind": enc.wind}, indent=1) + "\n")
     print(f"figure: {dest / 'encounter.png'} (trajectories {', '.join(f'{c}.csv' for c in held.controllers)}, "

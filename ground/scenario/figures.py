@@ -74,6 +74,46 @@ def pair_png(path: Path, runs: list[tuple[str, Trajectory]], base_ned_m, window_
     plt.close(fig)
 
 
+def compare_png(path: Path, runs: list[tuple[str, Trajectory]], base_ned_m, radii_m: float, title: str) -> None:
+    """Several controllers on one encounter: top-down (east right, north up), height over time and
+    the closest centre distance to any intruder over time (the NMAC line at ``radii_m``); the
+    intruders (the same in every run but a pursuer's) in grey from the first run."""
+    base = np.asarray(base_ned_m)
+    tab, dark = plt.get_cmap("tab10"), plt.get_cmap("Dark2")
+    palette = [tab(k) for k in range(10) if k != 7] + [dark(k) for k in (0, 3, 5)]  # no grey: the intruders'
+    fig, (top, height, sep) = plt.subplots(1, 3, figsize=(15, 4.8), dpi=100)
+    first = runs[0][1]
+    for j in range(first.intruder_pos.shape[1]):
+        q = first.intruder_pos[:, j] - base
+        top.plot(q[:, 1], q[:, 0], "-", color="0.6", lw=2.0, label="intruders" if j == 0 else None)
+        height.plot(first.t_s, -q[:, 2], "-", color="0.6", lw=2.0)
+    for k, (name, traj) in enumerate(runs):
+        c = palette[k % len(palette)]
+        p = traj.own_pos - base
+        top.plot(p[:, 1], p[:, 0], "-", color=c, lw=1.2, label=name)
+        height.plot(traj.t_s, -p[:, 2], "-", color=c, lw=1.2)
+        sep.plot(traj.t_s, np.nanmin(traj.separations(), axis=1), "-", color=c, lw=1.2)
+    top.scatter(0.0, 0.0, s=30, color="k", marker="o")
+    top.scatter(*(first.goal[-1, [1, 0]] - base[[1, 0]]), s=80, color="k", marker="*", label="goal")
+    top.set_xlabel("east (m)")
+    top.set_ylabel("north (m)")
+    top.set_aspect("equal", adjustable="datalim")
+    top.legend(fontsize=7, loc="best")
+    height.set_xlabel("t (s)")
+    height.set_ylabel("height above the start's level (m)")
+    sep.axhline(radii_m, color="k", ls="--", lw=0.8, label="NMAC")
+    sep.set_xlabel("t (s)")
+    sep.set_ylabel("closest intruder, centre distance (m)")
+    sep.set_ylim(0.0, max(3.0, radii_m * 3))
+    sep.legend(fontsize=7)
+    for ax in (top, height, sep):
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def fleet_png(path: Path, trajs: dict[str, Trajectory], base_ned_m, title: str) -> None:
     """Every aircraft of a run with several ownships in one picture: top-down (east right, north up)
     and 3-D; each ownship in its own colour from its start (circle) to its goal (star), a dot every
