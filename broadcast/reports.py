@@ -154,7 +154,11 @@ class ReportTable:
         self._entries[heard.id] = (heard, view)
         self.accepted += 1
         self.accepted_by_source[heard.source] += 1
+        self._stored(heard, view)
         return heard
+
+    def _stored(self, heard: Heard, view) -> None:
+        """A report was taken (the lock held): for a subclass that keeps more than the latest."""
 
     def _jump(self, heard: Heard, last: Heard) -> str | None:
         dt_s = (heard.t_us - last.t_us) * 1e-6

@@ -113,8 +113,9 @@ class FlightController:
                                 own_id=opts.id)
         self.controller = self.core.controller
         self.origin = opts.origin or Origin.load()
-        self.tracks = TrackTable(self.origin, own_id=opts.id, fleet_key=opts.fleet_key,
-                                 adsb_radius_m=opts.adsb_radius_m, max_speed_m_s=opts.traffic_max_speed_m_s)
+        self.tracks = TrackTable(self.origin, own_id=opts.id, tracker=self.cfg.tracker_config(),
+                                 fleet_key=opts.fleet_key, adsb_radius_m=opts.adsb_radius_m,
+                                 max_speed_m_s=opts.traffic_max_speed_m_s)
         self.bus = ZenohBus(opts.ns, opts.zenoh_mode, opts.zenoh_connect, opts.zenoh_listen, opts.zenoh_config)
         self.telemetry = Telemetry()
         self.goal = np.asarray(opts.goal_ned_m, float) if opts.goal_ned_m is not None else None

@@ -1,18 +1,23 @@
-"""The track table: the latest state of every other aircraft, in local NED, for the controller.
+"""The track table: the state of every other aircraft, in local NED, for the controller.
 
 The rules of what is kept and refused (decoding, signing, order, staleness, capacity, ADS-B
 plausibility) are every receiver's, in :mod:`broadcast.reports`; this table adds the controller's
-view of each report: position and velocity in local NED about the field origin.
+view of each report: position and velocity in local NED about the field origin. With a tracker
+(:mod:`fc.tracker`) each aircraft's reports feed a Kalman filter on their own time stamps, and a
+snapshot hands out the filter's state at the snapshot's instant, with its position's 1-sigma;
+without one, the latest report as it came.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from broadcast.reports import Heard, ReportTable
 from fc.frames import Origin, geodetic_to_ned
+from fc.tracker import KalmanTrack, TrackerConfig
 
 
 @dataclass(frozen=True)
@@ -28,16 +33,46 @@ class Track:
     future: np.ndarray | None = None  # (M+1, 3) NED positions at the controller's steps from received_us,
                                       # where the truth is known (lockstep's oracle, which takes it at the
                                       # tick's own instant: received_us = the tick's); None: a report
+    pos_sigma_m: np.ndarray | None = None  # (3,) a tracker's 1-sigma of the position per axis, at received_us
 
 
 class TrackTable(ReportTable):
-    def __init__(self, origin: Origin, own_id: str | None = None, **rules):
+    def __init__(self, origin: Origin, own_id: str | None = None, tracker: TrackerConfig | None = None, **rules):
         super().__init__(own_id, **rules)
         self.origin = origin
+        self.tracker = tracker
+        self._filters: dict[str, KalmanTrack] = {}
+        self.late = 0  # reports older than their aircraft's filter (another source's): left out of it
 
     def snapshot(self, now_us: int) -> list[Track]:
-        """Live tracks, by id."""
-        return self.live(now_us)
+        """Live tracks, by id; with a tracker, each its filter's state at ``now_us`` (received then)."""
+        live = self.live(now_us)
+        if self.tracker is None:
+            return live
+        out = []
+        with self._lock:
+            for aid in [a for a in self._filters if a not in self._entries]:
+                del self._filters[aid]
+            for t in live:
+                f = self._filters.get(t.id)
+                if f is None:
+                    out.append(t)
+                    continue
+                x, P = f.at(now_us)
+                out.append(dataclasses.replace(t, t_us=f.t_us, received_us=now_us, pos_ned_m=x[:, 0].copy(),
+                                               vel_ned_m_s=x[:, 1].copy(), pos_sigma_m=KalmanTrack.position_sigma(P)))
+        return out
+
+    def _stored(self, heard: Heard, view: Track) -> None:
+        if self.tracker is None:
+            return
+        s = heard.state
+        sigmas = (s.pos_acc_h_m, s.pos_acc_v_m, s.vel_acc_m_s)
+        f = self._filters.get(heard.id)
+        if f is None:
+            self._filters[heard.id] = KalmanTrack(self.tracker, s.t_us, view.pos_ned_m, view.vel_ned_m_s, sigmas)
+        elif not f.update(s.t_us, view.pos_ned_m, view.vel_ned_m_s, sigmas):
+            self.late += 1
 
     def _view(self, heard: Heard) -> Track:
         s = heard.state

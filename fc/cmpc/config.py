@@ -25,6 +25,7 @@ from configschema import (
     vector,
     where,
 )
+from fc.tracker import TrackerConfig
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 DEFAULT_CMPC_CONFIG = CONFIG_DIR / "cmpc.toml"
@@ -73,6 +74,18 @@ class CmpcConfig:
     solve_budget_ms: float = 60.0
     solve_budget_nodes: int = 600
     ballistic_max_speed_m_s: float = 2.0
+    # [tracking]
+    tracker: str = "none"
+    tracker_accel_sigma_m_s2: float = 2.0
+    tracker_min_position_sigma_m: float = 0.02
+    tracker_min_velocity_sigma_m_s: float = 0.02
+
+    def tracker_config(self) -> TrackerConfig | None:
+        """The tracker's parameters, or None without one (the latest report as it came)."""
+        if self.tracker == "none":
+            return None
+        return TrackerConfig(self.tracker_accel_sigma_m_s2, self.tracker_min_position_sigma_m,
+                             self.tracker_min_velocity_sigma_m_s)
 
     @property
     def hover_thrust(self) -> float:
@@ -138,6 +151,9 @@ SCHEMA: dict[str, dict[str, Rule]] = {
                "settle_rounds": integer(1, 20),
                "solve_budget_ms": number(1.0, 10_000.0), "solve_budget_nodes": integer(0, 10_000_000),
                "ballistic_max_speed_m_s": number(0.0, 100.0)},
+    "tracking": {"tracker": choice("none", "kalman"), "tracker_accel_sigma_m_s2": number(0.0, 100.0),
+                 "tracker_min_position_sigma_m": number(1e-4, 100.0),
+                 "tracker_min_velocity_sigma_m_s": number(1e-4, 100.0)},
 }
 _SECTION_OF = {key: section for section, rules in SCHEMA.items() for key in rules}
 # keys an earlier build read, and why they are gone: a file that still sets one is told so

@@ -69,7 +69,7 @@ class _Flown:
         self.core = ControlCore(cfg, variant.controller, variant.contingencies, deadline_ms=None, solver=solver,
                                 own_id=own.id)
         self.core.controller.warm_up()
-        self.tracks = TrackTable(origin, own_id=own.id, max_tracks=max(32, others + 1))
+        self.tracks = TrackTable(origin, own_id=own.id, tracker=cfg.tracker_config(), max_tracks=max(32, others + 1))
         self.hover_thrust = self.vehicle.params["MPC_THR_HOVER"]
         self.broadcaster = OwnshipBroadcaster(air, own.id, origin, cfg.ownship_radius_m)
         self.command(0, self.core.model.u_hover)

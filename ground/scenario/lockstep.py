@@ -78,7 +78,7 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     for name, value in (autopilot_params or {}).items():
         vehicle.set_param(name, value)
     core = ControlCore(cfg, variant.controller, variant.contingencies, deadline_ms=None, solver=solver)
-    tracks = TrackTable(origin, own_id=OWN_ID)
+    tracks = TrackTable(origin, own_id=OWN_ID, tracker=cfg.tracker_config())
     aircraft = scn.aircraft()
     # No warm-up: nothing waits on a lockstep tick, and a workspace built when first needed solves as
     # a warmed one does. A controller that holds no intruder (none) is not handed the reports.
