@@ -155,8 +155,8 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
                 break
         if k == n_steps:
             break
-        for a, pos, vel in traffic.step(t_s, targets):
-            key, payload = encode_report(a, pos, vel, t_us, origin, NS)
+        for a, pos, vel, age_s in traffic.step(t_s, targets):
+            key, payload = encode_report(a, pos, vel, t_us - round(age_s * 1e6), origin, NS)
             for f in fleet:
                 f.tracks.offer(key, payload, t_us)
         for f in fleet:

@@ -135,10 +135,10 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
                     break
         if k == n_steps:
             break
-        for a, pos, vel in traffic.step(t_s, targets):  # reports at t, then intruders advance
-            if hears:
-                tracks.offer(*encode_report(a, pos, vel, t_us, origin, NS), t_us)
-            elif autonomous:
+        for a, pos, vel, age_s in traffic.step(t_s, targets):  # reports at t, then intruders advance
+            if hears:  # stamped when measured, as the broadcaster knows
+                tracks.offer(*encode_report(a, pos, vel, t_us - round(age_s * 1e6), origin, NS), t_us)
+            elif autonomous:  # ADS-B: no time stamp of its own, heard now
                 autopilot.hear_traffic(as_adsb(encode_report(a, pos, vel, t_us, origin, NS)[1], field, t_us))
         vehicle.step(physics_per_step)
         autopilot.update(vehicle.clock.t_us)

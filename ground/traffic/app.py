@@ -69,8 +69,8 @@ class TrafficProcess:
             t_s = step * STEP_S
             if self.duration_s is not None and t_s >= self.duration_s:
                 break
-            for a, pos, vel in self.sim.step(t_s, dict(self._targets)):
-                self.bus.put(*encode_report(a, pos, vel, int(time.time() * 1e6), self.origin, self.bus.ns,
+            for a, pos, vel, age_s in self.sim.step(t_s, dict(self._targets)):  # stamped when measured
+                self.bus.put(*encode_report(a, pos, vel, int((time.time() - age_s) * 1e6), self.origin, self.bus.ns,
                                             self.fleet_key))
             if t_s >= next_progress:
                 sent, dropped = self.sim.totals()

@@ -34,8 +34,9 @@ class TrafficSim:
         """Aircraft that some intruder pursues (their broadcasts must be fed to :meth:`step`)."""
         return {a.intruder.behavior.target_id for a in self.aircraft if isinstance(a.intruder.behavior, Pursuit)}
 
-    def step(self, t_s: float, targets: dict[str, np.ndarray]) -> list[tuple[Aircraft, np.ndarray, np.ndarray]]:
-        """The reports due at ``t_s`` (aircraft, pos, vel), then every aircraft advanced by STEP_S;
+    def step(self, t_s: float, targets: dict[str, np.ndarray]) -> list[tuple[Aircraft, np.ndarray, np.ndarray, float]]:
+        """The reports due at ``t_s`` (aircraft, pos, vel, age s: how long ago it was measured, which
+        its time stamp says), then every aircraft advanced by STEP_S;
         ``targets`` holds the latest broadcast position of each pursued aircraft. Before t = 0 (a
         lead-in) nothing moves: each aircraft is reported flying straight into its start state at
         its initial velocity (at rest there, for every behaviour but a replay)."""
@@ -47,7 +48,7 @@ class TrafficSim:
                 pos, vel = a.intruder.pos, a.intruder.vel
                 a.broadcast.offer(t_s, pos + vel * min(t_s, 0.0), vel)
                 a.next_report += 1
-            reports.extend((a, pos, vel) for _, pos, vel in a.broadcast.due(t_s))
+            reports.extend((a, pos, vel, t_s - t_meas) for t_meas, pos, vel in a.broadcast.due(t_s))
             if t_s >= -1e-9:
                 a.intruder.step(t_s, STEP_S, targets.get(getattr(a.intruder.behavior, "target_id", None)))
         return reports
@@ -89,8 +90,9 @@ class TrafficSim:
 
 def encode_report(a: Aircraft, pos, vel, t_us: int, origin: Origin, ns: str,
                   fleet_key: bytes | None = None) -> tuple[str, bytes]:
-    """(key, payload) of one broadcast at ``t_us`` (kept strictly increasing per sender)."""
-    t_us = max(int(t_us), a.last_t_us + 1)
+    """(key, payload) of one broadcast stamped ``t_us``, its state's own time (the measurement's, as
+    a Remote ID or Zenoh broadcast says it; kept strictly increasing per sender, and not before 0)."""
+    t_us = max(int(t_us), a.last_t_us + 1, 0)
     lat, lon, alt = ned_to_geodetic(pos, origin)
     s = a.broadcast.shaping
     state = wire.TrafficState(a.intruder.id, t_us, lat, lon, alt, tuple(float(v) for v in vel),

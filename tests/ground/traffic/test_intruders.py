@@ -130,19 +130,19 @@ def test_a_lead_in_reports_the_start_state_and_moves_nothing():
     plain = TrafficSim([intruder_from_spec(spec(50), "x"), intruder_from_spec(spec(10), "x")])
     before = []
     for k in range(-25, 0):  # 0.5 s
-        before += [(k, a.intruder.id, pos, vel) for a, pos, vel in led.step(k * STEP_S, {})]
+        before += [(k, a.intruder.id, pos, vel) for a, pos, vel, _ in led.step(k * STEP_S, {})]
     assert [k for k, i, *_ in before if i == "r50"] == list(range(-25, 0))
     assert [k for k, i, *_ in before if i == "r10"] == [-25, -20, -15, -10, -5]
     for _, _, pos, vel in before:
         assert pos == pytest.approx([2, 2, 0]) and vel == pytest.approx([0, 0, 0])
     for k in range(0, 100):  # then the same flight, report for report
-        a = [(x.intruder.id, p.tolist(), v.tolist()) for x, p, v in led.step(k * STEP_S, {})]
-        b = [(x.intruder.id, p.tolist(), v.tolist()) for x, p, v in plain.step(k * STEP_S, {})]
+        a = [(x.intruder.id, p.tolist(), v.tolist()) for x, p, v, _ in led.step(k * STEP_S, {})]
+        b = [(x.intruder.id, p.tolist(), v.tolist()) for x, p, v, _ in plain.step(k * STEP_S, {})]
         assert a == b, k
     assert led.aircraft[0].intruder.pos == pytest.approx(plain.aircraft[0].intruder.pos)
     assert np.linalg.norm(led.aircraft[0].intruder.pos - [2, 2, 0]) > 1.0  # it did fly
     # an aircraft already moving at t = 0 (a replay) is reported flying straight into its start
     moving = TrafficSim([intruder_from_spec(spec(50), "x")])
     moving.aircraft[0].intruder.vel = np.array([1.0, 0.0, 0.0])
-    ((_, pos, vel),) = moving.step(-0.2, {})
+    ((_, pos, vel, _),) = moving.step(-0.2, {})
     assert pos == pytest.approx([1.8, 2, 0]) and vel == pytest.approx([1, 0, 0])
