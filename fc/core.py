@@ -195,7 +195,8 @@ class ControlCore:
 
     def _intruders(self, tracks, at_us: int | None, plans: dict) -> tuple[Intruder, ...]:
         return tuple(Intruder(t.id, _predicted(t, at_us), t.vel_ned_m_s, t.radius_m, self.cfg.ballistic_max_speed_m_s,
-                              self._published(plans.get(t.id), t.id, at_us), t.future) for t in tracks)
+                              self._published(plans.get(t.id), t.id, at_us), t.future, t.cov)
+                     for t in tracks)
 
     def _published(self, plan: HeardPlan | None, aircraft_id: str, at_us: int | None) -> PublishedPlan | None:
         if plan is None:

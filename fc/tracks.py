@@ -33,7 +33,13 @@ class Track:
     future: np.ndarray | None = None  # (M+1, 3) NED positions at the controller's steps from received_us,
                                       # where the truth is known (lockstep's oracle, which takes it at the
                                       # tick's own instant: received_us = the tick's); None: a report
-    pos_sigma_m: np.ndarray | None = None  # (3,) a tracker's 1-sigma of the position per axis, at received_us
+    cov: np.ndarray | None = None     # (3, 2, 2) a tracker's covariance of position and velocity per axis (N, E,
+                                      # D), at received_us; None: no tracker
+
+    @property
+    def pos_sigma_m(self) -> np.ndarray | None:
+        """(3,) the tracker's 1-sigma of the position per axis (None without one)."""
+        return None if self.cov is None else KalmanTrack.position_sigma(self.cov)
 
 
 class TrackTable(ReportTable):
@@ -60,7 +66,7 @@ class TrackTable(ReportTable):
                     continue
                 x, P = f.at(now_us)
                 out.append(dataclasses.replace(t, t_us=f.t_us, received_us=now_us, pos_ned_m=x[:, 0].copy(),
-                                               vel_ned_m_s=x[:, 1].copy(), pos_sigma_m=KalmanTrack.position_sigma(P)))
+                                               vel_ned_m_s=x[:, 1].copy(), cov=P))
         return out
 
     def _stored(self, heard: Heard, view: Track) -> None:

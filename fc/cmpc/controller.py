@@ -196,4 +196,5 @@ class Controller:
 def _finite(i: Intruder) -> bool:
     return bool(np.all(np.isfinite(i.pos_ned_m)) and np.all(np.isfinite(i.vel_ned_m_s))
                 and np.isfinite(i.radius_m) and np.isfinite(i.max_speed_m_s)
-                and (i.future is None or np.all(np.isfinite(i.future))))
+                and (i.future is None or np.all(np.isfinite(i.future)))
+                and (i.cov is None or (i.cov.shape == (3, 2, 2) and np.all(np.isfinite(i.cov)))))

@@ -38,8 +38,9 @@ class PublishedPlan:
 @dataclass(frozen=True)
 class Intruder:
     """An intruder as the controller sees it: NED position (m) and velocity (m/s), radius (m), the
-    maximum speed assumed by the ballistic hypothesis (m/s), if it publishes one, its plan and,
-    where the truth is known (the oracle of a lockstep run), its future."""
+    maximum speed assumed by the ballistic hypothesis (m/s), if it publishes one, its plan,
+    where the truth is known (the oracle of a lockstep run) its future, and with a tracker the
+    covariance of its state."""
 
     id: str
     pos_ned_m: np.ndarray
@@ -48,6 +49,7 @@ class Intruder:
     max_speed_m_s: float
     plan: PublishedPlan | None = None
     future: np.ndarray | None = None  # (M+1, 3) its true positions at the horizon's steps, where known
+    cov: np.ndarray | None = None     # (3, 2, 2) a tracker's covariance of position and velocity per axis, now
 
 
 def vertical_sense(intruder: Intruder) -> int:
@@ -157,3 +159,12 @@ def contingency_names(text: str) -> str:
         raise ValueError(f"expected one or more of {', '.join(sorted(PREDICTORS))}, joined by commas, each once; "
                          f"got {text!r}")
     return ",".join(names)
+
+
+def position_sigma_along(cov: np.ndarray, accel_sigma_m_s2: float, t_s: np.ndarray) -> np.ndarray:
+    """(len(t_s),) the 3-D 1-sigma of a constant-velocity track's position ``t_s`` ahead: per axis
+    var = P_pp + 2 t P_pv + t^2 P_vv + q t^3 / 3 (q = sigma_a^2), summed over the axes."""
+    t = np.asarray(t_s, float)[:, None]
+    var = (cov[None, :, 0, 0] + 2.0 * t * cov[None, :, 0, 1] + t * t * cov[None, :, 1, 1]
+           + accel_sigma_m_s2 ** 2 * t ** 3 / 3.0)
+    return np.sqrt(var.sum(axis=1))

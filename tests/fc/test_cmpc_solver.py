@@ -1,6 +1,7 @@
 """The CMPC solves: structure, feasibility of what they return, optimality against SCIP, the
 anytime gap, fallbacks."""
 
+import dataclasses
 import math
 import time
 
@@ -558,3 +559,28 @@ def test_inputs_that_are_not_numbers_never_reach_the_solver():
     assert d.fallback is None and d.plan.warm_start.intruder_ids == ("i1",)
     assert ctl.rejected == {"state": 1, "goal": 1, "intruder": 1}
     assert np.isfinite(d.plan.cost) and all(np.all(np.isfinite(h.x)) for h in d.plan.horizons)
+
+
+def test_a_region_grows_with_its_tracker_covariance_and_the_search_still_finds_the_optimum():
+    """k sigma of where the intruder may be, propagated at constant velocity over the horizon, is
+    added to each step's radius (scaled for the L1 ball's Euclidean clearance); the grown regions are
+    ordinary ones to the branch and bound: its optimum is SCIP's."""
+    from fc.cmpc.predictors import position_sigma_along
+
+    cov = np.zeros((3, 2, 2))
+    cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1] = 0.01, 0.002, 0.002, 0.004
+    (i,) = HEADON.intruders
+    tracked = Problem(HEADON.x0, HEADON.goal_ned_m, (dataclasses.replace(i, cov=cov),))
+    plain, grown = solver("mpc", horizon_steps=12), solver("mpc", horizon_steps=12, uncertainty_sigmas=2.0)
+    base = plain.tick_qp(tracked).radii[0]
+    assert np.array_equal(grown.tick_qp(HEADON).radii[0], base)        # no covariance: as the paper's
+    extra = grown.tick_qp(tracked).radii[0] - base
+    t = np.arange(13) * BASE.dt_s
+    assert extra == pytest.approx(math.sqrt(3) * 2.0 * position_sigma_along(cov, BASE.tracker_accel_sigma_m_s2, t))
+    assert np.all(np.diff(extra) > 0) and extra[0] == pytest.approx(math.sqrt(3) * 2.0 * math.sqrt(0.03))
+    plan = grown.solve(tracked)
+    assert plan.status == "optimal"
+    check_plan(grown, plan)
+    value, status = scip_optimum(grown, tracked, time_limit_s=120.0)
+    assert status in ("optimal", "gaplimit") and plan.cost == pytest.approx(value, rel=1e-4)
+    assert plan.cost > plain.solve(tracked).cost  # the larger region costs more to keep out of
