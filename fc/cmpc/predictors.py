@@ -161,10 +161,11 @@ def contingency_names(text: str) -> str:
     return ",".join(names)
 
 
-def position_sigma_along(cov: np.ndarray, accel_sigma_m_s2: float, t_s: np.ndarray) -> np.ndarray:
-    """(len(t_s),) the 3-D 1-sigma of a constant-velocity track's position ``t_s`` ahead: per axis
-    var = P_pp + 2 t P_pv + t^2 P_vv + q t^3 / 3 (q = sigma_a^2), summed over the axes."""
+def position_sigma_along(cov: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """(len(t_s),) the 1-sigma of a track's position ``t_s`` ahead, summed over its axes (the L1 norm
+    of the regions: an error of sigma_i on each axis moves the L1 distance by at most their sum):
+    per axis var = P_pp + 2 t P_pv + t^2 P_vv, the state's uncertainty carried at constant velocity.
+    What the intruder may do beyond its velocity is the hypotheses' to say, not this spread's."""
     t = np.asarray(t_s, float)[:, None]
-    var = (cov[None, :, 0, 0] + 2.0 * t * cov[None, :, 0, 1] + t * t * cov[None, :, 1, 1]
-           + accel_sigma_m_s2 ** 2 * t ** 3 / 3.0)
-    return np.sqrt(var.sum(axis=1))
+    var = cov[None, :, 0, 0] + 2.0 * t * cov[None, :, 0, 1] + t * t * cov[None, :, 1, 1]
+    return np.sqrt(np.maximum(var, 0.0)).sum(axis=1)

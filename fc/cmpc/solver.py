@@ -183,12 +183,10 @@ class CmpcSolver:
             (math.sqrt(3.0) - 1.0) * r0 if c.clearance == "euclidean" else np.zeros(n))
         rad = radii(r0, margin, c.gamma, c.dt_s if c.gamma_time == "seconds" else 1.0, N)
         if c.uncertainty_sigmas > 0.0:  # each region grows by k sigma of where its intruder may be, step by step
-            euclidean = math.sqrt(3.0) if c.clearance == "euclidean" else 1.0
             t = np.arange(N + 1) * c.dt_s
             for j, intr in enumerate(problem.intruders[:n]):
                 if intr.cov is not None:
-                    rad[j] += euclidean * c.uncertainty_sigmas * position_sigma_along(
-                        intr.cov, c.tracker_accel_sigma_m_s2, t)
+                    rad[j] += c.uncertainty_sigmas * position_sigma_along(intr.cov, t)
         # the floor, from here; a vehicle below it already may climb back but not sink (LinearModel.state_max)
         floor = max(float(m.x_max[2]), float(problem.x0[2])) - origin[2]
         return self.layout.tick(x0, m.x_ref(problem.goal_ned_m - origin), m.u_hover.copy(), floor, preds, rad,

@@ -562,8 +562,8 @@ def test_inputs_that_are_not_numbers_never_reach_the_solver():
 
 
 def test_a_region_grows_with_its_tracker_covariance_and_the_search_still_finds_the_optimum():
-    """k sigma of where the intruder may be, propagated at constant velocity over the horizon, is
-    added to each step's radius (scaled for the L1 ball's Euclidean clearance); the grown regions are
+    """k sigma of where the intruder may be (its state's covariance carried at constant velocity over
+    the horizon, the axes' sigmas summed) is added to each step's radius; the grown regions are
     ordinary ones to the branch and bound: its optimum is SCIP's."""
     from fc.cmpc.predictors import position_sigma_along
 
@@ -576,8 +576,9 @@ def test_a_region_grows_with_its_tracker_covariance_and_the_search_still_finds_t
     assert np.array_equal(grown.tick_qp(HEADON).radii[0], base)        # no covariance: as the paper's
     extra = grown.tick_qp(tracked).radii[0] - base
     t = np.arange(13) * BASE.dt_s
-    assert extra == pytest.approx(math.sqrt(3) * 2.0 * position_sigma_along(cov, BASE.tracker_accel_sigma_m_s2, t))
-    assert np.all(np.diff(extra) > 0) and extra[0] == pytest.approx(math.sqrt(3) * 2.0 * math.sqrt(0.03))
+    assert extra == pytest.approx(2.0 * position_sigma_along(cov, t))
+    assert np.all(np.diff(extra) > 0) and extra[0] == pytest.approx(2.0 * 3 * 0.1)  # 2 sigma on each axis
+    assert extra[-1] == pytest.approx(2.0 * 3 * math.sqrt(0.01 + 2 * 1.2 * 0.002 + 1.2 ** 2 * 0.004))
     plan = grown.solve(tracked)
     assert plan.status == "optimal"
     check_plan(grown, plan)
