@@ -38,8 +38,10 @@ def ratios_of(controllers: tuple[str, ...]) -> list[tuple[str, str]]:
     out = [(c, "none") for c in controllers if c != "none"]
     if "goto" in controllers:  # the autopilots against their own unmitigated flight too
         out += [(c, "goto") for c in controllers if c.startswith(AUTOPILOTS)]
-    if "cmpc" in controllers:
-        out += [("cmpc", c) for c in controllers if c == "mpc" or c.startswith(AUTOPILOTS)]
+    for x in ("cmpc", "cmpc-robust"):  # the paper's and the robust CMPC against the MPCs, each other, the autopilots
+        if x in controllers:
+            out += [(x, c) for c in controllers
+                    if c != x and (c in ("mpc", "mpc-robust", "cmpc") or c.startswith(AUTOPILOTS))]
     if "oracle" in controllers:
         out += [(c, "oracle") for c in controllers if c not in ("oracle", "none", "goto")]
     return [(a, b) for a, b in out if a in controllers and b in controllers]

@@ -211,11 +211,12 @@ def fly_encounter(c: Campaign, enc: Encounter, controller: str, t0: float | None
 
     t0 = time.perf_counter() if t0 is None else t0
     scn, variant = scenario_of(enc, c.model_file, controller, c.contingency)
-    cfg = c.controller_config
+    flown = FLOWN[controller]
+    cfg = c.controller_config.replace(flown.config, f"controller {controller}") if flown.config else \
+        c.controller_config
     w = enc.wind
     vcfg = dataclasses.replace(c.vehicle, wind=Wind(w["speed_m_s"], w["direction_deg"], w["turbulence_w20_m_s"],
                                                     w["seed"]))
-    flown = FLOWN[controller]
     run = run_fast(scn, variant, vehicle_cfg=vcfg, cmpc_cfg=cfg, solver=cfg.solver, oracle=flown.oracle,
                    autopilot_params=flown.autopilot)
     wall = time.perf_counter() - t0

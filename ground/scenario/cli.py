@@ -317,8 +317,10 @@ def main(args: argparse.Namespace) -> int:
         if args.traffic_source != "zenoh" and args.mode != "sitl":
             raise ScenarioError("--traffic-source needs --mode sitl (in fast mode there is no vehicle link)")
         bar = Progress(f"{scn.name} {variant.slug} ({args.mode})")
-        m = run_one(scn, variant, args.mode, out, args.seed, bar, http, args.solver, controller_config(args, scn),
-                    args.traffic_source, flown)
+        cfg = controller_config(args, scn)
+        if flown is not None and flown.config:
+            cfg = cfg.replace(flown.config, f"--controller {flown.name}")
+        m = run_one(scn, variant, args.mode, out, args.seed, bar, http, args.solver, cfg, args.traffic_source, flown)
         bar.done()
         print(table([m]))
         print(f"report: {out / 'report.md'} (metrics.json, trajectory.csv, trajectory.png"

@@ -24,6 +24,7 @@ class Flown:
     oracle: bool = False
     autopilot: dict | None = None  # no offboard controller: the vehicle's own go-to and traffic avoidance, these
                                    # parameters set (as over MAVLink)
+    config: dict | None = None     # keys of configs/cmpc.toml this one flies with, over the run's own
 
 
 # The autopilots' threat tests scaled to these encounters (docs/decisions.md): their distances by 1/50
@@ -35,6 +36,10 @@ PX4 = GOTO | {"NAV_TRAFF_A_HOR": 10.0, "NAV_TRAFF_A_VER": 10.0, "NAV_TRAFF_COLL_
 ARDUPILOT = GOTO | {"AVD_ENABLE": 1, "AVD_F_RCVRY": 1, "AVD_W_TIME": 3, "AVD_F_TIME": 3, "AVD_W_DIST_XY": 6.0,
                     "AVD_F_DIST_XY": 2, "AVD_W_DIST_Z": 6.0, "AVD_F_DIST_Z": 2, "WPNAV_SPEED": 200.0}
 
+# The robust CMPC's pieces (docs/decisions.md): a tracker, then regions that grow with its uncertainty.
+TRACKED = {"tracker": "kalman", "tracker_accel_sigma_m_s2": 1.0}
+ROBUST = TRACKED | {"uncertainty_sigmas": 1.0}
+
 FLOWN = {f.name: f for f in (
     Flown("none", "none", None, "no avoidance: the ownship flies to its goal"),
     Flown("mpc", "mpc", None, "the paper's MPC, one horizon holding the intruders under the campaign's hypothesis"),
@@ -44,6 +49,13 @@ FLOWN = {f.name: f for f in (
           "the CMPC with three horizons: nominal, constant velocity and ballistic contingencies"),
     Flown("oracle", "cmpc", "truth", "the CMPC given the truth: every intruder's true state and true future "
           "(a pursuer's by its guidance law against the ownship's plan), no noise, latency or drops", oracle=True),
+    Flown("cmpc-tracked", "cmpc", None, "the CMPC seeing each intruder through a Kalman filter on the reports' own "
+          "time stamps", config=TRACKED),
+    Flown("cmpc-robust", "cmpc", None, "the tracked CMPC whose regions grow by 1 sigma of where each intruder may "
+          "be", config=ROBUST),
+    Flown("mpc-robust", "mpc", None, "the MPC with the same tracker and growing regions", config=ROBUST),
+    Flown("cmpc-3h-robust", "cmpc", "constant-velocity,ballistic", "the three-horizon CMPC, tracked, its regions "
+          "growing", config=ROBUST),
     Flown("goto", "none", None, "the vehicle's own go-to (MAV_CMD_DO_REPOSITION) with no avoidance: the "
           "unmitigated flight of the autopilots' rows", autopilot=GOTO),
     Flown("px4-land", "none", None, "the go-to with PX4's traffic avoidance, NAV_TRAFF_AVOID 3: land",
@@ -56,6 +68,7 @@ FLOWN = {f.name: f for f in (
           "perpendicularly in 3-D, then resume (AVD_F_RCVRY 1)", autopilot=ARDUPILOT | {"AVD_F_ACTION": 4}),
 )}
 
-COMPARATORS = tuple(name for name, f in FLOWN.items() if f.oracle or f.autopilot is not None)  # lockstep only
+COMPARATORS = tuple(name for name, f in FLOWN.items()
+                    if f.oracle or f.autopilot is not None or f.config is not None)  # in scenario run: lockstep
 # PX4 main does not act on NAV_TRAFF_AVOID 4 (Hold) in a go-to: the vehicle flies it in Hold already, and its
 # DaaActionPolicy commands only what is more severe; so no px4-hold here (docs/decisions.md).
