@@ -120,9 +120,9 @@ class Controller:
         if len(finite) < len(intruders):
             self.rejected["intruder"] += len(intruders) - len(finite)
         intruders = self._nearest(x0, finite)
-        problem = Problem(x0, goal, intruders)
-        t0 = time.perf_counter()
         prev = self._previous if self._since_previous == 0 else None
+        problem = Problem(x0, goal, intruders, _own_paths(prev))
+        t0 = time.perf_counter()
         plan = self.solver.solve(problem, prev, self.solver_name, deadline, max_nodes)
         if plan.found and self._valid(plan.u0):
             self._previous, self._since_previous = plan, 0
@@ -139,8 +139,8 @@ class Controller:
         next tick starts as if this had not run (the oracle refines a pursuer's predicted path on it)."""
         x0 = np.asarray(x0, float)
         finite = tuple(i for i in intruders if _finite(i))
-        problem = Problem(x0, np.asarray(goal_ned_m, float), self._nearest(x0, finite))
         prev = self._previous if self._since_previous == 0 else None
+        problem = Problem(x0, np.asarray(goal_ned_m, float), self._nearest(x0, finite), _own_paths(prev))
         return self.solver.solve(problem, prev, self.solver_name, None, max_nodes)
 
     def _recover(self, problem: Problem, deadline: float | None = None, until: float | None = None) -> Decision | None:
@@ -191,6 +191,14 @@ class Controller:
         own = np.asarray(x0, float)[:3]
         ranked = sorted(intruders, key=lambda i: float(np.linalg.norm(i.pos_ned_m - own)))
         return tuple(ranked[:self.cfg.max_intruders])
+
+
+def _own_paths(previous: Plan | None) -> tuple[np.ndarray, ...] | None:
+    """Where the last tick's plan has the ownship at this tick's steps, per horizon: its positions a
+    step on (its last held); None without a plan of the last tick."""
+    if previous is None or not previous.horizons:
+        return None
+    return tuple(np.vstack([h.x[1:, :3], h.x[-1:, :3]]) for h in previous.horizons)
 
 
 def _finite(i: Intruder) -> bool:

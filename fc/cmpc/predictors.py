@@ -1,8 +1,9 @@
 """Intruder predictors: where an intruder will be at each step of the horizon, under a hypothesis.
 
-Each is a pure function of the intruder's track, the ownship's position and the horizon timing,
-returning positions for t = 0..N (shape (N+1, 3), NED metres), or None where the horizon does not
-hold the intruder at all. They satisfy :class:`Predictor`.
+Each is a pure function of the intruder's track, the ownship's position (and, for the pursuit
+hypothesis, the ownship's last plan) and the horizon timing, returning positions for t = 0..N
+(shape (N+1, 3), NED metres), or None where the horizon does not hold the intruder at all. They
+satisfy :class:`Predictor`.
 """
 
 from __future__ import annotations
@@ -67,8 +68,10 @@ def vertical_sense(intruder: Intruder) -> int:
 class Predictor(Protocol):
     name: str
 
-    def __call__(self, intruder: Intruder, own_pos_ned_m: np.ndarray, steps: int, dt: float) -> np.ndarray | None:
-        """Predicted positions for t = 0..steps, shape (steps + 1, 3); None: not held."""
+    def __call__(self, intruder: Intruder, own_pos_ned_m: np.ndarray, steps: int, dt: float,
+                 own_path: np.ndarray | None = None) -> np.ndarray | None:
+        """Predicted positions for t = 0..steps, shape (steps + 1, 3); None: not held. ``own_path``:
+        where the ownship's last plan has it at those steps (None: no plan of the last tick)."""
         ...
 
 
@@ -77,7 +80,7 @@ class ConstantVelocity:
 
     name = "constant-velocity"
 
-    def __call__(self, intruder, own_pos_ned_m, steps, dt):
+    def __call__(self, intruder, own_pos_ned_m, steps, dt, own_path=None):
         t = np.arange(steps + 1)[:, None] * dt
         return intruder.pos_ned_m[None, :] + t * intruder.vel_ned_m_s[None, :]
 
@@ -88,7 +91,7 @@ class Ballistic:
 
     name = "ballistic"
 
-    def __call__(self, intruder, own_pos_ned_m, steps, dt):
+    def __call__(self, intruder, own_pos_ned_m, steps, dt, own_path=None):
         offset = np.asarray(own_pos_ned_m, float) - intruder.pos_ned_m
         dist = float(np.linalg.norm(offset))
         t = np.arange(steps + 1) * dt
@@ -98,6 +101,42 @@ class Ballistic:
         return intruder.pos_ned_m[None, :] + travelled[:, None] * (offset / dist)[None, :]
 
 
+class Pursuit:
+    """The intruder chases us: from its state now, at the hypothesis' maximum speed, turning at most
+    ``max_accel_m_s2``, toward where the ownship's last plan has it at each step (where it is now,
+    without one) -- pure pursuit of the ownship's broadcast position, the guidance the campaign's
+    pursuers fly. The ownship's plan changes as it flees, so each tick predicts against the last
+    tick's plan: a fixed point the ticks iterate on."""
+
+    name = "pursuit"
+    SUBSTEPS = 5  # integration steps per horizon step
+
+    def __init__(self, max_accel_m_s2: float = 4.0):
+        self.max_accel_m_s2 = max_accel_m_s2
+
+    def __call__(self, intruder, own_pos_ned_m, steps, dt, own_path=None):
+        pos, vel = np.array(intruder.pos_ned_m, float), np.array(intruder.vel_ned_m_s, float)
+        speed, h = intruder.max_speed_m_s, dt / self.SUBSTEPS
+        dv_max = self.max_accel_m_s2 * h
+        out = np.empty((steps + 1, 3))
+        out[0] = pos
+        for i in range(steps):
+            target = np.asarray(own_pos_ned_m, float) if own_path is None else own_path[min(i, len(own_path) - 1)]
+            for _ in range(self.SUBSTEPS):
+                offset = target - pos
+                dist = float(np.linalg.norm(offset))
+                want = offset * (speed / dist) if dist > 1e-9 else np.zeros(3)
+                change = want - vel
+                size = float(np.linalg.norm(change))
+                if size > dv_max:
+                    change *= dv_max / size
+                new = vel + change
+                pos = pos + 0.5 * (vel + new) * h
+                vel = new
+            out[i + 1] = pos
+        return out
+
+
 class Truth:
     """The intruder's true future, where the caller knows it (``Intruder.future``: the oracle of a
     lockstep run, which flies the traffic forward); past its end, or without one, constant velocity
@@ -105,7 +144,7 @@ class Truth:
 
     name = "truth"
 
-    def __call__(self, intruder, own_pos_ned_m, steps, dt):
+    def __call__(self, intruder, own_pos_ned_m, steps, dt, own_path=None):
         future = intruder.future
         if future is None or len(future) == 0:
             return ConstantVelocity()(intruder, own_pos_ned_m, steps, dt)
@@ -137,7 +176,7 @@ class FollowsPlan:
         now = plan.at(np.array([plan.lead_s]))[0]
         return float(np.linalg.norm(now - intruder.pos_ned_m)) <= self.tolerance_m
 
-    def __call__(self, intruder, own_pos_ned_m, steps, dt):
+    def __call__(self, intruder, own_pos_ned_m, steps, dt, own_path=None):
         if not self.usable(intruder):
             return self._fallback(intruder, own_pos_ned_m, steps, dt)
         if intruder.plan.yields:
@@ -145,7 +184,8 @@ class FollowsPlan:
         return intruder.plan.at(intruder.plan.lead_s + np.arange(steps + 1) * dt)
 
 
-PREDICTORS: dict[str, Predictor] = {p.name: p for p in (ConstantVelocity(), Ballistic())}  # the contingencies
+# the contingencies a controller may be given by name
+PREDICTORS: dict[str, Predictor] = {p.name: p for p in (ConstantVelocity(), Ballistic(), Pursuit())}
 TRUTH = Truth()  # the oracle's: only a lockstep run knows the future it reads
 FOLLOWS_PLAN = FollowsPlan()  # the cooperative controller's nominal hypothesis
 

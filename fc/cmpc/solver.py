@@ -48,11 +48,14 @@ class HorizonSpec:
 
 @dataclass(frozen=True)
 class Problem:
-    """One solve's data: measured state (NX), goal position (NED m) and intruders."""
+    """One solve's data: measured state (NX), goal position (NED m) and intruders; ``own_paths``: per
+    horizon, where the last tick's plan has the ownship at this tick's steps (None: no such plan),
+    for a hypothesis that depends on where we go (pursuit)."""
 
     x0: np.ndarray
     goal_ned_m: np.ndarray
     intruders: tuple[Intruder, ...] = ()
+    own_paths: tuple[np.ndarray, ...] | None = None
 
 
 @dataclass
@@ -175,7 +178,8 @@ class CmpcSolver:
         preds = np.zeros((k_obs, n, N + 1, 3))
         for k, h in enumerate(self.obstacle_horizons):
             for j, intr in enumerate(problem.intruders[:n]):
-                p = self.horizons[h].predictor(intr, origin, N, c.dt_s)
+                p = self.horizons[h].predictor(intr, origin, N, c.dt_s,
+                                               problem.own_paths[h] if problem.own_paths else None)
                 shift[2] = self.sense_m * sense[j]
                 preds[k, j] = UNHELD_OFFSET_M if p is None else p - origin + shift
         r0 = np.array([c.ownship_radius_m + i.radius_m for i in problem.intruders[:n]])

@@ -114,7 +114,7 @@ def _run(args: argparse.Namespace) -> int:
         controllers = tuple(c.strip() for c in args.controllers.split(",")) if args.controllers else CONTROLLERS
         defined = campaign.new_campaign(args.model, 0 if args.seed is None else args.seed,
                                         100 if args.encounters is None else args.encounters, controllers,
-                                        args.contingency or "constant-velocity", cfg)
+                                        _contingency(args.contingency), cfg)
     if args.add_controllers is not None and not args.resume:
         raise CampaignError("--add-controllers continues a campaign: give --resume too")
     held = campaign.prepare(out, defined, args.resume)
@@ -164,6 +164,15 @@ def _replay(out: Path, held, records: list[dict], index: int, dest: Path) -> int
     print(f"figure: {dest / 'encounter.png'} (trajectories {', '.join(f'{c}.csv' for c in held.controllers)}, "
           "encounter.json)")
     return 0
+
+
+def _contingency(text: str | None) -> str:
+    from fc.cmpc.predictors import contingency_names
+
+    try:
+        return contingency_names(text or "constant-velocity")
+    except ValueError as e:
+        raise CampaignError(f"--contingency: {e}") from None
 
 
 def _command_line(args: argparse.Namespace) -> str:

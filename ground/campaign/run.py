@@ -100,7 +100,7 @@ class Campaign:
 
 
 def check(c: Campaign) -> None:
-    from fc.cmpc.predictors import PREDICTORS
+    from fc.cmpc.predictors import contingency_names
 
     if not 1 <= c.encounters <= 10_000_000:
         raise CampaignError(f"--encounters must be within [1, 10000000], got {c.encounters}")
@@ -110,8 +110,11 @@ def check(c: Campaign) -> None:
     if bad or not c.controllers or len(set(c.controllers)) != len(c.controllers):
         raise CampaignError(f"--controllers: expected some of {','.join(CONTROLLERS)}, each once, got "
                             f"{','.join(c.controllers)}")
-    if c.contingency not in PREDICTORS:
-        raise CampaignError(f"--contingency: expected one of {', '.join(sorted(PREDICTORS))}, got {c.contingency!r}")
+    try:
+        if contingency_names(c.contingency) != c.contingency:
+            raise ValueError(f"write it as {contingency_names(c.contingency)!r}")
+    except ValueError as e:
+        raise CampaignError(f"--contingency: {e}") from None
 
 
 def new_campaign(model_file: str | None, seed: int, encounters: int, controllers: tuple[str, ...],

@@ -93,3 +93,23 @@ def test_an_aircraft_that_yields_is_not_held_by_the_nominal_horizon():
     assert FollowsPlan()(planned([0.0, 0.2, -10.0], yields=True), np.zeros(3), 30, 0.1) is None
     # unless its plan cannot be trusted: then it is held as a non-cooperative aircraft
     assert FollowsPlan()(planned([0.0, 0.2, -10.0], lead_s=0.9, yields=True), np.zeros(3), 30, 0.1) is not None
+
+
+def test_a_pursuer_is_predicted_chasing_the_ownship_s_last_plan_within_its_limits():
+    """Against a plan that flees at 3 m/s a 1.5 m/s pursuer falls behind; against one that holds
+    it closes in; it never outruns its speed nor turns harder than its acceleration allows."""
+    from fc.cmpc.predictors import Pursuit
+
+    p = Pursuit(max_accel_m_s2=4.0)
+    chaser = Intruder("p", np.array([0.0, 0.0, -10.0]), np.array([1.5, 0.0, 0.0]), 0.3, 1.5)
+    t = np.arange(31) * 0.1
+    fleeing = np.stack([3.0 + 3.0 * t, np.zeros(31), np.full(31, -10.0)], axis=1)
+    staying = np.repeat([[3.0, 0.0, -10.0]], 31, axis=0)
+    away = p(chaser, fleeing[0], 30, 0.1, fleeing)
+    near = p(chaser, staying[0], 30, 0.1, staying)
+    gap_away = np.linalg.norm(away - fleeing, axis=1)
+    assert gap_away[-1] > gap_away[0] + 4.0 and np.linalg.norm(near[-1] - staying[-1]) < 0.5
+    step = np.linalg.norm(np.diff(near, axis=0), axis=1) / 0.1
+    assert step.max() <= 1.5 + 1e-9
+    # without a plan of the last tick: toward where the ownship is now
+    assert np.linalg.norm(p(chaser, staying[0], 30, 0.1)[-1] - staying[0]) < 0.5
