@@ -380,7 +380,8 @@ class FlightController:
         plan_at_us = now_us + round((delay_s / self._time_rate - age_s) * 1e6)  # when the command lands
         with self._plans_lock:
             plans = dict(self._plans)
-        result = self.core.tick(measured, self.goal, tracks, delay_s, plan_at_us, plans)
+        measured_at_s = (now_us * 1e-6 - age_s) * self._time_rate  # vehicle seconds, for the disturbance estimate
+        result = self.core.tick(measured, self.goal, tracks, delay_s, plan_at_us, plans, measured_at_s)
         t_solve = time.perf_counter()
         # 5. setpoint
         await off.set_attitude(self._attitude(result.u))
@@ -423,6 +424,8 @@ class FlightController:
                 "solver": stats.solver, "gap": stats.gap, "nodes": stats.nodes, "solve_ms": stats.solve_ms,
                 "overrun": result.overrun, "stages_ms": stages,
                 "telemetry_age_ms": age_s * 1e3, "nearest_intruder_m": result.nearest_m}
+        if result.disturbance is not None:
+            line["disturbance_m_s2"] = result.disturbance.tolist()
         self._log_file.write(json.dumps(line) + "\n")
 
     # --- Zenoh callbacks (Zenoh's threads: hand over only) -------------------------------------

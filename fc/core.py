@@ -3,7 +3,8 @@
 `cmpc fc` runs :meth:`ControlCore.tick` every 0.1 s on telemetry from MAVSDK; the lockstep scenario
 runner runs the same tick on the simulated vehicle's state, so both fly the same controller:
 
-    measured state -> latency compensation -> intruders from the track table -> CMPC (stops at its
+    measured state -> disturbance estimate (if on) -> latency compensation -> intruders from the
+    track table -> CMPC (stops at its
     node budget, or within a few QPs of its time budget) -> deadline check (late: the plan's next
     input instead of its first) -> attitude command
 
@@ -29,6 +30,7 @@ import numpy as np
 from broadcast import wire
 from fc.cmpc.config import CmpcConfig
 from fc.cmpc.controller import Controller, Decision
+from fc.cmpc.disturbance import DisturbanceObserver
 from fc.cmpc.model import predict
 from fc.cmpc.predictors import Intruder, PublishedPlan
 
@@ -89,6 +91,7 @@ class Tick:
     overrun: bool                    # the step missed the deadline: decision is the fallback
     nearest_m: float | None          # centre distance to the nearest intruder
     goal_ned_m: np.ndarray           # the goal it planned to
+    disturbance: np.ndarray | None = None  # the acceleration estimate it planned with (None: no estimate)
 
     @property
     def u(self) -> np.ndarray:
@@ -151,6 +154,8 @@ class ControlCore:
         self.model = self.controller.model
         self.deadline_ms = deadline_ms
         self.u_applied = self.model.u_hover.copy()
+        self.observer = DisturbanceObserver(cfg) if cfg.disturbance_gain > 0.0 else None
+        self._measured_at_s: float | None = None
         self.solve_ms = SolveTimes()
         self.overruns = 0
         self.ticks = 0
@@ -162,36 +167,59 @@ class ControlCore:
         return min((telemetry_age_s + typical_solve_s) * time_rate, MAX_PREDICTION_S)
 
     def tick(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0, at_us: int | None = None,
-             plans=None) -> Tick:
+             plans=None, measured_at_s: float | None = None) -> Tick:
         """Plan from ``measured`` (pos NED, vel NED, roll, pitch) as it will be ``delay_s`` later
         under the input in force, avoiding ``tracks`` (:class:`fc.tracks.Track`) as they will be
         then: each moved at its reported velocity from its reception to ``at_us`` (the same
         instant, on the tracks' clock; None: as reported). So a report's age does not matter: a
         tick that just missed a 50 Hz report sees the same intruder as one that just got it.
-        ``plans``: id -> :class:`HeardPlan`, the plans the tracks' aircraft published."""
-        x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s)
+        ``plans``: id -> :class:`HeardPlan`, the plans the tracks' aircraft published.
+        ``measured_at_s``: when ``measured`` was taken, in vehicle seconds from any origin, for the
+        disturbance estimate (None: ``at_us`` less the delay)."""
+        measured = np.asarray(measured, float)
+        d = self._disturbance(measured, delay_s, at_us, measured_at_s)
+        x0 = predict(self.cfg, measured, self.u_applied, delay_s, d)
         intruders = self._intruders(tracks, at_us, plans or {})
         t0 = time.perf_counter()
         budget = None if self.deadline_ms is None else t0 + self.cfg.solve_budget_ms * 1e-3
         until = None if self.deadline_ms is None else t0 + (self.deadline_ms - STEP_SLACK_MS) * 1e-3
-        decision = self.controller.step(x0, goal_ned_m, intruders, budget, until, self.cfg.solve_budget_nodes or None)
+        decision = self.controller.step(x0, goal_ned_m, intruders, budget, until, self.cfg.solve_budget_nodes or None,
+                                        d)
         step_ms = (time.perf_counter() - t0) * 1e3
         overrun = self.deadline_ms is not None and step_ms > self.deadline_ms
         if overrun:  # fly the next input of the last plan (made this tick, but late), counted once
             self.overruns += 1
             decision = self.controller.fallback(count=decision.fallback is None)
         self.solve_ms.add(decision.plan.stats.solve_ms)
+        if d is not None and self._measured_at_s is not None:
+            self.observer.commanded(measured, self._measured_at_s, self.u_applied, delay_s, decision.u)
         self.u_applied = decision.u
         self.ticks += 1
         nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)
-        return Tick(x0, intruders, decision, step_ms, overrun, nearest, np.asarray(goal_ned_m, float))
+        return Tick(x0, intruders, decision, step_ms, overrun, nearest, np.asarray(goal_ned_m, float),
+                    None if d is None else d.copy())
+
+    def _disturbance(self, measured: np.ndarray, delay_s: float, at_us: int | None,
+                     measured_at_s: float | None) -> np.ndarray | None:
+        """The disturbance estimate after this measurement (None: no estimate, or no time to place it)."""
+        if self.observer is None:
+            return None
+        if measured_at_s is None and at_us is not None:
+            measured_at_s = at_us * 1e-6 - delay_s
+        if measured_at_s is None or not (np.isfinite(measured).all() and np.isfinite(measured_at_s)):
+            self._measured_at_s = None  # nothing to compare the next one with
+            self.observer.forget()
+            return self.observer.estimate.copy()
+        self._measured_at_s = measured_at_s
+        return self.observer.observe(measured, measured_at_s).copy()
 
     def trial(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0, at_us: int | None = None):
         """The plan :meth:`tick` would search for now, without other aircraft's published plans
         (:meth:`fc.cmpc.controller.Controller.trial`), changing nothing."""
-        x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s)
+        d = None if self.observer is None else self.observer.estimate.copy()
+        x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s, d)
         return self.controller.trial(x0, goal_ned_m, self._intruders(tracks, at_us, {}),
-                                     self.cfg.solve_budget_nodes or None)
+                                     self.cfg.solve_budget_nodes or None, d)
 
     def _intruders(self, tracks, at_us: int | None, plans: dict) -> tuple[Intruder, ...]:
         return tuple(Intruder(t.id, _predicted(t, at_us), t.vel_ned_m_s, t.radius_m, self.cfg.ballistic_max_speed_m_s,

@@ -149,17 +149,28 @@ class CondensedLayout:
         dx_of_w = free_of_w - np.hstack([np.zeros((N * NX, NX)), tile_x, np.zeros((N * NX, NU + 1))])
         ubar_of_w = np.hstack([np.zeros((N * NU, 2 * NX)), tile_u, np.zeros((N * NU, 1))])
         f_of_w = f_x @ dx_of_w - f_u @ ubar_of_w
-        x_star_of_w = -sla.cho_solve(self._chol, f_of_w)
-        maps = {
-            "free": free_of_w, "dx": dx_of_w, "ubar": ubar_of_w, "f": f_of_w, "x_star": x_star_of_w,
-            "d": (a @ x_star_of_w) * self.scale[:, None],
-            "p_star": self.spos @ x_star_of_w  # + the free response's positions, once per obstacle horizon
-            + np.tile(free_of_w.reshape(N, NX, -1)[:, POS].reshape(N * 3, -1), (k_obs, 1)),
-        }
+
+        def stacked(free, dx, ubar, f):
+            x_star = -sla.cho_solve(self._chol, f)
+            return {"free": free, "dx": dx, "ubar": ubar, "f": f, "x_star": x_star,
+                    "d": (a @ x_star) * self.scale[:, None],
+                    "p_star": self.spos @ x_star  # + the free response's positions, once per obstacle horizon
+                    + np.tile(free.reshape(N, NX, -1)[:, POS].reshape(N * 3, -1), (k_obs, 1))}
+
+        maps = stacked(free_of_w, dx_of_w, ubar_of_w, f_of_w)
         # one product a tick: the maps stacked, each a slice of the result
         self._maps = np.ascontiguousarray(np.vstack(list(maps.values())))
         ends = np.cumsum([len(v) for v in maps.values()])
         self._slices = {k: slice(e - len(v), e) for (k, v), e in zip(maps.items(), ends, strict=True)}
+        # the same for a disturbance d held over the horizon (an acceleration): it moves the free
+        # response by sum_s A^(t-1-s) Bd d, and everything that follows from it, added when one is given
+        free_of_d = np.zeros((N * NX, 3))
+        acc = np.zeros((NX, 3))
+        for t in range(1, N + 1):
+            acc = model.A @ acc + model.Bd
+            free_of_d[(t - 1) * NX:t * NX] = acc
+        self._maps_d = np.ascontiguousarray(np.vstack(list(stacked(free_of_d, free_of_d, np.zeros((N * NU, 3)),
+                                                                   f_x @ free_of_d).values())))
         self._x_min = np.tile(model.x_min, (N, 1))  # (N, NX): steps 1..N
         self._x_max = np.tile(model.x_max, (N, 1))
 
@@ -167,7 +178,8 @@ class CondensedLayout:
         """First index of u_{h,t} in v (t = 0 is shared by every horizon)."""
         return 0 if t == 0 else NU + h * (self.N - 1) * NU + (t - 1) * NU
 
-    def trajectories(self, v: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def trajectories(self, v: np.ndarray, x0: np.ndarray,
+                     disturbance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """States (K, N+1, NX) including ``x0`` and inputs (K, N, NU) of the plan ``v`` from ``x0``
         (the model stepped forward: the same states as ``S_h v + Phi x0 + zeta``, reading less)."""
         us = np.empty((self.K, self.N, NU))
@@ -176,11 +188,12 @@ class CondensedLayout:
             start = self.input_index(h, 1)
             us[h, 1:] = v[start:start + (self.N - 1) * NU].reshape(self.N - 1, NU)
         m = self.model
-        return _rollout(m.A, m.B, m.c, np.asarray(x0, float), us), us
+        c = m.c if disturbance is None else m.c + m.Bd @ disturbance
+        return _rollout(m.A, m.B, c, np.asarray(x0, float), us), us
 
     def tick(self, x0_rel: np.ndarray, x_ref_rel: np.ndarray, u_ref: np.ndarray, floor_rel: float,
              predictions: np.ndarray, radii: np.ndarray, origin: np.ndarray, r0: np.ndarray,
-             margin: np.ndarray) -> TickQp:
+             margin: np.ndarray, disturbance: np.ndarray | None = None) -> TickQp:
         """The QP of one tick, in the frame of the ownship (positions relative to it).
 
         Args:
@@ -191,10 +204,13 @@ class CondensedLayout:
             radii: (n, N+1) the whole right-hand side R_t of every intruder's L1 constraint.
             origin: (3,) NED position of the frame's origin (the ownship at x_0).
             r0, margin: (n,) each intruder's collision radius and the margin added to it.
+            disturbance: (3,) an acceleration (NED m/s^2) held over the horizon, or None.
         """
         N, m, at = self.N, self.model, self._slices
         w = np.concatenate([x0_rel, x_ref_rel, u_ref, [1.0]])
         maps = self._maps @ w
+        if disturbance is not None:
+            maps += self._maps_d @ disturbance
         free_steps = maps[at["free"]].reshape(N, NX)
         dx, u_bar = maps[at["dx"]], maps[at["ubar"]]
         f, x_star = maps[at["f"]], maps[at["x_star"]]
@@ -229,7 +245,8 @@ class CondensedLayout:
             implied = np.zeros((k_obs, n, N), bool)
         return TickQp(self, f, const, x_star, float(0.5 * f @ x_star), lo * self.scale, hi * self.scale,
                       maps[at["d"]], predictions, radii, rhs, rhs_v, maps[at["p_star"]],
-                      x0_rel, n, x_ref_rel, u_ref, floor_rel, origin, r0, margin, implied, dense_end, speed)
+                      x0_rel, n, x_ref_rel, u_ref, floor_rel, origin, r0, margin, implied, dense_end, speed,
+                      disturbance)
 
 
 @dataclass(frozen=True)
@@ -265,6 +282,7 @@ class TickQp:
     implied: np.ndarray      # (K_obs, n, N) bool: the step's region lies inside another intruder's
     dense_end: int           # rows before this are evaluated densely by the solver, the rest if bounded
     speed: np.ndarray | None = None  # (N, 2) the bound on |vel_n|, |vel_e| at steps 1..N (None: no limit)
+    disturbance: np.ndarray | None = None  # (3,) the acceleration the plan expects (None: none)
 
     def bounds(self, facets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Scaled (lo, hi) with ``facets`` (K_obs, n, N; -1 = free) switched on."""

@@ -44,6 +44,8 @@ class CmpcConfig:
     gravity_m_s2: float = 9.80665
     max_thrust_to_weight: float = 4.0
     linear_drag_per_mass_1_s: float = 0.5342
+    disturbance_gain: float = 0.0
+    disturbance_max_m_s2: float = 3.0
     # [limits]
     tilt_cmd_max_rad: float = 0.6
     thrust_min: float = 0.0
@@ -137,7 +139,8 @@ def parse_overrides(assignments: list[str], where: str = "--set") -> dict[str, o
 SCHEMA: dict[str, dict[str, Rule]] = {
     "model": {"dt_s": number(0.01, 1.0), "horizon_steps": integer(1, 200), "attitude_tau_s": number(0.01, 2.0),
               "gravity_m_s2": number(1.0, 20.0), "max_thrust_to_weight": number(1.01, 20.0),
-              "linear_drag_per_mass_1_s": number(0.0, 10.0)},
+              "linear_drag_per_mass_1_s": number(0.0, 10.0), "disturbance_gain": number(0.0, 1.0),
+              "disturbance_max_m_s2": number(0.0, 50.0)},
     "limits": {"tilt_cmd_max_rad": number(0.01, 1.5), "thrust_min": number(0.0, 1.0), "thrust_max": number(0.0, 1.0),
                "tilt_max_rad": number(0.01, 1.5), "min_altitude_m": number(-1e4, 1e5),
                "max_speed_m_s": number(0.0, 1e3)},

@@ -102,12 +102,14 @@ class Controller:
         self.solver.warm_up()
 
     def step(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = (),
-             deadline: float | None = None, until: float | None = None, max_nodes: int | None = None) -> Decision:
+             deadline: float | None = None, until: float | None = None, max_nodes: int | None = None,
+             disturbance: np.ndarray | None = None) -> Decision:
         """Plan from the measured state and decide the input. Intruders beyond ``max_intruders``
         are dropped, farthest first. ``deadline`` (``time.perf_counter()`` time; None: none): the
         exact search stops within a few QPs of it (once past fast's share), the recovery starts no
         new QP after it; ``until`` (same clock): the recovery's QPs stop then, solved or not;
-        ``max_nodes``: the exact search's QPs at most (None: ``exact_max_nodes``). A
+        ``max_nodes``: the exact search's QPs at most (None: ``exact_max_nodes``); ``disturbance``:
+        an estimated acceleration the plans expect (None: none). A
         state or goal that is not finite gets the fallback; an intruder that is not finite is left
         out (both counted in :attr:`rejected`): no NaN reaches the solver."""
         x0, goal = np.asarray(x0, float), np.asarray(goal_ned_m, float)
@@ -121,7 +123,7 @@ class Controller:
             self.rejected["intruder"] += len(intruders) - len(finite)
         intruders = self._nearest(x0, finite)
         prev = self._previous if self._since_previous == 0 else None
-        problem = Problem(x0, goal, intruders, _own_paths(prev))
+        problem = Problem(x0, goal, intruders, _own_paths(prev), disturbance)
         t0 = time.perf_counter()
         plan = self.solver.solve(problem, prev, self.solver_name, deadline, max_nodes)
         if plan.found and self._valid(plan.u0):
@@ -134,13 +136,14 @@ class Controller:
         return self.fallback(plan)
 
     def trial(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = (),
-              max_nodes: int | None = None) -> Plan:
+              max_nodes: int | None = None, disturbance: np.ndarray | None = None) -> Plan:
         """The plan :meth:`step` would search for, changing nothing: no fallback, no counters, the
         next tick starts as if this had not run (the oracle refines a pursuer's predicted path on it)."""
         x0 = np.asarray(x0, float)
         finite = tuple(i for i in intruders if _finite(i))
         prev = self._previous if self._since_previous == 0 else None
-        problem = Problem(x0, np.asarray(goal_ned_m, float), self._nearest(x0, finite), _own_paths(prev))
+        problem = Problem(x0, np.asarray(goal_ned_m, float), self._nearest(x0, finite), _own_paths(prev),
+                          disturbance)
         return self.solver.solve(problem, prev, self.solver_name, None, max_nodes)
 
     def _recover(self, problem: Problem, deadline: float | None = None, until: float | None = None) -> Decision | None:

@@ -13,7 +13,9 @@ Continuous time, small angles about hover (thrust = weight, level)::
     d roll/dt  = (roll_cmd - roll) / tau,  d pitch/dt = (pitch_cmd - pitch) / tau
 
 with the drag ``k`` = A / m of the vehicle. Discretized exactly with a zero-order hold on ``u``:
-``x+ = A x + B u + c``. Hover ``(x_ref, u_ref)`` is an equilibrium of ``(A, B, c)``. Pure.
+``x+ = A x + B u + c``. Hover ``(x_ref, u_ref)`` is an equilibrium of ``(A, B, c)``. An estimated
+disturbance ``d`` (an acceleration, NED m/s^2: the wind felt through the drag, ``k w``, a thrust
+offset) enters the velocities as a known input, ``x+ = A x + B u + c + Bd d`` (offset-free MPC). Pure.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ class LinearModel:
     A: np.ndarray
     B: np.ndarray
     c: np.ndarray
+    Bd: np.ndarray  # (NX, 3) how an acceleration held over a step moves the state
     dt: float
     tau: float
     u_hover: np.ndarray
@@ -51,6 +54,21 @@ class LinearModel:
         x = np.zeros(NX)
         x[POS] = goal_ned_m
         return x
+
+    def reference(self, goal_ned_m, disturbance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(x_ref, u_ref): the state and input that hold the goal at rest, level at hover without a
+        disturbance; against one, tilted and throttled to cancel it (the steady state of offset-free
+        MPC, so that the cost does not pull the vehicle off the goal to save the tilt it needs)."""
+        x = self.x_ref(goal_ned_m)
+        if disturbance is None:
+            return x, self.u_hover.copy()
+        # x = A x + B u + c + Bd d at rest: solve the velocity and attitude rows for (roll, pitch, u)
+        rows = slice(3, NX)
+        lhs = np.hstack([(self.A - np.eye(NX))[rows, 6:], self.B[rows]])
+        rhs = -(self.A[rows] @ x - x[rows] + self.c[rows] + self.Bd[rows] @ disturbance)
+        z = np.linalg.solve(lhs, rhs)
+        x[6:] = z[:2]
+        return x, z[2:]
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         return self.A @ x + self.B @ u + self.c
@@ -106,22 +124,36 @@ def discretize(ac: np.ndarray, bc: np.ndarray, cc: np.ndarray, dt: float):
     return e[:n, :n], e[:n, n:n + m], e[:n, n + m]
 
 
-def predict(cfg: CmpcConfig, x: np.ndarray, u: np.ndarray, delay_s: float) -> np.ndarray:
-    """The state ``delay_s`` seconds ahead with input ``u`` held (exact, continuous model): the
-    controller plans from where the vehicle will be when its command lands, not where it was seen."""
+def predict(cfg: CmpcConfig, x: np.ndarray, u: np.ndarray, delay_s: float,
+            disturbance: np.ndarray | None = None) -> np.ndarray:
+    """The state ``delay_s`` seconds ahead with input ``u`` (and the disturbance) held (exact,
+    continuous model): the controller plans from where the vehicle will be when its command lands,
+    not where it was seen."""
     if delay_s <= 0.0:
         return np.asarray(x, float).copy()
-    a, b, c = discretize(*continuous(cfg), delay_s)
-    return a @ x + b @ u + c
+    ac, bc, cc = continuous(cfg)
+    if disturbance is None:
+        a, b, c = discretize(ac, bc, cc, delay_s)
+        return a @ x + b @ u + c
+    a, b, c = discretize(ac, np.hstack([bc, _disturbance_input()]), cc, delay_s)
+    return a @ x + b @ np.concatenate([u, disturbance]) + c
+
+
+def _disturbance_input() -> np.ndarray:
+    bd = np.zeros((NX, 3))
+    bd[3:6] = np.eye(3)  # an acceleration on each velocity
+    return bd
 
 
 def build_model(cfg: CmpcConfig) -> LinearModel:
-    a, b, c = discretize(*continuous(cfg), cfg.dt_s)
+    ac, bc, cc = continuous(cfg)
+    a, b_all, c = discretize(ac, np.hstack([bc, _disturbance_input()]), cc, cfg.dt_s)
+    b, bd = b_all[:, :NU], b_all[:, NU:]
     inf = np.inf
     tilt, tilt_cmd = cfg.tilt_max_rad, cfg.tilt_cmd_max_rad
     speed = cfg.max_speed_m_s if cfg.max_speed_m_s > 0.0 else inf
     return LinearModel(
-        A=a, B=b, c=c, dt=cfg.dt_s, tau=cfg.attitude_tau_s,
+        A=a, B=b, c=c, Bd=bd, dt=cfg.dt_s, tau=cfg.attitude_tau_s,
         u_hover=np.array([0.0, 0.0, cfg.hover_thrust]),
         x_min=np.array([-inf] * 3 + [-speed, -speed, -inf] + [-tilt, -tilt]),
         x_max=np.array([inf, inf, -cfg.min_altitude_m] + [speed, speed, inf] + [tilt, tilt]),  # D <= -altitude

@@ -50,12 +50,14 @@ class HorizonSpec:
 class Problem:
     """One solve's data: measured state (NX), goal position (NED m) and intruders; ``own_paths``: per
     horizon, where the last tick's plan has the ownship at this tick's steps (None: no such plan),
-    for a hypothesis that depends on where we go (pursuit)."""
+    for a hypothesis that depends on where we go (pursuit); ``disturbance``: an estimated
+    acceleration held over the horizon (offset-free prediction; None: the model as it is)."""
 
     x0: np.ndarray
     goal_ned_m: np.ndarray
     intruders: tuple[Intruder, ...] = ()
     own_paths: tuple[np.ndarray, ...] | None = None
+    disturbance: np.ndarray | None = None  # (3,) the acceleration the vehicle feels beyond the model (m/s^2)
 
 
 @dataclass
@@ -193,8 +195,10 @@ class CmpcSolver:
                     rad[j] += c.uncertainty_sigmas * position_sigma_along(intr.cov, t)
         # the floor, from here; a vehicle below it already may climb back but not sink (LinearModel.state_max)
         floor = max(float(m.x_max[2]), float(problem.x0[2])) - origin[2]
-        return self.layout.tick(x0, m.x_ref(problem.goal_ned_m - origin), m.u_hover.copy(), floor, preds, rad,
-                                origin=origin, r0=r0, margin=np.broadcast_to(margin, (n,)).astype(float))
+        x_ref, u_ref = m.reference(problem.goal_ned_m - origin, problem.disturbance)
+        return self.layout.tick(x0, x_ref, u_ref, floor, preds, rad,
+                                origin=origin, r0=r0, margin=np.broadcast_to(margin, (n,)).astype(float),
+                                disturbance=problem.disturbance)
 
     # --- the search -----------------------------------------------------------------------
 
@@ -272,9 +276,9 @@ class CmpcSolver:
 
     def _build(self, problem, tick: TickQp, v, facets, status, mode, t0, nodes, gap) -> Plan:
         lay = self.layout
-        xs, us = lay.trajectories(v, tick.x0)
+        xs, us = lay.trajectories(v, tick.x0, tick.disturbance)
         xs[..., POS] += tick.origin  # NED from here on
-        x_ref = self.model.x_ref(problem.goal_ned_m)
+        x_ref, _ = self.model.reference(problem.goal_ned_m, tick.disturbance)
         horizons = []
         q, r = self._q_diag, self._r_diag
         for h, spec in enumerate(self.horizons):
@@ -297,7 +301,8 @@ class CmpcSolver:
                     warm_start=WarmStart(ids, facets) if facets is not None and facets.size else None)
 
     def _empty(self, problem, tick: TickQp, status, mode, t0, nodes) -> Plan:
-        return Plan(status=status, cost=math.inf, u0=tick.u_ref.copy(), x_ref=self.model.x_ref(problem.goal_ned_m),
+        return Plan(status=status, cost=math.inf, u0=tick.u_ref.copy(),
+                    x_ref=self.model.reference(problem.goal_ned_m, tick.disturbance)[0],
                     u_ref=tick.u_ref, horizons=[],
                     stats=SolveStats(solver=mode, solve_ms=_ms(t0), nodes=nodes, gap=None))
 

@@ -55,7 +55,7 @@ def test_a_tick_with_a_deadline_gives_the_recovery_its_time_limit(monkeypatch):
         step = c.controller.step
 
         def spy(*args, step=step):
-            seen.append((time.perf_counter(), *args[-3:]))
+            seen.append((time.perf_counter(), *args[3:6]))  # deadline, until, max_nodes
             return step(*args)
 
         monkeypatch.setattr(c.controller, "step", spy)

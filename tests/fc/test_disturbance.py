@@ -1,0 +1,102 @@
+"""Offset-free MPC: the disturbance estimate, the reference that holds the goal against it, and
+the vehicle held on the goal in a steady wind."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fc.cmpc.config import load_cmpc_config
+from fc.cmpc.controller import horizons_for
+from fc.cmpc.disturbance import DisturbanceObserver
+from fc.cmpc.model import build_model, predict
+from fc.cmpc.solver import CmpcSolver, Problem
+from fc.core import ControlCore
+from ground.scenario.lockstep import run_fast
+from ground.scenario.spec import Scenario, Variant
+from sitl.config import Wind, load_vehicle_config
+
+CFG = load_cmpc_config()
+MODEL = build_model(CFG)
+
+
+def test_the_reference_is_a_steady_state_against_the_disturbance():
+    d = np.array([-1.2, 0.5, 0.3])
+    x, u = MODEL.reference(np.array([1.0, 2.0, -3.0]), d)
+    assert MODEL.A @ x + MODEL.B @ u + MODEL.c + MODEL.Bd @ d == pytest.approx(x, abs=1e-12)
+    assert x[3:6] == pytest.approx(np.zeros(3))                       # at rest
+    assert x[7] == pytest.approx(d[0] / CFG.gravity_m_s2)             # pitched up into a wind from the north...
+    assert u[2] == pytest.approx(CFG.hover_thrust * (1 + d[2] / CFG.gravity_m_s2))  # ...more thrust against a push down
+    x0, u0 = MODEL.reference(np.zeros(3))
+    assert not x0.any() and u0 == pytest.approx(MODEL.u_hover)
+
+
+def test_the_estimate_converges_on_the_model_with_a_constant_disturbance():
+    """On the model itself each tick's error shrinks by (1 - gain): the estimate is the disturbance."""
+    cfg = CFG.replace({"disturbance_gain": 0.3})
+    obs, d_true = DisturbanceObserver(cfg), np.array([0.8, -0.6, 0.2])
+    x, u_before, rng = np.zeros(8), MODEL.u_hover.copy(), np.random.default_rng(1)
+    for k in range(60):
+        obs.observe(x, k * 0.1)
+        u = MODEL.u_hover + rng.normal(0.0, 0.05, 3)  # any inputs: the prediction holds them
+        obs.commanded(x, k * 0.1, u_before, 0.03, u)   # the command lands 30 ms after the measurement
+        x = predict(cfg, predict(cfg, x, u_before, 0.03, d_true), u, 0.07, d_true)
+        u_before = u
+    assert obs.estimate == pytest.approx(d_true, abs=1e-6)
+    assert obs.updates == 59
+
+
+def test_the_estimate_is_bounded_and_survives_bad_measurements():
+    cfg = CFG.replace({"disturbance_gain": 1.0, "disturbance_max_m_s2": 2.0})
+    core = ControlCore(cfg, "mpc", ("constant-velocity",), deadline_ms=None)
+    hover = np.zeros(8)
+    core.tick(hover, np.zeros(3), [], measured_at_s=0.0)
+    fast = hover.copy()
+    fast[3] = 5.0  # 5 m/s in 0.1 s: a 50 m/s^2 push, more than any wind
+    tick = core.tick(fast, np.zeros(3), [], measured_at_s=0.1)
+    assert np.linalg.norm(tick.disturbance) == pytest.approx(2.0)
+    lost = core.tick(np.full(8, np.nan), np.zeros(3), [], measured_at_s=0.2)
+    assert lost.disturbance == pytest.approx(tick.disturbance)      # kept, not NaN, and the fallback flies
+    again = core.tick(hover, np.zeros(3), [], measured_at_s=0.3)     # compared with nothing: unchanged
+    assert again.disturbance == pytest.approx(tick.disturbance)
+    assert np.isfinite(core.tick(hover, np.zeros(3), [], measured_at_s=0.4).disturbance).all()
+
+
+def test_without_the_switch_nothing_changes_and_a_zero_estimate_plans_as_the_model():
+    core = ControlCore(CFG, "mpc", ("constant-velocity",), deadline_ms=None)
+    assert core.observer is None and core.tick(np.zeros(8), np.ones(3), []).disturbance is None
+    solver = CmpcSolver(CFG, horizons_for("cmpc", ("constant-velocity",), CFG))
+    x0, goal = np.array([0.0, 0.0, -1.0, 0.5, 0.0, 0.0, 0.0, 0.0]), np.array([3.0, 1.0, -1.0])
+    plain = solver.solve(Problem(x0, goal))
+    zero = solver.solve(Problem(x0, goal, disturbance=np.zeros(3)))
+    assert zero.u0 == pytest.approx(plain.u0, abs=1e-12) and zero.cost == pytest.approx(plain.cost, rel=1e-12)
+    # a disturbance is planned against: a push east is met by rolling west at once
+    pushed = solver.solve(Problem(x0, goal, disturbance=np.array([0.0, 1.5, 0.0])))
+    assert pushed.u0[0] < plain.u0[0] - 0.05
+
+
+START, GOAL = np.array([0.0, 0.0, -10.0]), np.array([4.0, 0.0, -10.0])
+MPC = Variant("mpc", "mpc", "constant-velocity")
+
+
+def _hover_in_wind(gain: float):
+    """Fly to the goal in a steady 3 m/s wind from the north-east; the final offset and estimate."""
+    far = {"id": "far", "behavior": "line", "from": [100.0, 100.0, -10.0], "to": [101.0, 100.0, -10.0],
+           "speed_m_s": 0.1, "radius_m": 0.3}
+    scn = Scenario(Path("wind-test"), "wind-test", "", "", "loops", START, START, GOAL, 15.0, None, 15.0, (MPC,),
+                   {"intruders": [far]})
+    vcfg = dataclasses.replace(load_vehicle_config(), wind=Wind(speed_m_s=3.0, direction_deg=45.0))
+    ticks = []
+    t = run_fast(scn, MPC, vehicle_cfg=vcfg, cmpc_cfg=CFG.replace({"disturbance_gain": gain}),
+                 on_tick=ticks.append).trajectory
+    return float(np.linalg.norm(t.own_pos[-1] - GOAL)), ticks[-1].disturbance
+
+
+def test_the_estimate_converges_on_a_constant_wind_in_lockstep_and_removes_the_offset():
+    offset, _ = _hover_in_wind(0.0)
+    assert offset > 0.3  # the model does not know the wind: the cost trades distance for tilt
+    offset_free, d = _hover_in_wind(0.2)
+    wind_from_ne = -3.0 * np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0])  # blowing to the south-west
+    assert d == pytest.approx(CFG.linear_drag_per_mass_1_s * wind_from_ne, abs=0.1)  # the drag's push, k w
+    assert offset_free < 0.03
