@@ -59,14 +59,19 @@ def _identify_args(p) -> None:
 
 def _identify(args) -> int:
     from sitl.config import load_vehicle_config
-    from sitl.identify import roll_step
+    from sitl.identify import roll_step, thrust_step
 
     if not 0.5 <= args.step_deg <= 45.0:
         raise SystemExit("cmpc identify: --step-deg must be within [0.5, 45] degrees")
-    r = roll_step(load_vehicle_config(args.vehicle), step_deg=args.step_deg)
+    cfg = load_vehicle_config(args.vehicle)
+    r = roll_step(cfg, step_deg=args.step_deg)
     tau, rms = r.first_order_fit()
+    lift = thrust_step(cfg)
+    thrust_tau, thrust_rms = lift.first_order_fit()
     print(json.dumps({"tau_s": tau, "fit_rms_rad": rms, "step_deg": args.step_deg,
-                      "overshoot": r.overshoot, "settling_time_10pct_s": r.settling_time_s(0.1)}, indent=2))
+                      "overshoot": r.overshoot, "settling_time_10pct_s": r.settling_time_s(0.1),
+                      "thrust_tau_s": thrust_tau, "thrust_fit_rms_m_s2": thrust_rms,
+                      "thrust_step_fraction": 0.3}, indent=2))
     return 0
 
 
@@ -237,9 +242,10 @@ COMMANDS = {
               "Solve one instance: {x0: {pos_ned_m, vel_ned_m_s, roll_rad, pitch_rad}, goal: {pos_ned_m}, "
               "controller, contingency, intruders: [{id, pos_ned_m, vel_ned_m_s, radius_m, max_speed_m_s}], "
               "config: {overrides}}. Prints the plan as JSON; exit 2 on a bad instance.", _solve_args),
-    "identify": ("measure the simulated vehicle's attitude response time constant",
+    "identify": ("measure the simulated vehicle's attitude and thrust response time constants",
                  "Fly a roll step on the simulated vehicle and fit the first-order model "
-                 "d(roll)/dt = (roll_cmd - roll) / tau that the controller uses. Prints JSON.", _identify_args),
+                 "d(roll)/dt = (roll_cmd - roll) / tau that the controller uses; then a thrust step (30 % "
+                 "above hover) and the same fit to the lift. Prints JSON.", _identify_args),
     "bench": ("run the benchmarks (ratios measured side by side in one run)",
               "Benchmarks that print ratios measured side by side in one run.", _bench_args),
 }

@@ -6,7 +6,7 @@ from scipy.integrate import solve_ivp
 
 from fc.cmpc.config import ConfigError, load_cmpc_config
 from fc.cmpc.model import build_model, continuous
-from sitl.identify import identify_attitude_tau
+from sitl.identify import identify_attitude_tau, identify_thrust_tau
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +47,9 @@ def test_model_constants_agree_with_the_simulated_vehicle(ccfg, cfg):
     # tau is identified on the real (nonlinear) vehicle, as the controller issue requires.
     tau = identify_attitude_tau(cfg)
     assert ccfg.attitude_tau_s == pytest.approx(tau, rel=0.2)
+    # the lift follows the rotors, within a quarter of a control step: the model takes it as instant
+    thrust_tau = identify_thrust_tau(cfg)
+    assert thrust_tau == pytest.approx(cfg.motors.time_constant_s, rel=0.3) and thrust_tau < 0.25 * ccfg.dt_s
     assert ccfg.ownship_radius_m == cfg.airframe.collision_radius_m
     assert ccfg.max_thrust_to_weight == cfg.airframe.max_thrust_to_weight
     assert ccfg.gravity_m_s2 == cfg.simulation.gravity_m_s2

@@ -49,6 +49,7 @@ def test_identify_prints_the_time_constant():
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert 0.05 < out["tau_s"] < 0.4 and out["overshoot"] <= 0.2
+    assert 0.005 < out["thrust_tau_s"] < out["tau_s"]
 
 
 def test_bad_vehicle_file_is_a_clear_error(tmp_path):
