@@ -184,7 +184,7 @@ class ControlCore:
         budget = None if self.deadline_ms is None else t0 + self.cfg.solve_budget_ms * 1e-3
         until = None if self.deadline_ms is None else t0 + (self.deadline_ms - STEP_SLACK_MS) * 1e-3
         decision = self.controller.step(x0, goal_ned_m, intruders, budget, until, self.cfg.solve_budget_nodes or None,
-                                        d)
+                                        d, self.u_applied)
         step_ms = (time.perf_counter() - t0) * 1e3
         overrun = self.deadline_ms is not None and step_ms > self.deadline_ms
         if overrun:  # fly the next input of the last plan (made this tick, but late), counted once
@@ -219,7 +219,7 @@ class ControlCore:
         d = None if self.observer is None else self.observer.estimate.copy()
         x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s, d)
         return self.controller.trial(x0, goal_ned_m, self._intruders(tracks, at_us, {}),
-                                     self.cfg.solve_budget_nodes or None, d)
+                                     self.cfg.solve_budget_nodes or None, d, self.u_applied)
 
     def _intruders(self, tracks, at_us: int | None, plans: dict) -> tuple[Intruder, ...]:
         return tuple(Intruder(t.id, _predicted(t, at_us), t.vel_ned_m_s, t.radius_m, self.cfg.ballistic_max_speed_m_s,

@@ -83,6 +83,8 @@ class CondensedLayout:
             self.zeta[(t - 1) * NX:t * NX] = drift
             for s in range(t):
                 gamma[(t - 1) * NX:t * NX, s * NU:(s + 1) * NU] = powers[t - 1 - s] @ model.B
+                if s < t - 1 and model.delayed:  # u_s holds (its delayed thrust) into step s + 1 as well
+                    gamma[(t - 1) * NX:t * NX, s * NU:(s + 1) * NU] += powers[t - 2 - s] @ model.B1
         # E_h picks U_h out of v; S_h = Gamma E_h maps v to the states of horizon h
         self.E, self.S = [], []
         for h in range(K):
@@ -171,6 +173,13 @@ class CondensedLayout:
             free_of_d[(t - 1) * NX:t * NX] = acc
         self._maps_d = np.ascontiguousarray(np.vstack(list(stacked(free_of_d, free_of_d, np.zeros((N * NU, 3)),
                                                                    f_x @ free_of_d).values())))
+        # and for the input in force before u_0, whose delayed thrust acts in the first step
+        free_of_u = np.zeros((N * NX, NU))
+        free_of_u[:NX] = model.B1
+        for t in range(2, N + 1):
+            free_of_u[(t - 1) * NX:t * NX] = model.A @ free_of_u[(t - 2) * NX:(t - 1) * NX]
+        self._maps_u = np.ascontiguousarray(np.vstack(list(stacked(free_of_u, free_of_u, np.zeros((N * NU, NU)),
+                                                                   f_x @ free_of_u).values())))
         self._x_min = np.tile(model.x_min, (N, 1))  # (N, NX): steps 1..N
         self._x_max = np.tile(model.x_max, (N, 1))
 
@@ -178,10 +187,11 @@ class CondensedLayout:
         """First index of u_{h,t} in v (t = 0 is shared by every horizon)."""
         return 0 if t == 0 else NU + h * (self.N - 1) * NU + (t - 1) * NU
 
-    def trajectories(self, v: np.ndarray, x0: np.ndarray,
-                     disturbance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def trajectories(self, v: np.ndarray, x0: np.ndarray, disturbance: np.ndarray | None = None,
+                     u_prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """States (K, N+1, NX) including ``x0`` and inputs (K, N, NU) of the plan ``v`` from ``x0``
-        (the model stepped forward: the same states as ``S_h v + Phi x0 + zeta``, reading less)."""
+        (the model stepped forward: the same states as ``S_h v + Phi x0 + zeta``, reading less);
+        ``u_prev``: the input in force before ``u_0`` (a delayed model only)."""
         us = np.empty((self.K, self.N, NU))
         for h in range(self.K):
             us[h, 0] = v[0:NU]
@@ -189,11 +199,17 @@ class CondensedLayout:
             us[h, 1:] = v[start:start + (self.N - 1) * NU].reshape(self.N - 1, NU)
         m = self.model
         c = m.c if disturbance is None else m.c + m.Bd @ disturbance
+        if m.delayed:
+            return _rollout_delayed(m.A, m.B, m.B1, c, np.asarray(x0, float), us,
+                                    self._u_prev(u_prev)), us
         return _rollout(m.A, m.B, c, np.asarray(x0, float), us), us
+
+    def _u_prev(self, u_prev: np.ndarray | None) -> np.ndarray:
+        return self.model.u_hover.copy() if u_prev is None else np.asarray(u_prev, float)
 
     def tick(self, x0_rel: np.ndarray, x_ref_rel: np.ndarray, u_ref: np.ndarray, floor_rel: float,
              predictions: np.ndarray, radii: np.ndarray, origin: np.ndarray, r0: np.ndarray,
-             margin: np.ndarray, disturbance: np.ndarray | None = None) -> TickQp:
+             margin: np.ndarray, disturbance: np.ndarray | None = None, u_prev: np.ndarray | None = None) -> TickQp:
         """The QP of one tick, in the frame of the ownship (positions relative to it).
 
         Args:
@@ -205,12 +221,16 @@ class CondensedLayout:
             origin: (3,) NED position of the frame's origin (the ownship at x_0).
             r0, margin: (n,) each intruder's collision radius and the margin added to it.
             disturbance: (3,) an acceleration (NED m/s^2) held over the horizon, or None.
+            u_prev: (3,) the input in force before u_0, for a delayed model (None: hover).
         """
         N, m, at = self.N, self.model, self._slices
         w = np.concatenate([x0_rel, x_ref_rel, u_ref, [1.0]])
         maps = self._maps @ w
         if disturbance is not None:
             maps += self._maps_d @ disturbance
+        if m.delayed:
+            u_prev = self._u_prev(u_prev)
+            maps += self._maps_u @ u_prev
         free_steps = maps[at["free"]].reshape(N, NX)
         dx, u_bar = maps[at["dx"]], maps[at["ubar"]]
         f, x_star = maps[at["f"]], maps[at["x_star"]]
@@ -246,7 +266,7 @@ class CondensedLayout:
         return TickQp(self, f, const, x_star, float(0.5 * f @ x_star), lo * self.scale, hi * self.scale,
                       maps[at["d"]], predictions, radii, rhs, rhs_v, maps[at["p_star"]],
                       x0_rel, n, x_ref_rel, u_ref, floor_rel, origin, r0, margin, implied, dense_end, speed,
-                      disturbance)
+                      disturbance, u_prev)
 
 
 @dataclass(frozen=True)
@@ -283,6 +303,7 @@ class TickQp:
     dense_end: int           # rows before this are evaluated densely by the solver, the rest if bounded
     speed: np.ndarray | None = None  # (N, 2) the bound on |vel_n|, |vel_e| at steps 1..N (None: no limit)
     disturbance: np.ndarray | None = None  # (3,) the acceleration the plan expects (None: none)
+    u_prev: np.ndarray | None = None       # (3,) the input in force before u_0 (a delayed model; None: none)
 
     def bounds(self, facets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Scaled (lo, hi) with ``facets`` (K_obs, n, N; -1 = free) switched on."""
@@ -321,6 +342,24 @@ def _rollout(A, B, c, x0, us):
                     acc += A[i, j] * xs[h, t, j]
                 for j in range(nu):
                     acc += B[i, j] * us[h, t, j]
+                xs[h, t + 1, i] = acc
+    return xs
+
+
+@njit(cache=True)
+def _rollout_delayed(A, B, B1, c, x0, us, u_prev):
+    K, N, nu = us.shape
+    nx = x0.shape[0]
+    xs = np.empty((K, N + 1, nx))
+    for h in range(K):
+        xs[h, 0] = x0
+        for t in range(N):
+            for i in range(nx):
+                acc = c[i]
+                for j in range(nx):
+                    acc += A[i, j] * xs[h, t, j]
+                for j in range(nu):
+                    acc += B[i, j] * us[h, t, j] + B1[i, j] * (us[h, t - 1, j] if t > 0 else u_prev[j])
                 xs[h, t + 1, i] = acc
     return xs
 

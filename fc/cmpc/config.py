@@ -44,6 +44,7 @@ class CmpcConfig:
     gravity_m_s2: float = 9.80665
     max_thrust_to_weight: float = 4.0
     linear_drag_per_mass_1_s: float = 0.5342
+    thrust_delay_s: float = 0.0
     disturbance_gain: float = 0.0
     disturbance_max_m_s2: float = 3.0
     # [limits]
@@ -139,7 +140,8 @@ def parse_overrides(assignments: list[str], where: str = "--set") -> dict[str, o
 SCHEMA: dict[str, dict[str, Rule]] = {
     "model": {"dt_s": number(0.01, 1.0), "horizon_steps": integer(1, 200), "attitude_tau_s": number(0.01, 2.0),
               "gravity_m_s2": number(1.0, 20.0), "max_thrust_to_weight": number(1.01, 20.0),
-              "linear_drag_per_mass_1_s": number(0.0, 10.0), "disturbance_gain": number(0.0, 1.0),
+              "linear_drag_per_mass_1_s": number(0.0, 10.0), "thrust_delay_s": number(0.0, 1.0),
+              "disturbance_gain": number(0.0, 1.0),
               "disturbance_max_m_s2": number(0.0, 50.0)},
     "limits": {"tilt_cmd_max_rad": number(0.01, 1.5), "thrust_min": number(0.0, 1.0), "thrust_max": number(0.0, 1.0),
                "tilt_max_rad": number(0.01, 1.5), "min_altitude_m": number(-1e4, 1e5),
@@ -186,6 +188,8 @@ def _validated(values: dict, source: str) -> CmpcConfig:
     out = {key: SCHEMA[_SECTION_OF[key]][key].check(values[key], where(source, _SECTION_OF[key], key), ConfigError)
            for key in _SECTION_OF}
     cfg = CmpcConfig(**out)
+    if cfg.thrust_delay_s >= cfg.dt_s:
+        raise ConfigError(f"{source}: thrust_delay_s must be shorter than a step (dt_s = {cfg.dt_s:g})")
     if cfg.thrust_min >= cfg.thrust_max:
         raise ConfigError(f"{source}: thrust_min must be below thrust_max")
     if cfg.exact_max_nodes < cfg.fast_max_nodes:

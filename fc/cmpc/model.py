@@ -15,7 +15,13 @@ Continuous time, small angles about hover (thrust = weight, level)::
 with the drag ``k`` = A / m of the vehicle. Discretized exactly with a zero-order hold on ``u``:
 ``x+ = A x + B u + c``. Hover ``(x_ref, u_ref)`` is an equilibrium of ``(A, B, c)``. An estimated
 disturbance ``d`` (an acceleration, NED m/s^2: the wind felt through the drag, ``k w``, a thrust
-offset) enters the velocities as a known input, ``x+ = A x + B u + c + Bd d`` (offset-free MPC). Pure.
+offset) enters the velocities as a known input, ``x+ = A x + B u + c + Bd d`` (offset-free MPC).
+
+The rotors make the lift follow the thrust command with a lag (``cmpc identify``: 21 ms). With
+``thrust_delay_s`` = delta the model takes it as a delay: within each step the previous thrust holds
+for delta, then the new one, ``x+ = A x + B u + B1 u_prev + c`` -- no new state, the previous input
+the only memory (a first-order lag and a delay of its time constant agree at frequencies well below
+1 / delta, which holds for everything a 10 Hz plan asks). Pure.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ class LinearModel:
     B: np.ndarray
     c: np.ndarray
     Bd: np.ndarray  # (NX, 3) how an acceleration held over a step moves the state
+    B1: np.ndarray  # (NX, NU) the previous input's share of a step (the delayed thrust; zero without a delay)
     dt: float
     tau: float
     u_hover: np.ndarray
@@ -70,8 +77,14 @@ class LinearModel:
         x[6:] = z[:2]
         return x, z[2:]
 
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return self.A @ x + self.B @ u + self.c
+    @property
+    def delayed(self) -> bool:
+        """The previous input acts within a step (a thrust delay)."""
+        return bool(self.B1.any())
+
+    def step(self, x: np.ndarray, u: np.ndarray, u_prev: np.ndarray | None = None) -> np.ndarray:
+        x_next = self.A @ x + self.B @ u + self.c
+        return x_next if u_prev is None else x_next + self.B1 @ u_prev
 
     def state_max(self, x0) -> np.ndarray:
         """``x_max`` for a plan from ``x0``: a vehicle already below the floor (D is the third
@@ -147,13 +160,26 @@ def _disturbance_input() -> np.ndarray:
 
 def build_model(cfg: CmpcConfig) -> LinearModel:
     ac, bc, cc = continuous(cfg)
-    a, b_all, c = discretize(ac, np.hstack([bc, _disturbance_input()]), cc, cfg.dt_s)
+    inputs = np.hstack([bc, _disturbance_input()])
+    delay = cfg.thrust_delay_s
+    if delay > 0.0:  # the previous thrust for delay, then this step's: the two phases composed
+        a1, b1, c1 = discretize(ac, inputs, cc, delay)
+        a2, b2, c2 = discretize(ac, inputs, cc, cfg.dt_s - delay)
+        a, c = a2 @ a1, a2 @ c1 + c2
+        first = a2 @ b1  # what each input does in the first phase, carried through the second
+        thrust = np.zeros(NU + 3, bool)
+        thrust[2] = True
+        b_all = b2 + first * ~thrust
+        b_prev = first[:, :NU] * thrust[:NU]
+    else:
+        a, b_all, c = discretize(ac, inputs, cc, cfg.dt_s)
+        b_prev = np.zeros((NX, NU))
     b, bd = b_all[:, :NU], b_all[:, NU:]
     inf = np.inf
     tilt, tilt_cmd = cfg.tilt_max_rad, cfg.tilt_cmd_max_rad
     speed = cfg.max_speed_m_s if cfg.max_speed_m_s > 0.0 else inf
     return LinearModel(
-        A=a, B=b, c=c, Bd=bd, dt=cfg.dt_s, tau=cfg.attitude_tau_s,
+        A=a, B=b, c=c, Bd=bd, B1=b_prev, dt=cfg.dt_s, tau=cfg.attitude_tau_s,
         u_hover=np.array([0.0, 0.0, cfg.hover_thrust]),
         x_min=np.array([-inf] * 3 + [-speed, -speed, -inf] + [-tilt, -tilt]),
         x_max=np.array([inf, inf, -cfg.min_altitude_m] + [speed, speed, inf] + [tilt, tilt]),  # D <= -altitude

@@ -47,6 +47,8 @@ class QpLayout:
 
     def __init__(self, model: LinearModel, n_horizons: int, steps: int, obstacle_horizons: tuple[int, ...],
                  n_intruders: int, weights: tuple[float, ...], q_diag, r_diag):
+        if model.delayed:
+            raise ValueError("QpLayout is the paper's model, without a thrust delay")
         self.model = model
         self.K, self.N = n_horizons, steps
         self.obstacle_horizons = obstacle_horizons

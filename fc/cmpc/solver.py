@@ -51,13 +51,15 @@ class Problem:
     """One solve's data: measured state (NX), goal position (NED m) and intruders; ``own_paths``: per
     horizon, where the last tick's plan has the ownship at this tick's steps (None: no such plan),
     for a hypothesis that depends on where we go (pursuit); ``disturbance``: an estimated
-    acceleration held over the horizon (offset-free prediction; None: the model as it is)."""
+    acceleration held over the horizon (offset-free prediction; None: the model as it is);
+    ``u_prev``: the input in force before the plan's first (a model with a thrust delay; None: hover)."""
 
     x0: np.ndarray
     goal_ned_m: np.ndarray
     intruders: tuple[Intruder, ...] = ()
     own_paths: tuple[np.ndarray, ...] | None = None
     disturbance: np.ndarray | None = None  # (3,) the acceleration the vehicle feels beyond the model (m/s^2)
+    u_prev: np.ndarray | None = None
 
 
 @dataclass
@@ -198,7 +200,7 @@ class CmpcSolver:
         x_ref, u_ref = m.reference(problem.goal_ned_m - origin, problem.disturbance)
         return self.layout.tick(x0, x_ref, u_ref, floor, preds, rad,
                                 origin=origin, r0=r0, margin=np.broadcast_to(margin, (n,)).astype(float),
-                                disturbance=problem.disturbance)
+                                disturbance=problem.disturbance, u_prev=problem.u_prev)
 
     # --- the search -----------------------------------------------------------------------
 
@@ -276,7 +278,7 @@ class CmpcSolver:
 
     def _build(self, problem, tick: TickQp, v, facets, status, mode, t0, nodes, gap) -> Plan:
         lay = self.layout
-        xs, us = lay.trajectories(v, tick.x0, tick.disturbance)
+        xs, us = lay.trajectories(v, tick.x0, tick.disturbance, tick.u_prev)
         xs[..., POS] += tick.origin  # NED from here on
         x_ref, _ = self.model.reference(problem.goal_ned_m, tick.disturbance)
         horizons = []

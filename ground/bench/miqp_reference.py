@@ -24,7 +24,9 @@ class _Data:
     N: int
     A: np.ndarray
     B: np.ndarray
-    c: np.ndarray
+    B1: np.ndarray      # the previous input's share of a step (a thrust delay; zeros without)
+    u_prev: np.ndarray  # the input in force before u_0
+    c: np.ndarray       # with the disturbance the problem expects
     x0: np.ndarray
     x_lo: np.ndarray
     x_hi: np.ndarray
@@ -50,9 +52,12 @@ def _data(solver, problem) -> _Data:
         else:
             obstacles.append([])
     box = lambda v, s: np.where(np.isfinite(v), v, s * POS_BOX_M)  # noqa: E731
-    return _Data(cfg.horizon_steps, m.A, m.B, m.c, problem.x0, box(m.x_min, -1), box(m.state_max(problem.x0), 1),
-                 m.u_min, m.u_max, np.array(cfg.state_weights), np.array(cfg.input_weights),
-                 m.x_ref(problem.goal_ned_m), m.u_hover,
+    c = m.c if problem.disturbance is None else m.c + m.Bd @ problem.disturbance
+    u_prev = m.u_hover if problem.u_prev is None else np.asarray(problem.u_prev, float)
+    x_ref, u_ref = m.reference(problem.goal_ned_m, problem.disturbance)
+    return _Data(cfg.horizon_steps, m.A, m.B, m.B1, u_prev, c, problem.x0, box(m.x_min, -1),
+                 box(m.state_max(problem.x0), 1), m.u_min, m.u_max, np.array(cfg.state_weights),
+                 np.array(cfg.input_weights), x_ref, u_ref,
                  [h.weight for h in solver.horizons], obstacles)
 
 
@@ -73,8 +78,9 @@ def scip_optimum(solver, problem, time_limit_s: float = 60.0) -> tuple[float, st
         for t in range(d.N):
             nxt = [md.addVar(lb=d.x_lo[i], ub=d.x_hi[i]) for i in range(8)]
             for i in range(8):
+                prev = us[t - 1] if t else d.u_prev
                 md.addCons(nxt[i] == quicksum(d.A[i, k] * xs[t][k] for k in range(8))
-                           + quicksum(d.B[i, k] * us[t][k] for k in range(3)) + d.c[i])
+                           + quicksum(d.B[i, k] * us[t][k] + d.B1[i, k] * prev[k] for k in range(3)) + d.c[i])
             xs.append(nxt)
         for pred, radii in d.obstacles[h]:
             for t in range(1, d.N + 1):
@@ -139,6 +145,12 @@ def cplex_optimum(solver, problem, time_limit_s: float = 60.0) -> tuple[float, s
                     if d.B[i, k] != 0.0:
                         ind.append(us[t][k])
                         val.append(-d.B[i, k])
+                    if d.B1[i, k] != 0.0:  # the previous input's delayed share
+                        if t == 0:
+                            rhs += d.B1[i, k] * d.u_prev[k]
+                        else:
+                            ind.append(us[t - 1][k])
+                            val.append(-d.B1[i, k])
                 rows.append((ind, val, "E", rhs))
             xs.append(nxt)
         for pred, radii in d.obstacles[h]:

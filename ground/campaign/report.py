@@ -25,6 +25,7 @@ import numpy as np
 
 from ground.campaign.run import WELL_CLEAR_MARGIN_M
 from ground.progress import duration_text
+from ground.scenario.flown import FLOWN
 
 Z95 = 1.959963984540054
 BOOTSTRAP_RESAMPLES = 2000
@@ -38,10 +39,10 @@ def ratios_of(controllers: tuple[str, ...]) -> list[tuple[str, str]]:
     out = [(c, "none") for c in controllers if c != "none"]
     if "goto" in controllers:  # the autopilots against their own unmitigated flight too
         out += [(c, "goto") for c in controllers if c.startswith(AUTOPILOTS)]
-    for x in ("cmpc", "cmpc-robust"):  # the paper's and the robust CMPC against the MPCs, each other, the autopilots
-        if x in controllers:
-            out += [(x, c) for c in controllers
-                    if c != x and (c in ("mpc", "mpc-robust", "cmpc") or c.startswith(AUTOPILOTS))]
+    robust = tuple(c for c in controllers if c.startswith("cmpc") and c in FLOWN and FLOWN[c].config)
+    for x in ("cmpc", *robust):  # the paper's and the robust CMPCs against the MPCs, the CMPC, the autopilots
+        out += [(x, c) for c in controllers
+                if c != x and (c == "cmpc" or c == "mpc" or c.startswith("mpc-") or c.startswith(AUTOPILOTS))]
     if "oracle" in controllers:
         out += [(c, "oracle") for c in controllers if c not in ("oracle", "none", "goto")]
     return [(a, b) for a, b in out if a in controllers and b in controllers]

@@ -36,9 +36,14 @@ PX4 = GOTO | {"NAV_TRAFF_A_HOR": 10.0, "NAV_TRAFF_A_VER": 10.0, "NAV_TRAFF_COLL_
 ARDUPILOT = GOTO | {"AVD_ENABLE": 1, "AVD_F_RCVRY": 1, "AVD_W_TIME": 3, "AVD_F_TIME": 3, "AVD_W_DIST_XY": 6.0,
                     "AVD_F_DIST_XY": 2, "AVD_W_DIST_Z": 6.0, "AVD_F_DIST_Z": 2, "WPNAV_SPEED": 200.0}
 
-# The robust CMPC's pieces (docs/decisions.md): a tracker, then regions that grow with its uncertainty.
+# The robust CMPC's pieces (docs/decisions.md), each on its own switch: a tracker, regions that grow
+# with its uncertainty; and the model it predicts with: the disturbance estimate (offset-free MPC) and
+# the thrust delay (`cmpc identify`'s thrust_tau_s).
 TRACKED = {"tracker": "kalman", "tracker_accel_sigma_m_s2": 1.0}
 ROBUST = TRACKED | {"uncertainty_sigmas": 1.0}
+OFFSET_FREE = {"disturbance_gain": 0.2}
+THRUST_DELAY = {"thrust_delay_s": 0.021}
+ROBUST_MODEL = ROBUST | OFFSET_FREE | THRUST_DELAY
 
 FLOWN = {f.name: f for f in (
     Flown("none", "none", None, "no avoidance: the ownship flies to its goal"),
@@ -53,9 +58,20 @@ FLOWN = {f.name: f for f in (
           "time stamps", config=TRACKED),
     Flown("cmpc-robust", "cmpc", None, "the tracked CMPC whose regions grow by 1 sigma of where each intruder may "
           "be", config=ROBUST),
+    Flown("cmpc-offset-free", "cmpc", None, "the CMPC planning with an estimate of the acceleration its model "
+          "does not explain (the wind's push), from its telemetry", config=OFFSET_FREE),
+    Flown("cmpc-thrust-delay", "cmpc", None, "the CMPC whose model has the lift lag behind the thrust command",
+          config=THRUST_DELAY),
     Flown("mpc-robust", "mpc", None, "the MPC with the same tracker and growing regions", config=ROBUST),
     Flown("cmpc-3h-robust", "cmpc", "constant-velocity,ballistic", "the three-horizon CMPC, tracked, its regions "
           "growing", config=ROBUST),
+    Flown("cmpc-robust-model", "cmpc", None, "the robust CMPC (tracked, regions growing) with the disturbance "
+          "estimate and the thrust delay", config=ROBUST_MODEL),
+    Flown("mpc-robust-model", "mpc", None, "the MPC with every piece of the robust CMPC", config=ROBUST_MODEL),
+    Flown("cmpc-3h-robust-model", "cmpc", "constant-velocity,ballistic", "the three-horizon CMPC (constant "
+          "velocity and ballistic contingencies) with every robust piece", config=ROBUST_MODEL),
+    Flown("cmpc-pursuit-robust-model", "cmpc", "constant-velocity,pursuit", "the three-horizon CMPC whose "
+          "second contingency is a pursuer flying at us, with every robust piece", config=ROBUST_MODEL),
     Flown("goto", "none", None, "the vehicle's own go-to (MAV_CMD_DO_REPOSITION) with no avoidance: the "
           "unmitigated flight of the autopilots' rows", autopilot=GOTO),
     Flown("px4-land", "none", None, "the go-to with PX4's traffic avoidance, NAV_TRAFF_AVOID 3: land",

@@ -75,3 +75,18 @@ def test_bad_configs_name_the_key(tmp_path, ccfg):
         ccfg.replace({"nope": 1})
     with pytest.raises(ConfigError, match="osqp_rho: retired"):
         ccfg.replace({"osqp_rho": 10.0})
+
+
+def test_a_thrust_delay_flies_the_previous_thrust_first_then_the_new_one(ccfg):
+    from fc.cmpc.model import predict
+
+    delay = 0.021
+    cfg = ccfg.replace({"thrust_delay_s": delay})
+    m, plain = build_model(cfg), build_model(ccfg)
+    rng = np.random.default_rng(3)
+    x, u, u_prev = rng.normal(0.0, 0.3, 8), plain.u_hover + rng.normal(0.0, 0.1, 3), plain.u_hover + [0.0, 0.0, 0.1]
+    first = np.array([u[0], u[1], u_prev[2]])  # the tilt commands act at once, the thrust after the delay
+    expected = predict(ccfg, predict(ccfg, x, first, delay), u, ccfg.dt_s - delay)
+    assert m.step(x, u, u_prev) == pytest.approx(expected, abs=1e-12)
+    assert m.step(x, u, u) == pytest.approx(plain.step(x, u), abs=1e-12)  # a held thrust: no delay to see
+    assert not m.B1[:, :2].any() and m.B1[5, 2] < 0  # only the thrust is delayed

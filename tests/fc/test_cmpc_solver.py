@@ -585,3 +585,22 @@ def test_a_region_grows_with_its_tracker_covariance_and_the_search_still_finds_t
     value, status = scip_optimum(grown, tracked, time_limit_s=120.0)
     assert status in ("optimal", "gaplimit") and plan.cost == pytest.approx(value, rel=1e-4)
     assert plan.cost > plain.solve(tracked).cost  # the larger region costs more to keep out of
+
+
+def test_a_thrust_delay_plans_with_the_thrust_in_force_and_the_search_still_finds_the_optimum():
+    """With thrust_delay_s each step's first moments fly the previous thrust (u_prev before u_0):
+    every horizon obeys that model, and the branch and bound still finds SCIP's optimum."""
+    delayed = solver("mpc", horizon_steps=12, thrust_delay_s=0.021)
+    m = delayed.model
+    assert m.delayed and not solver("mpc").model.delayed
+    climbing = dataclasses.replace(HEADON, u_prev=m.u_hover + np.array([0.0, 0.0, 0.2]))
+    plan = delayed.solve(climbing)
+    assert plan.status == "optimal"
+    for h in plan.horizons:
+        prev = np.vstack([climbing.u_prev, h.u[:-1]])
+        for t in range(12):
+            assert m.step(h.x[t], h.u[t], prev[t]) == pytest.approx(h.x[t + 1], abs=1e-9)
+    value, status = scip_optimum(delayed, climbing, time_limit_s=120.0)
+    assert status in ("optimal", "gaplimit") and plan.cost == pytest.approx(value, rel=1e-4)
+    # the thrust still rising from the last command carries the plan up in its first step
+    assert plan.horizons[0].x[1, 5] < delayed.solve(HEADON).horizons[0].x[1, 5]

@@ -250,6 +250,11 @@ def test_the_report_compares_each_with_none_the_cmpc_with_the_others_and_each_wi
         ("mpc", "none"), ("cmpc", "none"), ("oracle", "none"), ("px4-rtl", "none"), ("ap-vertical", "none"),
         ("cmpc", "mpc"), ("cmpc", "px4-rtl"), ("cmpc", "ap-vertical"),
         ("mpc", "oracle"), ("cmpc", "oracle"), ("px4-rtl", "oracle"), ("ap-vertical", "oracle")]
+    # a robust CMPC against the CMPC and every MPC, robust or not
+    robust = report.ratios_of(("none", "mpc", "cmpc", "cmpc-robust", "mpc-robust"))
+    assert [r for r in robust if r[1] != "none"] == [
+        ("cmpc", "mpc"), ("cmpc", "mpc-robust"), ("cmpc-robust", "mpc"), ("cmpc-robust", "cmpc"),
+        ("cmpc-robust", "mpc-robust")]
     # 40 encounters: none collides in 20, the cmpc in 8 of them, the oracle in 4 of those
     recs = []
     for k in range(40):
