@@ -154,7 +154,8 @@ class ControlCore:
         self.model = self.controller.model
         self.deadline_ms = deadline_ms
         self.u_applied = self.model.u_hover.copy()
-        self.observer = DisturbanceObserver(cfg) if cfg.disturbance_gain > 0.0 else None
+        watch = cfg.disturbance_gain > 0.0 or cfg.ownship_error_sigmas > 0.0
+        self.observer = DisturbanceObserver(cfg) if watch else None
         self._measured_at_s: float | None = None
         self.solve_ms = SolveTimes()
         self.overruns = 0
@@ -184,14 +185,14 @@ class ControlCore:
         budget = None if self.deadline_ms is None else t0 + self.cfg.solve_budget_ms * 1e-3
         until = None if self.deadline_ms is None else t0 + (self.deadline_ms - STEP_SLACK_MS) * 1e-3
         decision = self.controller.step(x0, goal_ned_m, intruders, budget, until, self.cfg.solve_budget_nodes or None,
-                                        d, self.u_applied)
+                                        d, self.u_applied, self._own_error_m())
         step_ms = (time.perf_counter() - t0) * 1e3
         overrun = self.deadline_ms is not None and step_ms > self.deadline_ms
         if overrun:  # fly the next input of the last plan (made this tick, but late), counted once
             self.overruns += 1
             decision = self.controller.fallback(count=decision.fallback is None)
         self.solve_ms.add(decision.plan.stats.solve_ms)
-        if d is not None and self._measured_at_s is not None:
+        if self.observer is not None and self._measured_at_s is not None:
             self.observer.commanded(measured, self._measured_at_s, self.u_applied, delay_s, decision.u)
         self.u_applied = decision.u
         self.ticks += 1
@@ -199,11 +200,19 @@ class ControlCore:
         return Tick(x0, intruders, decision, step_ms, overrun, nearest, np.asarray(goal_ned_m, float),
                     None if d is None else d.copy())
 
+    def _own_error_m(self) -> float:
+        return self.observer.error_m if self.observer is not None and self.cfg.ownship_error_sigmas > 0.0 else 0.0
+
     def _disturbance(self, measured: np.ndarray, delay_s: float, at_us: int | None,
                      measured_at_s: float | None) -> np.ndarray | None:
-        """The disturbance estimate after this measurement (None: no estimate, or no time to place it)."""
+        """The disturbance estimate after this measurement (None: none asked for). The observer
+        also watches our prediction error, for the regions, with or without the estimate."""
         if self.observer is None:
             return None
+        d = self._observe(measured, delay_s, at_us, measured_at_s)
+        return d if self.cfg.disturbance_gain > 0.0 else None
+
+    def _observe(self, measured, delay_s, at_us, measured_at_s) -> np.ndarray:
         if measured_at_s is None and at_us is not None:
             measured_at_s = at_us * 1e-6 - delay_s
         if measured_at_s is None or not (np.isfinite(measured).all() and np.isfinite(measured_at_s)):
@@ -216,10 +225,10 @@ class ControlCore:
     def trial(self, measured: np.ndarray, goal_ned_m, tracks, delay_s: float = 0.0, at_us: int | None = None):
         """The plan :meth:`tick` would search for now, without other aircraft's published plans
         (:meth:`fc.cmpc.controller.Controller.trial`), changing nothing."""
-        d = None if self.observer is None else self.observer.estimate.copy()
+        d = self.observer.estimate.copy() if self.observer is not None and self.cfg.disturbance_gain > 0.0 else None
         x0 = predict(self.cfg, np.asarray(measured, float), self.u_applied, delay_s, d)
         return self.controller.trial(x0, goal_ned_m, self._intruders(tracks, at_us, {}),
-                                     self.cfg.solve_budget_nodes or None, d, self.u_applied)
+                                     self.cfg.solve_budget_nodes or None, d, self.u_applied, self._own_error_m())
 
     def _intruders(self, tracks, at_us: int | None, plans: dict) -> tuple[Intruder, ...]:
         return tuple(Intruder(t.id, _predicted(t, at_us), t.vel_ned_m_s, t.radius_m, self.cfg.ballistic_max_speed_m_s,

@@ -83,6 +83,7 @@ class CmpcConfig:
     tracker_min_position_sigma_m: float = 0.02
     tracker_min_velocity_sigma_m_s: float = 0.02
     uncertainty_sigmas: float = 0.0
+    ownship_error_sigmas: float = 0.0
 
     def tracker_config(self) -> TrackerConfig | None:
         """The tracker's parameters, or None without one (the latest report as it came)."""
@@ -159,7 +160,8 @@ SCHEMA: dict[str, dict[str, Rule]] = {
                "ballistic_max_speed_m_s": number(0.0, 100.0)},
     "tracking": {"tracker": choice("none", "kalman"), "tracker_accel_sigma_m_s2": number(0.0, 100.0),
                  "tracker_min_position_sigma_m": number(1e-4, 100.0),
-                 "tracker_min_velocity_sigma_m_s": number(1e-4, 100.0), "uncertainty_sigmas": number(0.0, 10.0)},
+                 "tracker_min_velocity_sigma_m_s": number(1e-4, 100.0), "uncertainty_sigmas": number(0.0, 10.0),
+                 "ownship_error_sigmas": number(0.0, 10.0)},
 }
 _SECTION_OF = {key: section for section, rules in SCHEMA.items() for key in rules}
 # keys an earlier build read, and why they are gone: a file that still sets one is told so

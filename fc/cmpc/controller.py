@@ -103,14 +103,15 @@ class Controller:
 
     def step(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = (),
              deadline: float | None = None, until: float | None = None, max_nodes: int | None = None,
-             disturbance: np.ndarray | None = None, u_prev: np.ndarray | None = None) -> Decision:
+             disturbance: np.ndarray | None = None, u_prev: np.ndarray | None = None,
+             own_error_m: float = 0.0) -> Decision:
         """Plan from the measured state and decide the input. Intruders beyond ``max_intruders``
         are dropped, farthest first. ``deadline`` (``time.perf_counter()`` time; None: none): the
         exact search stops within a few QPs of it (once past fast's share), the recovery starts no
         new QP after it; ``until`` (same clock): the recovery's QPs stop then, solved or not;
         ``max_nodes``: the exact search's QPs at most (None: ``exact_max_nodes``); ``disturbance``:
         an estimated acceleration the plans expect (None: none); ``u_prev``: the input in force
-        (for a model with a thrust delay). A
+        (for a model with a thrust delay); ``own_error_m``: our own prediction error a tick ahead. A
         state or goal that is not finite gets the fallback; an intruder that is not finite is left
         out (both counted in :attr:`rejected`): no NaN reaches the solver."""
         x0, goal = np.asarray(x0, float), np.asarray(goal_ned_m, float)
@@ -124,7 +125,7 @@ class Controller:
             self.rejected["intruder"] += len(intruders) - len(finite)
         intruders = self._nearest(x0, finite)
         prev = self._previous if self._since_previous == 0 else None
-        problem = Problem(x0, goal, intruders, _own_paths(prev), disturbance, u_prev)
+        problem = Problem(x0, goal, intruders, _own_paths(prev), disturbance, u_prev, own_error_m)
         t0 = time.perf_counter()
         plan = self.solver.solve(problem, prev, self.solver_name, deadline, max_nodes)
         if plan.found and self._valid(plan.u0):
@@ -138,14 +139,14 @@ class Controller:
 
     def trial(self, x0: np.ndarray, goal_ned_m, intruders: tuple[Intruder, ...] = (),
               max_nodes: int | None = None, disturbance: np.ndarray | None = None,
-              u_prev: np.ndarray | None = None) -> Plan:
+              u_prev: np.ndarray | None = None, own_error_m: float = 0.0) -> Plan:
         """The plan :meth:`step` would search for, changing nothing: no fallback, no counters, the
         next tick starts as if this had not run (the oracle refines a pursuer's predicted path on it)."""
         x0 = np.asarray(x0, float)
         finite = tuple(i for i in intruders if _finite(i))
         prev = self._previous if self._since_previous == 0 else None
         problem = Problem(x0, np.asarray(goal_ned_m, float), self._nearest(x0, finite), _own_paths(prev),
-                          disturbance, u_prev)
+                          disturbance, u_prev, own_error_m)
         return self.solver.solve(problem, prev, self.solver_name, None, max_nodes)
 
     def _recover(self, problem: Problem, deadline: float | None = None, until: float | None = None) -> Decision | None:

@@ -1,4 +1,5 @@
-"""The acceleration the model does not explain, estimated from the telemetry (offset-free MPC).
+"""What the model does not explain, from the telemetry: an acceleration (offset-free MPC) and our
+own prediction error.
 
 Wind pushes the vehicle through its drag, ``k (w - v)``: the model holds the ``-k v`` part, and the
 rest, ``k w``, is an acceleration it does not know. So are a thrust or trim offset. Each tick the
@@ -8,6 +9,10 @@ where the last measurement's velocity should be now; what the new measurement sh
 (an integrator: its error shrinks by ``1 - gain`` a tick, and the velocity noise is averaged over
 about ``1 / gain`` ticks). The controller plans with ``d`` held over the horizon and tracks the
 tilt and thrust that hold the goal against it (:meth:`fc.cmpc.model.LinearModel.reference`).
+
+The same prediction's position residual, its L1 norm's RMS over recent ticks (``error_m``), is how
+far the vehicle lands from where the model put it a tick ahead; the regions grow by it
+(``ownship_error_sigmas``).
 """
 
 from __future__ import annotations
@@ -18,10 +23,12 @@ from fc.cmpc.config import CmpcConfig
 from fc.cmpc.model import predict
 
 MAX_GAP_S = 0.5  # measurements further apart than this (a telemetry dropout) restart the comparison
+ERROR_AVERAGING = 0.05  # the prediction error's RMS weighs each new tick by this (about 20 ticks)
 
 
 class DisturbanceObserver:
-    """The disturbance estimate between ticks; pure (times are passed in, in vehicle seconds)."""
+    """The disturbance estimate and the prediction error between ticks; pure (times are passed in,
+    in vehicle seconds). With ``disturbance_gain`` 0 the estimate stays zero."""
 
     def __init__(self, cfg: CmpcConfig):
         self.cfg = cfg
@@ -29,7 +36,14 @@ class DisturbanceObserver:
         self.max_m_s2 = cfg.disturbance_max_m_s2
         self.estimate = np.zeros(3)
         self._last: tuple[np.ndarray, float, np.ndarray, float, np.ndarray] | None = None
+        self._error_sq = 0.0
         self.updates = 0
+
+    @property
+    def error_m(self) -> float:
+        """RMS over recent ticks of the L1 distance between the measured position and the model's
+        prediction of it from the last measurement (0 before the first comparison)."""
+        return float(np.sqrt(self._error_sq))
 
     def observe(self, measured: np.ndarray, at_s: float) -> np.ndarray:
         """The estimate after the measurement ``measured`` (pos, vel, roll, pitch) taken at ``at_s``."""
@@ -37,11 +51,17 @@ class DisturbanceObserver:
             x, t, u_before, delay_s, u = self._last
             dt = at_s - t
             if 0.0 < dt <= MAX_GAP_S:
-                # the input in force until the last command landed, then that command
+                # the input in force until the last command landed, then that command (its thrust
+                # after the model's thrust delay)
                 first = min(delay_s, dt)
+                lagging = min(self.cfg.thrust_delay_s, dt - first)
                 x = predict(self.cfg, x, u_before, first, self.estimate)
-                x = predict(self.cfg, x, u, dt - first, self.estimate)
+                x = predict(self.cfg, x, np.array([u[0], u[1], u_before[2]]), lagging, self.estimate)
+                x = predict(self.cfg, x, u, dt - first - lagging, self.estimate)
                 self.estimate = self.estimate + self.gain * (measured[3:6] - x[3:6]) / dt
+                miss = float(np.abs(measured[:3] - x[:3]).sum())
+                weight = 1.0 if self.updates == 0 else ERROR_AVERAGING
+                self._error_sq += weight * (miss * miss - self._error_sq)
                 norm = float(np.linalg.norm(self.estimate))
                 if norm > self.max_m_s2:  # a bound on what the wind can be, so a bad stretch cannot run away
                     self.estimate *= self.max_m_s2 / norm

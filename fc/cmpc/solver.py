@@ -52,7 +52,8 @@ class Problem:
     horizon, where the last tick's plan has the ownship at this tick's steps (None: no such plan),
     for a hypothesis that depends on where we go (pursuit); ``disturbance``: an estimated
     acceleration held over the horizon (offset-free prediction; None: the model as it is);
-    ``u_prev``: the input in force before the plan's first (a model with a thrust delay; None: hover)."""
+    ``u_prev``: the input in force before the plan's first (a model with a thrust delay; None: hover);
+    ``own_error_m``: how far (L1, RMS) the vehicle lands from the model's prediction a tick ahead."""
 
     x0: np.ndarray
     goal_ned_m: np.ndarray
@@ -60,6 +61,7 @@ class Problem:
     own_paths: tuple[np.ndarray, ...] | None = None
     disturbance: np.ndarray | None = None  # (3,) the acceleration the vehicle feels beyond the model (m/s^2)
     u_prev: np.ndarray | None = None
+    own_error_m: float = 0.0
 
 
 @dataclass
@@ -195,6 +197,10 @@ class CmpcSolver:
             for j, intr in enumerate(problem.intruders[:n]):
                 if intr.cov is not None:
                     rad[j] += c.uncertainty_sigmas * position_sigma_along(intr.cov, t)
+        if c.ownship_error_sigmas > 0.0 and problem.own_error_m > 0.0:
+            # and by k times our own prediction error, a tick's worth for each step ahead: within a
+            # manoeuvre the model errs the same way tick after tick (docs/decisions.md)
+            rad += c.ownship_error_sigmas * problem.own_error_m * np.arange(N + 1)[None, :]
         # the floor, from here; a vehicle below it already may climb back but not sink (LinearModel.state_max)
         floor = max(float(m.x_max[2]), float(problem.x0[2])) - origin[2]
         x_ref, u_ref = m.reference(problem.goal_ned_m - origin, problem.disturbance)

@@ -37,13 +37,14 @@ ARDUPILOT = GOTO | {"AVD_ENABLE": 1, "AVD_F_RCVRY": 1, "AVD_W_TIME": 3, "AVD_F_T
                     "AVD_F_DIST_XY": 2, "AVD_W_DIST_Z": 6.0, "AVD_F_DIST_Z": 2, "WPNAV_SPEED": 200.0}
 
 # The robust CMPC's pieces (docs/decisions.md), each on its own switch: a tracker, regions that grow
-# with its uncertainty; and the model it predicts with: the disturbance estimate (offset-free MPC) and
-# the thrust delay (`cmpc identify`'s thrust_tau_s).
+# with its uncertainty and with our own prediction error; and the model it predicts with: the
+# disturbance estimate (offset-free MPC) and the thrust delay (`cmpc identify`'s thrust_tau_s).
 TRACKED = {"tracker": "kalman", "tracker_accel_sigma_m_s2": 1.0}
 ROBUST = TRACKED | {"uncertainty_sigmas": 1.0}
+OWN_ERROR = {"ownship_error_sigmas": 1.0}
 OFFSET_FREE = {"disturbance_gain": 0.2}
 THRUST_DELAY = {"thrust_delay_s": 0.021}
-ROBUST_MODEL = ROBUST | OFFSET_FREE | THRUST_DELAY
+ROBUST_MODEL = ROBUST | OWN_ERROR | OFFSET_FREE | THRUST_DELAY
 
 FLOWN = {f.name: f for f in (
     Flown("none", "none", None, "no avoidance: the ownship flies to its goal"),
@@ -58,6 +59,8 @@ FLOWN = {f.name: f for f in (
           "time stamps", config=TRACKED),
     Flown("cmpc-robust", "cmpc", None, "the tracked CMPC whose regions grow by 1 sigma of where each intruder may "
           "be", config=ROBUST),
+    Flown("cmpc-own-error", "cmpc", None, "the CMPC whose regions grow by its own prediction error, a tick's "
+          "worth per step", config=OWN_ERROR),
     Flown("cmpc-offset-free", "cmpc", None, "the CMPC planning with an estimate of the acceleration its model "
           "does not explain (the wind's push), from its telemetry", config=OFFSET_FREE),
     Flown("cmpc-thrust-delay", "cmpc", None, "the CMPC whose model has the lift lag behind the thrust command",
@@ -65,8 +68,8 @@ FLOWN = {f.name: f for f in (
     Flown("mpc-robust", "mpc", None, "the MPC with the same tracker and growing regions", config=ROBUST),
     Flown("cmpc-3h-robust", "cmpc", "constant-velocity,ballistic", "the three-horizon CMPC, tracked, its regions "
           "growing", config=ROBUST),
-    Flown("cmpc-robust-model", "cmpc", None, "the robust CMPC (tracked, regions growing) with the disturbance "
-          "estimate and the thrust delay", config=ROBUST_MODEL),
+    Flown("cmpc-robust-model", "cmpc", None, "the robust CMPC (tracked, regions growing) with its own error in "
+          "the regions, the disturbance estimate and the thrust delay", config=ROBUST_MODEL),
     Flown("mpc-robust-model", "mpc", None, "the MPC with every piece of the robust CMPC", config=ROBUST_MODEL),
     Flown("cmpc-3h-robust-model", "cmpc", "constant-velocity,ballistic", "the three-horizon CMPC (constant "
           "velocity and ballistic contingencies) with every robust piece", config=ROBUST_MODEL),

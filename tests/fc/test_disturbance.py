@@ -100,3 +100,29 @@ def test_the_estimate_converges_on_a_constant_wind_in_lockstep_and_removes_the_o
     wind_from_ne = -3.0 * np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0])  # blowing to the south-west
     assert d == pytest.approx(CFG.linear_drag_per_mass_1_s * wind_from_ne, abs=0.1)  # the drag's push, k w
     assert offset_free < 0.03
+
+
+def test_the_prediction_error_is_what_an_unknown_push_moves_the_vehicle_in_a_tick():
+    """Without the estimate (gain 0) a constant push d the model does not know lands the vehicle
+    about d dt^2 / 2 (L1) from where it predicted; on the model itself the error is zero."""
+    cfg = CFG.replace({"ownship_error_sigmas": 1.0})
+    d = np.array([0.8, -0.6, 0.0])
+    for push, expected in ((d, 0.5 * np.abs(d).sum() * 0.1 ** 2), (np.zeros(3), 0.0)):
+        obs, x, u = DisturbanceObserver(cfg), np.zeros(8), MODEL.u_hover.copy()
+        for k in range(30):
+            obs.observe(x, k * 0.1)
+            obs.commanded(x, k * 0.1, u, 0.0, u)
+            x = predict(cfg, x, u, 0.1, push)
+        assert obs.estimate == pytest.approx(np.zeros(3))  # no estimate asked for
+        assert obs.error_m == pytest.approx(expected, rel=0.05, abs=1e-12)
+
+
+def test_the_regions_grow_by_our_own_prediction_error_a_tick_per_step():
+    from tests.fc.test_cmpc_solver import HEADON
+
+    grown = CmpcSolver(CFG.replace({"ownship_error_sigmas": 2.0}), horizons_for("cmpc", ("constant-velocity",), CFG))
+    plain = CmpcSolver(CFG, horizons_for("cmpc", ("constant-velocity",), CFG))
+    base = plain.tick_qp(HEADON).radii[0]
+    assert np.array_equal(grown.tick_qp(HEADON).radii[0], base)  # no error measured yet: as the paper's
+    erring = dataclasses.replace(HEADON, own_error_m=0.01)
+    assert grown.tick_qp(erring).radii[0] - base == pytest.approx(2.0 * 0.01 * np.arange(CFG.horizon_steps + 1))
