@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ground import pool
 from ground.campaign import run as campaign
-from ground.campaign.run import CONTROLLERS, FLOWN, CampaignError
+from ground.campaign.run import CONTROLLERS, DEFAULT_CONTROLLERS, FLOWN, CampaignError
 from ground.progress import BatchProgress
 from ground.signals import unwind_on_sigterm
 
@@ -28,7 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     "The controllers: " + "; ".join(f"{f.name}: {f.about}" for f in FLOWN.values()) + ".")
     r.add_argument("--encounters", type=int, metavar="N", help="how many encounters (default 100)")
     r.add_argument("--seed", type=int, metavar="S", help="the campaign's seed (default 0)")
-    r.add_argument("--controllers", metavar="LIST", help=f"comma-separated, of {','.join(CONTROLLERS)} (default all)")
+    r.add_argument("--controllers", metavar="LIST", help=f"comma-separated, of {','.join(CONTROLLERS)} (default: "
+                   f"{','.join(DEFAULT_CONTROLLERS)})")
     r.add_argument("--contingency", metavar="NAME",
                    help="the intruder hypothesis of mpc and of cmpc's contingency horizon (default constant-velocity)")
     r.add_argument("--model", metavar="FILE", help="encounter model (default configs/encounters.toml)")
@@ -111,7 +112,7 @@ def _run(args: argparse.Namespace) -> int:
         cfg = load_cmpc_config(args.config)
         if args.overrides:
             cfg = cfg.replace(parse_overrides(args.overrides), "--set")
-        controllers = tuple(c.strip() for c in args.controllers.split(",")) if args.controllers else CONTROLLERS
+        controllers = tuple(c.strip() for c in args.controllers.split(",")) if args.controllers else DEFAULT_CONTROLLERS
         defined = campaign.new_campaign(args.model, 0 if args.seed is None else args.seed,
                                         100 if args.encounters is None else args.encounters, controllers,
                                         _contingency(args.contingency), cfg)

@@ -33,6 +33,9 @@ log = logging.getLogger("cmpc.campaign")
 
 
 CONTROLLERS = tuple(FLOWN)
+# flown when --controllers is not given: the paper's controllers and the comparators; the robust
+# CMPC's pieces (a configuration over the run's own) are asked for by name
+DEFAULT_CONTROLLERS = tuple(name for name, f in FLOWN.items() if f.config is None)
 RUNS_FILE, PLAN_FILE, FAILURES_FILE = "runs.jsonl", "plan.json", "failures.jsonl"
 TIMING_KEYS = ("wall_s", "solve_ms_p99")  # wall-clock fields: they vary from run to run
 # Loss of well clear: closer than the radii summed plus the controllers' default margin s, as a centre
@@ -412,5 +415,5 @@ def _ray(items: list[tuple], address: str, batch: int):
             ray.cancel(ref, force=True)
 
 
-__all__ = ["Campaign", "CONTROLLERS", "FLOWN", "TIMING_KEYS", "run", "prepare", "new_campaign", "read_runs", "fly",
-           "replay"]
+__all__ = ["Campaign", "CONTROLLERS", "DEFAULT_CONTROLLERS", "FLOWN", "TIMING_KEYS", "run", "prepare", "new_campaign",
+           "read_runs", "fly", "replay"]
