@@ -4,7 +4,8 @@ Each axis of local NED is a constant-velocity model driven by white acceleration
 deviation ``accel_sigma_m_s2`` (the discrete white-noise-acceleration model: over dt, the position
 and velocity covariance grow by q [[dt^3/3, dt^2/2], [dt^2/2, dt]], q = sigma_a^2). A report measures
 position and velocity, with the 1-sigma accuracies it carries (horizontal, vertical, velocity),
-never taken below ``min_*`` (a report that claims to be exact is not believed to be).
+never taken below ``min_*`` (a report that claims to be exact is not believed to be); an accuracy
+of 0 says it is unknown (ADS-B as our receivers decode it, a Remote ID without one): ``unknown_*``.
 
 * The filter runs on each report's own time stamp, so a report's age (its latency) is part of what
   the filter predicts over, not mistaken for the present.
@@ -29,6 +30,8 @@ class TrackerConfig:
     accel_sigma_m_s2: float = 2.0       # the intruder's unmodelled acceleration, 1-sigma
     min_position_sigma_m: float = 0.02  # a report's position accuracy is taken as at least this
     min_velocity_sigma_m_s: float = 0.02
+    unknown_position_sigma_m: float = 1.0    # a report's position accuracy when it says none (0)
+    unknown_velocity_sigma_m_s: float = 0.5  # ... and its velocity's
 
 
 class KalmanTrack:
@@ -46,16 +49,17 @@ class KalmanTrack:
         self.x = np.stack([np.asarray(pos, float), np.asarray(vel, float)], axis=1)
         self.P = np.zeros((3, 2, 2))
         self.P[:, 0, 0], self.P[:, 1, 1] = r[:, 0], r[:, 1]
-        self.updates = 1
         self.late = 0
 
     def _noise(self, sigmas) -> np.ndarray:
         """(3, 2) variances of a report's position and velocity per axis from its 1-sigma accuracies
         (horizontal, vertical, velocity), with the floors."""
-        h, v, vel = sigmas
         c = self.cfg
+        h, v, vel = (float(x) for x in sigmas)
+        h, v = (c.unknown_position_sigma_m if x == 0.0 else x for x in (h, v))
+        vel = c.unknown_velocity_sigma_m_s if vel == 0.0 else vel
         p = np.maximum(np.array([h, h, v], float), c.min_position_sigma_m)
-        w = max(float(vel), c.min_velocity_sigma_m_s)
+        w = max(vel, c.min_velocity_sigma_m_s)
         return np.stack([p * p, np.full(3, w * w)], axis=1)
 
     def _propagate(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -70,8 +74,8 @@ class KalmanTrack:
         return xp, Pp
 
     def at(self, t_us: int) -> tuple[np.ndarray, np.ndarray]:
-        """(x, P) predicted to ``t_us`` (not before the filter's own time: a reader is never handed
-        the past)."""
+        """(x, P) predicted to ``t_us``; at the filter's own state for an instant before it (a
+        report a little ahead of the reader's clock): never moved backwards."""
         return self._propagate(max(0, int(t_us) - self.t_us) * 1e-6)
 
     def update(self, t_us: int, pos, vel, sigmas) -> bool:
@@ -97,7 +101,6 @@ class KalmanTrack:
         R[:, 0, 0], R[:, 1, 1] = r[:, 0], r[:, 1]
         self.P = I_K @ Pp @ I_K.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
         self.t_us = int(t_us)
-        self.updates += 1
         return True
 
     @staticmethod

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from broadcast.reports import Heard, ReportTable
+from broadcast.reports import ADSB, ADSB_TIME_UNCERTAINTY_S, Heard, ReportTable
 from fc.frames import Origin, geodetic_to_ned
 from fc.tracker import KalmanTrack, TrackerConfig
 
@@ -69,11 +69,17 @@ class TrackTable(ReportTable):
                                                vel_ned_m_s=x[:, 1].copy(), cov=P))
         return out
 
+    def counters(self) -> dict[str, int]:
+        out = super().counters()
+        if self.late:
+            out["late_for_tracker"] = self.late
+        return out
+
     def _stored(self, heard: Heard, view: Track) -> None:
         if self.tracker is None:
             return
         s = heard.state
-        sigmas = (s.pos_acc_h_m, s.pos_acc_v_m, s.vel_acc_m_s)
+        sigmas = filter_accuracies(heard, self.tracker)
         f = self._filters.get(heard.id)
         if f is None:
             self._filters[heard.id] = KalmanTrack(self.tracker, s.t_us, view.pos_ned_m, view.vel_ned_m_s, sigmas)
@@ -84,3 +90,17 @@ class TrackTable(ReportTable):
         s = heard.state
         pos = geodetic_to_ned(s.lat_deg, s.lon_deg, s.alt_m, self.origin)
         return Track(s.id, s.t_us, heard.received_us, pos, np.array(s.vel_ned_m_s), s.radius_m, s.seq, heard.source)
+
+
+def filter_accuracies(heard: Heard, cfg: TrackerConfig) -> tuple[float, float, float]:
+    """A report's 1-sigma accuracies (horizontal, vertical, velocity) for the filter: an ADS-B
+    report's time is known to a second, so its position is also off by up to its speed times that
+    (added in quadrature to what it says, or to the unknown accuracy when it says none)."""
+    s = heard.state
+    h, v, vel = s.pos_acc_h_m, s.pos_acc_v_m, s.vel_acc_m_s
+    if heard.source != ADSB:
+        return h, v, vel
+    h, v = h or cfg.unknown_position_sigma_m, v or cfg.unknown_position_sigma_m
+    vn, ve, vd = s.vel_ned_m_s
+    return (float(np.hypot(h, np.hypot(vn, ve) * ADSB_TIME_UNCERTAINTY_S)),
+            float(np.hypot(v, abs(vd) * ADSB_TIME_UNCERTAINTY_S)), vel)

@@ -2,7 +2,8 @@
 
 Every horizon h starts at the measured x_0 and shares u_0 (the paper's eq. 6), so with
 U_h = (u_0, u_{h,1}, ..., u_{h,N-1}) its states are X_h = Phi x_0 + zeta + Gamma U_h (the exact
-discrete model, t = 1..N). The variables are v = (u_0 | u_{0,1..N-1} | ... | u_{K-1,1..N-1}),
+discrete model, t = 1..N; with a disturbance estimate d and a thrust delay also + D d + P u_prev,
+u_prev the input in force before u_0). The variables are v = (u_0 | u_{0,1..N-1} | ... | u_{K-1,1..N-1}),
 3 + 3 K (N - 1) numbers, and the QP of a tick is
 
     minimize 1/2 v'Hv + f'v + const   subject to   lo <= A v <= hi
@@ -190,8 +191,9 @@ class CondensedLayout:
     def trajectories(self, v: np.ndarray, x0: np.ndarray, disturbance: np.ndarray | None = None,
                      u_prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """States (K, N+1, NX) including ``x0`` and inputs (K, N, NU) of the plan ``v`` from ``x0``
-        (the model stepped forward: the same states as ``S_h v + Phi x0 + zeta``, reading less);
-        ``u_prev``: the input in force before ``u_0`` (a delayed model only)."""
+        (the model stepped forward: the same states as the QP's ``S_h v`` plus its free response,
+        reading less); ``u_prev``: the input in force before ``u_0`` (a delayed model only; None:
+        hover)."""
         us = np.empty((self.K, self.N, NU))
         for h in range(self.K):
             us[h, 0] = v[0:NU]
@@ -298,12 +300,13 @@ class TickQp:
     floor: float             # the highest down coordinate allowed, relative
     origin: np.ndarray       # (3,) NED position of the frame's origin: the ownship at x_0
     r0: np.ndarray           # (n,) collision radius (ownship + intruder)
-    margin: np.ndarray       # (n,) what the radii add to r0 gamma^t
+    margin: np.ndarray       # (n,) the constant the radii add to r0 gamma^t (the growth with uncertainty beside)
     implied: np.ndarray      # (K_obs, n, N) bool: the step's region lies inside another intruder's
     dense_end: int           # rows before this are evaluated densely by the solver, the rest if bounded
     speed: np.ndarray | None = None  # (N, 2) the bound on |vel_n|, |vel_e| at steps 1..N (None: no limit)
     disturbance: np.ndarray | None = None  # (3,) the acceleration the plan expects (None: none)
-    u_prev: np.ndarray | None = None       # (3,) the input in force before u_0 (a delayed model; None: none)
+    u_prev: np.ndarray | None = None       # (3,) the input in force before u_0 (read by a delayed model; None:
+                                           # hover)
 
     def bounds(self, facets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Scaled (lo, hi) with ``facets`` (K_obs, n, N; -1 = free) switched on."""

@@ -82,6 +82,8 @@ class CmpcConfig:
     tracker_accel_sigma_m_s2: float = 2.0
     tracker_min_position_sigma_m: float = 0.02
     tracker_min_velocity_sigma_m_s: float = 0.02
+    tracker_unknown_position_sigma_m: float = 1.0
+    tracker_unknown_velocity_sigma_m_s: float = 0.5
     uncertainty_sigmas: float = 0.0
     ownship_error_sigmas: float = 0.0
 
@@ -90,7 +92,8 @@ class CmpcConfig:
         if self.tracker == "none":
             return None
         return TrackerConfig(self.tracker_accel_sigma_m_s2, self.tracker_min_position_sigma_m,
-                             self.tracker_min_velocity_sigma_m_s)
+                             self.tracker_min_velocity_sigma_m_s, self.tracker_unknown_position_sigma_m,
+                             self.tracker_unknown_velocity_sigma_m_s)
 
     @property
     def hover_thrust(self) -> float:
@@ -160,7 +163,9 @@ SCHEMA: dict[str, dict[str, Rule]] = {
                "ballistic_max_speed_m_s": number(0.0, 100.0)},
     "tracking": {"tracker": choice("none", "kalman"), "tracker_accel_sigma_m_s2": number(0.0, 100.0),
                  "tracker_min_position_sigma_m": number(1e-4, 100.0),
-                 "tracker_min_velocity_sigma_m_s": number(1e-4, 100.0), "uncertainty_sigmas": number(0.0, 10.0),
+                 "tracker_min_velocity_sigma_m_s": number(1e-4, 100.0),
+                 "tracker_unknown_position_sigma_m": number(1e-4, 1e4),
+                 "tracker_unknown_velocity_sigma_m_s": number(1e-4, 1e3), "uncertainty_sigmas": number(0.0, 10.0),
                  "ownship_error_sigmas": number(0.0, 10.0)},
 }
 _SECTION_OF = {key: section for section, rules in SCHEMA.items() for key in rules}
@@ -190,6 +195,9 @@ def _validated(values: dict, source: str) -> CmpcConfig:
     out = {key: SCHEMA[_SECTION_OF[key]][key].check(values[key], where(source, _SECTION_OF[key], key), ConfigError)
            for key in _SECTION_OF}
     cfg = CmpcConfig(**out)
+    if cfg.uncertainty_sigmas > 0.0 and cfg.tracker == "none":
+        raise ConfigError(f"{source}: uncertainty_sigmas needs a tracker (tracker = \"kalman\"): without one "
+                          "no intruder has a covariance to grow its region by")
     if cfg.thrust_delay_s >= cfg.dt_s:
         raise ConfigError(f"{source}: thrust_delay_s must be shorter than a step (dt_s = {cfg.dt_s:g})")
     if cfg.thrust_min >= cfg.thrust_max:

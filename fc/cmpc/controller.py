@@ -20,6 +20,7 @@ hover command, and says which. No I/O; the one clock is the caller's deadline fo
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass, replace
@@ -89,7 +90,7 @@ class Controller:
         self.solver = CmpcSolver(cfg, horizons_for(controller, tuple(contingencies), cfg))
         self.model = self.solver.model
         self.fallbacks = 0
-        self.rejected = Counter()           # inputs that are not numbers, by kind: state, goal, intruder
+        self.rejected = Counter()           # inputs that are not numbers, by kind: state, goal, intruder, estimate
         self._previous: Plan | None = None  # the last plan that was found
         self._since_previous = 0            # ticks since that plan was made
         # the horizon a fallback flies on: the first contingency (the nominal holds no intruder, or,
@@ -113,12 +114,14 @@ class Controller:
         an estimated acceleration the plans expect (None: none); ``u_prev``: the input in force
         (for a model with a thrust delay); ``own_error_m``: our own prediction error a tick ahead. A
         state or goal that is not finite gets the fallback; an intruder that is not finite is left
-        out (both counted in :attr:`rejected`): no NaN reaches the solver."""
+        out, as is an estimate (the model planned as it is) (each counted in :attr:`rejected`): no NaN
+        reaches the solver."""
         x0, goal = np.asarray(x0, float), np.asarray(goal_ned_m, float)
         for kind, value in (("state", x0), ("goal", goal)):
             if not np.all(np.isfinite(value)):
                 self.rejected[kind] += 1
                 return self.fallback()
+        disturbance, u_prev, own_error_m = self._estimates(disturbance, u_prev, own_error_m)
         intruders = tuple(intruders)
         finite = tuple(i for i in intruders if _finite(i))
         if len(finite) < len(intruders):
@@ -144,10 +147,28 @@ class Controller:
         next tick starts as if this had not run (the oracle refines a pursuer's predicted path on it)."""
         x0 = np.asarray(x0, float)
         finite = tuple(i for i in intruders if _finite(i))
+        disturbance, u_prev, own_error_m = self._estimates(disturbance, u_prev, own_error_m, count=False)
         prev = self._previous if self._since_previous == 0 else None
         problem = Problem(x0, np.asarray(goal_ned_m, float), self._nearest(x0, finite), _own_paths(prev),
                           disturbance, u_prev, own_error_m)
         return self.solver.solve(problem, prev, self.solver_name, None, max_nodes)
+
+    def _estimates(self, disturbance, u_prev, own_error_m: float, count: bool = True):
+        """The estimates as given, each that is not finite (or not 3 numbers) left out."""
+        out = []
+        for value, absent in ((disturbance, None), (u_prev, None)):
+            if value is not None:
+                value = np.asarray(value, float)
+                if value.shape != (3,) or not np.all(np.isfinite(value)):
+                    if count:
+                        self.rejected["estimate"] += 1
+                    value = absent
+            out.append(value)
+        if not (math.isfinite(own_error_m) and own_error_m >= 0.0):
+            if count:
+                self.rejected["estimate"] += 1
+            own_error_m = 0.0
+        return out[0], out[1], float(own_error_m)
 
     def _recover(self, problem: Problem, deadline: float | None = None, until: float | None = None) -> Decision | None:
         """Inside an avoidance region (tracking error, a late report) the problem can be infeasible

@@ -24,6 +24,7 @@ from fc.cmpc.model import predict
 
 MAX_GAP_S = 0.5  # measurements further apart than this (a telemetry dropout) restart the comparison
 ERROR_AVERAGING = 0.05  # the prediction error's RMS weighs each new tick by this (about 20 ticks)
+MAX_MISS_M = 0.1  # a tick's miss counts at most this much: beyond it a position jumped (a reset, a glitch)
 
 
 class DisturbanceObserver:
@@ -36,13 +37,15 @@ class DisturbanceObserver:
         self.max_m_s2 = cfg.disturbance_max_m_s2
         self.estimate = np.zeros(3)
         self._last: tuple[np.ndarray, float, np.ndarray, float, np.ndarray] | None = None
+        self._stale = False  # the last measurement was not newer than the one before
         self._error_sq = 0.0
-        self.updates = 0
+        self.updates = 0  # comparisons made
 
     @property
     def error_m(self) -> float:
         """RMS over recent ticks of the L1 distance between the measured position and the model's
-        prediction of it from the last measurement (0 before the first comparison)."""
+        prediction of it from the last measurement, per control step (0 before the first comparison;
+        measurement noise counts too)."""
         return float(np.sqrt(self._error_sq))
 
     def observe(self, measured: np.ndarray, at_s: float) -> np.ndarray:
@@ -50,7 +53,9 @@ class DisturbanceObserver:
         if self._last is not None:
             x, t, u_before, delay_s, u = self._last
             dt = at_s - t
-            if 0.0 < dt <= MAX_GAP_S:
+            if dt <= 0.0:  # the same measurement again: compared later with the next command's history, it
+                self._last, self._stale = None, True  # would mislead; the comparison starts over
+            elif dt <= MAX_GAP_S:
                 # the input in force until the last command landed, then that command (its thrust
                 # after the model's thrust delay)
                 first = min(delay_s, dt)
@@ -59,7 +64,7 @@ class DisturbanceObserver:
                 x = predict(self.cfg, x, np.array([u[0], u[1], u_before[2]]), lagging, self.estimate)
                 x = predict(self.cfg, x, u, dt - first - lagging, self.estimate)
                 self.estimate = self.estimate + self.gain * (measured[3:6] - x[3:6]) / dt
-                miss = float(np.abs(measured[:3] - x[:3]).sum())
+                miss = min(float(np.abs(measured[:3] - x[:3]).sum()) * self.cfg.dt_s / dt, MAX_MISS_M)
                 weight = 1.0 if self.updates == 0 else ERROR_AVERAGING
                 self._error_sq += weight * (miss * miss - self._error_sq)
                 norm = float(np.linalg.norm(self.estimate))
@@ -71,13 +76,17 @@ class DisturbanceObserver:
     def commanded(self, measured: np.ndarray, at_s: float, u_before: np.ndarray, delay_s: float,
                   u: np.ndarray) -> None:
         """This tick's command ``u``, planned from ``measured`` (taken at ``at_s``) to land ``delay_s``
-        later, ``u_before`` in force until then."""
+        later, ``u_before`` in force until then (not kept after a stale measurement: its input
+        history is not this tick's)."""
+        if self._stale:
+            self._stale = False
+            return
         self._last = (np.array(measured, float), float(at_s), np.array(u_before, float), float(delay_s),
                       np.array(u, float))
 
     def forget(self) -> None:
         """Start over (the estimate kept): the next measurement is compared with nothing."""
-        self._last = None
+        self._last, self._stale = None, False
 
 
 __all__ = ["DisturbanceObserver", "MAX_GAP_S"]

@@ -13,7 +13,7 @@ Continuous time, small angles about hover (thrust = weight, level)::
     d roll/dt  = (roll_cmd - roll) / tau,  d pitch/dt = (pitch_cmd - pitch) / tau
 
 with the drag ``k`` = A / m of the vehicle. Discretized exactly with a zero-order hold on ``u``:
-``x+ = A x + B u + c``. Hover ``(x_ref, u_ref)`` is an equilibrium of ``(A, B, c)``. An estimated
+``x+ = A x + B u + c``. Hover ``(x_ref, u_ref)`` is an equilibrium. An estimated
 disturbance ``d`` (an acceleration, NED m/s^2: the wind felt through the drag, ``k w``, a thrust
 offset) enters the velocities as a known input, ``x+ = A x + B u + c + Bd d`` (offset-free MPC).
 
@@ -37,11 +37,13 @@ STATE_NAMES = ("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "roll", "pi
 INPUT_NAMES = ("roll_cmd", "pitch_cmd", "thrust")
 NX, NU = len(STATE_NAMES), len(INPUT_NAMES)
 POS = slice(0, 3)
+THRUST = 2  # the input the rotors' lag delays
 
 
 @dataclass(frozen=True)
 class LinearModel:
-    """``x+ = A x + B u + c`` at step ``dt``, with hover input and bounds (+-inf where unbounded)."""
+    """``x+ = A x + B u + B1 u_prev + c (+ Bd d)`` at step ``dt``, with hover input and bounds (+-inf
+    where unbounded); ``B1`` is zero without a thrust delay."""
 
     A: np.ndarray
     B: np.ndarray
@@ -69,9 +71,10 @@ class LinearModel:
         x = self.x_ref(goal_ned_m)
         if disturbance is None:
             return x, self.u_hover.copy()
-        # x = A x + B u + c + Bd d at rest: solve the velocity and attitude rows for (roll, pitch, u)
+        # x = A x + (B + B1) u + c + Bd d at rest (the input held: u_prev = u): solve the velocity and
+        # attitude rows for (roll, pitch, u)
         rows = slice(3, NX)
-        lhs = np.hstack([(self.A - np.eye(NX))[rows, 6:], self.B[rows]])
+        lhs = np.hstack([(self.A - np.eye(NX))[rows, 6:], self.B[rows] + self.B1[rows]])
         rhs = -(self.A[rows] @ x - x[rows] + self.c[rows] + self.Bd[rows] @ disturbance)
         z = np.linalg.solve(lhs, rhs)
         x[6:] = z[:2]
@@ -83,8 +86,11 @@ class LinearModel:
         return bool(self.B1.any())
 
     def step(self, x: np.ndarray, u: np.ndarray, u_prev: np.ndarray | None = None) -> np.ndarray:
+        """The next state; ``u_prev``: the input in force before ``u`` (a delayed model; None: hover)."""
         x_next = self.A @ x + self.B @ u + self.c
-        return x_next if u_prev is None else x_next + self.B1 @ u_prev
+        if not self.delayed:
+            return x_next
+        return x_next + self.B1 @ (self.u_hover if u_prev is None else u_prev)
 
     def state_max(self, x0) -> np.ndarray:
         """``x_max`` for a plan from ``x0``: a vehicle already below the floor (D is the third
@@ -166,11 +172,11 @@ def build_model(cfg: CmpcConfig) -> LinearModel:
         a1, b1, c1 = discretize(ac, inputs, cc, delay)
         a2, b2, c2 = discretize(ac, inputs, cc, cfg.dt_s - delay)
         a, c = a2 @ a1, a2 @ c1 + c2
-        first = a2 @ b1  # what each input does in the first phase, carried through the second
-        thrust = np.zeros(NU + 3, bool)
-        thrust[2] = True
-        b_all = b2 + first * ~thrust
-        b_prev = first[:, :NU] * thrust[:NU]
+        carried = a2 @ b1  # what each input does in the first phase, carried through the second
+        b_all = b2 + carried  # the tilt commands and the disturbance act in both phases...
+        b_all[:, THRUST] = b2[:, THRUST]  # ...this step's thrust only in the second,
+        b_prev = np.zeros((NX, NU))
+        b_prev[:, THRUST] = carried[:, THRUST]  # the previous one in the first
     else:
         a, b_all, c = discretize(ac, inputs, cc, cfg.dt_s)
         b_prev = np.zeros((NX, NU))

@@ -61,6 +61,8 @@ class Campaign:
     contingency: str
     cmpc: dict  # the controller configuration (CmpcConfig's fields)
     vehicle_text: str = ""  # configs/vehicle.toml as the campaign began: every worker flies this vehicle
+    overlays: dict = dataclasses.field(default_factory=dict)  # controller -> the keys it flies over cmpc (its own
+                                                              # win over the campaign's --set)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self) | {"controllers": list(self.controllers)}
@@ -73,9 +75,12 @@ class Campaign:
                                 f"{', '.join(retired)}, retired since): this build would not fly its encounters "
                                 "as they were flown; start a new campaign")
         cfg = CmpcConfig().replace(doc["cmpc"], "plan.json cmpc")  # checked; lists read as vectors
+        controllers = tuple(doc["controllers"])
         out = cls(str(doc["model_file"]), str(doc["model_sha256"]), str(doc["model_text"]), int(doc["seed"]),
-                  int(doc["encounters"]), tuple(doc["controllers"]), str(doc["contingency"]), dataclasses.asdict(cfg),
-                  str(doc["vehicle_text"]))
+                  int(doc["encounters"]), controllers, str(doc["contingency"]), dataclasses.asdict(cfg),
+                  str(doc["vehicle_text"]),
+                  # a plan made before the overlays were written down flew this build's
+                  dict(doc["overlays"]) if "overlays" in doc else overlays_of(controllers))
         vehicle_config_from_text(out.vehicle_text, "plan.json vehicle_text")  # checked as the file was
         if hashlib.sha256(out.model_text.encode()).hexdigest() != out.model_sha256:
             raise ValueError("model_text does not match model_sha256")
@@ -118,6 +123,17 @@ def check(c: Campaign) -> None:
             raise ValueError(f"write it as {contingency_names(c.contingency)!r}")
     except ValueError as e:
         raise CampaignError(f"--contingency: {e}") from None
+    now = overlays_of(c.controllers)
+    for name in c.controllers:
+        if c.overlays.get(name, {}) != now.get(name, {}):
+            raise CampaignError(f"plan.json: {name} flew with {c.overlays.get(name, {})} over the campaign's "
+                                f"configuration, this build flies it with {now.get(name, {})}: its records would "
+                                "not pair with what this build flies; start a new campaign")
+
+
+def overlays_of(controllers: tuple[str, ...]) -> dict:
+    """The configuration keys each named controller flies over the campaign's (those that have any)."""
+    return {c: dict(FLOWN[c].config) for c in controllers if c in FLOWN and FLOWN[c].config}
 
 
 def new_campaign(model_file: str | None, seed: int, encounters: int, controllers: tuple[str, ...],
@@ -125,7 +141,7 @@ def new_campaign(model_file: str | None, seed: int, encounters: int, controllers
     model = load_model(model_file)  # checked now, with its file and key
     text = model.path.read_text()
     c = Campaign(str(model.path), hashlib.sha256(text.encode()).hexdigest(), text, seed, encounters, controllers,
-                 contingency, dataclasses.asdict(cfg), DEFAULT_VEHICLE_CONFIG.read_text())
+                 contingency, dataclasses.asdict(cfg), DEFAULT_VEHICLE_CONFIG.read_text(), overlays_of(controllers))
     check(c)
     return c
 
@@ -218,8 +234,8 @@ def fly_encounter(c: Campaign, enc: Encounter, controller: str, t0: float | None
     t0 = time.perf_counter() if t0 is None else t0
     scn, variant = scenario_of(enc, c.model_file, controller, c.contingency)
     flown = FLOWN[controller]
-    cfg = c.controller_config.replace(flown.config, f"controller {controller}") if flown.config else \
-        c.controller_config
+    overlay = c.overlays.get(controller)
+    cfg = c.controller_config.replace(overlay, f"controller {controller}") if overlay else c.controller_config
     w = enc.wind
     vcfg = dataclasses.replace(c.vehicle, wind=Wind(w["speed_m_s"], w["direction_deg"], w["turbulence_w20_m_s"],
                                                     w["seed"]))
@@ -321,7 +337,8 @@ def add_controllers(out: Path, held: Campaign, extra: tuple[str, ...]) -> Campai
     if bad or not extra:
         raise CampaignError(f"--add-controllers: expected some of {','.join(CONTROLLERS)}, got {','.join(extra)}")
     new = tuple(c for c in extra if c not in held.controllers)
-    grown = dataclasses.replace(held, controllers=held.controllers + new)
+    grown = dataclasses.replace(held, controllers=held.controllers + new,
+                                overlays=held.overlays | overlays_of(new))
     (out / PLAN_FILE).write_text(json.dumps(grown.to_json(), indent=2) + "\n")
     return grown
 

@@ -188,9 +188,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                    "(and flight.tlog in sitl mode) into --out.")
     r.add_argument("scenario", metavar="NAME|FILE", help="a name from `cmpc scenario list`, or a TOML file")
     r.add_argument("--controller", choices=CONTROLLERS + COMPARATORS,
-                   help="which controller (default: the scenario's last, i.e. the CMPC); fast mode also flies "
-                        f"{', '.join(COMPARATORS)} (the oracle and the autopilots' own avoidance, as "
-                        "`cmpc campaign` does)")
+                   help="which controller (default: the scenario's last, i.e. the CMPC); also the campaign's "
+                        f"{', '.join(COMPARATORS)} (the oracle and the autopilots' own avoidance in fast mode "
+                        "only; the robust CMPC's pieces in both)")
     r.add_argument("--contingency", type=_contingencies, metavar="NAME[,NAME]",
                    help=f"its hypothesis, one of {', '.join(sorted(PREDICTORS))}, or several joined by commas for "
                         "one contingency horizon each (default: as the scenario compares it)")
@@ -299,7 +299,7 @@ def main(args: argparse.Namespace) -> int:
     if args.action == "run":
         scn = scenarios.load(args.scenario)
         flown = FLOWN.get(args.controller) if args.controller in COMPARATORS else None
-        if flown is not None and args.mode != "fast":
+        if flown is not None and (flown.oracle or flown.autopilot is not None) and args.mode != "fast":
             raise ScenarioError(f"--controller {flown.name} flies in fast mode only (over the processes: the oracle "
                                 "has no truth to read; the autopilots' avoidance is `cmpc sitl --adsb` with its "
                                 "parameters set over MAVLink)")

@@ -1,9 +1,10 @@
 """What flies a run, by name: the offboard controllers, the oracle, and the autopilots' own avoidance.
 
 The campaign flies each of these on every encounter; `cmpc scenario run --controller NAME` flies the
-paper's controllers and the comparators on a scenario. The comparators fly in lockstep only: over the
-processes the oracle has no truth to read, and the autopilots' avoidance is `cmpc sitl --adsb` with
-its parameters set over MAVLink (docs/usage.md).
+paper's controllers and the comparators on a scenario. The oracle and the autopilots fly in lockstep
+only: over the processes the oracle has no truth to read, and the autopilots' avoidance is `cmpc sitl
+--adsb` with its parameters set over MAVLink (docs/usage.md); the robust CMPC's pieces are a
+configuration, which `cmpc fc` flies as well.
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ FLOWN = {f.name: f for f in (
           "perpendicularly in 3-D, then resume (AVD_F_RCVRY 1)", autopilot=ARDUPILOT | {"AVD_F_ACTION": 4}),
 )}
 
-COMPARATORS = tuple(name for name, f in FLOWN.items()
-                    if f.oracle or f.autopilot is not None or f.config is not None)  # in scenario run: lockstep
+COMPARATORS = tuple(name for name, f in FLOWN.items()  # what scenario run flies beside the paper's controllers
+                    if f.oracle or f.autopilot is not None or f.config is not None)
 # PX4 main does not act on NAV_TRAFF_AVOID 4 (Hold) in a go-to: the vehicle flies it in Hold already, and its
 # DaaActionPolicy commands only what is more severe; so no px4-hold here (docs/decisions.md).

@@ -47,7 +47,7 @@ def test_model_constants_agree_with_the_simulated_vehicle(ccfg, cfg):
     # tau is identified on the real (nonlinear) vehicle, as the controller issue requires.
     tau = identify_attitude_tau(cfg)
     assert ccfg.attitude_tau_s == pytest.approx(tau, rel=0.2)
-    # the lift follows the rotors, within a quarter of a control step: the model takes it as instant
+    # the lift follows the rotors within a quarter of a control step (instant in the model by default)
     thrust_tau = identify_thrust_tau(cfg)
     assert thrust_tau == pytest.approx(cfg.motors.time_constant_s, rel=0.3) and thrust_tau < 0.25 * ccfg.dt_s
     assert ccfg.ownship_radius_m == cfg.airframe.collision_radius_m

@@ -571,7 +571,8 @@ def test_a_region_grows_with_its_tracker_covariance_and_the_search_still_finds_t
     cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1] = 0.01, 0.002, 0.002, 0.004
     (i,) = HEADON.intruders
     tracked = Problem(HEADON.x0, HEADON.goal_ned_m, (dataclasses.replace(i, cov=cov),))
-    plain, grown = solver("mpc", horizon_steps=12), solver("mpc", horizon_steps=12, uncertainty_sigmas=2.0)
+    plain = solver("mpc", horizon_steps=12)
+    grown = solver("mpc", horizon_steps=12, tracker="kalman", uncertainty_sigmas=2.0)
     base = plain.tick_qp(tracked).radii[0]
     assert np.array_equal(grown.tick_qp(HEADON).radii[0], base)        # no covariance: as the paper's
     extra = grown.tick_qp(tracked).radii[0] - base
@@ -604,3 +605,22 @@ def test_a_thrust_delay_plans_with_the_thrust_in_force_and_the_search_still_find
     assert status in ("optimal", "gaplimit") and plan.cost == pytest.approx(value, rel=1e-4)
     # the thrust still rising from the last command carries the plan up in its first step
     assert plan.horizons[0].x[1, 5] < delayed.solve(HEADON).horizons[0].x[1, 5]
+
+
+@pytest.mark.parametrize("disturbance", [None, np.array([0.4, -0.3, 0.5])])
+def test_the_condensed_qp_is_the_rollout_with_a_delay_and_a_disturbance(disturbance):
+    """The QP's objective at a plan's inputs (its Gamma, its free response of x_0, u_prev and d) is
+    the cost of the states the model steps through: the two descriptions of the plan agree."""
+    s = solver("cmpc", horizon_steps=12, thrust_delay_s=0.021)
+    problem = dataclasses.replace(HEADON, u_prev=s.model.u_hover + np.array([0.05, -0.02, 0.1]),
+                                  disturbance=disturbance)
+    plan = s.solve(problem)
+    tick, lay = s.tick_qp(problem), s.layout
+    v = np.concatenate([plan.u0] + [h.u[1:].ravel() for h in plan.horizons])
+    assert 0.5 * v @ lay.H @ v + tick.f @ v + tick.const == pytest.approx(plan.cost, rel=1e-9)
+    m = s.model
+    for h in plan.horizons:
+        prev = np.vstack([problem.u_prev, h.u[:-1]])
+        push = np.zeros(8) if disturbance is None else m.Bd @ disturbance
+        for t in range(12):
+            assert m.step(h.x[t], h.u[t], prev[t]) + push == pytest.approx(h.x[t + 1], abs=1e-9)

@@ -21,10 +21,14 @@ CFG = load_cmpc_config()
 MODEL = build_model(CFG)
 
 
-def test_the_reference_is_a_steady_state_against_the_disturbance():
+@pytest.mark.parametrize("delay", [0.0, 0.021])
+def test_the_reference_is_a_steady_state_against_the_disturbance(delay):
+    """At rest the input is held (u_prev = u): with a thrust delay the whole step's thrust holds it."""
+    m = build_model(CFG.replace({"thrust_delay_s": delay}))
     d = np.array([-1.2, 0.5, 0.3])
-    x, u = MODEL.reference(np.array([1.0, 2.0, -3.0]), d)
-    assert MODEL.A @ x + MODEL.B @ u + MODEL.c + MODEL.Bd @ d == pytest.approx(x, abs=1e-12)
+    x, u = m.reference(np.array([1.0, 2.0, -3.0]), d)
+    assert m.step(x, u, u) + m.Bd @ d == pytest.approx(x, abs=1e-12)
+    assert m.reference(np.zeros(3), np.zeros(3))[1] == pytest.approx(m.u_hover, abs=1e-12)  # no push: hover
     assert x[3:6] == pytest.approx(np.zeros(3))                       # at rest
     assert x[7] == pytest.approx(d[0] / CFG.gravity_m_s2)             # pitched up into a wind from the north...
     assert u[2] == pytest.approx(CFG.hover_thrust * (1 + d[2] / CFG.gravity_m_s2))  # ...more thrust against a push down
@@ -32,19 +36,45 @@ def test_the_reference_is_a_steady_state_against_the_disturbance():
     assert not x0.any() and u0 == pytest.approx(MODEL.u_hover)
 
 
-def test_the_estimate_converges_on_the_model_with_a_constant_disturbance():
-    """On the model itself each tick's error shrinks by (1 - gain): the estimate is the disturbance."""
-    cfg = CFG.replace({"disturbance_gain": 0.3})
-    obs, d_true = DisturbanceObserver(cfg), np.array([0.8, -0.6, 0.2])
+def _fly_the_model(cfg, obs, d_true, ticks=60, stale_every=0):
+    """The vehicle as the model (the command landing 30 ms after its measurement, its thrust a
+    thrust delay after that), the observer fed each tick; every ``stale_every``-th measurement is
+    the one before again."""
+    delay = cfg.thrust_delay_s
     x, u_before, rng = np.zeros(8), MODEL.u_hover.copy(), np.random.default_rng(1)
-    for k in range(60):
-        obs.observe(x, k * 0.1)
+    seen, seen_at = x, 0.0
+    for k in range(ticks):
+        if not (stale_every and k % stale_every == stale_every - 1):
+            seen, seen_at = x, k * 0.1
+        obs.observe(seen, seen_at)
         u = MODEL.u_hover + rng.normal(0.0, 0.05, 3)  # any inputs: the prediction holds them
-        obs.commanded(x, k * 0.1, u_before, 0.03, u)   # the command lands 30 ms after the measurement
-        x = predict(cfg, predict(cfg, x, u_before, 0.03, d_true), u, 0.07, d_true)
+        obs.commanded(seen, seen_at, u_before, 0.03, u)
+        x = predict(cfg, x, u_before, 0.03, d_true)
+        x = predict(cfg, x, np.array([u[0], u[1], u_before[2]]), delay, d_true)
+        x = predict(cfg, x, u, 0.07 - delay, d_true)
         u_before = u
+    return obs
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.021])
+def test_the_estimate_converges_on_the_model_with_a_constant_disturbance(delay):
+    """On the model itself each tick's error shrinks by (1 - gain): the estimate is the disturbance,
+    and the position lands where predicted (no error of our own)."""
+    cfg = CFG.replace({"disturbance_gain": 0.3, "thrust_delay_s": delay})
+    d_true = np.array([0.8, -0.6, 0.2])
+    obs = _fly_the_model(cfg, DisturbanceObserver(cfg), d_true)
     assert obs.estimate == pytest.approx(d_true, abs=1e-6)
-    assert obs.updates == 59
+    assert obs.updates == 59 and obs.error_m < 2.5e-3  # the first misses, before the estimate, still weigh in
+
+
+def test_a_stale_measurement_is_not_compared_with_the_commands_since():
+    """Telemetry that repeats a measurement (every third here): the comparison starts over instead
+    of pairing it with a later command's history, so the estimate is still the disturbance."""
+    cfg = CFG.replace({"disturbance_gain": 0.3, "thrust_delay_s": 0.021})
+    d_true = np.array([0.8, -0.6, 0.2])
+    obs = _fly_the_model(cfg, DisturbanceObserver(cfg), d_true, ticks=120, stale_every=3)
+    assert obs.estimate == pytest.approx(d_true, abs=1e-4) and obs.error_m < 5e-3  # paired wrongly: ~2 cm
+    assert obs.updates < 80  # the comparisons around each stale one were left out
 
 
 def test_the_estimate_is_bounded_and_survives_bad_measurements():
@@ -60,7 +90,24 @@ def test_the_estimate_is_bounded_and_survives_bad_measurements():
     assert lost.disturbance == pytest.approx(tick.disturbance)      # kept, not NaN, and the fallback flies
     again = core.tick(hover, np.zeros(3), [], measured_at_s=0.3)     # compared with nothing: unchanged
     assert again.disturbance == pytest.approx(tick.disturbance)
-    assert np.isfinite(core.tick(hover, np.zeros(3), [], measured_at_s=0.4).disturbance).all()
+    # the next is compared with that one: hover measured where the model (pushed by the estimate)
+    # put the vehicle elsewhere, so the estimate moves back by the whole residual (gain 1)
+    x = predict(cfg, hover, again.u, 0.1, again.disturbance)
+    back = core.tick(hover, np.zeros(3), [], measured_at_s=0.4).disturbance
+    assert back == pytest.approx(again.disturbance + (hover[3:6] - x[3:6]) / 0.1)
+
+
+def test_a_position_glitch_counts_as_a_bounded_miss():
+    from fc.cmpc.disturbance import MAX_MISS_M
+
+    obs = DisturbanceObserver(CFG.replace({"ownship_error_sigmas": 1.0}))
+    hover = np.zeros(8)
+    obs.observe(hover, 0.0)
+    obs.commanded(hover, 0.0, MODEL.u_hover, 0.0, MODEL.u_hover)
+    jumped = hover.copy()
+    jumped[0] = 10.0  # an estimator reset moves the position 10 m
+    obs.observe(jumped, 0.1)
+    assert obs.error_m == pytest.approx(MAX_MISS_M)
 
 
 def test_without_the_switch_nothing_changes_and_a_zero_estimate_plans_as_the_model():

@@ -89,3 +89,20 @@ def test_the_track_table_hands_out_the_filter_at_the_snapshot_s_instant():
     assert np.linalg.norm(raw.pos_ned_m - _line(0.9)[0]) < 1e-3          # as reported
     assert np.linalg.norm(filt.pos_ned_m - truth) < 0.15                 # where it is now
     assert filt.received_us == now and filt.pos_sigma_m is not None and raw.pos_sigma_m is None
+
+
+def test_a_report_without_accuracies_is_taken_as_unknown_and_ads_b_for_its_coarse_time():
+    """Accuracy 0 says unknown (ADS-B as decoded here): the filter takes the configured unknown
+    sigmas, not its floor; an ADS-B report's time is known to a second, so its position is also off
+    by its speed times that."""
+    from broadcast.reports import ADSB, ADSB_TIME_UNCERTAINTY_S, ZENOH, Heard
+    from fc.tracks import filter_accuracies
+
+    cfg = TrackerConfig(unknown_position_sigma_m=2.0, unknown_velocity_sigma_m_s=0.7)
+    f = KalmanTrack(cfg, 0, np.zeros(3), np.zeros(3), (0.0, 0.0, 0.0))
+    assert np.sqrt(f.P[:, 0, 0]) == pytest.approx([2.0, 2.0, 2.0]) and np.sqrt(f.P[:, 1, 1]) == pytest.approx(0.7)
+    state = wire.TrafficState("a", 0, 0.0, 0.0, 10.0, (3.0, 4.0, -1.0), 0.3, 0.0, 0.0, 0.0, 0)
+    h, v, vel = filter_accuracies(Heard(state, 0, ADSB), cfg)
+    assert h == pytest.approx(np.hypot(2.0, 5.0 * ADSB_TIME_UNCERTAINTY_S))
+    assert v == pytest.approx(np.hypot(2.0, 1.0 * ADSB_TIME_UNCERTAINTY_S)) and vel == 0.0
+    assert filter_accuracies(Heard(state, 0, ZENOH), cfg) == (0.0, 0.0, 0.0)  # a broadcast's own time is exact

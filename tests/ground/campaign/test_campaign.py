@@ -286,3 +286,24 @@ def test_a_campaign_takes_more_controllers_on_the_encounters_it_holds(tmp_path):
     assert campaign.prepare(tmp_path, None, resume=True) == grown
     with pytest.raises(CampaignError, match="--add-controllers"):
         campaign.add_controllers(tmp_path, grown, ("nope",))
+
+
+def test_a_named_controller_s_configuration_travels_with_the_campaign(tmp_path):
+    """plan.json holds what each named controller flies over the campaign's configuration, so a
+    resume by a build that flies it otherwise is refused, not mixed into the same records."""
+    from fc.cmpc.config import load_cmpc_config
+    from ground.campaign import run as campaign
+    from ground.campaign.run import Campaign, CampaignError
+    from ground.scenario.flown import FLOWN
+
+    c = campaign.new_campaign(None, 4, 3, ("none", "cmpc-robust"), "constant-velocity", load_cmpc_config())
+    assert c.overlays == {"cmpc-robust": FLOWN["cmpc-robust"].config}
+    grown = campaign.add_controllers(tmp_path, c, ("cmpc-offset-free",))
+    assert set(grown.overlays) == {"cmpc-robust", "cmpc-offset-free"}
+    doc = json.loads(json.dumps(grown.to_json()))
+    assert Campaign.from_json(doc) == grown
+    doc["overlays"]["cmpc-robust"]["uncertainty_sigmas"] = 2.0  # what an earlier build flew under the name
+    with pytest.raises(CampaignError, match="cmpc-robust flew with"):
+        Campaign.from_json(doc)
+    del doc["overlays"]  # a plan from before the overlays were written down: this build's
+    assert Campaign.from_json(doc).overlays == grown.overlays
