@@ -201,10 +201,7 @@ class CondensedLayout:
             us[h, 1:] = v[start:start + (self.N - 1) * NU].reshape(self.N - 1, NU)
         m = self.model
         c = m.c if disturbance is None else m.c + m.Bd @ disturbance
-        if m.delayed:
-            return _rollout_delayed(m.A, m.B, m.B1, c, np.asarray(x0, float), us,
-                                    self._u_prev(u_prev)), us
-        return _rollout(m.A, m.B, c, np.asarray(x0, float), us), us
+        return _rollout(m.A, m.B, m.B1, c, np.asarray(x0, float), us, self._u_prev(u_prev)), us
 
     def _u_prev(self, u_prev: np.ndarray | None) -> np.ndarray:
         return self.model.u_hover.copy() if u_prev is None else np.asarray(u_prev, float)
@@ -332,25 +329,9 @@ class TickQp:
 
 
 @njit(cache=True)
-def _rollout(A, B, c, x0, us):
-    K, N, nu = us.shape
-    nx = x0.shape[0]
-    xs = np.empty((K, N + 1, nx))
-    for h in range(K):
-        xs[h, 0] = x0
-        for t in range(N):
-            for i in range(nx):
-                acc = c[i]
-                for j in range(nx):
-                    acc += A[i, j] * xs[h, t, j]
-                for j in range(nu):
-                    acc += B[i, j] * us[h, t, j]
-                xs[h, t + 1, i] = acc
-    return xs
-
-
-@njit(cache=True)
-def _rollout_delayed(A, B, B1, c, x0, us, u_prev):
+def _rollout(A, B, B1, c, x0, us, u_prev):
+    """x_{t+1} = A x_t + B u_t + B1 u_{t-1} + c for every horizon (u_{-1} = u_prev; B1 = 0: no delay,
+    each state exactly A x + B u + c)."""
     K, N, nu = us.shape
     nx = x0.shape[0]
     xs = np.empty((K, N + 1, nx))
