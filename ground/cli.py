@@ -108,7 +108,8 @@ def _model(args) -> int:
 
 
 def _solve_args(p) -> None:
-    p.add_argument("instance", metavar="INSTANCE.json", help="the instance file ('-' for standard input)")
+    p.add_argument("instances", nargs="+", metavar="INSTANCE.json",
+                   help="instance files, solved in order, one JSON line each ('-': standard input)")
     p.add_argument("--mode", choices=("fast", "exact"), default="fast",
                    help="exact: branch and bound to the certified optimum; fast: the same search cut at "
                         "fast_max_nodes QPs (its proven gap reported)")
@@ -117,25 +118,47 @@ def _solve_args(p) -> None:
 
 
 def _solve(args) -> int:
-    from fc.cmpc.config import load_cmpc_config
+    import time
+
+    from fc.cmpc.config import ConfigError, load_cmpc_config
     from fc.cmpc.instance import InstanceError, parse_instance, plan_json
 
+    if args.instances.count("-") > 1:
+        raise SystemExit("cmpc solve: standard input ('-') can be read once")
     try:
-        text = sys.stdin.read() if args.instance == "-" else open(args.instance).read()
-        doc = json.loads(text)
-        solver, problem, _ = parse_instance(doc, load_cmpc_config(args.config))
-    except OSError as e:
-        print(f"cmpc solve: {args.instance}: {e.strerror}", file=sys.stderr)
+        cfg = load_cmpc_config(args.config)
+    except ConfigError as e:
+        print(f"cmpc solve: {e}", file=sys.stderr)
         return 2
-    except json.JSONDecodeError as e:
-        print(f"cmpc solve: {args.instance}: not valid JSON: {e}", file=sys.stderr)
-        return 2
-    except InstanceError as e:
-        print(f"cmpc solve: {args.instance}: {e}", file=sys.stderr)
-        return 2
-    plan = solver.solve(problem, solver=args.mode)
-    print(json.dumps(plan_json(plan)))
-    return 0
+    failed, warmed = 0, set()
+    for name in args.instances:
+        try:
+            text = sys.stdin.read() if name == "-" else open(name).read()
+            solver, problem, _ = parse_instance(json.loads(text), cfg)
+        except OSError as e:
+            print(f"cmpc solve: {name}: {e.strerror}", file=sys.stderr)
+            failed += 1
+            continue
+        except json.JSONDecodeError as e:
+            print(f"cmpc solve: {name}: not valid JSON: {e}", file=sys.stderr)
+            failed += 1
+            continue
+        except InstanceError as e:
+            print(f"cmpc solve: {name}: {e}", file=sys.stderr)
+            failed += 1
+            continue
+        # the compiled kernels load once a process (~0.5 s): before the first solve of each kind, so
+        # that solve_ms is the solve's alone
+        kind = (len(solver.horizons), bool(solver.obstacle_horizons))
+        warmup_ms = 0.0
+        if kind not in warmed:
+            t0 = time.perf_counter()
+            solver.warm_up()
+            warmup_ms = (time.perf_counter() - t0) * 1e3
+            warmed.add(kind)
+        plan = solver.solve(problem, solver=args.mode)
+        print(json.dumps({"instance": name, **plan_json(plan), "warmup_ms": warmup_ms}), flush=True)
+    return 2 if failed else 0
 
 
 def _router_args(p) -> None:
@@ -238,10 +261,12 @@ COMMANDS = {
     "model": ("print the controller's model, weights and bounds",
               "The controller's linear model x+ = A x + B u + c at dt, with names, cost weights, bounds, tau, "
               "gamma, r0 and how x_ref/u_ref are formed.", _model_args),
-    "solve": ("solve one CMPC instance (JSON in, JSON plan out)",
-              "Solve one instance: {x0: {pos_ned_m, vel_ned_m_s, roll_rad, pitch_rad}, goal: {pos_ned_m}, "
+    "solve": ("solve CMPC instances (JSON in, one JSON plan line each out)",
+              "Solve instances: {x0: {pos_ned_m, vel_ned_m_s, roll_rad, pitch_rad}, goal: {pos_ned_m}, "
               "controller, contingency, intruders: [{id, pos_ned_m, vel_ned_m_s, radius_m, max_speed_m_s}], "
-              "config: {overrides}}. Prints the plan as JSON; exit 2 on a bad instance.", _solve_args),
+              "config: {overrides}}. Prints each plan as a JSON line (its instance named, solve_ms the "
+              "solve alone, warmup_ms the kernels' load before the first of its kind); a bad instance is "
+              "named on stderr and skipped; exit 2 if any was bad.", _solve_args),
     "identify": ("measure the simulated vehicle's attitude and thrust response time constants",
                  "Fly a roll step on the simulated vehicle and fit the first-order model "
                  "d(roll)/dt = (roll_cmd - roll) / tau that the controller uses; then a thrust step (30 % "

@@ -95,3 +95,19 @@ def test_unreadable_instance_files(tmp_path):
     assert r.returncode == 2 and "not valid JSON" in r.stderr
     r = run("solve", str(tmp_path / "missing.json"))
     assert r.returncode == 2 and "missing.json" in r.stderr
+
+
+def test_several_instances_one_line_each_the_kernels_loaded_before_the_first(tmp_path):
+    """solve_ms is the solve alone: the compiled kernels load (warmup_ms) before the first instance
+    of its kind, not inside its solve; a bad instance is named and skipped, the exit code says so."""
+    a, b, bad = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "bad.json"
+    a.write_text(json.dumps(HEADON))
+    b.write_text(json.dumps(dict(HEADON, goal={"pos_ned_m": [3, 1, 0]})))
+    bad.write_text("{not json")
+    r = run("solve", str(a), str(bad), str(b), "--mode", "exact")
+    assert r.returncode == 2 and "bad.json: not valid JSON" in r.stderr
+    lines = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [d["instance"] for d in lines] == [str(a), str(b)]
+    first, second = lines
+    assert first["warmup_ms"] > 10 * first["solve_ms"] and second["warmup_ms"] == 0.0
+    assert first["status"] == second["status"] == "optimal" and first["u0"] != second["u0"]
