@@ -15,6 +15,17 @@ from ground.scenario.metrics import Trajectory  # noqa: E402
 
 DOT_EVERY_S = 0.1
 OWN_COLOUR, INTRUDER_COLOUR, GOAL_COLOUR = "tab:blue", "tab:red", "tab:green"
+# each intruder its own colour (the first the paper's red), none the ownship's blue or the goal's green
+INTRUDER_COLOURS = (INTRUDER_COLOUR, "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:gray",
+                    "darkred", "gold", "indigo")
+
+
+# beside several ownships (tab10's colours): the intruders in dark ones
+FLEET_INTRUDER_COLOURS = ("black", "darkred", "saddlebrown", "darkslategray", "indigo", "darkolivegreen")
+
+
+def intruder_colour(m: int, palette: tuple[str, ...] = INTRUDER_COLOURS) -> str:
+    return palette[m % len(palette)]
 
 
 def _dots(traj: Trajectory, window_s: float) -> np.ndarray:
@@ -33,9 +44,8 @@ def draw(ax, traj: Trajectory, base_ned_m: np.ndarray, title: str, window_s: flo
     for m, name in enumerate(traj.intruder_ids):
         p = traj.intruder_pos[idx, m] - base_ned_m
         ok = ~np.isnan(p[:, 0])
-        ax.plot(p[ok, 0], p[ok, 1], p[ok, 2], "-", color=INTRUDER_COLOUR, lw=0.8)
-        ax.scatter(p[ok, 0], p[ok, 1], p[ok, 2], s=6, color=INTRUDER_COLOUR, marker="x",
-                   label=name if m == 0 else None)
+        ax.plot(p[ok, 0], p[ok, 1], p[ok, 2], "-", color=intruder_colour(m), lw=0.8)
+        ax.scatter(p[ok, 0], p[ok, 1], p[ok, 2], s=6, color=intruder_colour(m), marker="x", label=name)
     goal = traj.goal[0] - base_ned_m
     ax.scatter(*goal, s=60, color=GOAL_COLOUR, marker="*", label="goal")
     ax.set_xlabel("x = north (m)")
@@ -117,7 +127,7 @@ def compare_png(path: Path, runs: list[tuple[str, Trajectory]], base_ned_m, radi
 def fleet_png(path: Path, trajs: dict[str, Trajectory], base_ned_m, title: str) -> None:
     """Every aircraft of a run with several ownships in one picture: top-down (east right, north up)
     and 3-D; each ownship in its own colour from its start (circle) to its goal (star), a dot every
-    0.1 s, intruders in red."""
+    0.1 s, each intruder in a colour of its own (crosses)."""
     base = np.asarray(base_ned_m)
     colours = plt.get_cmap("tab10")
     fig = plt.figure(figsize=(11, 5), dpi=110)
@@ -135,13 +145,13 @@ def fleet_png(path: Path, trajs: dict[str, Trajectory], base_ned_m, title: str) 
         side.plot(p[:, 0], p[:, 1], p[:, 2], "-", color=c, lw=0.8)
         side.scatter(p[:, 0], p[:, 1], p[:, 2], s=4, color=c)
     idx = _dots(first, float(first.t_s[-1] - first.t_s[0]))
-    for m, name in enumerate(first.intruder_ids):
-        if name in own_ids:
-            continue
+    intruders = [(m, name) for m, name in enumerate(first.intruder_ids) if name not in own_ids]
+    for k, (m, name) in enumerate(intruders):
         p = first.intruder_pos[idx, m] - base
         ok = ~np.isnan(p[:, 0])
-        top.plot(p[ok, 1], p[ok, 0], "x-", color=INTRUDER_COLOUR, lw=0.8, ms=3, label=name)
-        side.plot(p[ok, 0], p[ok, 1], p[ok, 2], "x-", color=INTRUDER_COLOUR, lw=0.8, ms=3)
+        colour = intruder_colour(k, FLEET_INTRUDER_COLOURS)
+        top.plot(p[ok, 1], p[ok, 0], "x-", color=colour, lw=0.8, ms=3, label=name)
+        side.plot(p[ok, 0], p[ok, 1], p[ok, 2], "x-", color=colour, lw=0.8, ms=3)
     top.set_xlabel("y = east (m)")
     top.set_ylabel("x = north (m)")
     top.set_aspect("equal")
