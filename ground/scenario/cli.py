@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from pathlib import Path
 
@@ -262,7 +263,9 @@ def _common(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--mode", choices=("fast", "sitl"), default="fast",
                    help="fast: lockstep in one process, faster than real time (default); sitl: the real processes")
     p.add_argument("--out", metavar="DIR", help=f"output directory (default {default_out})")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of noise and drops (fast mode; default 0)")
+    p.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="seed of measurement noise and report noise and drops (fast mode; default 0); a run "
+                        "says what it changes: the shipped scenarios have none")
     p.add_argument("--solver", choices=SOLVERS,
                    help="exact: the certified optimum every tick, the paper's method (in fast mode without a "
                         "time limit; over the processes the best found by each tick's budget, its gap said); "
@@ -316,6 +319,13 @@ def main(args: argparse.Namespace) -> int:
             print(f"dashboard: http://{http[0]}:{http[1]}/ (from when the vehicle is up)")
         if args.traffic_source != "zenoh" and args.mode != "sitl":
             raise ScenarioError("--traffic-source needs --mode sitl (in fast mode there is no vehicle link)")
+        if args.seed and args.mode == "fast":
+            from sitl.config import load_vehicle_config
+
+            changes = scn.seeded(load_vehicle_config())
+            print(f"--seed {args.seed}: " + (f"changes {', '.join(changes)}" if changes else
+                  "nothing in this run is random (no measurement noise in the vehicle file, no intruder's "
+                  "reports noisy or dropped): it flies as seed 0 does"), file=sys.stderr)
         bar = Progress(f"{scn.name} {variant.slug} ({args.mode})")
         cfg = controller_config(args, scn)
         if flown is not None and flown.config:

@@ -92,6 +92,18 @@ class Scenario:
         base = base or load_cmpc_config()
         return base.replace(self.controller, f"{self.path}: [controller]") if self.controller else base
 
+    def seeded(self, vcfg) -> list[str]:
+        """What a run's seed changes: the vehicle file's measurement noise, the intruders' noisy or
+        dropped reports (empty: the run flies the same whatever the seed)."""
+        n = vcfg.noise
+        out = ["the vehicle's measurement noise"] if any(
+            (n.position_m, n.velocity_m_s, n.attitude_rad, n.body_rate_rad_s)) else []
+        for a in self.aircraft():
+            s = a.broadcast.shaping
+            if s.pos_noise_m or s.vel_noise_m_s or s.drop_probability:
+                out.append(f"{a.intruder.id}'s report noise and drops")
+        return out
+
     def aircraft(self) -> list[Aircraft]:
         """Fresh intruders (their state changes as they fly)."""
         if "intruders" not in self.doc:

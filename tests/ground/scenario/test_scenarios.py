@@ -278,3 +278,20 @@ def test_a_part_that_fails_stops_the_run_and_names_its_log(tmp_path):
             time.sleep(0.05)
     assert procs.stop_all() == {"traffic": 2}
     assert "give --id and --behavior" in (tmp_path / "traffic.log").read_text()
+
+
+def test_a_run_says_what_its_seed_changes(tmp_path):
+    """The shipped scenarios have no noise: any seed flies them the same, and a run says so; a noisy
+    intruder or a noisy vehicle file is what a seed moves."""
+    import dataclasses
+
+    from sitl.config import load_vehicle_config
+
+    vcfg = load_vehicle_config()
+    assert scenario.load("headon").seeded(vcfg) == []
+    noisy = tmp_path / "noisy.toml"
+    noisy.write_text(scenario.resolve("headon").read_text().replace(
+        "speed_m_s = 1.0 ", "pos_noise_m = 0.1\nspeed_m_s = 1.0 ", 1))
+    assert scenario.load(str(noisy)).seeded(vcfg) == ["intruder-1's report noise and drops"]
+    shaky = dataclasses.replace(vcfg, noise=dataclasses.replace(vcfg.noise, position_m=0.01))
+    assert scenario.load("headon").seeded(shaky) == ["the vehicle's measurement noise"]
