@@ -65,8 +65,10 @@ def test_sitl_and_fc_never_import_each_other_nor_ground(package, forbidden):
 
 
 def test_the_pure_modules_load_no_io():
-    pure = [m for m, p in MODULES.items() if any(p.relative_to(ROOT).as_posix().startswith(x) for x in PURE)]
-    assert len(pure) >= len(PURE)  # every entry names modules that exist
+    rel = {m: p.relative_to(ROOT).as_posix() for m, p in MODULES.items()}
+    missing = [x for x in PURE if not any(r == x or r.startswith(x.rstrip("/") + "/") for r in rel.values())]
+    assert not missing, f"entries of PURE that name no module: {missing}"  # each entry, not a count
+    pure = [m for m, r in rel.items() if any(r == x or r.startswith(x.rstrip("/") + "/") for x in PURE)]
     bad = {m: sorted(x for x in loaded(m) if x.split(".")[0] in IO) for m in pure}
     assert not {m: io for m, io in bad.items() if io}
 
