@@ -10,7 +10,7 @@ the monitor: what the vehicle said, when, is the soak's evidence.
 
 After a warm-up, one fault every ``SLOT_S`` (every class once in a shuffled order, then drawn at
 random), each held for its class's duration; all from ``--seed``. Written into ``--out``:
-``soak.json`` (the contract in DESIGN/docs: faults with outcome and recovery, crashes, collisions,
+``soak.json`` (the contract in docs/soak.md: faults with outcome and recovery, crashes, collisions,
 memory and descriptor growth, records lost, unresponsive processes) and ``soak.md``; the processes'
 memory samples (``samples.csv``), logs, the fc's tick logs and the monitor's recording beside them.
 

@@ -1,4 +1,4 @@
-"""A flown encounter as arrays (`trajectory.csv`) and the metrics of DESIGN.md section 7. Pure.
+"""A flown encounter as arrays (`trajectory.csv`) and its metrics (`metrics.json`, docs/usage.md). Pure.
 
 Rows are samples in time: ownship and intruder positions/velocities (local NED about the field
 origin), the goal, and the controller's columns on the rows where it ticked (``tick`` = 1).
@@ -133,7 +133,7 @@ def goal_held_since(traj: Trajectory, tolerance_m: float = GOAL_TOLERANCE_M) -> 
 
 def compute(traj: Trajectory, own_radius_m: float, *, scenario: str, controller: str, mode: str,
             solver: str | None = None) -> dict:
-    """metrics.json: the keys of DESIGN.md section 7, then a few more (after ``duration_s``).
+    """metrics.json: the keys every run reports (docs/usage.md), then a few more (after ``duration_s``).
 
     ``gap_p50``/``gap_max``: over the ticks that flew a plan of their own (not a fallback);
     ``certified_fraction``: the share of all ticks whose plan was certified optimal."""
