@@ -294,8 +294,12 @@ def open_recording(directory: Path) -> tuple[TlogWriter, JsonlWriter, JsonlWrite
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--http", default=DEFAULT_HTTP, metavar="HOST:PORT",
-                   help=f"serve the dashboard here (default {DEFAULT_HTTP}: this machine only; "
-                        "another address exposes operator actions to that network)")
+                   help=f"serve the dashboard here (default {DEFAULT_HTTP}: this machine only; on another "
+                        "address the views are open to that network and operator actions need a token, "
+                        "printed at start)")
+    p.add_argument("--token-file", metavar="FILE",
+                   help="the operator token (its first word, 16 characters or more) instead of a new one; "
+                        "on a loopback address too")
     p.add_argument("--mavlink", default=DEFAULT_MAVLINK, metavar="URL",
                    help=f"the ground link, as QGroundControl listens (default {DEFAULT_MAVLINK})")
     p.add_argument("--record", metavar="DIR",
@@ -343,7 +347,13 @@ def build(args) -> Monitor:
 
 
 def main(args) -> int:
+    from ground.monitor.dashboard import operator_token
+
     http = None if args.once else parse_http(args.http)
+    try:
+        token = None if http is None else operator_token(http[0], args.token_file)
+    except ValueError as e:
+        raise OptionError(str(e)) from None
     monitor = build(args)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())  # before the links open: a signal meanwhile stops it too
@@ -358,7 +368,7 @@ def main(args) -> int:
         if args.once:
             return _once(monitor, args.timeout, stop)
         from ground.monitor.dashboard import serve
-        return serve(monitor, *http, stop)
+        return serve(monitor, *http, stop, token)
     finally:
         monitor.close()
 

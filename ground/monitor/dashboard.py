@@ -12,14 +12,20 @@ Other web pages open in the operator's browser must not act or read: actions nee
 ``Content-Type: application/json`` (a cross-site form cannot send it without a preflight, which is
 never answered), a browser's ``Origin`` must be this server, and the ``Host`` must be a name this
 server answers to (against DNS rebinding).
+
+Bound off the loopback, anyone on that network reaches the page: the views stay open, but an action
+needs the operator token (``Authorization: Bearer TOKEN``), printed at start in the page's address
+(``/#token=...``: a fragment, never sent to a server or logged) or read from ``--token-file``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hmac
 import ipaddress
 import json
 import logging
+import secrets
 import threading
 from pathlib import Path
 
@@ -46,7 +52,21 @@ def allowed_hosts(host: str) -> set[str] | None:
     return {host, "127.0.0.1", "localhost", "::1"}
 
 
-def make_app(monitor, hosts: set[str] | None = None) -> web.Application:
+def operator_token(host: str, token_file: str | None) -> str | None:
+    """The token operator actions need: the file's first line, else a new one off the loopback,
+    else none. Raises ValueError for a file that cannot serve as one."""
+    if token_file is None:
+        return None if is_loopback(host) else secrets.token_urlsafe(24)
+    try:
+        lines = Path(token_file).read_text().split()
+    except OSError as e:
+        raise ValueError(f"--token-file {token_file}: {e.strerror}") from None
+    if not lines or len(lines[0]) < 16:
+        raise ValueError(f"--token-file {token_file}: the token (its first word) must be at least 16 characters")
+    return lines[0]
+
+
+def make_app(monitor, hosts: set[str] | None = None, token: str | None = None) -> web.Application:
     clients: set[web.WebSocketResponse] = set()
     stats = {"bad_requests": 0, "refused": 0}
 
@@ -102,9 +122,17 @@ def make_app(monitor, hosts: set[str] | None = None) -> web.Application:
             clients.discard(ws)
         return ws
 
+    def authorized(request) -> bool:
+        if token is None:
+            return True
+        given = request.headers.get("Authorization", "")
+        return given.startswith("Bearer ") and hmac.compare_digest(given[7:].encode(), token.encode())
+
     async def action(request):
         if why := foreign(request):
             return refuse(why)
+        if not authorized(request):
+            return refuse("operator actions need the operator token (printed when the monitor started)")
         if request.content_type != "application/json":
             return refuse("actions need Content-Type: application/json")
         try:
@@ -162,11 +190,12 @@ def make_app(monitor, hosts: set[str] | None = None) -> web.Application:
     return app
 
 
-def serve(monitor, host: str, port: int, stop: threading.Event) -> int:
-    """Serve until ``stop`` is set; 0 on a clean stop, 1 if the address cannot be bound."""
+def serve(monitor, host: str, port: int, stop: threading.Event, token: str | None = None) -> int:
+    """Serve until ``stop`` is set; 0 on a clean stop, 1 if the address cannot be bound. ``token``:
+    what operator actions need (None: nothing beyond the checks above)."""
 
     async def run() -> int:
-        runner = web.AppRunner(make_app(monitor, allowed_hosts(host)), handle_signals=False, access_log=None)
+        runner = web.AppRunner(make_app(monitor, allowed_hosts(host), token), handle_signals=False, access_log=None)
         await runner.setup()
         try:
             site = web.TCPSite(runner, host, port)
@@ -176,8 +205,11 @@ def serve(monitor, host: str, port: int, stop: threading.Event) -> int:
             await runner.cleanup()
             return 1
         bound = runner.addresses[0][1] if runner.addresses else port
-        where = "this machine only" if is_loopback(host) else "REACHABLE FROM THE NETWORK, operator actions included"
+        where = "this machine only" if is_loopback(host) else \
+            "REACHABLE FROM THE NETWORK: views open, operator actions with the token"
         log.info("dashboard on http://%s:%d/ (%s)", host, bound, where)
+        if token is not None:  # the operator's address, the token in its fragment
+            print(f"operator: http://{host}:{bound}/#token={token}", flush=True)
         try:
             ticks = 0
             while not stop.is_set():

@@ -267,11 +267,21 @@ function ask(text, body) {
 
 const ACTION_BUTTONS = ["btn-hold", "btn-land", "btn-goal", "confirm-yes"];
 
+// the operator token, when the server needs one: from the address the monitor printed (#token=...),
+// kept for this tab only
+const TOKEN = (() => {
+  const m = /(?:^#|&)token=([^&]+)/.exec(location.hash);
+  if (m) { sessionStorage.setItem("cmpc-token", decodeURIComponent(m[1])); history.replaceState(null, "", location.pathname); }
+  return sessionStorage.getItem("cmpc-token");
+})();
+
 async function send(body) {
   $("action-result").textContent = `${body.action}: sending…`;
   ACTION_BUTTONS.forEach((id) => ($(id).disabled = true));  // one action at a time
   try {
-    const r = await fetch("/api/action", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+    const headers = { "Content-Type": "application/json" };
+    if (TOKEN) headers.Authorization = `Bearer ${TOKEN}`;
+    const r = await fetch("/api/action", { method: "POST", headers, body: JSON.stringify(body) });
     const j = await r.json();
     $("action-result").textContent = j.ok ? `${j.action} ${j.target}: ${j.result}` : `${body.action} failed: ${j.error || j.result}`;
   } catch (e) {

@@ -458,6 +458,47 @@ def test_http_rejects_bad_requests_and_stops_cleanly_on_sigterm(tmp_path):
 
 
 
+def test_operator_actions_need_the_token_the_views_do_not(tmp_path):
+    """With a token (the one the monitor prints off the loopback, or --token-file's) an action
+    without it, or with another, is refused; the page, the snapshot and the WebSocket stay open."""
+    (port,), http = free_udp_ports(1), free_tcp_port()
+    base, secret = f"http://127.0.0.1:{http}", "operator-secret-0123456789"
+    (tmp_path / "token").write_text(secret + "\n")
+    proc = subprocess.Popen(_monitor_cmd(port, "--http", f"127.0.0.1:{http}", "--token-file", str(tmp_path / "token")),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: listening(http), 15.0, "the dashboard")
+        hold = b'{"action": "hold", "system_id": 1}'
+        code, text = _http(base + "/api/action", hold)
+        assert code == 403 and "operator token" in json.loads(text)["error"]
+        assert _http(base + "/api/action", hold, {"Authorization": "Bearer not-the-token-at-all"})[0] == 403
+        code, text = _http(base + "/api/action", hold, {"Authorization": f"Bearer {secret}"})
+        assert code == 400 and "no vehicle with system id 1" in json.loads(text)["error"]  # through to the action
+        assert _http(base + "/")[0] == 200 and _http(base + "/api/snapshot")[0] == 200
+        assert json.loads(_http(base + "/api/snapshot")[1])["counters"]["http"]["refused"] == 2
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=5)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert f"/#token={secret}" in out
+
+
+def test_the_token_is_new_off_the_loopback_and_a_bad_file_is_refused(tmp_path):
+    from ground.monitor.dashboard import operator_token
+
+    assert operator_token("127.0.0.1", None) is None and operator_token("localhost", None) is None
+    a, b = operator_token("192.0.2.7", None), operator_token("0.0.0.0", None)  # not bound: only the token
+    assert a != b and len(a) >= 16
+    short = tmp_path / "short"
+    short.write_text("abc")
+    with pytest.raises(ValueError, match="at least 16"):
+        operator_token("127.0.0.1", str(short))
+    with pytest.raises(ValueError, match="missing"):
+        operator_token("127.0.0.1", str(tmp_path / "missing"))
+
+
 # --- hostile input --------------------------------------------------------------------------------
 
 floats = st.one_of(st.floats(width=32), st.sampled_from([math.nan, math.inf, -math.inf, 1e38, -1e38]))
