@@ -11,13 +11,15 @@ window.cmpcStats = stats;           // read by the tests and the benchmark
 let pending = null;                 // the confirmed action waiting for the operator
 let updateTimes = [];
 let lastUpdate = 0;
+let socketOpen = false;
 
 const fmt = (v, digits = 2) => (v === null || v === undefined ? "-" : Number(v).toFixed(digits));
 
 function connect() {
   const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
-  ws.onopen = () => { $("link-state").textContent = "live"; $("link-state").className = "good"; };
+  ws.onopen = () => { socketOpen = true; showLink(); };
   ws.onclose = () => {
+    socketOpen = false;
     $("link-state").textContent = "disconnected: retrying"; $("link-state").className = "bad";
     setTimeout(connect, 1000);
   };
@@ -78,7 +80,7 @@ function renderHeader(snap) {
     const a = snap.alerts[0];
     banner.textContent = `${a.level.toUpperCase()}: ${a.intruder} ${fmt(a.distance_m)} m from ${a.ownship}`;
   } else banner.textContent = "clear";
-  $("rate").textContent = `${(updateTimes.length / 2).toFixed(0)} updates/s`;
+  showLink();
   const ul = $("alerts");
   ul.replaceChildren(...snap.alerts.map((a) => li(
     `${a.level}: ${a.intruder} / ${a.ownship}: ${fmt(a.distance_m)} m now, ${fmt(a.cpa_m)} m in ${fmt(a.cpa_t_s, 1)} s`,
@@ -183,7 +185,16 @@ function scene(snap) {
   return items;
 }
 
+// a canvas draws at the size it is shown (the layout scales it), so text and lines keep their size
+function fitCanvas(canvas) {
+  if (!canvas.dataset.aspect) canvas.dataset.aspect = String(canvas.height / canvas.width);
+  const w = Math.max(100, Math.round(canvas.clientWidth || canvas.width));
+  const h = Math.round(w * Number(canvas.dataset.aspect));
+  if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+}
+
 function drawView(canvas, snap, project) {
+  fitCanvas(canvas);
   const ctx = canvas.getContext("2d");
   ctx.clearRect(0, 0, canvas.width, canvas.height);
   const items = scene(snap);
@@ -198,6 +209,7 @@ function drawView(canvas, snap, project) {
     if (y >= 0 && y <= canvas.height) { ctx.beginPath(); ctx.moveTo(0, y); ctx.lineTo(canvas.width, y); ctx.stroke(); }
   }
   ctx.fillStyle = "#6d7885"; ctx.font = "11px system-ui"; ctx.fillText(`grid ${step} m`, 6, canvas.height - 6);
+  const labels = [];
   for (const it of items) {
     const pts = it.pts.map(project);
     ctx.strokeStyle = it.colour; ctx.fillStyle = it.colour;
@@ -224,9 +236,21 @@ function drawView(canvas, snap, project) {
         }
         ctx.setLineDash([]);
       }
-      ctx.fillStyle = "#dde3ea"; ctx.fillText(it.label, v.px(x) + 6, v.py(y) - 6);
+      labels.push({ text: it.label, x: v.px(x) + 6, y: v.py(y) - 6 });
     }
   }
+  // the labels last, each moved down clear of those placed before it (aircraft at one altitude
+  // stand in a row in the altitude view)
+  ctx.fillStyle = "#dde3ea";
+  const placed = [];
+  for (const l of labels) {
+    const w = ctx.measureText(l.text).width, h = 12;
+    let y = l.y;
+    for (let tries = 0; tries < 20 && placed.some((b) => l.x < b.x + b.w && b.x < l.x + w && y - h < b.y && b.y - h < y); tries++) y += h;
+    placed.push({ x: l.x, y, w });
+    ctx.fillText(l.text, l.x, y);
+  }
+  canvas.dataset.labels = JSON.stringify(placed.map((b) => [b.x, b.y - 12, b.w, 12]));  // for the page's test
   if (snap.level !== "clear") {  // the whole view takes the alert's colour
     ctx.strokeStyle = COLORS[snap.level]; ctx.lineWidth = 6; ctx.strokeRect(3, 3, canvas.width - 6, canvas.height - 6);
   }
@@ -236,7 +260,9 @@ const drawMap = (snap) => drawView($("map"), snap, (p) => [p[1], p[0]]);       /
 const drawAltitude = (snap) => drawView($("alt"), snap, (p) => [p[1], -p[2]]);  // x = east, y = up
 
 function drawStrip() {
-  const c = $("strip"), ctx = c.getContext("2d");
+  const c = $("strip");
+  fitCanvas(c);
+  const ctx = c.getContext("2d");
   ctx.clearRect(0, 0, c.width, c.height);
   if (!strip.length) return;
   const t1 = strip[strip.length - 1].t, t0 = t1 - STRIP_S;
@@ -314,13 +340,16 @@ $("btn-goal").onclick = () => {
 $("confirm-yes").onclick = () => { $("confirm").hidden = true; if (pending) send(pending); pending = null; };
 $("confirm-no").onclick = () => { $("confirm").hidden = true; pending = null; $("action-result").textContent = "cancelled"; };
 
-// a page that stops hearing says so, whether or not the socket noticed
-setInterval(() => {
-  if (lastUpdate && Date.now() / 1000 - lastUpdate > 1.0 && $("link-state").textContent === "live") {
-    $("link-state").textContent = "no updates"; $("link-state").className = "bad";
-  } else if (Date.now() / 1000 - lastUpdate <= 1.0 && $("link-state").textContent === "no updates") {
-    $("link-state").textContent = "live"; $("link-state").className = "good";
-  }
-}, 250);
+// one status: live with its rate, late, or how long nothing has come (whether or not the socket noticed)
+function showLink() {
+  if (!socketOpen) return;  // the socket's own state says it
+  const now = Date.now() / 1000, age = lastUpdate ? now - lastUpdate : Infinity;
+  const rate = updateTimes.filter((t) => t >= now - 2).length / 2;
+  const el = $("link-state");
+  if (age > 3) { el.textContent = lastUpdate ? `no updates for ${age.toFixed(0)} s` : "no updates yet"; el.className = "bad"; }
+  else if (age > 1) { el.textContent = `late: last update ${age.toFixed(1)} s ago`; el.className = "warn"; }
+  else { el.textContent = `live, ${rate.toFixed(0)} update${rate >= 0.5 && rate < 1.5 ? "" : "s"}/s`; el.className = "good"; }
+}
+setInterval(showLink, 250);
 
 connect();

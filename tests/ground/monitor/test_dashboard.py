@@ -149,3 +149,40 @@ def test_dashboard_shows_vehicle_intruder_alert_and_commands_the_vehicle(tmp_pat
     hold, land = (4 << 16) | (3 << 24), (4 << 16) | (6 << 24)
     assert modes[:3] == [hold, land, hold], modes
     assert "intr-1" in (tmp_path / "traffic.jsonl").read_text()
+
+
+def _overlap(a, b) -> bool:
+    return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
+
+
+def test_the_page_reads_at_a_glance_at_1400_by_900(tmp_path, chromium):
+    """A laptop's window: every column of the tables in view, no two aircraft labels on top of each
+    other (three intruders at the ownship's altitude, side by side), one status in the header."""
+    ns = unique_ns()
+    traffic = tmp_path / "three.toml"
+    traffic.write_text("".join(f'[[intruders]]\nid = "intruder-{k}"\nbehavior = "hold"\n'
+                               f'at = [3.0, {0.4 * k}, -10.0]\n\n' for k in range(3)))
+    with router() as (endpoint, _), sitl_process() as sitl, \
+            process("traffic", "--scenario", str(traffic), "--ns", ns, "--zenoh-connect", endpoint), \
+            monitor_process("--mavlink", f"udpin:127.0.0.1:{sitl.gcs}", "--ns", ns, "--zenoh-connect", endpoint) \
+            as (url, _mon), sync_playwright() as pw:
+        browser = launch(pw, chromium)
+        page = browser.new_page(viewport={"width": 1400, "height": 900})
+        page.goto(url)
+        wait_for(lambda: _cell(page, "veh-table", "data-sysid", 1, "mode") == "Hold", 15.0, "the vehicle")
+        wait_for(lambda: all(_cell(page, "traffic-table", "data-id", f"intruder-{k}", "level") for k in range(3)),
+                 15.0, "the three intruders")
+        time.sleep(1.0)  # a few pushes drawn
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "dashboard-1400x900.png"))
+        for table in ("veh-table", "traffic-table", "plan-table"):
+            box = page.locator(f"#{table} th:last-child").bounding_box()
+            assert box is not None and box["x"] + box["width"] <= 1400, (table, box)
+        assert page.evaluate("document.documentElement.scrollWidth") <= 1400  # nothing off to the side
+        for view in ("map", "alt"):
+            labels = page.evaluate(f"JSON.parse(document.getElementById('{view}').dataset.labels || '[]')")
+            assert len(labels) == 4, (view, labels)  # the ownship and three intruders
+            assert not any(_overlap(a, b) for i, a in enumerate(labels) for b in labels[i + 1:]), (view, labels)
+        status = page.text_content("#link-state")
+        assert status.startswith("live, ") and status.endswith("/s") and page.locator("#rate").count() == 0
+        browser.close()
