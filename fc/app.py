@@ -40,7 +40,7 @@ from fc.cmpc.config import ConfigError, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS, contingency_names
 from fc.cmpc.solver import SOLVERS
-from fc.core import ControlCore, HeardPlan, attitude_command, plan_message
+from fc.core import AttitudeCommand, ControlCore, HeardPlan, measured_state, plan_message
 from fc.frames import Origin
 from fc.options import OptionError, add_origin_argument, origin_from_args, parse_ned
 from fc.tracks import TrackTable
@@ -127,7 +127,6 @@ class FlightController:
         self.plans_rejected = 0
         self.adsb_errors = 0
         self.stop_event = asyncio.Event()
-        self.hover_thrust_vehicle = self.cfg.hover_thrust
         self.stale_ticks = 0
         self._last_setpoint_s: float | None = None  # monotonic time of the last setpoint sent
         self._resume_until = 0.0  # after a gap in our setpoints, a failsafe seen before this restarts offboard
@@ -264,9 +263,9 @@ class FlightController:
                 return False
             await asyncio.sleep(0.05)
         try:
-            self.hover_thrust_vehicle = await ParamAsync(system).get_param_float("MPC_THR_HOVER")
+            self.core.vehicle_hover_thrust = await ParamAsync(system).get_param_float("MPC_THR_HOVER")
         except Exception as e:  # noqa: BLE001 - a PX4 without it: fly the model's hover
-            log.warning("MPC_THR_HOVER not readable (%s); using %.3f", e, self.hover_thrust_vehicle)
+            log.warning("MPC_THR_HOVER not readable (%s); using %.3f", e, self.core.vehicle_hover_thrust)
         if self.goal is None:
             self.goal = self.telemetry.pos_ned_m.copy()
         if not self.telemetry.in_air:
@@ -289,7 +288,7 @@ class FlightController:
         from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError
 
         off = OffboardAsync(system)
-        await off.set_attitude(self._attitude(self.controller.model.u_hover))
+        await off.set_attitude(self._attitude(self.core.command(self.controller.model.u_hover)))
         try:
             await off.start()
         except OffboardError as e:
@@ -370,7 +369,7 @@ class FlightController:
                 return
         self._apply_pending_goal()
         age_s = tel.age_s(now)  # now: at read time; later stream updates must not make it negative
-        measured = np.concatenate([tel.pos_ned_m, tel.vel_ned_m_s, tel.euler_rad[:2]])
+        measured = measured_state(tel.pos_ned_m, tel.vel_ned_m_s, tel.euler_rad)
         # 2.-4. track table, CMPC, plan or fallback (planned from where the vehicle will be when
         # this tick's command lands)
         t_read = time.perf_counter()
@@ -384,7 +383,7 @@ class FlightController:
         result = self.core.tick(measured, self.goal, tracks, delay_s, plan_at_us, plans, measured_at_s)
         t_solve = time.perf_counter()
         # 5. setpoint
-        await off.set_attitude(self._attitude(result.u))
+        await off.set_attitude(self._attitude(result.command))
         self._last_setpoint_s = time.monotonic()
         t_send = time.perf_counter()
         # 6.-7. broadcast and plan
@@ -397,10 +396,11 @@ class FlightController:
             "read": (t_read - t_start) * 1e3, "tracks": (t_tracks - t_read) * 1e3, "solve": (t_solve - t_tracks) * 1e3,
             "send": (t_send - t_solve) * 1e3, "publish": (t_pub - t_send) * 1e3}, age_s)
 
-    def _attitude(self, u):
+    @staticmethod
+    def _attitude(c: AttitudeCommand):
         from mavsdk.plugins.offboard import Attitude
 
-        return Attitude(*attitude_command(u, self.cfg.hover_thrust, self.hover_thrust_vehicle))
+        return Attitude(c.roll_deg, c.pitch_deg, c.yaw_deg, c.thrust)
 
     async def _stop_stream(self, off) -> None:
         self._offboard_active = False

@@ -33,6 +33,7 @@ from fc.cmpc.controller import Controller, Decision
 from fc.cmpc.disturbance import DisturbanceObserver
 from fc.cmpc.model import predict
 from fc.cmpc.predictors import Intruder, PublishedPlan
+from fc.frames import euler_to_quat
 
 DEADLINE_MS = 90.0       # a solve later than this is not flown as is: its plan's next input is
 STEP_SLACK_MS = 15.0     # a recovery QP still running this long before the deadline is stopped (the rest:
@@ -82,6 +83,26 @@ def yields_to(other_id: str, own_id: str | None) -> bool:
     return own_id is not None and other_id > own_id
 
 
+def measured_state(pos_ned_m, vel_ned_m_s, euler_rad) -> np.ndarray:
+    """The state the controller plans from (pos NED, vel NED, roll, pitch) out of a measurement."""
+    return np.concatenate([pos_ned_m, vel_ned_m_s, euler_rad[:2]])
+
+
+@dataclass(frozen=True)
+class AttitudeCommand:
+    """What the vehicle is told: an attitude (degrees, as MAVSDK's Attitude takes it) and a thrust
+    normalized to the vehicle's hover thrust (:func:`attitude_command`)."""
+
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+    thrust: float
+
+    def quaternion(self) -> np.ndarray:
+        """[w, x, y, z], body FRD to NED (the simulator's setpoint)."""
+        return euler_to_quat(math.radians(self.roll_deg), math.radians(self.pitch_deg), math.radians(self.yaw_deg))
+
+
 @dataclass(frozen=True)
 class Tick:
     x0: np.ndarray                   # the state planned from (measured, predicted over the delay)
@@ -91,6 +112,7 @@ class Tick:
     overrun: bool                    # the step missed the deadline: decision is the fallback
     nearest_m: float | None          # centre distance to the nearest intruder
     goal_ned_m: np.ndarray           # the goal it planned to
+    command: AttitudeCommand         # u as the vehicle is told it
     disturbance: np.ndarray | None = None  # the acceleration estimate it planned with (None: no estimate)
 
     @property
@@ -144,11 +166,15 @@ class ControlCore:
             so lockstep flies the plans the processes fly on a machine that keeps up.
         solver: ``exact`` or ``fast`` (default: the configuration's).
         own_id: our aircraft id, for the priority rule of the cooperative controller.
+        vehicle_hover_thrust: the vehicle's ``MPC_THR_HOVER``, which the command's thrust is
+            normalized to (default: the model's; an adapter that reads the vehicle's sets it).
     """
 
     def __init__(self, cfg: CmpcConfig, controller: str, contingencies: tuple[str, ...],
-                 deadline_ms: float | None = DEADLINE_MS, solver: str | None = None, own_id: str | None = None):
+                 deadline_ms: float | None = DEADLINE_MS, solver: str | None = None, own_id: str | None = None,
+                 vehicle_hover_thrust: float | None = None):
         self.cfg = cfg
+        self.vehicle_hover_thrust = cfg.hover_thrust if vehicle_hover_thrust is None else vehicle_hover_thrust
         self.own_id = own_id
         self.controller = Controller(cfg, controller, contingencies, solver)
         self.model = self.controller.model
@@ -198,7 +224,11 @@ class ControlCore:
         self.ticks += 1
         nearest = min((float(np.linalg.norm(i.pos_ned_m - x0[:3])) for i in intruders), default=None)
         return Tick(x0, intruders, decision, step_ms, overrun, nearest, np.asarray(goal_ned_m, float),
-                    None if d is None else d.copy())
+                    self.command(decision.u), None if d is None else d.copy())
+
+    def command(self, u: np.ndarray) -> AttitudeCommand:
+        """The input ``u`` as the vehicle is told it."""
+        return AttitudeCommand(*attitude_command(u, self.cfg.hover_thrust, self.vehicle_hover_thrust))
 
     def _own_error_m(self) -> float:
         return self.observer.error_m if self.observer is not None and self.cfg.ownship_error_sigmas > 0.0 else 0.0

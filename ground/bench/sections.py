@@ -278,7 +278,7 @@ def _fly_headon(vcfg: VehicleConfig, ccfg, ticks: int = 50) -> tuple[int, float,
     under the CMPC at 10 Hz: (fallback ticks, minimum centre distance m, infeasible solves)."""
     from fc.cmpc.controller import Controller
     from fc.cmpc.predictors import Intruder
-    from fc.core import attitude_command
+    from fc.core import attitude_command, measured_state
     from sitl import quat
 
     base = np.array([0.0, 0.0, -10.0])
@@ -289,7 +289,7 @@ def _fly_headon(vcfg: VehicleConfig, ccfg, ticks: int = 50) -> tuple[int, float,
     steps = int(round(ccfg.dt_s * vcfg.simulation.physics_rate_hz))
     min_dist, infeasible = np.inf, 0
     for _ in range(ticks):
-        x0 = np.concatenate([v.position, v.velocity, v.euler[:2]])
+        x0 = measured_state(v.position, v.velocity, v.euler)
         d = ctl.step(x0, base + [2.0, 2.0, 0.0], (Intruder("i", pos.copy(), vel, 0.3, 2.0),))
         infeasible += d.plan.status == "infeasible" or (d.fallback is not None and d.plan.status == "fallback")
         roll, pitch, yaw, thrust = attitude_command(d.u, ccfg.hover_thrust, vcfg.hover_thrust)  # as cmpc fc sends it

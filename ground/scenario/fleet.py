@@ -22,8 +22,8 @@ import numpy as np
 from broadcast import wire
 from fc.broadcaster import OwnshipBroadcaster
 from fc.cmpc.config import CmpcConfig
-from fc.core import ControlCore, HeardPlan, attitude_command, plan_message
-from fc.frames import Origin, euler_to_quat
+from fc.core import ControlCore, HeardPlan, measured_state, plan_message
+from fc.frames import Origin
 from fc.tracks import TrackTable
 from ground.scenario.lockstep import CONTROL_PERIOD_S, NS, Recorder, physics_steps
 from ground.scenario.metrics import Trajectory, all_goals_held
@@ -67,19 +67,16 @@ class _Flown:
         self.vehicle.warm_up()
         self.autopilot = Autopilot(self.vehicle)
         self.core = ControlCore(cfg, variant.controller, variant.contingencies, deadline_ms=None, solver=solver,
-                                own_id=own.id)
+                                own_id=own.id, vehicle_hover_thrust=self.vehicle.params["MPC_THR_HOVER"])
         self.core.controller.warm_up()
         self.tracks = TrackTable(origin, own_id=own.id, tracker=cfg.tracker_config(), max_tracks=max(32, others + 1))
-        self.hover_thrust = self.vehicle.params["MPC_THR_HOVER"]
         self.broadcaster = OwnshipBroadcaster(air, own.id, origin, cfg.ownship_radius_m)
-        self.command(0, self.core.model.u_hover)
+        self.command(0, self.core.command(self.core.model.u_hover))
         main, sub = Mode.OFFBOARD.value
         self.autopilot.set_mode(0, main, sub)
 
-    def command(self, t_us: int, u: np.ndarray) -> None:
-        roll_deg, pitch_deg, yaw_deg, thrust = attitude_command(u, self.cfg.hover_thrust, self.hover_thrust)
-        q = euler_to_quat(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
-        self.autopilot.offboard_attitude(t_us, q, thrust)
+    def command(self, t_us: int, c) -> None:
+        self.autopilot.offboard_attitude(t_us, c.quaternion(), c.thrust)
 
 
 
@@ -129,9 +126,9 @@ def run_fleet(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | N
             for i, f in enumerate(fleet):
                 s = f.vehicle.measure()
                 goal = f.own.goal_ned_m if k >= 0 else f.own.start_ned_m
-                tick = f.core.tick(np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad[:2]]), goal,
+                tick = f.core.tick(measured_state(s.pos_ned_m, s.vel_ned_m_s, s.euler_rad), goal,
                                    f.tracks.snapshot(t_us), at_us=t_us, plans=plans if cooperative else None)
-                f.command(t_us, tick.u)
+                f.command(t_us, tick.command)
                 ticks[i] = tick
                 targets[f.own.id] = tick.x0[:3].copy()
                 f.broadcaster.maybe_publish(t_us, tick.x0[:3], tick.x0[3:6])

@@ -23,8 +23,8 @@ import numpy as np
 
 from broadcast import adsb, wire
 from fc.cmpc.config import CmpcConfig, load_cmpc_config
-from fc.core import ControlCore, attitude_command
-from fc.frames import Origin, euler_to_quat
+from fc.core import AttitudeCommand, ControlCore, measured_state
+from fc.frames import Origin
 from fc.tracks import Track, TrackTable
 from ground.scenario.metrics import Trajectory, goal_held_since
 from ground.scenario.spec import OWN_ID, Scenario, ScenarioError, Variant
@@ -77,7 +77,8 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     autonomous = autopilot_params is not None
     for name, value in (autopilot_params or {}).items():
         vehicle.set_param(name, value)
-    core = ControlCore(cfg, variant.controller, variant.contingencies, deadline_ms=None, solver=solver)
+    core = ControlCore(cfg, variant.controller, variant.contingencies, deadline_ms=None, solver=solver,
+                       vehicle_hover_thrust=vehicle.params["MPC_THR_HOVER"])
     tracks = TrackTable(origin, own_id=OWN_ID, tracker=cfg.tracker_config())
     aircraft = scn.aircraft()
     # No warm-up: nothing waits on a lockstep tick, and a workspace built when first needed solves as
@@ -87,15 +88,12 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
     for a in aircraft if seed else ():  # a seed moves every intruder's noise and drops together
         a.broadcast.rng = np.random.default_rng(a.broadcast.rng.integers(2**32) + seed)
     traffic = TrafficSim(aircraft)
-    hover_thrust = vehicle.params["MPC_THR_HOVER"]
 
-    def command(t_us: int, u: np.ndarray) -> None:
-        roll_deg, pitch_deg, yaw_deg, thrust = attitude_command(u, cfg.hover_thrust, hover_thrust)
-        q = euler_to_quat(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
-        autopilot.offboard_attitude(t_us, q, thrust)
+    def command(t_us: int, c: AttitudeCommand) -> None:
+        autopilot.offboard_attitude(t_us, c.quaternion(), c.thrust)
 
     if not autonomous:  # the fc's start-up: a first setpoint, then OFFBOARD
-        command(0, core.model.u_hover)
+        command(0, core.command(core.model.u_hover))
         main, sub = Mode.OFFBOARD.value
         autopilot.set_mode(0, main, sub)
     physics_per_step = physics_steps(vcfg)
@@ -119,10 +117,10 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
             targets[OWN_ID] = vehicle.measure().pos_ned_m  # its broadcast, for pursuers
         elif k % steps_per_tick == 0:
             s = vehicle.measure()
-            measured = np.concatenate([s.pos_ned_m, s.vel_ned_m_s, s.euler_rad[:2]])
+            measured = measured_state(s.pos_ned_m, s.vel_ned_m_s, s.euler_rad)
             seen = true_tracks(traffic, t_s, t_us, measured, goal, tick, core) if oracle else tracks.snapshot(t_us)
             tick = core.tick(measured, goal, seen, at_us=t_us)
-            command(t_us, tick.u)
+            command(t_us, tick.command)
             if on_tick is not None:
                 on_tick(tick)
             targets[OWN_ID] = tick.x0[:3].copy()  # our broadcast, for pursuers
