@@ -24,6 +24,8 @@ with numba; every array is passed in (no allocation in the loop).
 
 from __future__ import annotations
 
+from collections import namedtuple
+
 import numpy as np
 from numba import njit
 
@@ -35,6 +37,12 @@ DIVERGED = 1e12      # a dual value beyond this: the rows contradict each other 
                      # in exact arithmetic; rounding can hide the dependent row that proves it)
 
 
+WorkArrays = namedtuple("WorkArrays", "W sign lam L D lam_star tmp active rows live")
+WorkArrays.__doc__ = """A workspace's arrays as the compiled code takes them: the working set (rows, bound
+signs, multipliers), its LDL' factorization, scratch, and per row whether it is active, its value
+a_i'x and the rows with a finite bound."""
+
+
 class Workspace:
     """Scratch arrays for :func:`solve` on a problem with ``m`` rows and ``n`` variables; the
     working set (``W``, ``sign``, ``lam``, ``n_active``) is the input (warm start) and the output."""
@@ -42,16 +50,13 @@ class Workspace:
     def __init__(self, m: int, n: int):
         cap = min(m, n) + 1  # rows with a nonsingular G_WW are independent: at most n, plus one being added
         self.cap = cap
-        self.L = np.zeros((cap, cap))
-        self.D = np.zeros(cap)
-        self.W = np.zeros(cap, np.int64)
-        self.sign = np.zeros(cap, np.int64)
-        self.lam = np.zeros(cap)
-        self.lam_star = np.zeros(cap)
-        self.tmp = np.zeros(cap)
-        self.active = np.zeros(m, np.bool_)
-        self.rows = np.zeros(m)  # every row's value a_i'x at the last point
-        self.live = np.zeros(m, np.int64)  # the rows with a finite bound
+        self.arrays = WorkArrays(W=np.zeros(cap, np.int64), sign=np.zeros(cap, np.int64), lam=np.zeros(cap),
+                                 L=np.zeros((cap, cap)), D=np.zeros(cap), lam_star=np.zeros(cap),
+                                 tmp=np.zeros(cap), active=np.zeros(m, np.bool_), rows=np.zeros(m),
+                                 live=np.zeros(m, np.int64))
+        a = self.arrays
+        self.W, self.sign, self.lam, self.L, self.D = a.W, a.sign, a.lam, a.L, a.D
+        self.active = a.active
         self.n_active = 0
 
     def clear(self) -> None:
@@ -69,10 +74,8 @@ class Workspace:
     def solve(self, G, d, lo, hi, bound: float = np.inf, max_iter: int = 1000,
               dense_end: int | None = None) -> tuple[int, float, int]:
         """(status, value - J*, iterations); see :func:`solve` (``dense_end`` None: every row)."""
-        status, n_active, value, iters = solve(G, d, lo, hi, self.W, self.sign, self.lam, self.n_active,
-                                               self.L, self.D, self.lam_star, self.tmp, self.active,
-                                               self.rows, self.live, float(bound), int(max_iter), False,
-                                               int(d.shape[0] if dense_end is None else dense_end))
+        status, n_active, value, iters = solve(G, d, lo, hi, self.arrays, self.n_active, float(bound), int(max_iter),
+                                               False, int(d.shape[0] if dense_end is None else dense_end))
         self.n_active = n_active
         return status, value, iters
 
@@ -148,9 +151,9 @@ def _solve_kkt(G, d, lo, hi, W, sign, k, L, D, out, tmp) -> None:
 
 
 @njit(cache=True)
-def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, rows, live, bound, max_iter, factored,
-          dense_end):
-    """Solve from the working set ``W[:n_active]`` (signs, multipliers: a dual feasible start).
+def solve(G, d, lo, hi, ws, n_active, bound, max_iter, factored, dense_end):
+    """Solve from the working set ``ws.W[:n_active]`` (signs, multipliers: a dual feasible start;
+    ``ws``: :class:`WorkArrays`).
 
     Entries whose bound is infinite, whose multiplier has the wrong sign or that depend on the
     ones before them are dropped first. ``factored``: ``L`` and ``D`` already hold the
@@ -159,6 +162,7 @@ def solve(G, d, lo, hi, W, sign, lam, n_active, L, D, lam_star, tmp, active, row
     evaluated as one contiguous block (it vectorizes), the bounded ones after it one by one.
     Returns (status, n_active, J - J*, iterations); the working set is updated in place.
     """
+    W, sign, lam, L, D, lam_star, tmp, active, rows, live = ws
     m = d.shape[0]
     cap = D.shape[0]
     n_live = 0

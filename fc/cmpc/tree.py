@@ -12,6 +12,8 @@ Pure: arrays in, arrays out.
 
 from __future__ import annotations
 
+from collections import namedtuple
+
 import numpy as np
 from numba import njit
 
@@ -83,21 +85,31 @@ class Tree:
             setattr(self, name, new)
 
 
+# What the compiled loop takes, in records (one edit adds a field): the tree's storage, the layout's
+# rows, the tick's data, and the search's scratch bounds and limits; the QP workspace is
+# dualqp.WorkArrays.
+Storage = namedtuple("Storage", "hb hd hs hn parent depth change node_set node_bound node_done set_start set_len "
+                                "pool_W pool_sign pool_lam facets best_facets best_v counts values")
+LayoutRows = namedtuple("LayoutRows", "G scale row_obs pos_of_row hi_at")
+TickData = namedtuple("TickData", "d lo0 hi0 rhs_v rhs predictions radii implied p_star x_star offset dense_end")
+Limits = namedtuple("Limits", "lo hi gap tol stop_at max_iter round_every")
+
+
 def run(tree: Tree, node_solver, tick, gap: float, tol: float, stop_at: int, max_iter: int) -> int:
     """Branch and bound until the heap is empty or ``stop_at`` nodes are solved (DONE or PAUSED;
     a node that may take two QPs waits for a slice with room for both), growing the storage
     whenever it fills."""
-    lay, ws = node_solver.layout, node_solver.ws
+    lay = node_solver.layout
+    rows = LayoutRows(lay.G, lay.scale, lay.row_obs, lay.pos_of_row, lay.hi_at)
+    data = TickData(tick.d, tick.lo, tick.hi, tick.rhs_v, tick.rhs, tick.predictions, tick.radii, tick.implied,
+                    tick.p_star, tick.x_star, tick.j_star + tick.const, tick.dense_end)
+    limits = Limits(node_solver.lo, node_solver.hi, gap, tol, stop_at, max_iter, ROUND_EVERY)
     while True:
-        code = _run(tree.heap_bound, tree.heap_depth, tree.heap_seq, tree.heap_node, tree.parent, tree.depth,
-                    tree.change, tree.node_set, tree.node_bound, tree.node_done, tree.set_start, tree.set_len,
-                    tree.pool_W, tree.pool_sign, tree.pool_lam, tree.facets, tree.best_facets, tree.best_v,
-                    tree.counts, tree.values,
-                    lay.G, lay.scale, lay.row_obs, lay.pos_of_row, lay.hi_at,
-                    tick.d, tick.lo, tick.hi, tick.rhs_v, tick.rhs, tick.predictions, tick.radii, tick.implied,
-                    tick.p_star, tick.x_star, tick.j_star + tick.const,
-                    ws.W, ws.sign, ws.lam, ws.L, ws.D, ws.lam_star, ws.tmp, ws.active, ws.rows, ws.live,
-                    node_solver.lo, node_solver.hi, gap, tol, stop_at, max_iter, ROUND_EVERY, tick.dense_end)
+        t = tree  # the storage as it is now: grow() replaces its arrays
+        storage = Storage(t.heap_bound, t.heap_depth, t.heap_seq, t.heap_node, t.parent, t.depth, t.change,
+                          t.node_set, t.node_bound, t.node_done, t.set_start, t.set_len, t.pool_W, t.pool_sign,
+                          t.pool_lam, t.facets, t.best_facets, t.best_v, t.counts, t.values)
+        code = _run(storage, rows, data, node_solver.ws.arrays, limits)
         if code != FULL:
             return code
         tree.grow()
@@ -169,13 +181,13 @@ def _mark(facets, parent, change, node, value):
 
 
 @njit(cache=True)
-def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done, set_start, set_len, pool_W,
-         pool_sign, pool_lam,
-         facets, best_facets, best_v, counts, values,
-         G, scale, row_obs, pos_of_row, hi_at,
-         d, lo0, hi0, rhs_v, rhs, predictions, radii, implied, p_star, x_star, offset,
-         W, sign, lam, L, D, lam_star, tmp, active, rows, live, lo, hi, gap, tol, stop_at, max_iter, round_every,
-         dense_end):
+def _run(storage, layout_rows, data, ws, limits):
+    hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done, set_start, set_len, pool_W, \
+        pool_sign, pool_lam, facets, best_facets, best_v, counts, values = storage
+    G, scale, row_obs, pos_of_row, hi_at = layout_rows
+    d, lo0, hi0, rhs_v, rhs, predictions, radii, implied, p_star, x_star, offset, dense_end = data
+    W, sign, lam, L, D, active = ws.W, ws.sign, ws.lam, ws.L, ws.D, ws.active
+    lo, hi, gap, tol, stop_at, max_iter, round_every = limits
     rounded = np.empty_like(facets)
     cap_W = D.shape[0]
     child_bounds = np.empty(8)
@@ -216,13 +228,12 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
             for r in range(n_act):
                 W[r], sign[r], lam[r] = pool_W[s0 + r], pool_sign[s0 + r], pool_lam[s0 + r]
         rel = level - offset
-        status, k_act, value, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, n_act, L, D, lam_star, tmp, active,
-                                                   rows, live, rel, max_iter, e >= 0 and e == held, dense_end)
+        status, k_act, value, iters = dualqp.solve(G, d, lo, hi, ws, n_act, rel, max_iter, e >= 0 and e == held,
+                                                   dense_end)
         held = -1
         counts[ITERS] += iters
         if status == dualqp.ITERATION_LIMIT and n_act > 0:  # once more from scratch
-            status, k_act, value, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, 0, L, D, lam_star, tmp, active,
-                                                       rows, live, rel, max_iter, False, dense_end)
+            status, k_act, value, iters = dualqp.solve(G, d, lo, hi, ws, 0, rel, max_iter, False, dense_end)
             counts[ITERS] += iters
         counts[NODES] += 1
         cost = value + offset
@@ -256,9 +267,8 @@ def _run(hb, hd, hs, hn, parent, depth, change, node_set, node_bound, node_done,
                 if round_every > 0 and e % round_every == 0:
                     _completed(facets, pos, predictions, rounded)  # a plan nearby: the path's facets
                     obstacle_bounds(lo0, hi0, scale, rounded, rhs_v, row_obs, lo, hi)
-                    status2, k2, value2, iters = dualqp.solve(G, d, lo, hi, W, sign, lam, k_act, L, D, lam_star,
-                                                              tmp, active, rows, live, values[COST] - offset, max_iter,
-                                                              False, dense_end)
+                    status2, k2, value2, iters = dualqp.solve(G, d, lo, hi, ws, k_act, values[COST] - offset,
+                                                              max_iter, False, dense_end)
                     counts[NODES] += 1
                     counts[ITERS] += iters
                     held = -1
