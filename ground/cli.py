@@ -28,7 +28,11 @@ from sitl.config import ConfigError  # noqa: E402
 
 
 def _bench_args(p) -> None:
-    p.add_argument("--quick", action="store_true", help="shorter runs (for a smoke check)")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--quick", dest="size", action="store_const", const="quick", default="full",
+                      help="shorter runs (for a look; the figures in docs/benchmarks.md are the full size)")
+    size.add_argument("--size", choices=("full", "quick", "tiny"), default="full",
+                      help="how much each section measures (tiny: only that it runs; default: full)")
     p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
     p.add_argument("--only", metavar="SECTION", action="append",
                    help="run only this section (repeatable): physics, sitl, cmpc, exact-loop, gamma, traffic, fc, "
@@ -37,16 +41,17 @@ def _bench_args(p) -> None:
 
 
 def _bench(args) -> int:
-    from ground.bench import sections as bench
+    from ground.bench import registry
+    from ground.bench.section import Size
     from ground.signals import unwind_on_sigterm
 
     unwind_on_sigterm()  # its sections start processes: they are stopped on the way out
-    unknown = sorted(set(args.only or ()) - set(bench.SECTIONS))
+    unknown = sorted(set(args.only or ()) - set(registry.SECTIONS))
     if unknown:
-        print(f"cmpc bench: --only {unknown[0]}: no such section (one of {', '.join(bench.SECTIONS)})",
+        print(f"cmpc bench: --only {unknown[0]}: no such section (one of {', '.join(registry.SECTIONS)})",
               file=sys.stderr)
         return 2
-    bench.run(args.only, args.quick, args.json)
+    registry.run(args.only, Size(args.size), args.json)
     return 0
 
 
@@ -190,7 +195,7 @@ def _campaign_args(p) -> None:
 
 
 def _soak_args(p) -> None:
-    from ground import soak
+    from ground.soak import run as soak
 
     soak.add_arguments(p)
     p.set_defaults(func=soak.main)

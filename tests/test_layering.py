@@ -88,3 +88,41 @@ def test_no_module_imports_another_ones_private_names():
                 bad += [f"{path.relative_to(ROOT)}: {node.module}.{a.name}" for a in node.names
                         if a.name.startswith("_") and not a.name.startswith("__")]
     assert not bad, bad
+
+
+def circles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The import circles of a graph: each strongly connected set of two or more modules."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found = []
+
+    def visit(v: str) -> None:  # Tarjan's algorithm; the graphs here are a few hundred modules deep at most
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(edges.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while not group or group[-1] != v:
+                group.append(stack.pop())
+            if len(group) > 1:
+                found.append(sorted(group))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_import_circle_in_ground():
+    """Every import counts, deferred ones too: a module that imports back its importer inside a
+    function is a circle waiting for the day the import moves to the top."""
+    edges = {m: {x for x in imports(p, top_level_only=False) if x in MODULES and x != m and x.startswith("ground")}
+             for m, p in MODULES.items() if m.startswith("ground")}
+    assert not circles(edges)
+    assert circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]  # and it sees one

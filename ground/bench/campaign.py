@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ground.bench.section import Section, Size
+
 ROOT = Path(__file__).resolve().parents[2]
 # The build before the campaign's throughput work (no node budget in lockstep, the OSQP recovery).
 BASELINE_REV = "f17968f"
@@ -92,21 +94,20 @@ def _baseline(tmp: Path) -> Path | None:
     return tree
 
 
-def bench_campaign(cfg, quick: bool):
-    from ground.bench.sections import Section
-
-    n = 6 if quick else 40  # enough that starting the workers (~2 s each) is a small share
+def bench_campaign(cfg, size: Size) -> Section:
+    n = size.pick(40, 6, 2)  # enough that starting the workers (~2 s each) is a small share
     s = Section(f"campaign: {n} encounters x {CONTROLLERS}, the baseline build ({BASELINE_REV}) beside this one, "
                 "one worker each (targets: CMPC encounters per core-hour >= 2x, p99 record <= 5x the median, "
                 "no-controller lockstep >= 150x real time, 2 workers >= 1.8x one)")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         builds = {"this build": ROOT}
-        base = _baseline(tmp)
+        base = None if size is Size.TINY else _baseline(tmp)  # tiny: the baseline's compile alone takes minutes
         if base is not None:
             builds = {"baseline": base, **builds}
         else:
-            s.rows.append(("baseline", f"unavailable: no git checkout holding {BASELINE_REV}"))
+            s.rows.append(("baseline", "skipped at the tiny size" if size is Size.TINY else
+                           f"unavailable: no git checkout holding {BASELINE_REV}"))
         results = {}
         for name, tree in builds.items():
             _campaign(tree, tmp / f"warm-{len(results)}", 1, 1)  # the tree's kernels compiled into its cache

@@ -20,8 +20,9 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from ground.faults import cpu_load, mavlink_flood
+from ground.bench.section import Section, Size
 from ground.ports import free_udp_ports
+from ground.soak.faults import cpu_load, mavlink_flood
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; Python names it only on some builds
 GCS_LPN_PERIOD_S = 1 / 30  # LOCAL_POSITION_NED on the GCS link (sitl.mavlink_endpoint.GCS_RATES_HZ)
@@ -76,13 +77,11 @@ def _measure(busy: int, flood: bool, seconds: float) -> tuple[float, float, int]
             float(np.percentile(np.diff(lpn), 99)) if len(lpn) > 1 else float("inf"), int(lag.group(1)) if lag else 0)
 
 
-def bench_load(cfg, quick: bool):
-    from ground.bench.sections import Section
-
+def bench_load(cfg, size: Size) -> Section:
     cores = os.cpu_count() or 1
     s = Section(f"load: cmpc sitl's HEARTBEAT and LOCAL_POSITION_NED at a GCS, {cores} busy processes "
                 f"(one a core), hostile MAVLink at both links")
-    seconds = 8.0 if quick else 20.0
+    seconds = size.pick(20.0, 8.0, 2.0)
     for key, label, busy, flood in (("idle", "idle", 0, False), ("busy", "cores busy", cores, False),
                                     ("flood", "cores busy + flood", cores, True)):
         gap, p99, lag = _measure(busy, flood, seconds)

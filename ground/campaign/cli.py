@@ -14,6 +14,7 @@ from ground import pool
 from ground.campaign import run as campaign
 from ground.campaign.run import CONTROLLERS, DEFAULT_CONTROLLERS, FLOWN, CampaignError
 from ground.progress import BatchProgress
+from ground.scenario.options import add_controller_arguments, controller_config
 from ground.signals import unwind_on_sigterm
 
 
@@ -33,9 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--contingency", metavar="NAME",
                    help="the intruder hypothesis of mpc and of cmpc's contingency horizon (default constant-velocity)")
     r.add_argument("--model", metavar="FILE", help="encounter model (default configs/encounters.toml)")
-    r.add_argument("--config", metavar="FILE", help="controller TOML (default configs/cmpc.toml)")
-    r.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                   help="override one key of the controller TOML (repeatable)")
+    add_controller_arguments(r)
     where = r.add_mutually_exclusive_group()
     where.add_argument("--workers", type=int, metavar="W", help="local worker processes (default: one a core)")
     where.add_argument("--ray", metavar="auto|local|ADDRESS",
@@ -97,8 +96,6 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from fc.cmpc.config import load_cmpc_config, parse_overrides
-
     out = Path(args.out)
     workers = args.workers if args.workers is not None else os.cpu_count() or 1
     if not 1 <= workers <= 256:
@@ -109,9 +106,7 @@ def _run(args: argparse.Namespace) -> int:
                                         args.config)) or args.overrides
     defined = None
     if given or not args.resume:
-        cfg = load_cmpc_config(args.config)
-        if args.overrides:
-            cfg = cfg.replace(parse_overrides(args.overrides), "--set")
+        cfg = controller_config(args)
         controllers = tuple(c.strip() for c in args.controllers.split(",")) if args.controllers else DEFAULT_CONTROLLERS
         defined = campaign.new_campaign(args.model, 0 if args.seed is None else args.seed,
                                         100 if args.encounters is None else args.encounters, controllers,

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from fc.cmpc.config import CmpcConfig, load_cmpc_config, parse_overrides
+from fc.cmpc.config import CmpcConfig, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS, contingency_names
 from fc.cmpc.solver import SOLVERS
@@ -25,6 +25,7 @@ from ground.progress import BatchProgress, Progress
 from ground.scenario import claims, figures, metrics
 from ground.scenario import spec as scenarios
 from ground.scenario.flown import COMPARATORS, FLOWN, Flown
+from ground.scenario.options import add_controller_arguments, controller_config
 from ground.scenario.spec import Scenario, ScenarioError, Variant
 from ground.signals import unwind_on_sigterm
 
@@ -225,7 +226,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fl.add_argument("--workers", type=int, metavar="W", help="processes flying runs side by side (default: one a core)")
     fl.add_argument("--out", metavar="DIR", default="runs/fleet", help="output directory (default runs/fleet)")
     fl.add_argument("--resume", action="store_true", help="continue the comparison in --out")
-    _config_options(fl)
+    add_controller_arguments(fl)
     st = sub.add_parser(
         "study", help="which claims hold: the scenarios x profiles (readings of the paper) x seeds",
         description="Fly the paper's scenarios with the controllers each compares, under every profile (one "
@@ -249,7 +250,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     st.add_argument("--readme", metavar="FILE",
                     help="also replace the study section of FILE (between <!-- study:begin --> and "
                          "<!-- study:end -->), e.g. README.md")
-    _config_options(st)
+    add_controller_arguments(st)
 
 
 def _contingencies(text: str) -> str:
@@ -270,22 +271,7 @@ def _common(p: argparse.ArgumentParser, default_out: str) -> None:
                    help="exact: the certified optimum every tick, the paper's method (in fast mode without a "
                         "time limit; over the processes the best found by each tick's budget, its gap said); "
                         "fast: the same search cut at a fixed number of QPs (default: configs/cmpc.toml, exact)")
-    _config_options(p)
-
-
-def _config_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="FILE", help="controller TOML (default configs/cmpc.toml)")
-    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                   help="override one key of the controller TOML, checked as the file is (repeatable; e.g. "
-                        "--set gamma_time=steps --set safety_margin_m=0)")
-
-
-def controller_config(args: argparse.Namespace, scn: Scenario | None = None) -> CmpcConfig:
-    """The controller configuration a run flies: --config, then the scenario's [controller] keys,
-    then --set (so the command line has the last word)."""
-    cfg = load_cmpc_config(args.config)
-    cfg = scn.controller_config(cfg) if scn is not None else cfg
-    return cfg.replace(parse_overrides(args.overrides), "--set") if args.overrides else cfg
+    add_controller_arguments(p)
 
 
 def main(args: argparse.Namespace) -> int:

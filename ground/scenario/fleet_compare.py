@@ -22,6 +22,7 @@ from pathlib import Path
 from fc.cmpc.config import CmpcConfig
 from ground import pool
 from ground.scenario import spec as scenarios
+from ground.scenario.options import controller_config
 from ground.scenario.spec import ScenarioError
 
 REPORT_FILE, SUMMARY_FILE, PLAN_FILE = "fleet.md", "fleet.json", "plan.json"
@@ -201,7 +202,6 @@ def main(args) -> int:
     import os
 
     from ground.progress import BatchProgress
-    from ground.scenario.cli import controller_config
 
     names = [n.strip() for n in args.scenarios.split(",")] if args.scenarios else \
         [p.stem for p in scenarios.available() if scenarios.load(p.stem).fleet]

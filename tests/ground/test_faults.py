@@ -5,8 +5,8 @@ import time
 
 import pytest
 
-from ground.faults import MAX_BACKLOG_BYTES, LinkFaults, TcpRelay, UdpRelay
 from ground.ports import free_tcp_port, free_udp_ports
+from ground.soak.faults import MAX_BACKLOG_BYTES, LinkFaults, TcpRelay, UdpRelay
 
 
 def udp_socket(port=0):

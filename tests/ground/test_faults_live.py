@@ -14,8 +14,8 @@ from mavsdk.plugins.telemetry import FlightMode
 
 from broadcast import wire
 from broadcast.bus import ZenohBus
-from ground.faults import LinkFaults, TcpRelay, UdpRelay
 from ground.ports import free_udp_ports
+from ground.soak.faults import LinkFaults, TcpRelay, UdpRelay
 from tests.gcs import GroundStation
 from tests.sitl_process import sitl_process
 from tests.zenoh_procs import process, router, unique_ns, wait_for

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from ground import soak
-from ground.soak import KINDS, OFFBOARD, Fault, Observer, encounter, markdown, report, schedule
+from ground.soak import run as soak
+from ground.soak.run import KINDS, OFFBOARD, Fault, Observer, encounter, markdown, report, schedule
 
 HOLD = (4 << 16) | (3 << 24)
 

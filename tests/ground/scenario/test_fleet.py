@@ -51,7 +51,7 @@ def test_bad_fleet_files_are_refused_naming_the_key(tmp_path, change, message):
 def test_a_fleet_scenario_carries_its_controller_settings_under_the_command_line(tmp_path):
     import argparse
 
-    from ground.scenario.cli import controller_config
+    from ground.scenario.options import controller_config
 
     s = scenario.load("swap-8")
     assert s.controller == {"max_speed_m_s": 2.5} and s.controller_config().max_speed_m_s == 2.5

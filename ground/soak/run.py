@@ -55,9 +55,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from broadcast import wire
 from broadcast.options import OptionError
 from fc.frames import Origin, geodetic_to_ned, ned_to_geodetic
-from ground.faults import LinkFaults, TcpRelay, UdpRelay, cpu_load, mavlink_flood
 from ground.ports import free_tcp_port, free_udp_ports
 from ground.progress import Progress
+from ground.soak.faults import LinkFaults, TcpRelay, UdpRelay, cpu_load, mavlink_flood
 
 log = logging.getLogger("cmpc.soak")
 M = mavlink

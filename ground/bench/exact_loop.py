@@ -19,20 +19,20 @@ import time
 
 import numpy as np
 
-from ground.bench.sections import Section, converging_intruders
+from ground.bench.section import Section, Size, converging_intruders
 
 CPLEX_LIMIT_S = 60.0
 
 
-def _record_paper(cfg, quick: bool) -> list[tuple[str, str, tuple, list]]:
+def _record_paper(cfg, size: Size) -> list[tuple[str, str, tuple, list]]:
     """(scenario, variant slug, contingencies, [(problem, ...)]) of every run, exact in the loop."""
     from fc.cmpc.solver import Problem
     from ground.scenario import spec as scenario
     from ground.scenario.lockstep import run_fast
 
     runs = []
-    names = ("headon", "hold-ballistic") if quick else ("headon", "headon-divert", "hold-pass", "hold-ballistic",
-                                                        "hold-line")
+    names = size.pick(("headon", "headon-divert", "hold-pass", "hold-ballistic", "hold-line"),
+                      ("headon", "hold-ballistic"), ("headon",))
     for name in names:
         scn = scenario.load(name)
         for variant in scn.variants:
@@ -69,7 +69,7 @@ def _fmt_ms(ms: np.ndarray) -> str:
     return f"{np.percentile(ms, 50):.2f} / {np.percentile(ms, 99):.2f} / {ms.max():.2f}"
 
 
-def bench_exact_loop(vcfg, quick: bool) -> Section:
+def bench_exact_loop(vcfg, size: Size) -> Section:
     from fc.cmpc.config import load_cmpc_config
     from fc.cmpc.controller import Controller, horizons_for
     from fc.cmpc.solver import CmpcSolver, Problem
@@ -78,7 +78,7 @@ def bench_exact_loop(vcfg, quick: bool) -> Section:
     s = Section("exact-loop: the exact solve on every tick of the paper's scenarios (exact in the loop), replayed; "
                 "fast against it; CPLEX CE on a sample; more intruders")
     cfg = load_cmpc_config()
-    runs = _record_paper(cfg, quick)
+    runs = _record_paper(cfg, size)
     solvers: dict = {}
 
     def solver_for(controller, conts, c=cfg):
@@ -103,7 +103,7 @@ def bench_exact_loop(vcfg, quick: bool) -> Section:
                       if np.isfinite(e[3]) and np.isfinite(f[3])]
         # CPLEX on ticks where the intruder matters (the exact search branched), a few per run
         branched = [i for i, e in enumerate(exact) if e[1] > 3 and np.isfinite(e[3])]
-        sample += [(sv, problems[i], exact[i]) for i in branched[::max(1, len(branched) // (1 if quick else 2))][:2]]
+        sample += [(sv, problems[i], exact[i]) for i in branched[::max(1, len(branched) // size.pick(2, 1))][:2]]
     s.rows.append(("recorded", f"{sum(len(r[3]) for r in runs)} ticks of {len(runs)} runs "
                                f"({', '.join(sorted({r[0] for r in runs}))})"))
     for k, label in ((1, "K=1 (mpc)"), (2, "K=2 (cmpc), 1 intruder")):
@@ -158,7 +158,7 @@ def bench_exact_loop(vcfg, quick: bool) -> Section:
             ctl.warm_up()
             problems, x = [], np.zeros(8)
             intruders = converging_intruders(n)
-            for _ in range(30 if quick else 60):
+            for _ in range(size.pick(60, 30, 5)):
                 problems.append(Problem(x.copy(), np.array([2.0, 2.0, 0.0]), tuple(intruders)))
                 d = ctl.step(x, np.array([2.0, 2.0, 0.0]), tuple(intruders),
                              time.perf_counter() + multi.solve_budget_ms * 1e-3)
@@ -171,5 +171,5 @@ def bench_exact_loop(vcfg, quick: bool) -> Section:
                   "p50 / p99 / max ms; certified share", float(np.percentile(ms, 99)), "{:.1f}")
             s.rows[-1] = (s.rows[-1][0], f"{_fmt_ms(ms)}; {certified:.3f}")
             s.values[f"exact_K{k}_n{n}_certified"] = certified
-    s.rows.append(("target", "K=3, 4 intruders: p99 <= 100 ms"))
+    s.rows.append(("target", "K=3, 4 intruders: certified on >= 95 % of ticks, p99 <= 50 ms"))
     return s
