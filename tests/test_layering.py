@@ -14,7 +14,7 @@ PURE = ("configschema", "broadcast/wire.py", "broadcast/adsb.py", "broadcast/rep
         "fc/cmpc", "fc/core.py", "fc/frames.py", "fc/tracks.py", "sitl/dynamics.py", "sitl/vehicle.py",
         "sitl/wind.py", "sitl/autopilot.py", "ground/traffic/spec.py", "ground/traffic/sim.py",
         "ground/traffic/intruders.py", "ground/scenario/spec.py", "ground/scenario/lockstep.py",
-        "ground/scenario/fleet.py", "ground/scenario/metrics.py", "ground/scenario/claims.py",
+        "ground/scenario/metrics.py", "ground/scenario/claims.py",
         "ground/campaign/model.py")
 
 

@@ -12,7 +12,7 @@ def bench_fleet(cfg: VehicleConfig, size: Size) -> Section:
     `cmpc scenario fleet --scenarios swap-8 --seeds 50` (docs/benchmarks.md)."""
     from ground.scenario import metrics
     from ground.scenario import spec as scenarios
-    from ground.scenario.fleet import run_fleet
+    from ground.scenario.lockstep import run_fast
 
     name = size.pick("swap-8", "swap-4")
     scn = scenarios.load(name)
@@ -20,7 +20,7 @@ def bench_fleet(cfg: VehicleConfig, size: Size) -> Section:
     s = Section(f"fleet: {name} in lockstep, seed 0, each controller (target: 0 NMAC for the cooperative CMPC)")
     ratios = {}
     for v in scn.variants:
-        run = run_fleet(scn, v, vehicle_cfg=cfg, cmpc_cfg=ccfg)
+        run = run_fast(scn, v, vehicle_cfg=cfg, cmpc_cfg=ccfg)
         per = {o: metrics.compute(t, ccfg.ownship_radius_m, scenario=name, controller=v.slug, mode="fast")
                for o, t in run.trajectories.items()}
         m = metrics.fleet(per, run.trajectories, ccfg.ownship_radius_m, scenario=name, controller=v.slug, mode="fast")

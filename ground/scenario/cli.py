@@ -103,9 +103,9 @@ def _run_fleet(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int,
     """A scenario with several ownships: every one flown, the run's and each one's metrics."""
     extra = {"seed": seed}
     if mode == "fast":
-        from ground.scenario.fleet import run_fleet
+        from ground.scenario.lockstep import run_fast
 
-        run = run_fleet(scn, variant, cmpc_cfg=cfg, seed=seed, solver=solver, progress=progress)
+        run = run_fast(scn, variant, cmpc_cfg=cfg, seed=seed, solver=solver, progress=progress)
         extra["real_time_factor"] = run.real_time_factor
     else:
         from ground.scenario.stack import run_fleet_sitl

@@ -59,7 +59,7 @@ def fly(task: FleetTask, out: str, cfg: CmpcConfig) -> dict:
 
 def _fly(task: FleetTask, out: Path, cfg: CmpcConfig) -> dict:
     from ground.scenario import figures, metrics
-    from ground.scenario.fleet import run_fleet
+    from ground.scenario.lockstep import run_fast
     from ground.scenario.study import NOISE
     from sitl.config import load_vehicle_config
 
@@ -69,7 +69,7 @@ def _fly(task: FleetTask, out: Path, cfg: CmpcConfig) -> dict:
     if task.seed:
         vcfg = dataclasses.replace(vcfg, noise=dataclasses.replace(vcfg.noise, position_m=NOISE[0],
                                                                    velocity_m_s=NOISE[1]))
-    run = run_fleet(scn, variant, vehicle_cfg=vcfg, cmpc_cfg=cfg, seed=task.seed, solver=cfg.solver)
+    run = run_fast(scn, variant, vehicle_cfg=vcfg, cmpc_cfg=cfg, seed=task.seed, solver=cfg.solver)
     per = {oid: metrics.compute(t, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug, mode="fast",
                                 solver=cfg.solver) for oid, t in run.trajectories.items()}
     m = metrics.fleet(per, run.trajectories, cfg.ownship_radius_m, scenario=scn.name, controller=variant.slug,

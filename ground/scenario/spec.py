@@ -79,8 +79,12 @@ class Scenario:
     figure_window_s: float
     variants: tuple[Variant, ...]
     doc: dict
-    ownships: tuple[Ownship, ...] = ()
+    ownships: tuple[Ownship, ...] = ()  # none given: the one ownship, from start to goal
     controller: dict = field(default_factory=dict)  # [controller]: controller keys -> values
+
+    def __post_init__(self):
+        if not self.ownships:
+            object.__setattr__(self, "ownships", (Ownship(OWN_ID, self.start_ned_m, self.goal_ned_m),))
 
     @property
     def fleet(self) -> bool:

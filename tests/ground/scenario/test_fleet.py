@@ -13,7 +13,7 @@ from fc.core import ControlCore, HeardPlan
 from fc.tracks import Track
 from ground.scenario import metrics
 from ground.scenario import spec as scenario
-from ground.scenario.fleet import run_fleet
+from ground.scenario.lockstep import run_fast
 from ground.scenario.metrics import Trajectory
 from ground.scenario.spec import ScenarioError
 from tests.zenoh_procs import CMPC, run_watching_dashboard
@@ -169,7 +169,7 @@ def test_a_fallback_flies_a_horizon_that_holds_every_intruder(controller):
 
 def test_swap_4_in_lockstep_without_collision_or_deadlock():
     s = scenario.load("swap-4")
-    run = run_fleet(s, s.variant())
+    run = run_fast(s, s.variant())
     per = {oid: metrics.compute(t, CFG.ownship_radius_m, scenario="swap-4", controller="c", mode="fast")
            for oid, t in run.trajectories.items()}
     m = metrics.fleet(per, run.trajectories, CFG.ownship_radius_m, scenario="swap-4", controller="c", mode="fast")
