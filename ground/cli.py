@@ -209,12 +209,12 @@ def _scenario_args(p) -> None:
 
 
 def _scenario(args) -> int:
+    from ground.launch import ProcessError
     from ground.scenario import cli as scenario_cli
-    from ground.scenario.stack import StackError
 
     try:
         return scenario_cli.main(args)
-    except StackError as e:
+    except ProcessError as e:  # a part of the stack failed (StackError among them)
         print(f"cmpc scenario: {e}", file=sys.stderr)
         return 1
     except OSError as e:  # e.g. an --out that cannot be written

@@ -5,9 +5,9 @@ from __future__ import annotations
 import contextlib
 import signal
 import subprocess
-import sys
 from dataclasses import dataclass
 
+from ground.launch import CMPC, Sitl
 from ground.ports import free_udp_ports
 
 
@@ -28,12 +28,9 @@ class SitlPorts:
 @contextlib.contextmanager
 def sitl_process(*extra: str, airborne: bool = True, spawn: str = "0,0,-10", timeout_s: float = 5.0):
     offboard, offboard_bind, gcs, gcs_bind = free_udp_ports(4)
-    cmd = [sys.executable, "-m", "ground.cli", "sitl", "--spawn", spawn,
-           "--offboard-port", str(offboard), "--offboard-bind-port", str(offboard_bind),
-           "--gcs-port", str(gcs), "--gcs-bind-port", str(gcs_bind), *extra]
-    if airborne:
-        cmd.append("--airborne")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    what = Sitl([float(v) for v in spawn.split(",")], offboard, offboard_bind, gcs, gcs_bind, airborne=airborne,
+                extra=extra)
+    proc = subprocess.Popen([*CMPC, *what.argv()], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     ports = SitlPorts(offboard, offboard_bind, gcs, gcs_bind, proc)
     try:
         yield ports

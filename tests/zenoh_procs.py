@@ -7,14 +7,12 @@ import contextlib
 import signal
 import socket
 import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
 
+from ground.launch import CMPC, Router
 from ground.ports import free_tcp_port
-
-CMPC = [sys.executable, "-m", "ground.cli"]
 
 
 def unique_ns() -> str:
@@ -41,7 +39,7 @@ def process(*args: str, timeout_s: float = 5.0):
 def router(*args: str):
     port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    with process("router", "--listen", endpoint, *args) as proc:
+    with process(*Router(endpoint).argv(), *args) as proc:
         deadline = time.monotonic() + 15.0
         while True:  # wait until it listens
             with socket.socket() as s:

@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import json
-import signal
 import socket
 import subprocess
-import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 from ground.bench.section import Section, Size, timed
+from ground.launch import CMPC, Fc, Router, Sitl, Supervisor, Traffic
 from ground.ports import free_udp_ports
 from sitl.config import VehicleConfig
 
@@ -35,23 +35,16 @@ def bench_fc(cfg: VehicleConfig, size: Size) -> Section:
             for k in range(int(duration // 15)):
                 f.write(f'[[intruders]]\nid = "headon-{k}"\nbehavior = "line"\nfrom = [6.0, 6.0, -10.0]\n'
                         f'to = [-4.0, -4.0, -10.0]\nspeed_m_s = 1.0\nrate_hz = 20\nstart_delay_s = {3.0 + 15 * k}\n')
-        cli = [sys.executable, "-m", "ground.cli"]
-        procs = [subprocess.Popen([*cli, "router", "--listen", ep], stderr=subprocess.DEVNULL),
-                 subprocess.Popen([*cli, "sitl", "--airborne", "--spawn", "0,0,-10", "--offboard-port", str(offboard),
-                                   "--offboard-bind-port", str(offboard_bind), "--gcs-port", str(gcs),
-                                   "--gcs-bind-port", str(gcs_bind)], stderr=subprocess.DEVNULL)]
+        procs = Supervisor(Path(tmp))
+        procs.start("router", Router(ep))
+        procs.start("sitl", Sitl((0.0, 0.0, -10.0), offboard, offboard_bind, gcs, gcs_bind))
         try:
             time.sleep(1.0)
-            procs.append(subprocess.Popen([*cli, "traffic", "--scenario", scenario, "--zenoh-connect", ep, "--ns", ns],
-                                          stderr=subprocess.DEVNULL))
-            subprocess.run([*cli, "fc", "--mavlink", f"udpin://127.0.0.1:{offboard}", "--goal", "2,2,-10",
-                                 "--zenoh-connect", ep, "--ns", ns, "--log", log_path, "--duration", str(duration)],
-                                capture_output=True, text=True, timeout=duration + 60)
+            procs.start("traffic", Traffic(ns, ep, scenario=Path(scenario)))
+            fc = Fc(offboard, (2.0, 2.0, -10.0), ns=ns, zenoh_connect=ep, log=Path(log_path), duration_s=duration)
+            subprocess.run([*CMPC, *fc.argv()], capture_output=True, text=True, timeout=duration + 60)
         finally:
-            for p in procs:
-                p.send_signal(signal.SIGTERM)
-            for p in procs:
-                p.wait(10)
+            procs.stop_all()
         rows = [json.loads(line) for line in open(log_path)]
     age = np.array([r["telemetry_age_ms"] for r in rows])
     st = {k: np.array([r["stages_ms"][k] for r in rows]) for k in rows[0]["stages_ms"]}

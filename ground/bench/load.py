@@ -14,13 +14,13 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
 import time
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from ground.bench.section import Section, Size
+from ground.launch import CMPC, Sitl
 from ground.ports import free_udp_ports
 from ground.soak.faults import cpu_load, mavlink_flood
 
@@ -54,9 +54,7 @@ def _measure(busy: int, flood: bool, seconds: float) -> tuple[float, float, int]
     sock.bind(("127.0.0.1", gcs))
     sock.settimeout(0.05)
     sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-    sitl = subprocess.Popen([sys.executable, "-m", "ground.cli", "sitl", "--airborne", "--spawn", "0,0,-10",
-                             "--offboard-port", str(offboard), "--offboard-bind-port", str(offboard_bind),
-                             "--gcs-port", str(gcs), "--gcs-bind-port", str(gcs_bind)],
+    sitl = subprocess.Popen([*CMPC, *Sitl((0.0, 0.0, -10.0), offboard, offboard_bind, gcs, gcs_bind).argv()],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     others = cpu_load(busy)
     try:

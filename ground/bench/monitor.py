@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from ground.bench.section import CHROMIUM, Section, Size, cpu_s, stop_all
+from ground.bench.section import CHROMIUM, Section, Size, cpu_s
+from ground.launch import Monitor, Router, Sitl, Supervisor, Traffic
 from ground.ports import free_udp_ports
 from sitl.config import VehicleConfig
 
@@ -45,20 +45,13 @@ def bench_monitor(cfg: VehicleConfig, size: Size) -> Section:
                 else:
                     f.write(f'[[intruders]]\nid = "intr-{k}"\nbehavior = "hold"\nat = [{5 * c}, {5 * si}, -10.0]\n')
                 f.write(f"rate_hz = {rate_hz}\n")
-        cli = [sys.executable, "-m", "ground.cli"]
-        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
-        procs = [subprocess.Popen([*cli, "router", "--listen", ep], **quiet),
-                 subprocess.Popen([*cli, "sitl", "--airborne", "--spawn", "0,0,-10", "--offboard-port", str(offboard),
-                                   "--offboard-bind-port", str(offboard_bind), "--gcs-port", str(gcs),
-                                   "--gcs-bind-port", str(gcs_bind)], **quiet)]
+        procs = Supervisor(Path(tmp))
+        procs.start("router", Router(ep))
+        procs.start("sitl", Sitl((0.0, 0.0, -10.0), offboard, offboard_bind, gcs, gcs_bind))
         try:
             time.sleep(1.0)
-            procs.append(subprocess.Popen([*cli, "traffic", "--scenario", scenario, "--zenoh-connect", ep, "--ns", ns,
-                                           "--duration", "600"], **quiet))
-            monitor = subprocess.Popen([*cli, "monitor", "--http", f"127.0.0.1:{http}", "--mavlink",
-                                        f"udpin:127.0.0.1:{gcs}", "--ns", ns, "--zenoh-connect", ep,
-                                        "--record", f"{tmp}/rec"], **quiet)
-            procs.append(monitor)
+            procs.start("traffic", Traffic(ns, ep, scenario=Path(scenario), duration_s=600.0))
+            monitor = procs.start("monitor", Monitor(gcs, ("127.0.0.1", http), ns, ep, record=Path(tmp) / "rec"))
             time.sleep(4.0)  # all started, every intruder heard
 
             def cpu_share(seconds: float) -> float:
@@ -80,7 +73,7 @@ def bench_monitor(cfg: VehicleConfig, size: Size) -> Section:
                                       "window.cmpcStats.snapshot.traffic.length]")
                 browser.close()
         finally:
-            stop_all(procs)
+            procs.stop_all()
     lat_ms = np.array(stats[0]) * 1e3
     s.add("cpu_share_idle", "monitor CPU share, no page open (1 = one core)", idle, "{:.3f}")
     s.add("cpu_share_page", "monitor CPU share, one dashboard page open", watched, "{:.3f}")

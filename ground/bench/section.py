@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import enum
 import os
-import signal
-import subprocess
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -66,18 +64,6 @@ def converging_intruders(n_intruders: int) -> list:
 
 
 CHROMIUM = "/usr/bin/chromium"  # Debian's; Playwright drives it (no browser download here)
-
-
-def stop_all(procs: list[subprocess.Popen]) -> None:
-    """SIGTERM to each, then wait; whatever does not stop within 10 s is killed."""
-    for p in procs:
-        p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
 
 
 def cpu_s(pid: int) -> float:

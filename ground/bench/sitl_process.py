@@ -6,13 +6,13 @@ import re
 import signal
 import socket
 import subprocess
-import sys
 import time
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from ground.bench.section import Section, Size
+from ground.launch import CMPC, Sitl
 from ground.ports import free_udp_ports
 from sitl.config import VehicleConfig
 
@@ -42,9 +42,7 @@ def _listen_local_position(port: int, seconds: float) -> list[tuple[float, int]]
 
 def _sitl(speed: float, listen_s: float) -> tuple[list[tuple[float, int]], str]:
     offboard, offboard_bind, gcs, gcs_bind = free_udp_ports(4)
-    cmd = [sys.executable, "-m", "ground.cli", "sitl", "--airborne", "--spawn", "0,0,-10", "--speed", str(speed),
-           "--offboard-port", str(offboard), "--offboard-bind-port", str(offboard_bind),
-           "--gcs-port", str(gcs), "--gcs-bind-port", str(gcs_bind)]
+    cmd = [*CMPC, *Sitl((0.0, 0.0, -10.0), offboard, offboard_bind, gcs, gcs_bind, speed=speed).argv()]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         samples = _listen_local_position(offboard, listen_s)

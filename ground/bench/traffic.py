@@ -5,12 +5,12 @@ from __future__ import annotations
 import json
 import socket
 import subprocess
-import sys
 import time
 
 import numpy as np
 
 from ground.bench.section import Section, Size
+from ground.launch import CMPC, Router
 from sitl.config import VehicleConfig
 
 
@@ -30,8 +30,7 @@ def bench_traffic(cfg: VehicleConfig, size: Size) -> Section:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     endpoint = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([sys.executable, "-m", "ground.cli", "router", "--listen", endpoint],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    router = subprocess.Popen([*CMPC, *Router(endpoint).argv()], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ns = f"bench-{uuid.uuid4().hex[:8]}"
     try:
         deadline = time.monotonic() + 15

@@ -108,10 +108,10 @@ def _run_fleet(scn: Scenario, variant: Variant, mode: str, out: Path, seed: int,
         run = run_fast(scn, variant, cmpc_cfg=cfg, seed=seed, solver=solver, progress=progress)
         extra["real_time_factor"] = run.real_time_factor
     else:
-        from ground.scenario.stack import run_fleet_sitl
+        from ground.scenario.stack import run_sitl
 
-        run = run_fleet_sitl(scn, variant, out, progress=progress, monitor_http=monitor_http, solver=solver,
-                             config_file=out / "cmpc.toml")
+        run = run_sitl(scn, variant, out, progress=progress, monitor_http=monitor_http, solver=solver,
+                       config_file=out / "cmpc.toml")
         extra = {"tlog": run.tlog.name, "max_tick_gap_s": run.max_tick_gap_s,
                  "max_telemetry_age_s": run.max_telemetry_age_s, "starved": run.starved, "overruns": run.overruns,
                  "cpu_share": run.cpu_share}

@@ -5,6 +5,7 @@
                                    v                               v
                       this process: GCS link + .tlog      traffic recorder, goal sender
 
+One `cmpc sitl` and one `cmpc fc` per ownship (a fleet: several, the same way).
 Start-up: the vehicle spawns in Hold at the ownship's start; `cmpc fc` takes it over and holds
 there; `cmpc traffic` starts, told to begin at a controller tick a few seconds ahead (t = 0 of the
 encounter; it reports the intruders waiting at their start from LEAD_IN_S before), and the
@@ -20,10 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -35,11 +33,12 @@ import numpy as np
 from broadcast import wire
 from broadcast.bus import ZenohBus
 from fc.frames import Origin, geodetic_to_ned
+from ground.launch import AdsbOut, Fc, ProcessError, Router, Sitl, Supervisor, Traffic
 from ground.monitor.gcs_link import GcsLink
 from ground.monitor.recording import TlogWriter
 from ground.ports import free_tcp_port, free_udp_ports
 from ground.scenario.metrics import Trajectory, all_goals_held, goal_held_since
-from ground.scenario.spec import OWN_ID, Scenario, Variant
+from ground.scenario.spec import Scenario, Variant
 
 log = logging.getLogger("cmpc.scenario")
 START_TIMEOUT_S = 60.0
@@ -50,78 +49,32 @@ STARVED_GAP_S = 0.3       # ticks further apart than 3 control periods, or plann
 STARVED_AGE_S = 0.1       # than 5 of its 50 Hz periods: the processes did not get the CPU in time (when
                           # they do: 0.10-0.20 s and 2-30 ms; stalls made up to 1.8 s and 0.3 s, and
                           # runs up to 2 s later to the goal)
-STOP_TIMEOUT_S = 10.0
 
 
-class StackError(RuntimeError):
+class StackError(ProcessError):
     """A part of the stack failed; the message says which and where its log is."""
 
 
 @dataclass
 class SitlRun:
-    trajectory: Trajectory
+    trajectories: dict[str, Trajectory]  # per ownship, the others (ownships, then intruders) as its intruders
     tlog: Path
     exit_codes: dict[str, int | None] = field(default_factory=dict)
     start_skew_s: float = 0.0  # how late the intruders' first broadcast was (a slow traffic start-up if large)
     max_tick_gap_s: float = 0.0  # the longest interval between two controller ticks in the run (0.1 s due)
     max_telemetry_age_s: float = 0.0  # the oldest telemetry a tick planned from (the vehicle sends at 50 Hz)
     overruns: int = 0  # ticks whose step missed the controller's deadline (flown: the last plan's next input)
+    cpu_share: dict[str, float] = field(default_factory=dict)  # process -> CPU seconds per wall second
+
+    @property
+    def trajectory(self) -> Trajectory:
+        """The first ownship's: the only one's in a scenario with one."""
+        return next(iter(self.trajectories.values()))
 
     @property
     def starved(self) -> bool:
         """The machine could not keep the stack in real time: the run is not comparable with lockstep."""
         return self.max_tick_gap_s > STARVED_GAP_S or self.max_telemetry_age_s > STARVED_AGE_S
-
-
-class Processes:
-    """Started processes, stopped in reverse order however the run ends."""
-
-    def __init__(self, log_dir: Path):
-        self.log_dir = log_dir
-        self.procs: list[tuple[str, subprocess.Popen, object]] = []
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        out = open(self.log_dir / f"{name}.log", "w")
-        proc = subprocess.Popen([sys.executable, "-m", "ground.cli", *args], stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
-        self.procs.append((name, proc, out))
-        return proc
-
-    def check_alive(self) -> None:
-        for name, proc, _ in self.procs:
-            if proc.poll() is not None:
-                raise StackError(f"cmpc {name} exited early with code {proc.returncode}; "
-                                 f"see {self.log_dir / (name + '.log')}")
-
-    def cpu_share(self, wall_s: float) -> dict[str, float]:
-        """CPU seconds (user and system) each running process used per second of ``wall_s``."""
-        import os
-
-        tick = os.sysconf("SC_CLK_TCK")
-        out = {}
-        for name, proc, _ in self.procs:
-            try:
-                fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-                out[name] = round((int(fields[11]) + int(fields[12])) / tick / max(wall_s, 1e-9), 3)
-            except (OSError, IndexError, ValueError):  # gone, or not Linux
-                continue
-        return out
-
-    def stop_all(self) -> dict[str, int | None]:
-        codes = {}
-        for name, proc, out in reversed(self.procs):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            try:
-                codes[name] = proc.wait(timeout=STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-                codes[name] = None  # did not stop on SIGTERM: a failure
-                log.error("cmpc %s did not stop within %.0f s of SIGTERM: killed", name, STOP_TIMEOUT_S)
-            out.close()
-        self.procs.clear()
-        return codes
 
 
 def _dashboard(link: GcsLink, bus: ZenohBus, origin: Origin, http: tuple[str, int]) -> threading.Thread:
@@ -176,107 +129,125 @@ class _TrafficRecorder:
 def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin | None = None,
              progress=None, monitor_http: tuple[str, int] | None = None, solver: str | None = None,
              config_file: Path | None = None, traffic_source: str = "zenoh") -> SitlRun:
-    """Fly ``scn`` over the real process stack; raises :class:`StackError` if any part fails.
-    ``monitor_http``: also serve the monitor's live dashboard there while it flies. ``solver``:
-    the controller's (exact or fast; default: the configuration's). ``config_file``: the
-    controller's TOML (default configs/cmpc.toml). ``traffic_source``: the controller's
-    (zenoh, mavlink: through the vehicle's simulated ADS-B receiver at 10 Hz, or both)."""
+    """Fly every ownship of ``scn`` over the real processes; raises :class:`StackError` if any part
+    fails. One router; for each ownship `cmpc sitl` and `cmpc fc` (in a fleet with ``--instance i``:
+    their own ports, system ids and aircraft ids); the traffic of the intruders if any. This process
+    is the ground station of them all (one GCS port, as QGroundControl with several vehicles),
+    records every broadcast and, with ``monitor_http``, serves the monitor's dashboard of them all.
+    ``solver``: the controllers' (exact or fast; default: the configuration's). ``config_file``: the
+    controllers' TOML (default: configs/cmpc.toml under the scenario's [controller], written to
+    ``out_dir``). ``traffic_source``: the controllers' (zenoh, mavlink: through each vehicle's
+    simulated ADS-B receiver at 10 Hz, or both)."""
     origin = origin or Origin.load()
     logs = out_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    fc_log, tlog = out_dir / "fc.jsonl", out_dir / "flight.tlog"
-    for stale in (fc_log, tlog, out_dir / "traffic.jsonl"):  # a previous run's files must not be read as ours
+    if config_file is None and scn.controller:
+        config_file = out_dir / "cmpc.toml"
+        config_file.write_text(scn.controller_config().to_toml())
+    tlog = out_dir / "flight.tlog"
+    owns = scn.ownships
+    # one ownship: fc.jsonl, logs/sitl.log, logs/fc.log; a fleet: a file and a name per vehicle
+    fc_logs = {o.id: out_dir / (f"fc-{o.id}.jsonl" if scn.fleet else "fc.jsonl") for o in owns}
+    names = [(f"sitl-{i}", f"fc-{i}") if scn.fleet else ("sitl", "fc") for i in range(len(owns))]
+    for stale in (tlog, out_dir / "traffic.jsonl", *fc_logs.values()):  # a previous run's must not be read as ours
         stale.unlink(missing_ok=True)
     aircraft = scn.aircraft()
-    ids = {a.intruder.id for a in aircraft}
-    radii = {a.intruder.id: a.intruder.radius_m for a in aircraft}
+    own_ids = [o.id for o in owns]
+    radius = float(_vehicle_radius())
+    radii = {**{i: radius for i in own_ids}, **{a.intruder.id: a.intruder.radius_m for a in aircraft}}
+    intruder_ids = {a.intruder.id for a in aircraft}
     ns = f"scn-{uuid.uuid4().hex[:10]}"
     zport = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
-    off_to, off_bind, gcs_to, gcs_bind = free_udp_ports(4)
-    origin_arg = f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
-    start = ",".join(repr(float(v)) for v in scn.start_ned_m)
-    procs = Processes(logs)
+    gcs_to, *ports = free_udp_ports(1 + 3 * len(owns))  # all at once: none handed out twice
+    adsb = traffic_source != "zenoh"
+    poll_s = 0.5 if scn.fleet else 0.2  # reading every controller's log costs CPU the processes need
+    procs = Supervisor(logs)
     bus = gcs = recorder = dashboard = None
+    cpu: dict[str, float] = {}
+    t_start = time.monotonic()
     try:
-        procs.start("router", "router", "--listen", endpoint)
+        procs.start("router", Router(endpoint))
         _wait(lambda: _listening(zport), 15.0, "cmpc router to listen", procs)
         gcs = GcsLink(f"udpin:127.0.0.1:{gcs_to}", TlogWriter(tlog)).start()  # the monitor's link
-        procs.start("sitl", "sitl", "--airborne", "--spawn", start, "--origin", origin_arg,
-                    "--offboard-port", str(off_to), "--offboard-bind-port", str(off_bind),
-                    "--gcs-port", str(gcs_to), "--gcs-bind-port", str(gcs_bind),
-                    *(("--adsb", "--adsb-rate", "10", "--id", OWN_ID, "--ns", ns, "--zenoh-connect", endpoint)
-                      if traffic_source != "zenoh" else ()))
         bus = ZenohBus(ns, "peer", [endpoint], ["tcp/127.0.0.1:0"])
         bus.open()
-        recorder = _TrafficRecorder(bus, origin, ids, out_dir / "traffic.jsonl")
+        recorder = _TrafficRecorder(bus, origin, set(radii) if scn.fleet else intruder_ids, out_dir / "traffic.jsonl")
         if monitor_http is not None:
             dashboard = _dashboard(gcs, bus, origin, monitor_http)
-        procs.start("fc", "fc", "--mavlink", f"udpin://127.0.0.1:{off_to}", "--goal", start,
-                    "--controller", variant.controller, "--contingency", variant.contingency, "--id", OWN_ID,
-                    "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg, "--log", str(fc_log),
-                    "--traffic-source", traffic_source, *(("--solver", solver) if solver else ()),
-                    *(("--config", str(config_file)) if config_file else ()))
-        _wait(lambda: any(r["mode"] == "OFFBOARD" for r in _read_ticks(fc_log)), START_TIMEOUT_S,
-              "cmpc fc to fly the vehicle in OFFBOARD", procs)
-        # t = 0: a tick of the controller a few seconds ahead (its ticks are 0.1 s apart); the
-        # traffic starts then, and the goal arrives just before, so that tick flies it.
-        t0_us = _tick_ahead(_read_ticks(fc_log), time.time() + START_LEAD_S)
-        _start_traffic_and_wait(procs, scn, ns, endpoint, origin_arg, t0_us)
-        goal = wire.GoalMessage(OWN_ID, int(time.time() * 1e6), tuple(float(v) for v in scn.goal_ned_m))
-        bus.put(wire.goal_key(ns, OWN_ID), goal.encode())
-        _wait(recorder.first.is_set, START_TIMEOUT_S, "the first intruder broadcast", procs)
+        for i, own in enumerate(owns):
+            off_to, off_bind, gcs_bind = ports[3 * i:3 * i + 3]
+            instance = i if scn.fleet else None
+            procs.start(names[i][0], Sitl(own.start_ned_m, off_to, off_bind, gcs_to, gcs_bind, origin=origin,
+                                          instance=instance,
+                                          adsb=AdsbOut(own.id, ns, endpoint) if adsb else None))
+            procs.start(names[i][1], Fc(off_to, own.start_ned_m, variant.controller, variant.contingency, own.id, ns,
+                                        endpoint, origin=origin, log=fc_logs[own.id], traffic_source=traffic_source,
+                                        solver=solver, config=config_file, instance=instance))
+        _wait(lambda: all(any(r["mode"] == "OFFBOARD" for r in _read_ticks(p)) for p in fc_logs.values()),
+              START_TIMEOUT_S * max(1, len(owns) // 2), "every cmpc fc to fly its vehicle in OFFBOARD", procs)
+        # t = 0: a tick of the first controller a few seconds ahead (its ticks are 0.1 s apart); the
+        # traffic starts then, and the goals arrive just before, so that tick flies them.
+        t0_us = _tick_ahead(_read_ticks(fc_logs[own_ids[0]]), time.time() + START_LEAD_S)
+        _start_traffic_and_wait(procs, scn, ns, endpoint, origin, t0_us, with_traffic=bool(aircraft))
+        for own in owns:
+            goal = wire.GoalMessage(own.id, int(time.time() * 1e6), tuple(float(v) for v in own.goal_ned_m))
+            bus.put(wire.goal_key(ns, own.id), goal.encode())
+        if aircraft:
+            _wait(recorder.first.is_set, START_TIMEOUT_S, "the first intruder broadcast", procs)
         t_end = time.monotonic() + scn.duration_s
         while time.monotonic() < t_end:
             procs.check_alive()
-            time.sleep(0.2)
-            elapsed = scn.duration_s - (t_end - time.monotonic())
+            time.sleep(poll_s)
             if progress is not None:
-                progress(min(elapsed / scn.duration_s, 1.0))
-            if scn.stop_when_goal_held_s is not None:
-                traj = _trajectory(_read_ticks(fc_log), recorder.snapshot(), t0_us, radii, sorted(ids), scn.goal_ned_m)
-                held = goal_held_since(traj) if len(traj) else None
-                if held is not None and traj.t_s[-1] - held >= scn.stop_when_goal_held_s:
-                    break
+                progress(min(1.0 - (t_end - time.monotonic()) / scn.duration_s, 1.0))
+            if scn.stop_when_goal_held_s is not None and all_goals_held(
+                    _trajectories(scn, fc_logs, recorder.snapshot(), t0_us, radii).values(),
+                    scn.stop_when_goal_held_s):
+                break
+        cpu = procs.cpu_share(time.monotonic() - t_start)
     finally:
         codes = _shut_down(procs, dashboard, gcs, bus, recorder)
     _check_exits(codes, logs)
     reports = recorder.snapshot()
-    # the first report of the flight (t >= 0; the lead-in's come before), due at t = 0
-    skew_s = (min((r[0] for r in reports if r[0] >= t0_us - 5_000), default=t0_us) - t0_us) * 1e-6
+    # the intruders' first report of the flight (t >= 0; the lead-in's come before), due at t = 0
+    skew_s = (min((r[0] for r in reports if r[1] in intruder_ids and r[0] >= t0_us - 5_000), default=t0_us)
+              - t0_us) * 1e-6
     if skew_s > 0.1:
         log.warning("the traffic began %.2f s after t = 0 (slow start-up): the encounter is out of phase", skew_s)
-    ticks = _read_ticks(fc_log)
-    traj = _trajectory(ticks, reports, t0_us, radii, sorted(ids), scn.goal_ned_m)
+    trajs = _trajectories(scn, fc_logs, reports, t0_us, radii)
+    ends = [goal_held_since(t) for t in trajs.values()]
     end = scn.duration_s + 1e-9
-    if scn.stop_when_goal_held_s is not None:
-        held = goal_held_since(traj)
-        if held is not None:
-            end = min(end, held + scn.stop_when_goal_held_s + 1e-9)
-    flown = [r for r in ticks if t0_us - TICK_JITTER_US <= r["t_us"] <= t0_us + end * 1e6]
-    gap_s = max(((b["t_us"] - a["t_us"]) * 1e-6 for a, b in zip(flown, flown[1:], strict=False)), default=0.0)
-    age_s = max((r["telemetry_age_ms"] * 1e-3 for r in flown), default=0.0)
-    run = SitlRun(_cut(traj, end), tlog, codes, skew_s, gap_s, age_s, sum(bool(r["overrun"]) for r in flown))
+    if scn.stop_when_goal_held_s is not None and all(e is not None for e in ends):
+        end = min(end, max(ends) + scn.stop_when_goal_held_s + 1e-9)
+    gap_s = age_s = 0.0
+    overruns = 0
+    for path in fc_logs.values():
+        flown = [r for r in _read_ticks(path) if t0_us - TICK_JITTER_US <= r["t_us"] <= t0_us + end * 1e6]
+        gap_s = max(gap_s, max(((b["t_us"] - a["t_us"]) * 1e-6 for a, b in zip(flown, flown[1:], strict=False)),
+                               default=0.0))
+        age_s = max(age_s, max((r["telemetry_age_ms"] * 1e-3 for r in flown), default=0.0))
+        overruns += sum(bool(r["overrun"]) for r in flown)
+    run = SitlRun({i: _cut(t, end) for i, t in trajs.items()}, tlog, codes, skew_s, gap_s, age_s, overruns, cpu)
     if run.starved:
         log.warning("the processes did not get the CPU in time (ticks up to %.2f s apart, telemetry up to %.2f s "
                     "old): a loaded machine; this run is not comparable with lockstep", gap_s, age_s)
     return run
 
 
-def _start_traffic_and_wait(procs: Processes, scn: Scenario, ns: str, endpoint: str, origin_arg: str, t0_us: int,
+def _start_traffic_and_wait(procs: Supervisor, scn: Scenario, ns: str, endpoint: str, origin: Origin, t0_us: int,
                             with_traffic: bool = True) -> None:
     """Start the scenario's intruders at ``t0_us`` (reported waiting from LEAD_IN_S before), then
     return just before it, when the goals are to be sent."""
     if with_traffic:
-        procs.start("traffic", "traffic", "--scenario", str(scn.path), "--ns", ns, "--zenoh-connect", endpoint,
-                    "--origin", origin_arg, "--duration", f"{scn.duration_s + 5.0:g}", "--start-at",
-                    f"{t0_us * 1e-6:.6f}")
+        procs.start("traffic", Traffic(ns, endpoint, scenario=scn.path, origin=origin,
+                                       duration_s=scn.duration_s + 5.0, start_at_s=t0_us * 1e-6))
     while (left := t0_us * 1e-6 - GOAL_LEAD_S - time.time()) > 0:
         procs.check_alive()
         time.sleep(min(left, 0.05))
 
 
-def _shut_down(procs: Processes, dashboard, gcs: GcsLink | None, bus: ZenohBus | None,
+def _shut_down(procs: Supervisor, dashboard, gcs: GcsLink | None, bus: ZenohBus | None,
                recorder: _TrafficRecorder | None) -> dict[str, int | None]:
     """Stop what a run started, however it ended: the dashboard, the processes (their exit codes),
     then this process's links."""
@@ -314,7 +285,7 @@ def _listening(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def _wait(predicate, timeout_s: float, what: str, procs: Processes) -> None:
+def _wait(predicate, timeout_s: float, what: str, procs: Supervisor) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
         procs.check_alive()
@@ -370,116 +341,7 @@ def _cut(traj: Trajectory, end_s: float) -> Trajectory:
     return traj.rows(traj.t_s <= end_s)
 
 
-@dataclass
-class FleetSitlRun:
-    trajectories: dict[str, Trajectory]   # per ownship, the others (ownships, then intruders) as its intruders
-    tlog: Path
-    exit_codes: dict[str, int | None] = field(default_factory=dict)
-    max_tick_gap_s: float = 0.0
-    max_telemetry_age_s: float = 0.0
-    overruns: int = 0
-    cpu_share: dict[str, float] = field(default_factory=dict)  # process -> CPU seconds per wall second
-
-    @property
-    def starved(self) -> bool:
-        return self.max_tick_gap_s > STARVED_GAP_S or self.max_telemetry_age_s > STARVED_AGE_S
-
-
-def run_fleet_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin | None = None, progress=None,
-                   monitor_http: tuple[str, int] | None = None, solver: str | None = None,
-                   config_file: Path | None = None) -> FleetSitlRun:
-    """Fly every ownship of ``scn`` over the real processes: `cmpc sitl --instance i` and `cmpc fc
-    --instance i` for each (their own ports, system ids and aircraft ids), one router, the traffic
-    of the intruders if any; this process is the ground station of them all (one GCS port, as
-    QGroundControl with several vehicles), records every broadcast and, with ``monitor_http``, serves
-    the monitor's dashboard of them all. ``config_file``: the controllers' TOML (default:
-    configs/cmpc.toml under the scenario's [controller], written to ``out_dir``). Raises
-    :class:`StackError`."""
-    origin = origin or Origin.load()
-    logs = out_dir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    if config_file is None and scn.controller:
-        config_file = out_dir / "cmpc.toml"
-        config_file.write_text(scn.controller_config().to_toml())
-    tlog = out_dir / "flight.tlog"
-    fc_logs = {o.id: out_dir / f"fc-{o.id}.jsonl" for o in scn.ownships}
-    for stale in (tlog, out_dir / "traffic.jsonl", *fc_logs.values()):
-        stale.unlink(missing_ok=True)
-    aircraft = scn.aircraft()
-    own_ids = [o.id for o in scn.ownships]
-    radius = float(_vehicle_radius())
-    radii = {**{i: radius for i in own_ids}, **{a.intruder.id: a.intruder.radius_m for a in aircraft}}
-    ns = f"scn-{uuid.uuid4().hex[:10]}"
-    zport = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{zport}"
-    origin_arg = f"{origin.lat_deg!r},{origin.lon_deg!r},{origin.alt_m!r}"
-    gcs_to, *ports = free_udp_ports(1 + 3 * len(scn.ownships))  # all at once: none handed out twice
-    procs = Processes(logs)
-    bus = gcs = recorder = dashboard = None
-    cpu: dict[str, float] = {}
-    t_start = time.monotonic()
-    try:
-        procs.start("router", "router", "--listen", endpoint)
-        _wait(lambda: _listening(zport), 15.0, "cmpc router to listen", procs)
-        gcs = GcsLink(f"udpin:127.0.0.1:{gcs_to}", TlogWriter(tlog)).start()
-        bus = ZenohBus(ns, "peer", [endpoint], ["tcp/127.0.0.1:0"])
-        bus.open()
-        recorder = _TrafficRecorder(bus, origin, set(radii), out_dir / "traffic.jsonl")
-        if monitor_http is not None:
-            dashboard = _dashboard(gcs, bus, origin, monitor_http)
-        for i, own in enumerate(scn.ownships):
-            off_to, off_bind, gcs_bind = ports[3 * i:3 * i + 3]
-            start = ",".join(repr(float(v)) for v in own.start_ned_m)
-            procs.start(f"sitl-{i}", "sitl", "--instance", str(i), "--airborne", "--spawn", start, "--origin",
-                        origin_arg, "--offboard-port", str(off_to), "--offboard-bind-port", str(off_bind),
-                        "--gcs-port", str(gcs_to), "--gcs-bind-port", str(gcs_bind))
-            procs.start(f"fc-{i}", "fc", "--instance", str(i), "--mavlink", f"udpin://127.0.0.1:{off_to}",
-                        "--goal", start, "--controller", variant.controller, "--contingency", variant.contingency,
-                        "--id", own.id, "--ns", ns, "--zenoh-connect", endpoint, "--origin", origin_arg,
-                        "--log", str(fc_logs[own.id]), *(("--solver", solver) if solver else ()),
-                        *(("--config", str(config_file)) if config_file else ()))
-        _wait(lambda: all(any(r["mode"] == "OFFBOARD" for r in _read_ticks(p)) for p in fc_logs.values()),
-              START_TIMEOUT_S * max(1, len(own_ids) // 2), "every cmpc fc to fly its vehicle in OFFBOARD", procs)
-        t0_us = _tick_ahead(_read_ticks(fc_logs[own_ids[0]]), time.time() + START_LEAD_S)
-        _start_traffic_and_wait(procs, scn, ns, endpoint, origin_arg, t0_us, with_traffic=bool(aircraft))
-        for own in scn.ownships:
-            goal = wire.GoalMessage(own.id, int(time.time() * 1e6), tuple(float(v) for v in own.goal_ned_m))
-            bus.put(wire.goal_key(ns, own.id), goal.encode())
-        t_end = time.monotonic() + scn.duration_s
-        while time.monotonic() < t_end:
-            procs.check_alive()
-            time.sleep(0.5)
-            if progress is not None:
-                progress(min(1.0 - (t_end - time.monotonic()) / scn.duration_s, 1.0))
-            if scn.stop_when_goal_held_s is not None and all_goals_held(
-                    _fleet_trajectories(scn, fc_logs, recorder.snapshot(), t0_us, radii).values(),
-                    scn.stop_when_goal_held_s):
-                break
-        cpu = procs.cpu_share(time.monotonic() - t_start)
-    finally:
-        codes = _shut_down(procs, dashboard, gcs, bus, recorder)
-    _check_exits(codes, logs)
-    trajs = _fleet_trajectories(scn, fc_logs, recorder.snapshot(), t0_us, radii)
-    ends = [goal_held_since(t) for t in trajs.values()]
-    end = scn.duration_s + 1e-9
-    if scn.stop_when_goal_held_s is not None and all(e is not None for e in ends):
-        end = min(end, max(ends) + scn.stop_when_goal_held_s + 1e-9)
-    gap_s = age_s = 0.0
-    overruns = 0
-    for path in fc_logs.values():
-        flown = [r for r in _read_ticks(path) if t0_us - TICK_JITTER_US <= r["t_us"] <= t0_us + end * 1e6]
-        gap_s = max(gap_s, max(((b["t_us"] - a["t_us"]) * 1e-6 for a, b in zip(flown, flown[1:], strict=False)),
-                               default=0.0))
-        age_s = max(age_s, max((r["telemetry_age_ms"] * 1e-3 for r in flown), default=0.0))
-        overruns += sum(bool(r["overrun"]) for r in flown)
-    run = FleetSitlRun({i: _cut(t, end) for i, t in trajs.items()}, tlog, codes, gap_s, age_s, overruns, cpu)
-    if run.starved:
-        log.warning("the processes did not get the CPU in time (ticks up to %.2f s apart, telemetry up to %.2f s "
-                    "old): a loaded machine", gap_s, age_s)
-    return run
-
-
-def _fleet_trajectories(scn: Scenario, fc_logs: dict[str, Path], reports: list, t0_us: int,
+def _trajectories(scn: Scenario, fc_logs: dict[str, Path], reports: list, t0_us: int,
                         radii: dict[str, float]) -> dict[str, Trajectory]:
     """Each ownship's own path from its controller's log; the others' from their broadcasts."""
     out = {}

@@ -41,7 +41,6 @@ import random
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 import urllib.request
@@ -55,6 +54,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from broadcast import wire
 from broadcast.options import OptionError
 from fc.frames import Origin, geodetic_to_ned, ned_to_geodetic
+from ground.launch import CMPC, Aircraft, Fc, Monitor, Router, Sitl, Supervisor, Traffic
 from ground.ports import free_tcp_port, free_udp_ports
 from ground.progress import Progress
 from ground.soak.faults import LinkFaults, TcpRelay, UdpRelay, cpu_load, mavlink_flood
@@ -233,11 +233,9 @@ class Stack:
         self.observer = Observer(self.origin)
         self.gcs_tap = UdpRelay(("127.0.0.1", 0), ("127.0.0.1", self.monitor_port), seed=seed + 3,
                                 tap=self.observer.on_vehicle)
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.sup = Supervisor(out)
         self.runs: dict[str, list[dict]] = defaultdict(list)  # per process: each run's pid, start, samples
         self.crashes: list[dict] = []
-        self._expected_exit: set[str] = set()
-        self._logs: dict[str, object] = {}
         self.t0 = time.monotonic()
         self._fc_runs = 0
         self._monitor_runs = 0
@@ -246,76 +244,51 @@ class Stack:
 
     # --- processes --------------------------------------------------------------------------
 
-    def _args(self, name: str) -> list[str]:
-        zenoh = ["--ns", self.ns, "--zenoh-mode", "client"]
+    def _what(self, name: str):
+        """The description of process ``name`` (a restarted vehicle respawns where it was last heard)."""
+        fc_link, traffic_link = (f"tcp/127.0.0.1:{r.listen[1]}" for r in (self.fc_relay, self.traffic_relay))
         if name == "router":
-            return ["router", "--listen", f"tcp/127.0.0.1:{self.router_port}"]
+            return Router(f"tcp/127.0.0.1:{self.router_port}")
         if name == "sitl":
             pos = self.observer.pos if self.observer.pos is not None and self.observer.pos[2] < -1.0 else HOLD_NED
-            return ["sitl", "--airborne", "--spawn", ",".join(f"{v:.2f}" for v in pos),
-                    "--offboard-port", str(self.offboard_relay.listen[1]),
-                    "--offboard-bind-port", str(self.offboard_bind),
-                    "--gcs-port", str(self.gcs_tap.listen[1]), "--gcs-bind-port", str(self.gcs_bind)]
+            return Sitl([round(float(v), 2) for v in pos], self.offboard_relay.listen[1], self.offboard_bind,
+                        self.gcs_tap.listen[1], self.gcs_bind)
         if name == "fc":
             self._fc_runs += 1
-            return ["fc", "--mavlink", f"udpin://127.0.0.1:{self.mavsdk_port}", "--goal", ",".join(map(str, HOLD_NED)),
-                    "--zenoh-connect", f"tcp/127.0.0.1:{self.fc_relay.listen[1]}", *zenoh,
-                    "--log", str(self.out / f"fc-{self._fc_runs}.jsonl"), "--connect-timeout", "30"]
+            return Fc(self.mavsdk_port, HOLD_NED, ns=self.ns, zenoh_connect=fc_link, zenoh_mode="client",
+                      log=self.out / f"fc-{self._fc_runs}.jsonl", connect_timeout_s=30.0)
         if name == "traffic":  # the beacon: always heard, far away
-            return ["traffic", "--id", "watch-0", "--behavior", "hold", "--at", "50,50,-10", "--rate", "10",
-                    "--zenoh-connect", f"tcp/127.0.0.1:{self.traffic_relay.listen[1]}", *zenoh]
+            return Traffic(self.ns, traffic_link, aircraft=Aircraft("watch-0", "hold", at=(50, 50, -10), rate_hz=10.0),
+                           zenoh_mode="client")
         self._monitor_runs += 1  # a fresh directory a run: a recording is never overwritten
-        return ["monitor", "--mavlink", f"udpin:127.0.0.1:{self.monitor_port}", "--http",
-                f"127.0.0.1:{self.http_port}", "--record", str(self.out / f"recording-{self._monitor_runs}"),
-                "--zenoh-connect", f"tcp/127.0.0.1:{self.router_port}", "--ns", self.ns]
+        return Monitor(self.monitor_port, ("127.0.0.1", self.http_port), self.ns, f"tcp/127.0.0.1:{self.router_port}",
+                       record=self.out / f"recording-{self._monitor_runs}")
 
     def start(self, name: str) -> None:
         """Start ``name`` (stopping a copy that still runs: never two of one process)."""
-        self.kill(name)
-        out = self._logs.get(name) or open(self.out / f"{name}.log", "a")
-        self._logs[name] = out
-        proc = subprocess.Popen([sys.executable, "-m", "ground.cli", *self._args(name)], stdout=out,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        self.procs[name] = proc
+        proc = self.sup.start(name, self._what(name))
         self.runs[name].append({"pid": proc.pid, "start": time.monotonic(), "samples": []})
-        self._expected_exit.discard(name)
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         """Stop ``name`` with ``sig`` (SIGKILL if it has not stopped within 10 s); an expected exit."""
-        self._expected_exit.add(name)
-        proc = self.procs.get(name)
-        if proc is None or proc.poll() is not None:
-            return
-        proc.send_signal(signal.SIGCONT)
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        self.sup.kill(name, sig)
 
     def signal(self, name: str, sig: int) -> None:
-        proc = self.procs.get(name)
-        if proc is not None and proc.poll() is None:
-            proc.send_signal(sig)
+        self.sup.signal(name, sig)
 
     def check(self) -> None:
         """A process that exited by itself is a crash: counted, and started again."""
-        for name, proc in list(self.procs.items()):
-            if proc.poll() is not None and name not in self._expected_exit:
-                self.crashes.append({"t_s": round(time.monotonic() - self.t0, 2), "process": name,
-                                     "exit_code": proc.returncode})
-                self._expected_exit.add(name)
-                log.error("cmpc %s exited by itself (code %s): restarting it in %.0f s", name, proc.returncode,
-                          RESTART_AFTER_S)
-                self._restart_at[name] = time.monotonic() + RESTART_AFTER_S
+        for name, code in self.sup.exited():
+            self.crashes.append({"t_s": round(time.monotonic() - self.t0, 2), "process": name, "exit_code": code})
+            log.error("cmpc %s exited by itself (code %s): restarting it in %.0f s", name, code, RESTART_AFTER_S)
+            self._restart_at[name] = time.monotonic() + RESTART_AFTER_S
         for name, at in list(self._restart_at.items()):
             if time.monotonic() >= at:
                 del self._restart_at[name]
                 self.start(name)
 
     def sample(self) -> None:
-        for name, proc in self.procs.items():
+        for name, proc in self.sup.procs.items():
             if proc.poll() is None:
                 rss, fds = _rss_kib(proc.pid), _fds(proc.pid)
                 if rss is not None:
@@ -325,15 +298,13 @@ class Stack:
         """The ``k``-th intruder as a process of its own that ends with its pass: an aircraft is heard
         only while it crosses, never parked at either end."""
         iid, a, b, speed = encounter(k, self.seed)
-        args = ["traffic", "--id", iid, "--behavior", "line", "--from", ",".join(map(str, a)), "--to",
-                ",".join(map(str, b)), "--speed", str(speed), "--rate", "20",
-                "--duration", f"{2 * ENCOUNTER_M / speed:.1f}",
-                "--zenoh-connect", f"tcp/127.0.0.1:{self.traffic_relay.listen[1]}", "--ns", self.ns,
-                "--zenoh-mode", "client"]
+        what = Traffic(self.ns, f"tcp/127.0.0.1:{self.traffic_relay.listen[1]}",
+                       aircraft=Aircraft(iid, "line", start=a, end=b, speed_m_s=speed, rate_hz=20.0),
+                       duration_s=round(2 * ENCOUNTER_M / speed, 1), zenoh_mode="client")
         self.encounters = [p for p in self.encounters if p.poll() is None]
-        self.encounters.append(subprocess.Popen([sys.executable, "-m", "ground.cli", *args],
-                                                stdout=self._logs["traffic"], stderr=subprocess.STDOUT,
-                                                stdin=subprocess.DEVNULL))
+        with open(self.out / "traffic.log", "a") as log_file:  # the child holds its own copy
+            self.encounters.append(subprocess.Popen([*CMPC, *what.argv()], stdout=log_file, stderr=subprocess.STDOUT,
+                                                    stdin=subprocess.DEVNULL))
 
     def kill_encounters(self) -> None:
         for p in self.encounters:
@@ -344,24 +315,7 @@ class Stack:
 
     def stop_all(self) -> dict[str, int | None]:
         self.kill_encounters()
-        codes = {}
-        for name in ("traffic", "fc", "monitor", "sitl", "router"):
-            proc = self.procs.get(name)
-            if proc is None:
-                continue
-            self._expected_exit.add(name)
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGCONT)
-                proc.send_signal(signal.SIGTERM)
-            try:
-                codes[name] = proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-                codes[name] = None
-        for f in self._logs.values():
-            f.close()
-        return codes
+        return self.sup.stop_all(("traffic", "fc", "monitor", "sitl", "router"), timeout_s=15.0)
 
 
 class FaultRunner:

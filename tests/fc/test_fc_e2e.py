@@ -15,6 +15,7 @@ import pytest
 
 from broadcast import wire
 from broadcast.bus import ZenohBus
+from ground.launch import Fc
 from tests.gcs import GroundStation
 from tests.sitl_process import sitl_process
 from tests.zenoh_procs import CMPC, process, router, unique_ns, wait_for
@@ -27,9 +28,8 @@ GOAL = np.array([2.0, 2.0, -10.0])
 
 
 def fc_process(sitl, endpoint, ns, log, *extra, goal="2,2,-10"):
-    return subprocess.Popen([*CMPC, "fc", "--mavlink", f"udpin://127.0.0.1:{sitl.offboard}", "--goal", goal,
-                             "--zenoh-connect", endpoint, "--ns", ns, "--log", str(log), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    what = Fc(sitl.offboard, [float(v) for v in goal.split(",")], ns=ns, zenoh_connect=endpoint, log=log, extra=extra)
+    return subprocess.Popen([*CMPC, *what.argv()], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 @contextlib.contextmanager

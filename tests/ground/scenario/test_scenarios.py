@@ -268,11 +268,15 @@ def _processes_mentioning(text: str) -> list[str]:
 def test_a_part_that_fails_stops_the_run_and_names_its_log(tmp_path):
     import time
 
-    from ground.scenario.stack import Processes, StackError
+    from ground.launch import ProcessError, Supervisor
 
-    procs = Processes(tmp_path)
-    procs.start("traffic", "traffic", "--behavior", "line")  # no --id: exits 2 at once
-    with pytest.raises(StackError, match=r"cmpc traffic exited early with code 2; see .*traffic\.log"):
+    class NoId:  # a description whose command line lacks --id: cmpc traffic exits 2 at once
+        def argv(self):
+            return ["traffic", "--behavior", "line"]
+
+    procs = Supervisor(tmp_path)
+    procs.start("traffic", NoId())
+    with pytest.raises(ProcessError, match=r"cmpc traffic exited early with code 2; see .*traffic\.log"):
         for _ in range(400):
             procs.check_alive()
             time.sleep(0.05)

@@ -1,0 +1,41 @@
+"""The stack's process descriptions write command lines the real `cmpc` parser reads back."""
+
+from pathlib import Path
+
+from fc.frames import Origin
+from ground.cli import build_parser, glue_negative_vectors
+from ground.launch import AdsbOut, Aircraft, Fc, Monitor, Router, Sitl, Traffic
+
+
+def parsed(what):
+    argv = glue_negative_vectors(what.argv())
+    return build_parser(argv[0]).parse_args(argv)
+
+
+def test_each_description_parses_as_its_command_and_its_values_land():
+    origin = Origin(47.397742, 8.545594, 488.0)
+    s = parsed(Sitl((1.5, -2.0, -10.0), 14540, 14580, 14550, 14560, origin=origin, instance=2, speed=5.0,
+                    adsb=AdsbOut("ownship-0", "ns1", "tcp/127.0.0.1:7447")))
+    assert (s.command, s.airborne, s.instance, s.speed, s.offboard_port, s.gcs_bind_port, s.adsb, s.id) == \
+        ("sitl", True, 2, 5.0, 14540, 14560, True, "ownship-0")
+    f = parsed(Fc(14540, (2.0, 2.0, -10.0), "cmpc", "ballistic", "me", "ns1", "tcp/127.0.0.1:7447", "client",
+                  log=Path("/tmp/fc.jsonl"), traffic_source="both", solver="fast", duration_s=3.5,
+                  connect_timeout_s=30.0, extra=("--adsb-radius", "150")))
+    assert (f.command, f.mavlink, f.controller, f.contingency, f.id, f.zenoh_mode, f.traffic_source, f.solver,
+            f.duration, f.adsb_radius) == ("fc", "udpin://127.0.0.1:14540", "cmpc", "ballistic", "me", "client", "both",
+                                           "fast", 3.5, 150.0)
+    t = parsed(Traffic("ns1", "tcp/127.0.0.1:7447", aircraft=Aircraft("i1", "line", start=(6, 6, -10),
+                                                                       end=(-4, -4, -10), speed_m_s=1.0, rate_hz=20.0),
+                       duration_s=16.0, start_at_s=1_700_000_000.25))
+    assert (t.command, t.id, t.behavior, t.rate, t.duration, t.start_at) == \
+        ("traffic", "i1", "line", 20.0, 16.0, 1_700_000_000.25)
+    m = parsed(Monitor(14550, ("127.0.0.1", 8080), "ns1", "tcp/127.0.0.1:7447", record=Path("/tmp/rec")))
+    assert (m.command, m.mavlink, m.http, m.record) == ("monitor", "udpin:127.0.0.1:14550", "127.0.0.1:8080",
+                                                          "/tmp/rec")
+    assert parsed(Router("tcp/127.0.0.1:7447")).listen == ["tcp/127.0.0.1:7447"]
+
+
+def test_an_option_left_at_none_is_left_to_the_command():
+    argv = Fc(14540, (0.0, 0.0, -10.0)).argv()
+    assert argv == ["fc", "--mavlink", "udpin://127.0.0.1:14540", "--goal", "0.0,0.0,-10.0"]
+    assert "--airborne" not in Sitl((0, 0, 0), 1, 2, 3, 4, airborne=False).argv()
