@@ -16,15 +16,18 @@ from ground.launch import CMPC, Sitl
 from ground.ports import free_udp_ports
 from sitl.config import VehicleConfig
 
+START_TIMEOUT_S = 30.0
+
 
 def _listen_local_position(port: int, seconds: float) -> list[tuple[float, int]]:
-    """(arrival wall time, time_boot_ms) of every LOCAL_POSITION_NED arriving on ``port``."""
+    """(arrival wall time, time_boot_ms) of every LOCAL_POSITION_NED arriving on ``port`` for
+    ``seconds`` from the first (the process's start-up, up to START_TIMEOUT_S, is not counted)."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", port))
     sock.settimeout(0.05)
     mav = mavlink.MAVLink(None, 255, 190)
     out = []
-    end = time.monotonic() + seconds
+    end = time.monotonic() + START_TIMEOUT_S
     try:
         while time.monotonic() < end:
             try:
@@ -34,6 +37,8 @@ def _listen_local_position(port: int, seconds: float) -> list[tuple[float, int]]
             now = time.monotonic()
             for m in mav.parse_buffer(data) or []:
                 if m.get_type() == "LOCAL_POSITION_NED":
+                    if not out:
+                        end = now + seconds
                     out.append((now, m.time_boot_ms))
     finally:
         sock.close()
