@@ -35,8 +35,12 @@ def _origin(o: Origin | None) -> list[str]:
 
 
 def _opt(flag: str, value) -> list[str]:
-    """``[flag, value]``, or nothing for None (the command's own default)."""
-    return [] if value is None else [flag, f"{value:g}" if isinstance(value, float) else str(value)]
+    """``[flag, value]``, or nothing for None (the command's own default); a float in full."""
+    if value is None:
+        return []
+    if isinstance(value, float):
+        return [flag, str(int(value)) if value.is_integer() else repr(value)]
+    return [flag, str(value)]
 
 
 def _zenoh(ns: str | None, connect: str | None, mode: str | None) -> list[str]:
@@ -182,21 +186,23 @@ class ProcessError(RuntimeError):
 
 
 class Supervisor:
-    """Processes by name, started from their descriptions, stopped in reverse order of their first start."""
+    """Processes by name, started from their descriptions, stopped in reverse order of their first start.
+    ``append``: a log is added to rather than started afresh (a soak's restarts of one name always
+    add to its log)."""
 
-    def __init__(self, log_dir: Path):
-        self.log_dir = log_dir
+    def __init__(self, log_dir: Path, append: bool = False):
+        self.log_dir, self.append = log_dir, append
         self.procs: dict[str, subprocess.Popen] = {}
         self._logs: dict[str, object] = {}
         self._asked: set[str] = set()  # names whose exit we asked for (or expect)
 
     def start(self, name: str, what, stdout=None) -> subprocess.Popen:
         """Start ``what`` (a description) as ``name``, stopping a copy that still runs: never two of
-        one name. Its output goes to ``log_dir/<name>.log`` (appended across restarts) unless
+        one name. Its output goes to ``log_dir/<name>.log`` (one file across its restarts) unless
         ``stdout`` is given."""
         self.kill(name)
         if stdout is None:
-            stdout = self._logs.get(name) or open(self.log_dir / f"{name}.log", "a")
+            stdout = self._logs.get(name) or open(self.log_dir / f"{name}.log", "a" if self.append else "w")
             self._logs[name] = stdout
         proc = subprocess.Popen([*CMPC, *what.argv()], stdout=stdout, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL)
@@ -252,9 +258,11 @@ class Supervisor:
         return out
 
     def stop_all(self, order: Sequence[str] | None = None, timeout_s: float = STOP_TIMEOUT_S) -> dict[str, int | None]:
-        """SIGTERM to each (``order``, or the reverse of their first start), each waited for; the
-        exit codes (None: did not stop on SIGTERM, killed). The logs are closed."""
-        names = list(order) if order is not None else list(reversed(self.procs))
+        """SIGTERM to each (those in ``order`` first, then the rest in the reverse of their first
+        start), each waited for; the exit codes (None: did not stop on SIGTERM, killed). The logs
+        are closed."""
+        names = [n for n in order or () if n in self.procs]
+        names += [n for n in reversed(self.procs) if n not in names]
         codes = {n: self.kill(n, signal.SIGTERM, timeout_s) for n in names if n in self.procs}
         for f in self._logs.values():
             f.close()

@@ -91,7 +91,9 @@ class _Flown:
         # needed solves as a warmed one does.
         self.core = ControlCore(cfg, variant.controller, variant.contingencies, deadline_ms=None, solver=solver,
                                 own_id=own.id, vehicle_hover_thrust=self.vehicle.params["MPC_THR_HOVER"])
-        self.tracks = TrackTable(origin, own_id=own.id, tracker=cfg.tracker_config(), max_tracks=max(32, others + 1))
+        # as many tracks as `cmpc fc` keeps (32), or every other aircraft of a larger fleet
+        self.tracks = TrackTable(origin, own_id=own.id, tracker=cfg.tracker_config(),
+                                 **({"max_tracks": max(32, others + 1)} if air else {}))
         # A controller that holds no intruder (none) is not handed the reports.
         self.hears = hears and bool(self.core.controller.solver.obstacle_horizons)
         self.broadcaster = OwnshipBroadcaster(air, own.id, origin, cfg.ownship_radius_m) if air else None
@@ -208,9 +210,10 @@ def run_fast(scn: Scenario, variant: Variant, *, vehicle_cfg: VehicleConfig | No
         if k == n_steps:
             break
         for a, pos, vel, age_s in traffic.step(t_s, targets):  # reports at t, then intruders advance
-            report = encode_report(a, pos, vel, t_us - round(age_s * 1e6), origin, NS)  # stamped when measured
+            report = None  # encoded once, and only for a listener (an encoding counts the aircraft's reports)
             for f in fleet:
                 if f.hears:
+                    report = report or encode_report(a, pos, vel, t_us - round(age_s * 1e6), origin, NS)  # as measured
                     f.tracks.offer(*report, t_us)
                 elif f.autonomous:  # ADS-B: no time stamp of its own, heard now
                     f.autopilot.hear_traffic(as_adsb(encode_report(a, pos, vel, t_us, origin, NS)[1], field, t_us))

@@ -92,10 +92,10 @@ def _dashboard(link: GcsLink, bus: ZenohBus, origin: Origin, http: tuple[str, in
 
 
 class _TrafficRecorder:
-    """Every intruder broadcast (decoded, in local NED) and the time of the first."""
+    """Every broadcast of ``ids`` (decoded, in local NED) and whether one of ``intruders`` was heard."""
 
-    def __init__(self, bus: ZenohBus, origin: Origin, ids: set[str], path: Path):
-        self.origin, self.ids = origin, ids
+    def __init__(self, bus: ZenohBus, origin: Origin, ids: set[str], intruders: set[str], path: Path):
+        self.origin, self.ids, self.intruders = origin, ids, intruders
         self.rows: list[tuple[int, str, np.ndarray, np.ndarray]] = []
         self.rejected = 0
         self._lock = threading.Lock()
@@ -116,7 +116,8 @@ class _TrafficRecorder:
             self.rows.append((state.t_us, state.id, pos, vel))
             self._file.write(json.dumps({"t_us": state.t_us, "id": state.id, "pos_ned_m": pos.tolist(),
                                          "vel_ned_m_s": vel.tolist(), "radius_m": state.radius_m}) + "\n")
-        self.first.set()
+        if state.id in self.intruders:
+            self.first.set()
 
     def snapshot(self) -> list:
         with self._lock:
@@ -129,15 +130,18 @@ class _TrafficRecorder:
 def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin | None = None,
              progress=None, monitor_http: tuple[str, int] | None = None, solver: str | None = None,
              config_file: Path | None = None, traffic_source: str = "zenoh") -> SitlRun:
-    """Fly every ownship of ``scn`` over the real processes; raises :class:`StackError` if any part
-    fails. One router; for each ownship `cmpc sitl` and `cmpc fc` (in a fleet with ``--instance i``:
-    their own ports, system ids and aircraft ids); the traffic of the intruders if any. This process
+    """Fly every ownship of ``scn`` over the real processes; raises :class:`ProcessError` (a
+    :class:`StackError` when the stack does not come up or a process fails) if any part fails.
+    One router; for each ownship `cmpc sitl` and `cmpc fc` (in a fleet with ``--instance i``: their
+    own ports, system ids and aircraft ids); the traffic of the intruders if any. This process
     is the ground station of them all (one GCS port, as QGroundControl with several vehicles),
     records every broadcast and, with ``monitor_http``, serves the monitor's dashboard of them all.
     ``solver``: the controllers' (exact or fast; default: the configuration's). ``config_file``: the
     controllers' TOML (default: configs/cmpc.toml under the scenario's [controller], written to
-    ``out_dir``). ``traffic_source``: the controllers' (zenoh, mavlink: through each vehicle's
-    simulated ADS-B receiver at 10 Hz, or both)."""
+    ``out_dir``). ``traffic_source``: the controller's (zenoh, mavlink: through the vehicle's
+    simulated ADS-B receiver at 10 Hz, or both); several ownships hear each other over Zenoh."""
+    if scn.fleet and traffic_source != "zenoh":
+        raise StackError(f"{scn.name}: several ownships hear each other over Zenoh (--traffic-source zenoh)")
     origin = origin or Origin.load()
     logs = out_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -172,7 +176,8 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
         gcs = GcsLink(f"udpin:127.0.0.1:{gcs_to}", TlogWriter(tlog)).start()  # the monitor's link
         bus = ZenohBus(ns, "peer", [endpoint], ["tcp/127.0.0.1:0"])
         bus.open()
-        recorder = _TrafficRecorder(bus, origin, set(radii) if scn.fleet else intruder_ids, out_dir / "traffic.jsonl")
+        recorder = _TrafficRecorder(bus, origin, set(radii) if scn.fleet else intruder_ids, intruder_ids,
+                                    out_dir / "traffic.jsonl")
         if monitor_http is not None:
             dashboard = _dashboard(gcs, bus, origin, monitor_http)
         for i, own in enumerate(owns):

@@ -233,7 +233,7 @@ class Stack:
         self.observer = Observer(self.origin)
         self.gcs_tap = UdpRelay(("127.0.0.1", 0), ("127.0.0.1", self.monitor_port), seed=seed + 3,
                                 tap=self.observer.on_vehicle)
-        self.sup = Supervisor(out)
+        self.sup = Supervisor(out, append=True)
         self.runs: dict[str, list[dict]] = defaultdict(list)  # per process: each run's pid, start, samples
         self.crashes: list[dict] = []
         self.t0 = time.monotonic()

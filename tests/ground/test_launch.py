@@ -1,10 +1,23 @@
-"""The stack's process descriptions write command lines the real `cmpc` parser reads back."""
+"""The stack's process descriptions write command lines the real `cmpc` parser reads back; the
+supervisor runs them."""
 
+import signal
+import socket
+import time
 from pathlib import Path
+
+import pytest
 
 from fc.frames import Origin
 from ground.cli import build_parser, glue_negative_vectors
-from ground.launch import AdsbOut, Aircraft, Fc, Monitor, Router, Sitl, Traffic
+from ground.launch import AdsbOut, Aircraft, Fc, Monitor, Router, Sitl, Supervisor, Traffic
+from ground.ports import free_tcp_port
+from tests.zenoh_procs import wait_for
+
+
+def listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def parsed(what):
@@ -39,3 +52,29 @@ def test_an_option_left_at_none_is_left_to_the_command():
     argv = Fc(14540, (0.0, 0.0, -10.0)).argv()
     assert argv == ["fc", "--mavlink", "udpin://127.0.0.1:14540", "--goal", "0.0,0.0,-10.0"]
     assert "--airborne" not in Sitl((0, 0, 0), 1, 2, 3, 4, airborne=False).argv()
+
+
+@pytest.mark.integration
+def test_the_supervisor_tells_a_crash_from_an_exit_it_asked_for_and_stops_every_process(tmp_path):
+    class NoId:  # cmpc traffic without --id exits 2 at once
+        def argv(self):
+            return ["traffic", "--behavior", "line"]
+
+    sup = Supervisor(tmp_path)
+    port = free_tcp_port()
+    sup.start("router", Router(f"tcp/127.0.0.1:{port}"))
+    sup.start("bad", NoId())
+    wait_for(lambda: listening(port), 30, "the router to listen")  # up: its SIGTERM handler is set
+    deadline = time.monotonic() + 30
+    crashed = []
+    while not crashed and time.monotonic() < deadline:
+        crashed = sup.exited()
+        time.sleep(0.05)
+    assert crashed == [("bad", 2)] and sup.exited() == []  # each counted once
+    assert sup.kill("router", signal.SIGTERM) == 0 and sup.exited() == []  # asked for: no crash
+    port = free_tcp_port()
+    first = sup.start("router", Router(f"tcp/127.0.0.1:{port}"))  # a restart under the same name
+    wait_for(lambda: listening(port), 30, "the router to listen")  # up: its SIGTERM handler is set
+    codes = sup.stop_all(order=["bad"])  # the named first, then every other one
+    assert codes == {"bad": 2, "router": 0} and first.poll() == 0 and not sup.procs
+    assert "give --id and --behavior" in (tmp_path / "bad.log").read_text()
