@@ -103,7 +103,7 @@ def _run(args: argparse.Namespace) -> int:
     if not 1 <= args.batch <= 10_000:
         raise CampaignError(f"--batch must be within [1, 10000], got {args.batch}")
     given = any(v is not None for v in (args.encounters, args.seed, args.controllers, args.contingency, args.model,
-                                        args.config)) or args.overrides
+                                        args.config, args.profile)) or args.overrides
     defined = None
     if given or not args.resume:
         cfg = controller_config(args)
@@ -175,7 +175,8 @@ def _command_line(args: argparse.Namespace) -> str:
     """The options that define the campaign, as given."""
     parts = ["cmpc", "campaign", "run"]
     for flag, value in (("--encounters", args.encounters), ("--seed", args.seed), ("--controllers", args.controllers),
-                        ("--contingency", args.contingency), ("--model", args.model), ("--config", args.config)):
+                        ("--contingency", args.contingency), ("--model", args.model), ("--config", args.config),
+                        ("--profile", args.profile)):
         if value is not None:
             parts += [flag, str(value)]
     for item in args.overrides:

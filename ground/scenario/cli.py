@@ -349,7 +349,7 @@ def run_study(args: argparse.Namespace) -> int:
     readme = Path(args.readme) if args.readme else None
     if readme is not None and not readme.is_file():
         raise ScenarioError(f"--readme {readme}: no such file")
-    given = args.scenarios or args.axis or args.seeds is not None or args.config or args.overrides
+    given = args.scenarios or args.axis or args.seeds is not None or args.config or args.profile or args.overrides
     defined = None
     if given or not args.resume:
         names = study.scenario_names(args.scenarios) if args.scenarios is not None else None
@@ -372,7 +372,8 @@ def run_study(args: argparse.Namespace) -> int:
 def study_argv(args: argparse.Namespace) -> list[str]:
     """The options that define the study, as given (for the report's command line)."""
     out = []
-    for flag, value in (("--scenarios", args.scenarios), ("--seeds", args.seeds), ("--config", args.config)):
+    for flag, value in (("--scenarios", args.scenarios), ("--seeds", args.seeds), ("--config", args.config),
+                        ("--profile", args.profile)):
         if value is not None:
             out += [flag, str(value)]
     for item in args.axis or ():

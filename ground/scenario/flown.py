@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fc.cmpc.config import PROFILES
+
 
 @dataclass(frozen=True)
 class Flown:
@@ -45,7 +47,7 @@ ROBUST = TRACKED | {"uncertainty_sigmas": 1.0}
 OWN_ERROR = {"ownship_error_sigmas": 1.0}
 OFFSET_FREE = {"disturbance_gain": 0.2}
 THRUST_DELAY = {"thrust_delay_s": 0.021}
-ROBUST_MODEL = ROBUST | OWN_ERROR | OFFSET_FREE | THRUST_DELAY
+ROBUST_MODEL = PROFILES["robust"]  # = ROBUST | OWN_ERROR | OFFSET_FREE | THRUST_DELAY (tested)
 
 FLOWN = {f.name: f for f in (
     Flown("none", "none", None, "no avoidance: the ownship flies to its goal"),

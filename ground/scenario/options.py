@@ -1,23 +1,28 @@
-"""The controller configuration a ground command flies: ``--config FILE`` and ``--set KEY=VALUE``,
-the same for `cmpc scenario` and `cmpc campaign`."""
+"""The controller configuration a ground command flies: ``--config FILE``, ``--profile NAME`` and
+``--set KEY=VALUE``, the same for `cmpc scenario` and `cmpc campaign`."""
 
 from __future__ import annotations
 
 import argparse
 
-from fc.cmpc.config import CmpcConfig, load_cmpc_config, parse_overrides
+from fc.cmpc.config import PROFILES, CmpcConfig, load_cmpc_config, parse_overrides
 from ground.scenario.spec import Scenario
 
 
 def add_controller_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="controller TOML (default configs/cmpc.toml)")
+    p.add_argument("--profile", choices=sorted(PROFILES),
+                   help="keys over the controller TOML: robust = the tracker, regions that grow with what is "
+                        "not known, the disturbance estimate and the thrust delay (default: the file, the "
+                        "paper's CMPC)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
                    help="override one key of the controller TOML, checked as the file is (repeatable; e.g. "
                         "--set gamma_time=steps --set safety_margin_m=0)")
 
 
 def controller_config(args: argparse.Namespace, scn: Scenario | None = None) -> CmpcConfig:
-    """--config, then the scenario's [controller] keys, then --set (so the command line has the last word)."""
-    cfg = load_cmpc_config(args.config)
+    """--config and --profile, then the scenario's [controller] keys, then --set (so the command line
+    has the last word)."""
+    cfg = load_cmpc_config(args.config, args.profile)
     cfg = scn.controller_config(cfg) if scn is not None else cfg
     return cfg.replace(parse_overrides(args.overrides), "--set") if args.overrides else cfg
