@@ -6,7 +6,6 @@ import argparse
 import json
 import os
 import shlex
-import sys
 import time
 from pathlib import Path
 
@@ -14,6 +13,7 @@ from ground import pool
 from ground.campaign import run as campaign
 from ground.campaign.run import CONTROLLERS, DEFAULT_CONTROLLERS, FLOWN, CampaignError
 from ground.progress import BatchProgress
+from ground.records import add_format_arguments, write_records
 from ground.scenario.options import add_controller_arguments, controller_config
 from ground.signals import unwind_on_sigterm
 
@@ -52,11 +52,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                      "with paired-bootstrap 95 % intervals, the NMACs per bin of each sampled "
                                      "parameter, the closest encounters and the throughput.")
     rep.add_argument("dir", metavar="DIR")
-    rec = sub.add_parser("records", help="print a campaign's records as JSON lines",
-                         description="Every record of the campaign in DIR, one JSON line each; with an oracle in "
-                                     "the campaign, each also says whether the oracle had an NMAC in its encounter "
-                                     "(oracle_nmac).")
+    rec = sub.add_parser("records", help="a campaign's records as JSON lines, CSV or Parquet",
+                         description="Every record of the campaign in DIR, in the campaign's order; with an oracle "
+                                     "in the campaign, each also says whether the oracle had an NMAC in its "
+                                     "encounter (oracle_nmac). The columns: docs/usage.md, Records.")
     rec.add_argument("dir", metavar="DIR")
+    add_format_arguments(rec)
     rp = sub.add_parser("replay", help="fly one encounter of a campaign again, with its figure",
                         description="Fly encounter INDEX of the campaign in DIR with each of its controllers, compare "
                                     "with the recorded runs and write trajectories and a figure.")
@@ -78,14 +79,9 @@ def main(args: argparse.Namespace) -> int:
         from ground.campaign.report import oracle_avoided
 
         avoided = oracle_avoided(records)  # each record says whether the oracle avoided its encounter
-        try:
-            for r in records:
-                known = avoided.get(int(r["encounter"]))
-                sys.stdout.write(json.dumps(r | ({} if known is None else {"oracle_nmac": not known})) + "\n")
-            sys.stdout.flush()
-        except BrokenPipeError:  # a reader that has read enough (| head)
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
+        rows = [r | ({} if (known := avoided.get(int(r["encounter"]))) is None else {"oracle_nmac": not known})
+                for r in records]
+        return write_records(rows, args)
     if args.action == "report":
         from ground.campaign import report
 

@@ -22,6 +22,7 @@ from fc.cmpc.predictors import PREDICTORS, contingency_names
 from fc.cmpc.solver import SOLVERS
 from ground import pool
 from ground.progress import BatchProgress, Progress
+from ground.records import add_format_arguments, write_records
 from ground.scenario import claims, figures, metrics
 from ground.scenario import spec as scenarios
 from ground.scenario.flown import COMPARATORS, FLOWN, Flown
@@ -251,6 +252,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                     help="also replace the study section of FILE (between <!-- study:begin --> and "
                          "<!-- study:end -->), e.g. README.md")
     add_controller_arguments(st)
+    rc = sub.add_parser("records", help="a study's or a fleet comparison's records as JSON lines, CSV or Parquet",
+                        description="Every record of the study or fleet comparison in DIR (its runs.jsonl), as "
+                                    "flown. The columns: docs/usage.md, Records.")
+    rc.add_argument("dir", metavar="DIR")
+    add_format_arguments(rc)
+
+
+def _whole_record(rec: dict) -> None:
+    """A study's or a fleet comparison's record: the run it is of and its metrics."""
+    if not isinstance(rec.get("metrics"), dict) or "scenario" not in rec:
+        raise KeyError("metrics")
 
 
 def _contingencies(text: str) -> str:
@@ -324,6 +336,11 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if args.action == "study":
         return run_study(args)
+    if args.action == "records":
+        runs = Path(args.dir) / "runs.jsonl"
+        if not runs.exists():
+            raise ScenarioError(f"{args.dir}: no runs.jsonl (the --out of `cmpc scenario study` or `fleet`)")
+        return write_records(pool.RunLog(runs.parent, _whole_record).read(), args)
     if args.action == "fleet":
         from ground.scenario import fleet_compare
 
