@@ -281,6 +281,15 @@ COMMANDS = {
 }
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("cmpc-sitl")
+    except PackageNotFoundError:  # run from a checkout that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The whole parser; with ``command``, only that command's options are added (and its module
     imported): the others are listed by name and help."""
@@ -289,6 +298,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         description="A MAVLink SITL quadrotor stack with Contingency MPC collision avoidance.",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (help_text, description, add_options) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=description)

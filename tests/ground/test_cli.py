@@ -21,6 +21,13 @@ def test_help_lists_the_commands():
     assert "identify" in r.stdout and "bench" in r.stdout
 
 
+def test_version_is_the_installed_package_s():
+    from importlib.metadata import version
+
+    r = run("--version")
+    assert r.returncode == 0 and r.stdout.strip() == f"cmpc {version('cmpc-sitl')}"
+
+
 def test_a_command_imports_only_its_own_module():
     """The stack's processes start fast: `cmpc traffic` loads neither matplotlib (the scenarios' figures)
     nor the controller's numba kernels; a slow start puts the encounter out of phase."""
