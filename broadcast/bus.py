@@ -18,9 +18,10 @@ from pathlib import Path
 import zenoh
 
 from broadcast import wire
+from configschema import CONFIG_DIR
 
 log = logging.getLogger(__name__)
-DEFAULT_ZENOH_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "zenoh.json5"
+DEFAULT_ZENOH_CONFIG = CONFIG_DIR / "zenoh.json5"
 CONNECT_WAIT_S = 3.0
 ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/[^\s/]+:\d{1,5}$")
 

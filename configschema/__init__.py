@@ -11,6 +11,7 @@ use it without importing each other. Each loader passes its own error class.
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 import re
 import tomllib
@@ -18,6 +19,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+# The shipped configs/ (a package: in a checkout its folder, installed the copy the wheel carries).
+CONFIG_DIR = Path(str(importlib.resources.files("configs")))
 
 @dataclass(frozen=True)
 class Rule:

@@ -15,7 +15,9 @@ from pathlib import Path
 import numpy as np
 import pymap3d
 
-DEFAULT_FIELD_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "field.toml"
+from configschema import CONFIG_DIR
+
+DEFAULT_FIELD_CONFIG = CONFIG_DIR / "field.toml"
 
 
 @dataclass(frozen=True)

@@ -15,11 +15,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from configschema import Rule, check_keys, check_table, integer, number, parse_toml, read_toml, vector
+from configschema import CONFIG_DIR, Rule, check_keys, check_table, integer, number, parse_toml, read_toml, vector
 from configschema import where as _where
 from sitl.params import PARAMS
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 DEFAULT_VEHICLE_CONFIG = CONFIG_DIR / "vehicle.toml"
 DEFAULT_FIELD_CONFIG = CONFIG_DIR / "field.toml"
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from configschema import (
+    CONFIG_DIR,
     Rule,
     check_document,
     check_table,
@@ -27,7 +28,6 @@ from configschema import (
 )
 from fc.tracker import TrackerConfig
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 DEFAULT_CMPC_CONFIG = CONFIG_DIR / "cmpc.toml"
 
 

@@ -33,10 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from configschema import check_keys, parse_toml, read_toml, vector, where
+from configschema import CONFIG_DIR, check_keys, parse_toml, read_toml, vector, where
 from fc.options import OptionError
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "configs" / "encounters.toml"
+DEFAULT_MODEL = CONFIG_DIR / "encounters.toml"
 MAX_INTRUDERS = 4
 OWN_ID = "ownship-0"
 

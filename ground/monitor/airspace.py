@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from configschema import check_document, integer, number, read_toml
+from configschema import CONFIG_DIR, check_document, integer, number, read_toml
 
-DEFAULT_MONITOR_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "monitor.toml"
+DEFAULT_MONITOR_CONFIG = CONFIG_DIR / "monitor.toml"
 LEVELS = ("clear", "caution", "warning")
 
 

@@ -185,7 +185,11 @@ def paper(out: Path, mode: str, seed: int = 0, names: list[str] | None = None,
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
-    sub.add_parser("list", help="list the scenarios and the controllers each compares")
+    ls = sub.add_parser("list", help="list the scenarios and the controllers each compares",
+                        description="The shipped scenarios (the paper's experiments and the fleets), then each "
+                                    "scenario file given or found in a folder given (your own, flown by path: "
+                                    "cmpc scenario run ./mine.toml); a file that does not load says why.")
+    ls.add_argument("paths", nargs="*", metavar="PATH", help="a scenario file, or a folder of them")
     r = sub.add_parser("run", help="fly one scenario with one controller",
                        description="Fly one scenario and write metrics.json, trajectory.csv, trajectory.png "
                                    "(and flight.tlog in sitl mode) into --out.")
@@ -259,6 +263,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_format_arguments(rc)
 
 
+def _list(paths: list[str]) -> int:
+    """The shipped scenarios by name, then the user's by path: 0, or 2 if one given does not load."""
+    own = [f for p in map(Path, paths) for f in (sorted(p.glob("*.toml")) if p.is_dir() else [p])]
+    print(f"shipped ({scenarios.SCENARIO_DIR}):")
+    for path in scenarios.available():
+        _describe(scenarios.load(path.stem), path.stem)
+    bad = 0
+    if own:
+        print("yours:")
+    for path in own:
+        try:
+            _describe(scenarios.load(str(path)), str(path))
+        except (ScenarioError, OSError) as e:
+            print(f"  {path}: does not load: {e}")
+            bad += 1
+    return 2 if bad else 0
+
+
+def _describe(scn: Scenario, how: str) -> None:
+    print(f"  {how:16s} {scn.paper:14s} {scn.title}")
+    for v in scn.variants:
+        print(f"  {'':16s} {'':14s}   --controller {v.controller} --contingency {v.contingency}  ({v.label})")
+
+
 def _whole_record(rec: dict) -> None:
     """A study's or a fleet comparison's record: the run it is of and its metrics."""
     if not isinstance(rec.get("metrics"), dict) or "scenario" not in rec:
@@ -291,12 +319,7 @@ def main(args: argparse.Namespace) -> int:
     if not 0 <= getattr(args, "seed", 0) < 2**31:
         raise ScenarioError(f"--seed must be an integer within [0, 2^31), got {args.seed}")
     if args.action == "list":
-        for path in scenarios.available():
-            scn = scenarios.load(path.stem)
-            print(f"{scn.name:16s} {scn.paper:14s} {scn.title}")
-            for v in scn.variants:
-                print(f"{'':16s} {'':14s}   --controller {v.controller} --contingency {v.contingency}  ({v.label})")
-        return 0
+        return _list(args.paths)
     if args.action == "run":
         scn = scenarios.load(args.scenario)
         flown = FLOWN.get(args.controller) if args.controller in COMPARATORS else None

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from configschema import check_keys, check_table, choice, number, read_toml, text, vector
+from configschema import CONFIG_DIR, check_keys, check_table, choice, number, read_toml, text, vector
 from fc.cmpc.config import CmpcConfig, check_overrides, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS
@@ -28,7 +28,7 @@ from fc.options import OptionError
 from ground.traffic.spec import Aircraft, TrafficError, aircraft_from_scenario
 from sitl.config import load_vehicle_config
 
-SCENARIO_DIR = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
+SCENARIO_DIR = CONFIG_DIR / "scenarios"
 CLAIMS = ("less-perturbed", "smaller-goal-deviation", "loops", "cooperative")  # what is said of each experiment
 GOAL_TOLERANCE_M = 0.1                                             # "at the goal"
 OWN_ID = "ownship-0"                                               # the ownship's broadcast id in scenarios

@@ -123,6 +123,20 @@ def test_bad_scenario_files_are_refused_naming_the_key(tmp_path, edit, message):
         scenario.load(str(path))
 
 
+@pytest.mark.integration
+def test_list_shows_the_shipped_scenarios_and_your_own_and_says_why_one_does_not_load(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "crossing.toml").write_text(scenario.resolve("headon").read_text().replace('name = "headon"',
+                                                                                       'name = "my-crossing"'))
+    (mine / "broken.toml").write_text("[scenario\n")
+    r = subprocess.run([*CMPC, "scenario", "list", str(mine)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    shipped, yours = r.stdout.split("yours:")
+    assert "  headon " in shipped and "  swap-8 " in shipped and "mine" not in shipped
+    assert f"{mine / 'crossing.toml'}" in yours and f"{mine / 'broken.toml'}: does not load" in yours
+
+
 def test_cli_run_writes_the_outputs_and_rejects_unknown_names(tmp_path):
     out = tmp_path / "run"
     r = subprocess.run([*CMPC, "scenario", "run", "hold-pass", "--out", str(out)], capture_output=True, text=True,
