@@ -1,8 +1,9 @@
-"""The package installs and runs away from its checkout: a wheel built from the tree, installed into
-a fresh virtual environment outside it, flies the head-on from a temporary directory, its configs
-and scenarios read from the installed package. The fresh environment borrows the test
-environment's dependencies (numpy, numba, MAVSDK, Zenoh: a path, not a copy) so that the test
-installs only what it builds; the wheel itself is installed with --no-deps."""
+"""The package installs and runs away from its checkout: `python -m build`'s wheel (built from its
+sdist, so the sdist holds everything), installed into a fresh virtual environment outside the
+checkout, flies the head-on from a temporary directory, its configs and scenarios read from the
+installed package. The fresh environment borrows the test environment's dependencies (numpy, numba,
+MAVSDK, Zenoh: a path, not a copy) so that the test installs only what it builds; the wheel itself
+is installed with --no-deps."""
 
 import subprocess
 import sys
@@ -23,8 +24,9 @@ def run(*cmd, cwd=None, timeout=900):
 
 
 def test_the_wheel_installs_into_a_fresh_environment_and_flies_from_anywhere(tmp_path):
-    run(sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", tmp_path / "dist", ROOT)
+    run(sys.executable, "-m", "build", "--outdir", tmp_path / "dist", ROOT)  # the sdist, then the wheel from it
     wheel = next((tmp_path / "dist").glob("cmpc_sitl-*.whl"))
+    assert next((tmp_path / "dist").glob("cmpc_sitl-*.tar.gz"))
     venv = tmp_path / "venv"
     run(sys.executable, "-m", "venv", "--without-pip", venv)
     python = venv / "bin" / "python"
