@@ -10,10 +10,11 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 
-# Reinstall only when the project's metadata changes; then compile the solver's kernels into
+# Reinstall only when the project's metadata changes (with the benchmarks' references: every bench
+# section runs in a test at its tiny size); then compile the solver's kernels into
 # numba's cache once (about a minute), so that no test or process start pays for it.
 $(STAMP): pyproject.toml | $(PY)
-	$(PY) -m pip install -q -e '.[test,cluster]'
+	$(PY) -m pip install -q -e '.[test,cluster,bench]'
 	$(PY) -m ground.precompile
 	touch $(STAMP)
 
@@ -31,7 +32,6 @@ test-unit: $(STAMP)
 	$(PY) -m pytest -q -m "not integration" -n 2
 
 bench: $(STAMP)
-	$(PY) -m pip install -q -e '.[test,bench]'
 	$(VENV)/bin/cmpc bench
 
 lint: $(STAMP)
