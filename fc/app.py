@@ -36,7 +36,7 @@ from broadcast import adsb, wire
 from broadcast.bus import ZenohBus
 from broadcast.options import add_zenoh_arguments, fleet_key_from_args
 from fc.broadcaster import OwnshipBroadcaster
-from fc.cmpc.config import PROFILES, ConfigError, load_cmpc_config
+from fc.cmpc.config import PRESETS, ConfigError, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS, contingency_names
 from fc.cmpc.solver import SOLVERS
@@ -78,7 +78,7 @@ class FcOptions:
     adsb_radius_m: float = 0.3          # ADS-B carries no size
     traffic_max_speed_m_s: float = wire.MAX_SPEED_M_S  # an ADS-B report faster than this is refused
     zenoh_mode: str = "peer"
-    profile: str | None = None
+    preset: str | None = None
 
     @property
     def url(self) -> str:
@@ -109,7 +109,7 @@ class Telemetry:
 class FlightController:
     def __init__(self, opts: FcOptions):
         self.opts = opts
-        self.cfg = load_cmpc_config(opts.config_file, opts.profile)
+        self.cfg = load_cmpc_config(opts.config_file, opts.preset)
         self.core = ControlCore(self.cfg, opts.controller, tuple(opts.contingency.split(",")), solver=opts.solver,
                                 own_id=opts.id)
         self.controller = self.core.controller
@@ -510,7 +510,7 @@ def _contingencies(text: str) -> str:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--instance", type=int, default=0, metavar="I", help="vehicle instance (default 0)")
     p.add_argument("--config", metavar="FILE", help="controller TOML (default configs/cmpc.toml)")
-    p.add_argument("--profile", choices=sorted(PROFILES),
+    p.add_argument("--preset", choices=sorted(PRESETS),
                    help="keys over the controller TOML: robust = the tracker, regions that grow with what is "
                         "not known, the disturbance estimate and the thrust delay (default: the file, the "
                         "paper's CMPC)")
@@ -564,7 +564,7 @@ def main(args: argparse.Namespace) -> int:
                          aircraft_id, wire.check_ns(args.ns), args.zenoh_connect, args.zenoh_listen, args.zenoh_config,
                          origin_from_args(args), fleet_key_from_args(args), args.log, args.duration,
                          args.connect_timeout, args.solver, args.traffic_source, args.adsb_radius,
-                         args.traffic_max_speed, args.zenoh_mode, args.profile)
+                         args.traffic_max_speed, args.zenoh_mode, args.preset)
         fcp = FlightController(opts)
     except ValueError as e:
         raise OptionError(str(e)) from None

@@ -281,13 +281,18 @@ COMMANDS = {
 }
 
 
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
+class _Version(argparse.Action):
+    """--version, looked up only when asked (reading the package metadata costs every start ~30 ms)."""
 
-    try:
-        return version("cmpc-sitl")
-    except PackageNotFoundError:  # run from a checkout that was never installed
-        return "unknown (not installed)"
+    def __call__(self, parser, namespace, values, option_string=None):
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            text = version("cmpc-sitl")
+        except PackageNotFoundError:  # run from a checkout that was never installed
+            text = "unknown (not installed)"
+        print(f"{parser.prog} {text}")
+        parser.exit()
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -298,7 +303,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         description="A MAVLink SITL quadrotor stack with Contingency MPC collision avoidance.",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action=_Version, nargs=0, help="print the installed version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (help_text, description, add_options) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=description)

@@ -55,9 +55,15 @@ def write(records: list[dict], fmt: str, out: Path | None = None) -> None:
         except ImportError:
             raise RecordsError("--format parquet needs pyarrow: pip install 'cmpc-sitl[arrow]'") from None
         columns, rows = table(records)
-        pq.write_table(pa.table({c: [r.get(c) for r in rows] for c in columns}), out)
+        try:
+            pq.write_table(pa.table({c: _column(pa, [r.get(c) for r in rows]) for c in columns}), out)
+        except OSError as e:
+            raise RecordsError(f"--out {out}: {e.strerror or e}") from None
         return
-    stream = open(out, "w", newline="") if out is not None else sys.stdout
+    try:
+        stream = open(out, "w", newline="") if out is not None else sys.stdout
+    except OSError as e:
+        raise RecordsError(f"--out {out}: {e.strerror}") from None
     try:
         if fmt == "jsonl":
             for r in records:
@@ -73,6 +79,15 @@ def write(records: list[dict], fmt: str, out: Path | None = None) -> None:
     finally:
         if out is not None:
             stream.close()
+
+
+def _column(pa, values: list):
+    """An Arrow column of ``values``; one that mixes kinds (a number here, text there, as an edited
+    record may) is written as text, each value as JSON would write it."""
+    try:
+        return pa.array(values)
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        return pa.array([None if v is None else v if isinstance(v, str) else json.dumps(v) for v in values])
 
 
 def add_format_arguments(p: argparse.ArgumentParser) -> None:

@@ -180,23 +180,23 @@ def _refuse_retired(keys, where_: str) -> None:
             raise ConfigError(f"{where_}: {key}: {RETIRED[key]}")
 
 
-# Named sets of keys over the controller's file (`--profile`). The file is the paper's CMPC; `robust`
+# Named sets of keys over the controller's file (`--preset`). The file is the paper's CMPC; `robust`
 # turns on every piece of the robust CMPC at the settings the encounter campaign measured
 # (docs/decisions.md, "Safe under uncertainty"): the tracker, regions grown by 1 sigma of each
 # intruder's and of our own prediction error, the disturbance estimate and the thrust delay.
-PROFILES: dict[str, dict[str, object]] = {
+PRESETS: dict[str, dict[str, object]] = {
     "robust": {"tracker": "kalman", "tracker_accel_sigma_m_s2": 1.0, "uncertainty_sigmas": 1.0,
                "ownship_error_sigmas": 1.0, "disturbance_gain": 0.2, "thrust_delay_s": 0.021},
 }
 
 
-def load_cmpc_config(path: str | Path | None = None, profile: str | None = None) -> CmpcConfig:
-    """Read and validate a controller TOML file (default ``configs/cmpc.toml``), then ``profile``'s
-    keys over it (:data:`PROFILES`; None: the file as it is)."""
-    if profile is not None and profile not in PROFILES:
-        raise ConfigError(f"--profile {profile}: no such profile (one of {', '.join(PROFILES)})")
+def load_cmpc_config(path: str | Path | None = None, preset: str | None = None) -> CmpcConfig:
+    """Read and validate a controller TOML file (default ``configs/cmpc.toml``), then ``preset``'s
+    keys over it (:data:`PRESETS`; None: the file as it is)."""
+    if preset is not None and preset not in PRESETS:
+        raise ConfigError(f"--preset {preset}: no such preset (one of {', '.join(PRESETS)})")
     cfg = _load(path)
-    return cfg.replace(PROFILES[profile], f"--profile {profile}") if profile else cfg
+    return cfg.replace(PRESETS[preset], f"--preset {preset}") if preset else cfg
 
 
 def _load(path: str | Path | None) -> CmpcConfig:

@@ -99,7 +99,7 @@ def _run(args: argparse.Namespace) -> int:
     if not 1 <= args.batch <= 10_000:
         raise CampaignError(f"--batch must be within [1, 10000], got {args.batch}")
     given = any(v is not None for v in (args.encounters, args.seed, args.controllers, args.contingency, args.model,
-                                        args.config, args.profile)) or args.overrides
+                                        args.config, args.preset)) or args.overrides
     defined = None
     if given or not args.resume:
         cfg = controller_config(args)
@@ -172,7 +172,7 @@ def _command_line(args: argparse.Namespace) -> str:
     parts = ["cmpc", "campaign", "run"]
     for flag, value in (("--encounters", args.encounters), ("--seed", args.seed), ("--controllers", args.controllers),
                         ("--contingency", args.contingency), ("--model", args.model), ("--config", args.config),
-                        ("--profile", args.profile)):
+                        ("--preset", args.preset)):
         if value is not None:
             parts += [flag, str(value)]
     for item in args.overrides:

@@ -363,6 +363,8 @@ def main(args: argparse.Namespace) -> int:
         runs = Path(args.dir) / "runs.jsonl"
         if not runs.exists():
             raise ScenarioError(f"{args.dir}: no runs.jsonl (the --out of `cmpc scenario study` or `fleet`)")
+        if (Path(args.dir) / "plan.json").exists() and '"encounter"' in runs.open().readline():
+            raise ScenarioError(f"{args.dir}: a campaign's records: `cmpc campaign records {args.dir}`")
         return write_records(pool.RunLog(runs.parent, _whole_record).read(), args)
     if args.action == "fleet":
         from ground.scenario import fleet_compare
@@ -389,7 +391,7 @@ def run_study(args: argparse.Namespace) -> int:
     readme = Path(args.readme) if args.readme else None
     if readme is not None and not readme.is_file():
         raise ScenarioError(f"--readme {readme}: no such file")
-    given = args.scenarios or args.axis or args.seeds is not None or args.config or args.profile or args.overrides
+    given = args.scenarios or args.axis or args.seeds is not None or args.config or args.preset or args.overrides
     defined = None
     if given or not args.resume:
         names = study.scenario_names(args.scenarios) if args.scenarios is not None else None
@@ -413,7 +415,7 @@ def study_argv(args: argparse.Namespace) -> list[str]:
     """The options that define the study, as given (for the report's command line)."""
     out = []
     for flag, value in (("--scenarios", args.scenarios), ("--seeds", args.seeds), ("--config", args.config),
-                        ("--profile", args.profile)):
+                        ("--preset", args.preset)):
         if value is not None:
             out += [flag, str(value)]
     for item in args.axis or ():

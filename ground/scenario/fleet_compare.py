@@ -219,7 +219,7 @@ def main(args) -> int:
     configs = {n: controller_config(args, scn) for n, scn in scns.items()}
     records, failed, stopped = run(names, seeds, out, workers, args.resume, configs, bar)
     bar.done(f"{len(records)} of {total} runs", stopped=bool(stopped))
-    sets = (f" --profile {args.profile}" if args.profile else "") + "".join(f" --set {o}" for o in args.overrides)
+    sets = (f" --preset {args.preset}" if args.preset else "") + "".join(f" --set {o}" for o in args.overrides)
     chosen = (f" --config {args.config}" if args.config else "") + sets  # a resume must choose the same
     path = report(summarize(records), out, time.monotonic() - t0, (args.config or "configs/cmpc.toml") + sets,
                   {n: scn.controller for n, scn in scns.items()})

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fc.cmpc.config import PROFILES
+from fc.cmpc.config import PRESETS
 
 
 @dataclass(frozen=True)
@@ -47,7 +47,7 @@ ROBUST = TRACKED | {"uncertainty_sigmas": 1.0}
 OWN_ERROR = {"ownship_error_sigmas": 1.0}
 OFFSET_FREE = {"disturbance_gain": 0.2}
 THRUST_DELAY = {"thrust_delay_s": 0.021}
-ROBUST_MODEL = PROFILES["robust"]  # = ROBUST | OWN_ERROR | OFFSET_FREE | THRUST_DELAY (tested)
+ROBUST_MODEL = PRESETS["robust"]  # = ROBUST | OWN_ERROR | OFFSET_FREE | THRUST_DELAY (tested)
 
 FLOWN = {f.name: f for f in (
     Flown("none", "none", None, "no avoidance: the ownship flies to its goal"),

@@ -1,17 +1,17 @@
-"""The controller configuration a ground command flies: ``--config FILE``, ``--profile NAME`` and
+"""The controller configuration a ground command flies: ``--config FILE``, ``--preset NAME`` and
 ``--set KEY=VALUE``, the same for `cmpc scenario` and `cmpc campaign`."""
 
 from __future__ import annotations
 
 import argparse
 
-from fc.cmpc.config import PROFILES, CmpcConfig, load_cmpc_config, parse_overrides
+from fc.cmpc.config import PRESETS, CmpcConfig, load_cmpc_config, parse_overrides
 from ground.scenario.spec import Scenario
 
 
 def add_controller_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="controller TOML (default configs/cmpc.toml)")
-    p.add_argument("--profile", choices=sorted(PROFILES),
+    p.add_argument("--preset", choices=sorted(PRESETS),
                    help="keys over the controller TOML: robust = the tracker, regions that grow with what is "
                         "not known, the disturbance estimate and the thrust delay (default: the file, the "
                         "paper's CMPC)")
@@ -21,8 +21,8 @@ def add_controller_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def controller_config(args: argparse.Namespace, scn: Scenario | None = None) -> CmpcConfig:
-    """--config and --profile, then the scenario's [controller] keys, then --set (so the command line
+    """--config and --preset, then the scenario's [controller] keys, then --set (so the command line
     has the last word)."""
-    cfg = load_cmpc_config(args.config, args.profile)
+    cfg = load_cmpc_config(args.config, args.preset)
     cfg = scn.controller_config(cfg) if scn is not None else cfg
     return cfg.replace(parse_overrides(args.overrides), "--set") if args.overrides else cfg

@@ -175,13 +175,13 @@ def test_the_regions_grow_by_our_own_prediction_error_a_tick_per_step():
     assert grown.tick_qp(erring).radii[0] - base == pytest.approx(2.0 * 0.01 * np.arange(CFG.horizon_steps + 1))
 
 
-def test_the_robust_profile_is_every_piece_the_campaign_flies_and_an_unknown_one_is_refused():
-    from fc.cmpc.config import PROFILES, ConfigError, load_cmpc_config
+def test_the_robust_preset_is_every_piece_the_campaign_flies_and_an_unknown_one_is_refused():
+    from fc.cmpc.config import PRESETS, ConfigError, load_cmpc_config
     from ground.scenario import flown
 
-    assert PROFILES["robust"] == flown.ROBUST | flown.OWN_ERROR | flown.OFFSET_FREE | flown.THRUST_DELAY
-    cfg = load_cmpc_config(profile="robust")
-    assert {k: getattr(cfg, k) for k in PROFILES["robust"]} == PROFILES["robust"]
-    assert load_cmpc_config(profile=None) == load_cmpc_config()  # the paper's CMPC: the file as it is
-    with pytest.raises(ConfigError, match="--profile fastest: no such profile"):
-        load_cmpc_config(profile="fastest")
+    assert PRESETS["robust"] == flown.ROBUST | flown.OWN_ERROR | flown.OFFSET_FREE | flown.THRUST_DELAY
+    cfg = load_cmpc_config(preset="robust")
+    assert {k: getattr(cfg, k) for k in PRESETS["robust"]} == PRESETS["robust"]
+    assert load_cmpc_config(preset=None) == load_cmpc_config()  # the paper's CMPC: the file as it is
+    with pytest.raises(ConfigError, match="--preset fastest: no such preset"):
+        load_cmpc_config(preset="fastest")

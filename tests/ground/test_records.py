@@ -45,11 +45,21 @@ def test_csv_and_parquet_read_back_to_the_records(tmp_path):
     assert [json.loads(line) for line in (tmp_path / "r.jsonl").read_text().splitlines()] == RECORDS
 
 
-def test_what_cannot_be_written_is_refused_with_the_reason():
+def test_what_cannot_be_written_is_refused_with_the_reason(tmp_path):
     with pytest.raises(RecordsError, match="parquet writes a file"):
         write(RECORDS, "parquet", None)
     with pytest.raises(RecordsError, match="one of jsonl, csv, parquet"):
         write(RECORDS, "xlsx", None)
+    for fmt in ("csv", "parquet"):
+        with pytest.raises(RecordsError, match="No such file or directory"):
+            write(RECORDS, fmt, tmp_path / "missing" / f"r.{fmt}")
+
+
+def test_a_column_of_mixed_kinds_is_written_as_text(tmp_path):
+    edited = [{"k": 1, "note": True}, {"k": 2, "note": "by hand"}, {"k": 3, "note": None}]
+    write(edited, "parquet", tmp_path / "r.parquet")
+    assert pq.read_table(tmp_path / "r.parquet").to_pylist() == [{"k": 1, "note": "true"}, {"k": 2, "note": "by hand"},
+                                                                 {"k": 3, "note": None}]
 
 
 @pytest.mark.integration

@@ -57,8 +57,8 @@ def test_a_fleet_scenario_carries_its_controller_settings_under_the_command_line
     assert s.controller == {"max_speed_m_s": 2.5} and s.controller_config().max_speed_m_s == 2.5
     assert CFG.max_speed_m_s == 0.0  # configs/cmpc.toml itself has no limit
 
-    def args(*sets, config=None, profile=None):
-        return argparse.Namespace(config=config, profile=profile, overrides=list(sets))
+    def args(*sets, config=None, preset=None):
+        return argparse.Namespace(config=config, preset=preset, overrides=list(sets))
 
     assert controller_config(args(), s).max_speed_m_s == 2.5
     assert controller_config(args("max_speed_m_s=0"), s).max_speed_m_s == 0.0  # --set has the last word
@@ -67,7 +67,7 @@ def test_a_fleet_scenario_carries_its_controller_settings_under_the_command_line
     mine = controller_config(args(config=str(other)), s)
     assert (mine.max_speed_m_s, mine.safety_margin_m) == (2.5, 0.2)  # the scenario's over the file's
     assert controller_config(args(), scenario.load("headon")) == CFG
-    robust = controller_config(args("disturbance_gain=0.1", profile="robust"), s)  # the profile under the rest
+    robust = controller_config(args("disturbance_gain=0.1", preset="robust"), s)  # the preset under the rest
     assert (robust.tracker, robust.uncertainty_sigmas, robust.disturbance_gain, robust.max_speed_m_s) == \
         ("kalman", 1.0, 0.1, 2.5)
 
