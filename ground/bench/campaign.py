@@ -110,7 +110,8 @@ def bench_campaign(cfg, size: Size) -> Section:
                            f"unavailable: no git checkout holding {BASELINE_REV}"))
         results = {}
         for name, tree in builds.items():
-            _campaign(tree, tmp / f"warm-{len(results)}", 1, 1)  # the tree's kernels compiled into its cache
+            if size is not Size.TINY:  # the tree's kernels compiled into its cache (tiny: this tree's, by make)
+                _campaign(tree, tmp / f"warm-{len(results)}", 1, 1)
             wall, walls = _campaign(tree, tmp / f"run-{len(results)}", n, 1)
             results[name] = (wall, walls, _rtf(tree, max(3, n // 4)))
         wall_2, _ = _campaign(ROOT, tmp / "two-workers", n, 2)
