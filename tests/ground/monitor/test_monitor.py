@@ -30,7 +30,7 @@ from ground.monitor.gcs_link import GcsLink, parse_url
 from ground.monitor.recording import TlogWriter
 from ground.ports import free_tcp_port, free_udp_ports
 from tests.sitl_process import sitl_process
-from tests.zenoh_procs import CMPC, router, unique_ns, wait_for
+from tests.zenoh_procs import CMPC, process, router, unique_ns, wait_for
 
 pytestmark = pytest.mark.integration  # real processes, sockets or a browser
 
@@ -353,8 +353,12 @@ def listening(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
+def _monitor_args(port: int, *extra: str) -> list[str]:
+    return ["monitor", "--mavlink", f"udpin:127.0.0.1:{port}", "--no-zenoh", *extra]
+
+
 def _monitor_cmd(port: int, *extra: str) -> list[str]:
-    return [*CMPC, "monitor", "--mavlink", f"udpin:127.0.0.1:{port}", "--no-zenoh", *extra]
+    return [*CMPC, *_monitor_args(port, *extra)]
 
 
 def test_once_reports_a_real_vehicle_and_fails_without_one(tmp_path):
@@ -421,9 +425,7 @@ def _http(url: str, body: bytes | None = None, headers: dict | None = None) -> t
 def test_http_rejects_bad_requests_and_stops_cleanly_on_sigterm(tmp_path):
     (port,), http = free_udp_ports(1), free_tcp_port()
     base = f"http://127.0.0.1:{http}"
-    proc = subprocess.Popen(_monitor_cmd(port, "--http", f"127.0.0.1:{http}"), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    try:
+    with process(*_monitor_args(port, "--http", f"127.0.0.1:{http}")) as proc:  # SIGTERM at the end
         wait_for(lambda: listening(http), 15.0, "the dashboard")
         assert _http(base + "/")[0] == 200 and "cmpc monitor" in _http(base + "/")[1]
         assert _http(base + "/static/app.js")[0] == 200
@@ -448,14 +450,8 @@ def test_http_rejects_bad_requests_and_stops_cleanly_on_sigterm(tmp_path):
                                           "Connection": "Upgrade", "Sec-WebSocket-Version": "13",
                                           "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ=="})[0] == 403
         assert _http(base + "/api/action", hold, {"Origin": base})[0] == 400  # the page itself: only no vehicle
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=5)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, err
-    assert "this machine only" in err and "Traceback" not in err
-
+    assert proc.returncode == 0, proc.stderr_text
+    assert "this machine only" in proc.stderr_text and "Traceback" not in proc.stderr_text
 
 
 def test_operator_actions_need_the_token_the_views_do_not(tmp_path):
@@ -464,9 +460,8 @@ def test_operator_actions_need_the_token_the_views_do_not(tmp_path):
     (port,), http = free_udp_ports(1), free_tcp_port()
     base, secret = f"http://127.0.0.1:{http}", "operator-secret-0123456789"
     (tmp_path / "token").write_text(secret + "\n")
-    proc = subprocess.Popen(_monitor_cmd(port, "--http", f"127.0.0.1:{http}", "--token-file", str(tmp_path / "token")),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    token = ("--token-file", str(tmp_path / "token"))
+    with process(*_monitor_args(port, "--http", f"127.0.0.1:{http}", *token)) as proc:  # SIGTERM at the end
         wait_for(lambda: listening(http), 15.0, "the dashboard")
         hold = b'{"action": "hold", "system_id": 1}'
         code, text = _http(base + "/api/action", hold)
@@ -476,13 +471,8 @@ def test_operator_actions_need_the_token_the_views_do_not(tmp_path):
         assert code == 400 and "no vehicle with system id 1" in json.loads(text)["error"]  # through to the action
         assert _http(base + "/")[0] == 200 and _http(base + "/api/snapshot")[0] == 200
         assert json.loads(_http(base + "/api/snapshot")[1])["counters"]["http"]["refused"] == 2
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=5)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, err
-    assert f"/#token={secret}" in out
+    assert proc.returncode == 0, proc.stderr_text
+    assert f"/#token={secret}" in proc.stdout_text
 
 
 def test_the_token_is_new_off_the_loopback_and_a_bad_file_is_refused(tmp_path):
