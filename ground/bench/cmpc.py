@@ -60,7 +60,7 @@ def bench_cmpc(cfg: VehicleConfig, size: Size) -> Section:
     from ground.bench.miqp_reference import cplex_optimum, scip_optimum
 
     instances = _exact_instances()[: size.pick(4, 2, 1)]
-    scip_limit = size.pick(60.0, 10.0, 5.0)
+    scip_limit = size.pick(60.0, 10.0, 1.0)
     for k, (name, conts) in ((1, structures[1]), (2, structures[2])):
         ours_t, ours_nodes, scip_t, cplex_t, cplex_nodes, agree, gaps = [], [], [], [], [], [], []
         for problem in instances:

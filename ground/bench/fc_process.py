@@ -22,7 +22,7 @@ def bench_fc(cfg: VehicleConfig, size: Size) -> Section:
     import uuid
 
     s = Section("fc: cmpc fc flying cmpc sitl with head-on intruders every 15 s (real processes)")
-    duration = size.pick(60.0, 30.0, 16.0)
+    duration, first_s = size.pick(60.0, 30.0, 12.0), size.pick(3.0, 3.0, 1.0)
     with tempfile.TemporaryDirectory() as tmp, socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         zport = probe.getsockname()[1]
@@ -32,9 +32,10 @@ def bench_fc(cfg: VehicleConfig, size: Size) -> Section:
         log_path = f"{tmp}/fc.jsonl"
         scenario = f"{tmp}/traffic.toml"
         with open(scenario, "w") as f:
-            for k in range(int(duration // 15)):
+            for k in range(max(1, int(duration // 15))):
                 f.write(f'[[intruders]]\nid = "headon-{k}"\nbehavior = "line"\nfrom = [6.0, 6.0, -10.0]\n'
-                        f'to = [-4.0, -4.0, -10.0]\nspeed_m_s = 1.0\nrate_hz = 20\nstart_delay_s = {3.0 + 15 * k}\n')
+                        f'to = [-4.0, -4.0, -10.0]\nspeed_m_s = 1.0\nrate_hz = 20\n'
+                        f'start_delay_s = {first_s + 15 * k}\n')
         procs = Supervisor(Path(tmp))
         procs.start("router", Router(ep))
         procs.start("sitl", Sitl((0.0, 0.0, -10.0), offboard, offboard_bind, gcs, gcs_bind))

@@ -62,7 +62,8 @@ def _data(solver, problem) -> _Data:
 
 
 def scip_optimum(solver, problem, time_limit_s: float = 60.0) -> tuple[float, str]:
-    """(best cost, SCIP status) of the problem ``solver`` solves; status "optimal"/"gaplimit" = proved."""
+    """(best cost, SCIP status) of the problem ``solver`` solves; status "optimal"/"gaplimit" = proved;
+    the cost NaN when the time limit comes before a first solution."""
     from pyscipopt import Model, quicksum
 
     d = _data(solver, problem)
@@ -95,6 +96,8 @@ def scip_optimum(solver, problem, time_limit_s: float = 60.0) -> tuple[float, st
     md.addCons(epi >= quicksum(terms))
     md.setObjective(epi, "minimize")
     md.optimize()
+    if md.getNSols() == 0:  # its time limit before a first solution
+        return float("nan"), md.getStatus()
     return float(md.getObjVal()), md.getStatus()
 
 

@@ -20,10 +20,10 @@ from tests.sitl_process import sitl_process
 pytestmark = pytest.mark.integration  # real processes, sockets or a browser
 
 M = mavlink
-# Commands that legitimately change the flight (arm, mode, takeoff, land) are left out of the
-# valid-frame generator: the point is that nothing *else* can disturb the vehicle.
+# Commands that legitimately change the flight (arm, mode, takeoff, land, return, go-to) are left out
+# of the valid-frame generator: the point is that nothing *else* can disturb the vehicle.
 FLIGHT_COMMANDS = {M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_NAV_TAKEOFF,
-                   M.MAV_CMD_NAV_LAND}
+                   M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_DO_REPOSITION}
 
 floats = st.one_of(st.floats(width=32), st.sampled_from([math.nan, math.inf, -math.inf, 0.0, 1e38, -1e38]))
 ints8 = st.integers(0, 255)
