@@ -25,7 +25,7 @@ demo: $(STAMP)
 # The unit tests on both cores, then the integration tests (real processes and sockets, timed
 # against the wall clock) one at a time.
 test: test-unit
-	$(PY) -m pytest -q -m integration
+	$(PY) -m pytest -q -m integration --durations=15
 
 # The unit tests alone (no processes, sockets or browser), on both cores: about a minute and a half.
 test-unit: $(STAMP)

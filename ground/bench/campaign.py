@@ -113,7 +113,7 @@ def bench_campaign(cfg, size: Size) -> Section:
             if size is not Size.TINY:  # the tree's kernels compiled into its cache (tiny: this tree's, by make)
                 _campaign(tree, tmp / f"warm-{len(results)}", 1, 1)
             wall, walls = _campaign(tree, tmp / f"run-{len(results)}", n, 1)
-            results[name] = (wall, walls, _rtf(tree, max(3, n // 4)))
+            results[name] = (wall, walls, _rtf(tree, size.pick(10, 3, 1)))
         wall_2, _ = _campaign(ROOT, tmp / "two-workers", n, 2)
     for name, (wall, walls, rtf) in results.items():
         key = "before" if name == "baseline" else "after"
