@@ -181,6 +181,16 @@ class Monitor:
                 self.zenoh_connect, "--ns", self.ns]
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a process so far (/proc, no extra dependency); None if it is gone
+    or this is not Linux."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 class ProcessError(RuntimeError):
     """A supervised process exited when it was not asked to; the message says which and where its log is."""
 
@@ -247,15 +257,8 @@ class Supervisor:
 
     def cpu_share(self, wall_s: float) -> dict[str, float]:
         """CPU seconds (user and system) each running process used per second of ``wall_s``."""
-        tick = os.sysconf("SC_CLK_TCK")
-        out = {}
-        for name, proc in self.procs.items():
-            try:
-                fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-                out[name] = round((int(fields[11]) + int(fields[12])) / tick / max(wall_s, 1e-9), 3)
-            except (OSError, IndexError, ValueError):  # gone, or not Linux
-                continue
-        return out
+        used = {name: cpu_seconds(proc.pid) for name, proc in self.procs.items()}
+        return {name: round(s / max(wall_s, 1e-9), 3) for name, s in used.items() if s is not None}
 
     def stop_all(self, order: Sequence[str] | None = None, timeout_s: float = STOP_TIMEOUT_S) -> dict[str, int | None]:
         """SIGTERM to each (those in ``order`` first, then the rest in the reverse of their first

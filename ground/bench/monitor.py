@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ground.bench.section import CHROMIUM, Section, Size, cpu_s
-from ground.launch import Monitor, Router, Sitl, Supervisor, Traffic
+from ground.bench.section import CHROMIUM, Section, Size
+from ground.launch import Monitor, Router, Sitl, Supervisor, Traffic, cpu_seconds
 from ground.ports import free_udp_ports
 from sitl.config import VehicleConfig
 
@@ -55,9 +55,9 @@ def bench_monitor(cfg: VehicleConfig, size: Size) -> Section:
             time.sleep(4.0)  # all started, every intruder heard
 
             def cpu_share(seconds: float) -> float:
-                c0, t0 = cpu_s(monitor.pid), time.monotonic()
+                c0, t0 = cpu_seconds(monitor.pid), time.monotonic()
                 time.sleep(seconds)
-                return (cpu_s(monitor.pid) - c0) / (time.monotonic() - t0)
+                return (cpu_seconds(monitor.pid) - c0) / (time.monotonic() - t0)
 
             idle = cpu_share(window)
             with sync_playwright() as pw:

@@ -8,7 +8,6 @@ absolute times vary with load.
 from __future__ import annotations
 
 import enum
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -64,12 +63,6 @@ def converging_intruders(n_intruders: int) -> list:
 
 
 CHROMIUM = "/usr/bin/chromium"  # Debian's; Playwright drives it (no browser download here)
-
-
-def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process so far (/proc, no extra dependency)."""
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def never_or(v) -> str:

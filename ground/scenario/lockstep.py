@@ -108,7 +108,7 @@ class _Flown:
 
 def _noise_seed(base: int, seed: int, i: int, fleet: bool) -> int:
     """Vehicle ``i``'s measurement noise under run ``seed``: distinct for every vehicle of a fleet
-    (i < 256); a scenario with one ownship keeps the numbering its published runs were flown with."""
+    (i < 256); a lone ownship's is the base plus the run's seed, the numbering its records use."""
     return base + ((seed << 8) + i if fleet else seed)
 
 

@@ -1,7 +1,7 @@
-"""The paper's controllers fly today as they flew when the campaign began: the first records of the
-published campaign (docs/campaign/, flown before the robust CMPC's pieces existed) are flown again by
-`cmpc campaign replay`, every piece switched off, and must agree in every field but wall time. (In
-the campaign's own process, as the campaign flew them: one BLAS thread, set by `cmpc` before numpy
+"""The paper's controllers fly as the first records of the published campaign say they flew: those
+records (docs/campaign/, flown before the robust CMPC's pieces existed) are flown again by `cmpc
+campaign replay`, every piece switched off, and must agree in every field but wall time. (In the
+campaign's own process, as the campaign flew them: one BLAS thread, set by `cmpc` before numpy
 loads; more threads sum in another order and move the last bits.)"""
 
 import gzip
