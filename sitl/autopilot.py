@@ -19,6 +19,13 @@ PX4 behaviours reproduced:
   ``MPC_XY_CRUISE``, accelerating at ``MPC_ACC_HOR``, braking so as to stop there, as PX4's
   jerk-limited profile does, the jerk itself not modelled) and holds it; Return (AUTO.RTL) climbs
   to ``RTL_RETURN_ALT`` above home, flies home, descends to ``RTL_DESCEND_ALT`` and lands;
+* Mission (AUTO.MISSION, :mod:`sitl.mission`): PX4's navigator flying the stored items in order: a
+  waypoint is reached within its acceptance radius (param2, else ``NAV_ACC_RAD``) and
+  ``NAV_MC_ALT_RAD``, then held for its param1 seconds; below the next item's altitude the vehicle
+  first climbs there (a take-off when landed); a land item flies to its point at its altitude and
+  lands; a return item switches to Return; DO_CHANGE_SPEED, DO_JUMP and delays act, payload items
+  pass; at the end it holds at the last point, still in Mission. Hold pauses at the braking point;
+  Mission again resumes at the current item;
 * traffic avoidance from the ADS-B the vehicle hears (:mod:`sitl.traffic_avoidance`): PX4's
   ``NAV_TRAFF_AVOID`` (warn, Return, Land, Hold), and ArduPilot's ``AVD_*`` (its AVOID_ADSB velocity
   escape flown as a sub-state of Hold: PX4 has no such mode), each off unless its parameters say so.
@@ -32,7 +39,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sitl import mission
 from sitl import traffic_avoidance as daa
+from sitl.mission import Step
 from sitl.params import OBL_ACT_LAND
 from sitl.vehicle import (
     SetpointError,
@@ -77,6 +86,7 @@ class Mode(enum.Enum):
     TAKEOFF = (4, 2)
     LAND = (4, 6)
     RTL = (4, 5)
+    MISSION = (4, 4)
     OFFBOARD = (6, 0)
 
     @property
@@ -88,10 +98,12 @@ class Mode(enum.Enum):
     @property
     def label(self) -> str:
         return {"POSCTL": "Position", "HOLD": "Hold", "TAKEOFF": "Takeoff", "LAND": "Land", "RTL": "Return",
-                "OFFBOARD": "Offboard"}[self.name]
+                "MISSION": "Mission", "OFFBOARD": "Offboard"}[self.name]
 
     @classmethod
     def from_px4(cls, main: int, sub: int) -> Mode | None:
+        if (main, sub) == (4, 0):
+            return cls.MISSION  # PX4: AUTO with no sub mode is Mission
         for mode in cls:
             m, s = mode.value
             if m == main and (m != 4 or s == sub):
@@ -108,7 +120,8 @@ class LandedState(enum.IntEnum):
     LANDING = 4
 
 
-NEEDS_POSITION = frozenset({Mode.HOLD, Mode.POSCTL, Mode.TAKEOFF, Mode.RTL})
+NEEDS_POSITION = frozenset({Mode.HOLD, Mode.POSCTL, Mode.TAKEOFF, Mode.RTL, Mode.MISSION})
+AUTO_FLIGHT = frozenset({Mode.HOLD, Mode.RTL, Mode.MISSION})  # modes flown on PX4's auto trajectory
 
 
 @dataclass(frozen=True)
@@ -156,6 +169,16 @@ class Autopilot:
         self._before_escape: tuple[Mode, list] | None = None
         self._avoidance_owns = False  # the mode is the one ArduPilot's avoidance set (ModeReason::AVOIDANCE)
         self.avoidance_actions = 0    # what the onboard traffic avoidance commanded: PX4's actions, ArduPilot's events
+        self.mission: list[Step] = []
+        self.mission_seq = 0          # the current item
+        self.mission_finished = False
+        self.mission_started = False  # an item was reached since the mission was set
+        self.reached: list[int] = []  # items reached since the endpoint last looked (MISSION_ITEM_REACHED)
+        self._phase: str | None = None  # the current item's: None (to begin), takeoff, climb, approach, fly, hold,
+                                        # loiter, descend, landed; done past the last
+        self._hold_until_us: int | None = None
+        self._mission_speed: float | None = None
+        self._jumps: dict[int, int] = {}  # DO_JUMP item -> jumps made
         self._enter(Mode.HOLD, t_us, announce=False)
 
     # --- parameters -------------------------------------------------------------------------
@@ -177,6 +200,10 @@ class Autopilot:
             return LandedState.TAKEOFF
         if self.mode is Mode.LAND:
             return LandedState.LANDING
+        if self.mode is Mode.MISSION and self._phase == "descend":
+            return LandedState.LANDING
+        if self.mode is Mode.MISSION and self._phase == "takeoff":
+            return LandedState.TAKEOFF
         return LandedState.IN_AIR
 
     @property
@@ -229,6 +256,14 @@ class Autopilot:
             return self.land(t_us)
         if mode is Mode.RTL:
             return self.rtl(t_us)
+        if mode is Mode.MISSION and not self.mission:
+            self._say(Severity.CRITICAL, "No valid mission available")
+            return self._reject("Switching to Mission is currently not available")
+        if mode is Mode.HOLD and self.mode is Mode.MISSION:  # a pause: stop at the braking point
+            stop = self.braking_point()
+            self._enter(Mode.HOLD, t_us)
+            self._start_route([stop])
+            return Result.ACCEPTED
         self._enter(mode, t_us)
         return Result.ACCEPTED
 
@@ -348,7 +383,9 @@ class Autopilot:
         if self.mode is Mode.TAKEOFF:
             self._takeoff_progress(t_us, dt)
         self._avoid_traffic(t_us)
-        if self.mode in (Mode.HOLD, Mode.RTL) and self.armed and not self.vehicle.landed:
+        if self.mode is Mode.MISSION and self.armed:
+            self._fly_mission(t_us, dt)
+        elif self.mode in AUTO_FLIGHT and self.armed and not self.vehicle.landed:
             self._fly_auto(t_us, dt)
         self._land_detector(t_us)
 
@@ -415,6 +452,8 @@ class Autopilot:
         self.mode = mode
         self.failsafe = False
         self._route, self._escape, self._cruise_m_s = [], None, None
+        self._phase, self._hold_until_us = None, None
+        self._traj_p = self._traj_v = None  # a mode's auto flight starts from the vehicle's state
         self._avoidance_owns = False  # a mode the ArduPilot avoidance set says so after this
         if mode is Mode.RTL:
             self._start_route(self._return_legs())
@@ -428,7 +467,7 @@ class Autopilot:
         elif v.landed and self.mode is not Mode.TAKEOFF:
             yaw = v.euler[2]
             v.set_attitude_target([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)], 0.0)  # idle
-        elif self.mode in (Mode.HOLD, Mode.POSCTL, Mode.RTL):
+        elif self.mode in (Mode.HOLD, Mode.POSCTL, Mode.RTL, Mode.MISSION):
             v.set_position_target(v.position, yaw_rad=None)
         elif self.mode is Mode.LAND:
             pos = v.position
@@ -496,6 +535,191 @@ class Autopilot:
         self._traj_p, self._traj_v = p, v
         self.vehicle.set_position_target(p, v, yaw_rad=None)
 
+    # --- Mission ----------------------------------------------------------------------------
+
+    def set_mission(self, steps: list[Step], current: int = 0) -> None:
+        """A new mission (empty: none), flown from ``current``; in Mission mode at once."""
+        self.mission = list(steps)
+        self.mission_seq = min(max(current, 0), max(len(self.mission) - 1, 0))
+        self.mission_finished = self.mission_started = False
+        self._jumps, self._mission_speed = {}, None
+        if self.mode is Mode.MISSION:
+            if not self.mission:
+                self._say(Severity.CRITICAL, "No valid mission available, loitering")
+                self._start_route([self.braking_point()])
+                self._phase = "done"
+            else:
+                self._phase = None
+
+    def set_mission_current(self, seq: int) -> bool:
+        """Fly item ``seq`` next (MISSION_SET_CURRENT); False if there is no such item."""
+        if not 0 <= seq < len(self.mission):
+            return False
+        self.mission_seq, self.mission_finished = seq, False
+        if self.mode is Mode.MISSION:
+            self._phase = None
+        return True
+
+    def start_mission(self, t_us: int, first: int = -1) -> Result:
+        """MAV_CMD_MISSION_START: Mission from item ``first`` (-1: the current one), arming if need be."""
+        if not self.mission:
+            return self._reject("Mission start denied! No valid mission", Result.DENIED)
+        if first >= 0:
+            self.set_mission_current(first)
+        if not self.armed:
+            result = self.arm(t_us)
+            if result is not Result.ACCEPTED:
+                return result
+        return self.set_mode(t_us, *Mode.MISSION.value)
+
+    def _fly_mission(self, t_us: int, dt: float) -> None:
+        """PX4's navigator in Mission: begin the current item, fly it, on to the next once it is reached."""
+        if self._phase is None:
+            self._begin_item(t_us)
+        phase = self._phase
+        if phase is None or phase == "landed" or (phase == "done" and self.vehicle.landed):
+            return
+        if phase == "descend":
+            if self.vehicle.landed:
+                self._item_reached(t_us)
+            return
+        self._fly_auto(t_us, dt)
+        if phase in ("done", "loiter"):
+            return
+        step, end = self.mission[self.mission_seq], self._route_end()
+        if phase in ("takeoff", "climb"):
+            if self.vehicle.position[2] - end[2] <= self.param("NAV_MC_ALT_RAD"):
+                self._phase = "fly"
+                self._fly_to(self._target(step))
+        elif phase == "approach":  # a land item: over its point at this altitude first
+            if self._horizontal_to(end) <= self.param("NAV_ACC_RAD"):
+                self._phase = "descend"
+                self.vehicle.set_position_target([end[0], end[1], math.nan], [0.0, 0.0, self.param("MPC_LAND_SPEED")])
+        elif phase == "fly":
+            if (self._horizontal_to(end) <= self._acceptance(step)
+                    and abs(self.vehicle.position[2] - end[2]) <= self.param("NAV_MC_ALT_RAD")):
+                hold_s = step.params[0] if step.command in (mission.WAYPOINT, mission.LOITER_TIME) else 0.0
+                self._hold(t_us, hold_s)
+        if self._phase == "hold" and t_us >= self._hold_until_us:
+            if step.command == mission.LOITER_UNLIM or not step.autocontinue:
+                self._phase = "loiter"  # until the operator moves on
+            else:
+                self._item_reached(t_us)
+
+    def _begin_item(self, t_us: int) -> None:
+        """Act on the items without a position up to the next that has one, and set out for it."""
+        for _ in range(len(self.mission) + 1):  # a loop of jumps with no position item between ends here
+            if self.mission_seq >= len(self.mission):
+                return self._finish()
+            step = self.mission[self.mission_seq]
+            if step.has_position:
+                return self._set_out(step)
+            if step.command == mission.JUMP:
+                target, repeat = int(step.params[0]), int(step.params[1])
+                done = self._jumps.get(self.mission_seq, 0)
+                if 0 <= target < len(self.mission) and (repeat < 0 or done < repeat):
+                    self._jumps[self.mission_seq] = done + 1
+                    self.mission_seq = target
+                    continue
+            elif step.command == mission.CHANGE_SPEED:
+                self._mission_speed = step.params[1] if step.params[1] > 0 else None
+                self._cruise_m_s = self._mission_speed
+            elif step.command == mission.RETURN:
+                self.reached.append(self.mission_seq)
+                self.rtl(t_us)
+                return
+            elif step.command in mission.DELAYS:
+                self._start_route([self.braking_point()])
+                return self._hold(t_us, step.params[0])
+            self.reached.append(self.mission_seq)
+            self.mission_seq += 1
+
+    def _set_out(self, step: Step) -> None:
+        target, pos = self._target(step), self.vehicle.position
+        self._cruise_m_s = self._mission_speed
+        if step.command != mission.LAND and pos[2] - target[2] > self.param("NAV_MC_ALT_RAD"):
+            # below the item: climb to its altitude over this point first (a take-off from the ground)
+            self._phase = "takeoff" if self.vehicle.landed else "climb"
+            self._fly_to(np.array([pos[0], pos[1], target[2]]))
+            self._say(Severity.INFO, f"Climb to {self.home_ned_m[2] - target[2]:.1f} meters above home")
+        elif step.command == mission.LAND:
+            self._phase = "approach"
+            self._fly_to(np.array([target[0], target[1], pos[2]]))
+        else:
+            self._phase = "fly"
+            self._fly_to(target)
+
+    def _hold(self, t_us: int, seconds: float) -> None:
+        self._phase = "hold"
+        self._hold_until_us = t_us + (int(seconds * 1e6) if math.isfinite(seconds) and seconds > 0 else 0)
+
+    def _item_reached(self, t_us: int) -> None:
+        self.reached.append(self.mission_seq)
+        self.mission_started = True
+        landed = self.mission[self.mission_seq].command == mission.LAND
+        self.mission_seq += 1
+        self._phase = None
+        if landed:  # on the ground: the rest waits for the next arming, as the navigator does
+            if self.mission_seq >= len(self.mission):
+                self._finish()
+            else:
+                self._phase = "landed"
+        else:
+            self._begin_item(t_us)
+
+    def _finish(self) -> None:
+        """Past the last item: PX4 stays in Mission, holding at its last point (or on the ground)."""
+        self.mission_seq = max(len(self.mission) - 1, 0)
+        if not self.mission_finished:
+            self._say(Severity.INFO, "Mission finished, landed" if self.vehicle.landed else
+                      "Mission finished, loitering")
+        self.mission_finished, self.mission_started = True, True
+        self._jumps = {}
+        self._phase = "done"
+
+    def _target(self, step: Step) -> np.ndarray:
+        """The item's point in local NED: its own coordinates, the vehicle's where it has none."""
+        pos = self.vehicle.position
+        n = step.north_m if math.isfinite(step.north_m) else pos[0]
+        e = step.east_m if math.isfinite(step.east_m) else pos[1]
+        d = step.down_m if math.isfinite(step.down_m) else (
+            self.home_ned_m[2] - step.up_from_home_m if math.isfinite(step.up_from_home_m) else pos[2])
+        if step.command == mission.TAKEOFF:
+            n, e = pos[0], pos[1]  # a multicopter takes off straight up where it is
+        return np.array([n, e, d])
+
+    def _fly_to(self, target: np.ndarray) -> None:
+        """The auto trajectory's next point, from where the trajectory is (no jump in the setpoint), or
+        from the vehicle's state when a mode begins."""
+        if self._traj_p is None:
+            self._start_route([target])
+        else:
+            self._route = [np.asarray(target, float)]
+
+    def _route_end(self) -> np.ndarray:
+        return self._route[-1] if self._route else self._traj_p
+
+    def _horizontal_to(self, point) -> float:
+        pos = self.vehicle.position
+        return math.hypot(point[0] - pos[0], point[1] - pos[1])
+
+    def _acceptance(self, step: Step) -> float:
+        """A multicopter's acceptance radius: the item's param2 when positive, else NAV_ACC_RAD."""
+        if step.command == mission.WAYPOINT and math.isfinite(step.params[1]) and step.params[1] > 0:
+            return step.params[1]
+        return self.param("NAV_ACC_RAD")
+
+    @property
+    def mission_state(self) -> int:
+        """MISSION_CURRENT.mission_state, as PX4 main reports it."""
+        if not self.mission:
+            return mission.NO_MISSION
+        if self.mission_finished:
+            return mission.COMPLETE
+        if not self.mission_started:
+            return mission.NOT_STARTED
+        return {Mode.MISSION: mission.ACTIVE, Mode.HOLD: mission.PAUSED}.get(self.mode, mission.UNKNOWN)
+
     # --- traffic avoidance ------------------------------------------------------------------
 
     def _avoid_traffic(self, t_us: int) -> None:
@@ -524,7 +748,8 @@ class Autopilot:
         if event is None:
             return
         self._say(Severity.WARNING if event.action else Severity.NOTICE, event.text)
-        flies = {Mode.TAKEOFF: 0, Mode.HOLD: 2, Mode.RTL: 3, Mode.LAND: 4, Mode.POSCTL: 4}.get(self.mode, 6)
+        flies = {Mode.TAKEOFF: 0, Mode.MISSION: 0, Mode.HOLD: 2, Mode.RTL: 3, Mode.LAND: 4,
+                 Mode.POSCTL: 4}.get(self.mode, 6)
         if event.action is None or not flying or daa.PX4_SEVERITY[event.action] <= flies:
             return
         self.avoidance_actions += 1

@@ -3,9 +3,11 @@
 What MAVSDK 4.x, QGroundControl and MAVProxy need of a PX4 SITL vehicle: HEARTBEAT with PX4
 custom modes (sent at once after a mode or arming change), COMMAND_ACK for every COMMAND_LONG /
 COMMAND_INT addressed to us (UNSUPPORTED for unknown commands), arm/disarm, set mode, takeoff,
-land, message intervals, message requests, offboard setpoints with PX4's type_mask semantics,
-the parameter protocol (PX4's byte-wise encoding of integers), TIMESYNC, STATUSTEXT, and the
-telemetry set. Everything that arrives is validated; what is rejected is counted per link.
+land, go-to, Return, missions (the mission protocol of :mod:`sitl.mission`, MISSION_CURRENT and
+MISSION_ITEM_REACHED, MAV_CMD_MISSION_START, MAV_CMD_DO_SET_MISSION_CURRENT), message intervals,
+message requests, offboard setpoints with PX4's type_mask semantics, the parameter protocol (PX4's
+byte-wise encoding of integers), TIMESYNC, STATUSTEXT, and the telemetry set. Everything that
+arrives is validated; what is rejected is counted per link.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl import quat
+from sitl import mission, quat
 from sitl.adsb_receiver import AdsbReceiver
 from sitl.autopilot import FORCE_MAGIC, Autopilot, Event, Mode, Result, Severity
 from sitl.config import FieldOrigin
@@ -43,7 +45,8 @@ YAW_IGNORE, YAW_RATE_IGNORE = 1 << 10, 1 << 11
 MIN_INTERVAL_US = 1_000              # faster than 1 kHz is refused
 MAX_INTERVAL_US = 3_600_000_000      # one hour
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # reported as PX4 v1.15.0 release
-CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
                 | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
 SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
@@ -53,6 +56,8 @@ SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | 
            | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_SENSOR_BATTERY)
 BAD_SETPOINT_WARN_US = 5_000_000     # at most one STATUSTEXT per this about rejected setpoints
 HEARTBEAT_MAX_GAP_S = 1.0            # wall time: a ground station hears the vehicle at least this often
+MISSION_STATUS_US = 1_000_000        # MISSION_CURRENT, and the repeats of MISSION_ITEM_REACHED, at 1 Hz
+REACHED_REPEATS = 10                 # PX4 sends an item's MISSION_ITEM_REACHED this many times more
 
 # Telemetry streams and their default rates (Hz), as PX4 SITL's "onboard" and "normal" links.
 STREAMS = (M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
@@ -97,6 +102,13 @@ class MavlinkEndpoint:
         self._last_state_us = 0
         self._last_setpoint_warning_us: int | None = None
         self.failures = FailureInjector(autopilot, links, adsb is not None)
+        self.mission = mission.MissionTransfer(
+            system_id, M.MAV_COMP_ID_AUTOPILOT1,
+            on_mission=lambda items, current: autopilot.set_mission(mission.steps(items, origin), current),
+            on_set_current=autopilot.set_mission_current)
+        self._next_mission_status_us = 0
+        self._sent_seq: int | None = None
+        self._reached: tuple[int, int] | None = None  # the last item reached, repeats left
         self._handlers = {
             "COMMAND_LONG": self._on_command,
             "COMMAND_INT": self._on_command,
@@ -117,6 +129,8 @@ class MavlinkEndpoint:
 
     def handle(self, link: Link, msg, t_us: int) -> None:
         """One message received on ``link``, by its type; counted and logged, never raised, when bad."""
+        if msg.get_type() in self.mission.handlers:
+            return self._on_mission(link, msg, t_us)
         handler = self._handlers.get(msg.get_type())
         if handler is None:
             return  # HEARTBEAT, SYSTEM_TIME, ... from ground software: nothing to do
@@ -133,6 +147,18 @@ class MavlinkEndpoint:
         target_sys = getattr(msg, "target_system", 0)
         target_comp = getattr(msg, "target_component", 0)
         return target_sys in (0, self.system_id) and target_comp in (0, M.MAV_COMP_ID_AUTOPILOT1)
+
+    def _on_mission(self, link: Link, msg, t_us: int) -> None:
+        if not self.mission.for_us(msg):
+            link.counters["rx_wrong_target"] += 1
+            return
+        try:
+            if not self.mission.handle(link, msg, t_us):
+                link.counters["rx_rejected_mission"] += 1
+        except Exception:  # noqa: BLE001 - one bad message must never take the vehicle down
+            link.counters["rx_handler_error"] += 1
+            log.exception("%s: error handling %s", link.name, msg.get_type())
+        self.send_pending(t_us)
 
     # --- commands ---------------------------------------------------------------------------
 
@@ -181,7 +207,24 @@ class MavlinkEndpoint:
             return self._request_message(link, M.MAVLINK_MSG_ID_HOME_POSITION, t_us)
         if command == M.MAV_CMD_INJECT_FAILURE:
             return self.failures.inject(t_us, p[0], p[1], p[2])
+        if command == M.MAV_CMD_MISSION_START:
+            if not (math.isfinite(p[0]) and -1 <= p[0] < max(len(ap.mission), 1)):
+                return Result.DENIED
+            return ap.start_mission(t_us, int(p[0]))
+        if command == M.MAV_CMD_DO_SET_MISSION_CURRENT:
+            return self._set_mission_current(p[0], p[1])
         return Result.UNSUPPORTED
+
+    def _set_mission_current(self, seq: float, reset: float) -> Result:
+        """PX4 main's MAV_CMD_DO_SET_MISSION_CURRENT: param1 the item (-1 the current one), param2 1 to
+        start the mission afresh (jump counters and the finished state reset)."""
+        if not (math.isfinite(seq) and seq >= -1 and reset in (0.0, 1.0)):
+            return Result.DENIED
+        ap = self.ap
+        target = ap.mission_seq if seq == -1 else int(seq)
+        if reset == 1.0 and ap.mission:
+            ap.set_mission(ap.mission, ap.mission_seq)
+        return Result.ACCEPTED if ap.set_mission_current(target) else Result.FAILED
 
     def _reposition(self, p: list[float], frame: int | None, t_us: int) -> Result:
         """MAV_CMD_DO_REPOSITION (MAVSDK's goto_location): param1 speed (m/s; <= 0 or NaN: the cruise
@@ -364,11 +407,38 @@ class MavlinkEndpoint:
                 self._send_stream(link, M.MAVLINK_MSG_ID_HEARTBEAT, t_us)
 
     def send_telemetry(self, t_us: int) -> None:
-        """Every stream due at ``t_us`` on every link."""
+        """Every stream due at ``t_us`` on every link; the mission protocol's retries."""
         self.send_pending(t_us)
         for link in self.links:
             for msg_id in link.due(t_us):
                 self._send_stream(link, msg_id, t_us)
+        self.mission.tick(t_us)
+        self._send_mission_status(t_us)
+
+    def _send_mission_status(self, t_us: int) -> None:
+        """As PX4's mission manager: MISSION_CURRENT at 1 Hz and at once when the item changes;
+        MISSION_ITEM_REACHED when an item is reached, then again at each 1 Hz tick, 10 more times."""
+        ap = self.ap
+        if ap.reached:
+            for seq in ap.reached:  # each at once; the last again at the 1 Hz ticks
+                for link in self.links:
+                    link.mav.mission_item_reached_send(seq)
+            self._reached = (ap.reached[-1], REACHED_REPEATS)
+            ap.reached.clear()
+        if ap.mission_seq != self._sent_seq:
+            self._next_mission_status_us = t_us
+        if t_us < self._next_mission_status_us:
+            return
+        self._next_mission_status_us = t_us + MISSION_STATUS_US
+        self._sent_seq = ap.mission_seq
+        total = len(ap.mission) or 0xFFFF
+        for link in self.links:
+            link.mav.mission_current_send(ap.mission_seq, total, ap.mission_state, 0)
+        if self._reached is not None:
+            seq, left = self._reached
+            for link in self.links:
+                link.mav.mission_item_reached_send(seq)
+            self._reached = (seq, left - 1) if left > 1 else None
 
     def keep_alive(self, t_us: int, now_s: float) -> None:
         """A HEARTBEAT now on every link whose heartbeat stream is on and that has sent none for

@@ -81,6 +81,10 @@ PARAMS: dict[str, ParamSpec] = {
     "RTL_RETURN_ALT": ParamSpec("m", 0.0, 1000.0, "Return altitude above home", default=60.0),
     "RTL_DESCEND_ALT": ParamSpec("m", 2.0, 500.0, "Return: altitude above home to descend to before landing",
                                  default=30.0),
+    # Mission: when a waypoint counts as reached (a multicopter's item param2, when set, replaces NAV_ACC_RAD)
+    "NAV_ACC_RAD": ParamSpec("m", 0.05, 200.0, "Mission: default acceptance radius of a waypoint", default=10.0),
+    "NAV_MC_ALT_RAD": ParamSpec("m", 0.05, 200.0, "Mission: acceptance radius in altitude (multicopter)",
+                                default=0.8),
     # PX4's traffic avoidance (navigator, DetectAndAvoid): PX4 bounds A_HOR below at 500 m and A_VER at
     # 10 m; the simulator also takes small-UAS distances (docs/decisions.md)
     "NAV_TRAFF_AVOID": ParamSpec("", 0, 4, "Traffic avoidance: 0 off, 1 warn, 2 Return, 3 Land, 4 Hold", "int", 1),

@@ -37,7 +37,9 @@ def test_mode_numbers_match_px4():
     assert Mode.TAKEOFF.custom_mode == (4 << 16) | (2 << 24)
     assert Mode.LAND.custom_mode == (4 << 16) | (6 << 24)
     assert Mode.POSCTL.custom_mode == 3 << 16
-    assert Mode.from_px4(4, 3) is Mode.HOLD and Mode.from_px4(4, 4) is None and Mode.from_px4(1, 0) is None
+    assert Mode.MISSION.custom_mode == (4 << 16) | (4 << 24)
+    assert Mode.from_px4(4, 3) is Mode.HOLD and Mode.from_px4(4, 4) is Mode.MISSION is Mode.from_px4(4, 0)
+    assert Mode.from_px4(4, 9) is None and Mode.from_px4(1, 0) is None
 
 
 def test_offboard_needs_a_recent_setpoint(cfg):
@@ -140,6 +142,6 @@ def test_armed_without_takeoff_disarms_after_com_disarm_prflt(cfg):
 
 def test_unsupported_modes_are_refused(cfg):
     s = Sim(cfg)
-    assert s.ap.set_mode(s.t, 4, 4) is Result.UNSUPPORTED  # AUTO.MISSION
+    assert s.ap.set_mode(s.t, 4, 7) is Result.UNSUPPORTED  # AUTO.FOLLOW_TARGET
     assert s.ap.set_mode(s.t, 1, 0) is Result.UNSUPPORTED  # MANUAL
     assert s.ap.mode is Mode.HOLD

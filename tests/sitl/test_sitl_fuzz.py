@@ -23,7 +23,8 @@ M = mavlink
 # Commands that legitimately change the flight (arm, mode, takeoff, land, return, go-to) are left out
 # of the valid-frame generator: the point is that nothing *else* can disturb the vehicle.
 FLIGHT_COMMANDS = {M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_NAV_TAKEOFF,
-                   M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_DO_REPOSITION}
+                   M.MAV_CMD_NAV_LAND, M.MAV_CMD_NAV_RETURN_TO_LAUNCH, M.MAV_CMD_DO_REPOSITION,
+                   M.MAV_CMD_MISSION_START}
 
 floats = st.one_of(st.floats(width=32), st.sampled_from([math.nan, math.inf, -math.inf, 0.0, 1e38, -1e38]))
 ints8 = st.integers(0, 255)
@@ -32,7 +33,7 @@ ints8 = st.integers(0, 255)
 @st.composite
 def hostile_message(draw):
     kind = draw(st.sampled_from(["command_long", "command_int", "attitude", "position", "param_set",
-                                 "param_read", "interval", "timesync"]))
+                                 "param_read", "interval", "timesync", "mission"]))
     ts, tc = draw(ints8 | st.just(1)), draw(ints8 | st.just(1))
     if kind == "command_long":
         cmd = draw(st.integers(0, 65535).filter(lambda c: c not in FLIGHT_COMMANDS))
@@ -61,7 +62,37 @@ def hostile_message(draw):
     if kind == "interval":
         return M.MAVLink_command_long_message(ts, tc, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                               *draw(st.lists(floats, min_size=7, max_size=7)))
+    if kind == "mission":
+        return draw(mission_message(ts, tc))
     return M.MAVLink_timesync_message(draw(st.integers(-2**63, 2**63 - 1)), draw(st.integers(-2**63, 2**63 - 1)))
+
+
+@st.composite
+def mission_message(draw, ts, tc):
+    """Any message of the mission protocol, its fields anything; an upload may complete, never fly."""
+    seq, kind = draw(st.integers(0, 65535) | st.integers(0, 3)), draw(ints8 | st.just(0))
+    which = draw(st.sampled_from(["count", "item_int", "item", "request_int", "request", "list", "ack", "clear",
+                                  "current"]))
+    if which == "count":
+        return M.MAVLink_mission_count_message(ts, tc, seq, kind)
+    if which in ("item_int", "item"):
+        xy = st.integers(-2**31, 2**31 - 1) if which == "item_int" else floats
+        cls = M.MAVLink_mission_item_int_message if which == "item_int" else M.MAVLink_mission_item_message
+        return cls(ts, tc, seq, draw(ints8), draw(st.integers(0, 65535) | st.sampled_from([16, 17, 19, 21, 22, 177,
+                                                                                             178])),
+                   draw(ints8), draw(ints8), *draw(st.lists(floats, min_size=4, max_size=4)), draw(xy), draw(xy),
+                   draw(floats), kind)
+    if which == "request_int":
+        return M.MAVLink_mission_request_int_message(ts, tc, seq, kind)
+    if which == "request":
+        return M.MAVLink_mission_request_message(ts, tc, seq, kind)
+    if which == "list":
+        return M.MAVLink_mission_request_list_message(ts, tc, kind)
+    if which == "ack":
+        return M.MAVLink_mission_ack_message(ts, tc, draw(ints8), kind)
+    if which == "clear":
+        return M.MAVLink_mission_clear_all_message(ts, tc, kind)
+    return M.MAVLink_mission_set_current_message(ts, tc, seq)
 
 
 def pack(msg) -> bytes:

@@ -76,7 +76,8 @@ def test_command_results(vehicle):
     assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0) == M.MAV_RESULT_TEMPORARILY_REJECTED  # in the air
     assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, math.nan) == M.MAV_RESULT_DENIED
     assert gcs.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == M.MAV_RESULT_TEMPORARILY_REJECTED  # no setpoints
-    assert gcs.command(M.MAV_CMD_DO_SET_MODE, 1, 4, 4) == M.MAV_RESULT_UNSUPPORTED  # mission
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, 1, 4, 4) == M.MAV_RESULT_TEMPORARILY_REJECTED  # no mission yet
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, 1, 4, 9) == M.MAV_RESULT_UNSUPPORTED  # no such mode here
     since = time.monotonic()
     assert gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
     version = gcs.wait_type("AUTOPILOT_VERSION", since=since)
@@ -105,6 +106,55 @@ def test_commands_for_another_system_are_ignored(vehicle):
     _, gcs = vehicle
     with pytest.raises(AssertionError, match="timed out"):
         gcs.command(31000, target_system=7, timeout_s=0.5)
+
+
+def test_a_mission_over_pymavlink_upload_with_a_retried_request_download_fly_and_clear(vehicle):
+    """PX4's mission protocol as a ground station speaks it: the vehicle asks again every 250 ms
+    for an item not sent; the download returns the plan; MISSION_START flies it with MISSION_CURRENT
+    and MISSION_ITEM_REACHED; MISSION_CLEAR_ALL empties it, and the vehicle holds."""
+    _, gcs = vehicle
+    lat, lon = 47.397742, 8.545594  # the field origin: the vehicle hovers over it at 10 m
+    plan = [(lat, lon), (lat + 1.0e-5, lon), (lat, lon)]  # 1.1 m north and back
+    since = time.monotonic()
+    gcs.mav.mission_count_send(1, 1, len(plan), M.MAV_MISSION_TYPE_MISSION)
+    gcs.wait_type("MISSION_REQUEST_INT", predicate=lambda m: m.seq == 0, since=since)
+    time.sleep(0.7)
+    asked = [m for m in gcs.received if m.get_type() == "MISSION_REQUEST_INT" and m.received_at >= since]
+    assert len(asked) >= 3 and {m.seq for m in asked} == {0}  # asked again, every 250 ms
+    for seq, (la, lo) in enumerate(plan):
+        gcs.mav.mission_item_int_send(1, 1, seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, 0, 1,
+                                      0.5, 0.3, 0.0, math.nan, int(round(la * 1e7)), int(round(lo * 1e7)), 10.0,
+                                      M.MAV_MISSION_TYPE_MISSION)
+        if seq + 1 < len(plan):
+            gcs.wait_type("MISSION_REQUEST_INT", predicate=lambda m, s=seq + 1: m.seq == s, since=since)
+    assert gcs.wait_type("MISSION_ACK", since=since).type == M.MAV_MISSION_ACCEPTED
+
+    since = time.monotonic()
+    gcs.mav.mission_request_list_send(1, 1, M.MAV_MISSION_TYPE_MISSION)
+    assert gcs.wait_type("MISSION_COUNT", since=since).count == 3
+    for seq in range(3):
+        gcs.mav.mission_request_int_send(1, 1, seq, M.MAV_MISSION_TYPE_MISSION)
+        item = gcs.wait_type("MISSION_ITEM_INT", predicate=lambda m, s=seq: m.seq == s, since=since)
+        assert (item.x, item.param1, item.param2) == (int(round(plan[seq][0] * 1e7)), 0.5, pytest.approx(0.3))
+    gcs.mav.mission_ack_send(1, 1, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION)
+
+    since = time.monotonic()
+    assert gcs.command(M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_ACCEPTED
+    gcs.wait_mode(4, 4, since=since)
+    done = gcs.wait_type("MISSION_CURRENT", 20.0, lambda m: m.mission_state == M.MISSION_STATE_COMPLETE, since)
+    assert done.total == 3
+    reached = {m.seq for m in gcs.received if m.get_type() == "MISSION_ITEM_REACHED" and m.received_at >= since}
+    assert reached == {0, 1, 2}
+    pos = gcs.wait_type("LOCAL_POSITION_NED", since=time.monotonic())
+    assert math.hypot(pos.x, pos.y) <= 0.3 and abs(pos.z + 10.0) <= 0.8  # within the last item's 0.3 m
+
+    since = time.monotonic()
+    gcs.mav.mission_clear_all_send(1, 1, M.MAV_MISSION_TYPE_MISSION)
+    assert gcs.wait_type("MISSION_ACK", since=since).type == M.MAV_MISSION_ACCEPTED
+    assert gcs.wait_type("MISSION_CURRENT", 3.0, lambda m: m.total == 0xFFFF, since).mission_state == (
+        M.MISSION_STATE_NO_MISSION)
+    assert gcs.command(M.MAV_CMD_MISSION_START, 0, 0) == M.MAV_RESULT_DENIED
+    assert gcs.command(M.MAV_CMD_DO_SET_MODE, 1, 4, 3) == M.MAV_RESULT_ACCEPTED  # back to Hold for what follows
 
 
 def test_bad_input_is_counted_and_never_applied():

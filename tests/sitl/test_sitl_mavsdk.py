@@ -2,8 +2,10 @@
 
 import asyncio
 import contextlib
+import math
 import time
 
+import numpy as np
 import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
@@ -186,3 +188,69 @@ def test_mavsdk_failure_plugin_injects_a_gps_loss_the_vehicle_lands_on():
         run(fail_gps(sitl.mavsdk_url), 60)
         assert any("no local position" in t for t in gcs.statustexts)
     assert sitl.proc.returncode == 0, sitl.stderr
+
+
+def test_a_mission_uploaded_and_flown_through_mavsdk_then_a_goto_each_end_within_the_acceptance_radius():
+    """MAVSDK's Mission plugin: a plan of four waypoints uploaded, downloaded back, flown with its
+    progress watched, paused and resumed; then Action's goto_location. Acceptance radii 1 m (the
+    items' own; MAVSDK's default would be 3 m)."""
+    import pymap3d
+    from mavsdk.asyncio.plugins.mission import MissionAsync
+    from mavsdk.plugins.mission import MissionItem, MissionPlan
+
+    origin = (47.397742, 8.545594, 488.0)  # configs/vehicle.toml's field origin
+    square = [(4.0, 0.0), (4.0, 4.0), (0.0, 4.0), (0.0, 0.0)]
+
+    def geodetic(n, e, d=0.0):
+        return pymap3d.ned2geodetic(n, e, d, *origin)
+
+    def item(n, e, speed=3.0):
+        lat, lon, _ = geodetic(n, e)
+        return MissionItem(lat, lon, 10.0, speed, True, math.nan, math.nan, MissionItem.CameraAction.NONE,
+                           math.nan, math.nan, 1.0, math.nan, math.nan, MissionItem.VehicleAction.NONE)
+
+    async def where(tel):
+        p = (await ned(tel)).position
+        return np.array([p.north_m, p.east_m, p.down_m])
+
+    async def fly(url):
+        async with autopilot(url) as system:
+            mission, action, tel = MissionAsync(system), ActionAsync(system), TelemetryAsync(system)
+            await first(tel.subscribe_health(), lambda h: h.is_global_position_ok)
+            await mission.upload_mission(MissionPlan([item(n, e) for n, e in square]))
+            back = await mission.download_mission()
+            assert len(back.mission_items) == 4
+            assert back.mission_items[1].latitude_deg == pytest.approx(geodetic(4.0, 4.0)[0], abs=1e-7)
+            await mission.start_mission()
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.MISSION)
+            progress = await first(mission.subscribe_mission_progress(), lambda p: p.current >= 1, timeout_s=20)
+            assert progress.total == 4
+            await mission.pause_mission()
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
+            await asyncio.sleep(2.5)
+            still = (await ned(tel)).velocity
+            assert math.hypot(still.north_m_s, still.east_m_s) < 0.2  # paused, holding
+            await mission.start_mission()
+            for _ in range(300):
+                if await mission.is_mission_finished():
+                    break
+                await asyncio.sleep(0.1)
+            assert await mission.is_mission_finished()
+            end = await where(tel)
+            assert np.hypot(*end[:2]) <= 1.0 and abs(end[2] + 10.0) <= 0.8
+
+            lat, lon, alt = geodetic(-3.0, 2.0, -11.0)
+            await action.goto_location(lat, lon, alt, 0.0)
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
+            for _ in range(150):
+                pos = await where(tel)
+                if np.linalg.norm(pos - [-3.0, 2.0, -11.0]) <= 0.2:
+                    break
+                await asyncio.sleep(0.1)
+            assert np.hypot(pos[0] + 3.0, pos[1] - 2.0) <= 1.0 and abs(pos[2] + 11.0) <= 0.8, pos
+
+    with sitl_process() as sitl, GroundStation(sitl.gcs) as gcs:
+        run(fly(sitl.mavsdk_url), 90)
+        reached = [m.seq for m in gcs.received if m.get_type() == "MISSION_ITEM_REACHED"]
+        assert sorted(set(reached)) == list(range(8))  # MAVSDK sends each waypoint with its DO_CHANGE_SPEED
+    assert "Traceback" not in sitl.stderr
