@@ -1,4 +1,4 @@
-"""The latest report of every other aircraft, from Zenoh and from ADS-B, with the checks every
+"""The latest report of every other aircraft, from Zenoh, ADS-B and Remote ID, with the checks every
 receiver applies (the controller's track table, the vehicle's simulated ADS-B receiver, the monitor,
 the ADS-B bridge).
 
@@ -13,14 +13,16 @@ snapshots; a lock hands them over. A refused report is counted by reason and nev
 * the table full of live aircraft ("capacity"); a Zenoh report may take the place of an ADS-B-only
   aircraft, so that made-up ADS-B addresses cannot crowd the broadcasting aircraft out.
 
-ADS-B is unauthenticated (anyone can transmit any ADSB_VEHICLE), so an ADS-B report must also be
+ADS-B and Remote ID are unauthenticated (anyone can transmit any ADSB_VEHICLE or OPEN_DRONE_ID_*), so
+their reports are held to the same rules; here for ADS-B: an ADS-B report must also be
 plausible: refused when it moves faster than ``max_speed_m_s`` ("too-fast"), when it lies further
 from the aircraft's last ADS-B report than that speed allows since ("jump"; the ``jump_tolerance_m``
 of slack is scaled by the time between them, so that many small steps cannot add up to a fast
 one), when it is older than the staleness allows ("stale"), and, with a fleet key, when it is away
 from a live signed Zenoh report of the aircraft ("disagrees-signed"). An ADS-B report has no time
 stamp of its own: its time is its arrival less its ``tslc`` (whole seconds), and it counts as
-received then.
+received then. A Remote ID report has its own time stamp (seconds after the hour, to 0.1 s), and
+its aircraft is the one its transmitter's basic ID names (``rid-<address>`` until one is heard).
 
 One aircraft is one entry, whichever source reports it (the ICAO address of a Zenoh id is
 :func:`broadcast.adsb.icao_address`). While the aircraft's Zenoh broadcast is live it is preferred,
@@ -40,10 +42,13 @@ import threading
 from collections import Counter
 from dataclasses import dataclass
 
-from broadcast import adsb, wire
+from broadcast import adsb, remote_id, wire
 
-ZENOH, ADSB = "zenoh", "adsb"
-ADSB_TIME_UNCERTAINTY_S = 1.0  # an ADS-B report's age is known to the second (tslc) at best
+ZENOH, ADSB, REMOTE_ID = "zenoh", "adsb", "remote-id"
+UNSIGNED = (ADSB, REMOTE_ID)    # the sources held to the plausibility rules, and staleness of adsb_stale_us
+TIME_UNCERTAINTY_S = {ADSB: 1.0,  # an ADS-B report's age is known to the second (tslc) at best
+                      REMOTE_ID: remote_id.TIME_RESOLUTION_S}
+ADSB_TIME_UNCERTAINTY_S = TIME_UNCERTAINTY_S[ADSB]
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,7 @@ class ReportTable:
         self._entries: dict[str, tuple[Heard, object]] = {}  # id -> (the latest report, what readers get)
         self._last: dict[tuple[str, str], Heard] = {}        # (id, source) -> its latest accepted report
         self._ids_by_icao: dict[int, str] = {}               # the Zenoh ids heard, by ICAO address
+        self._ids_by_transmitter: dict[tuple, str] = {}      # the ids Remote ID basic IDs named, by transmitter
         self._own_icao = adsb.icao_address(own_id) if own_id else None
         self._lock = threading.Lock()
 
@@ -132,21 +138,58 @@ class ReportTable:
         with self._lock:
             aircraft_id = self._ids_by_icao.get(report.icao) or adsb.bridged_id(report.icao)
             heard = Heard(adsb.traffic_state(report, aircraft_id, heard_us, self.adsb_radius_m), heard_us, ADSB)
-            view = self._view(heard)
-            last = self._last.get((aircraft_id, ADSB))
-            if last is not None and (why := _order(heard, last) or self._jump(heard, last)):
-                return self._reject(why, locked=True)
-            broadcast = self._last.get((aircraft_id, ZENOH))
-            if broadcast is not None and now_us - broadcast.received_us <= self.stale_us:
-                why = self._disagrees(heard, broadcast) if broadcast.signed else None
-                if why is None:  # plausible, and not needed while the broadcast is live
-                    self._last[(aircraft_id, ADSB)] = heard
-                    self.superseded += 1
-                    return wire.Rejected("superseded")
-                return self._reject(why, locked=True)
-            if aircraft_id not in self._entries and not self._room(now_us, for_zenoh=False):
-                return self._reject("capacity", locked=True)
-            return self._store(heard, view)
+            return self._offer_unsigned(heard, now_us)
+
+    def offer_basic_id(self, fields: dict) -> str | wire.Rejected:
+        """An OPEN_DRONE_ID_BASIC_ID's fields: the aircraft its transmitter's reports are of."""
+        named = remote_id.basic_id(fields)
+        if isinstance(named, wire.Rejected):
+            return self._reject(named.reason)
+        mac, aircraft_id = named
+        with self._lock:
+            if len(self._ids_by_transmitter) >= 4 * self.max_tracks and mac not in self._ids_by_transmitter:
+                self._ids_by_transmitter.clear()  # a flood of made-up transmitters: start again
+            self._ids_by_transmitter[mac] = aircraft_id
+            self._drop(remote_id.bridged_id(mac))  # heard before its basic ID
+        return aircraft_id
+
+    def offer_remote_id(self, fields: dict, now_us: int) -> Heard | wire.Rejected:
+        """An OPEN_DRONE_ID_LOCATION's fields (from any thread), checked as ADS-B is."""
+        report = remote_id.location_report(fields)
+        if isinstance(report, wire.Rejected):
+            return self._reject(report.reason)
+        if math.hypot(*report.vel_ned_m_s) > self.max_speed_m_s:
+            return self._reject("too-fast")
+        t_us = report.time_us(now_us)
+        if t_us > now_us + self.future_tolerance_us:
+            return self._reject("future")
+        if now_us - t_us > self.adsb_stale_us:
+            return self._reject("stale")
+        with self._lock:
+            aircraft_id = self._ids_by_transmitter.get(report.transmitter) or remote_id.bridged_id(report.transmitter)
+            if aircraft_id == self.own_id:
+                self.ignored_own += 1
+                return wire.Rejected("own")
+            heard = Heard(remote_id.traffic_state(report, aircraft_id, t_us, self.adsb_radius_m), now_us, REMOTE_ID)
+            return self._offer_unsigned(heard, now_us)
+
+    def _offer_unsigned(self, heard: Heard, now_us: int) -> Heard | wire.Rejected:
+        """The rules an unauthenticated report is held to, after its own checks (the lock held)."""
+        aircraft_id, view = heard.id, self._view(heard)
+        last = self._last.get((aircraft_id, heard.source))
+        if last is not None and (why := _order(heard, last) or self._jump(heard, last)):
+            return self._reject(why, locked=True)
+        broadcast = self._last.get((aircraft_id, ZENOH))
+        if broadcast is not None and now_us - broadcast.received_us <= self.stale_us:
+            why = self._disagrees(heard, broadcast) if broadcast.signed else None
+            if why is None:  # plausible, and not needed while the broadcast is live
+                self._last[(aircraft_id, heard.source)] = heard
+                self.superseded += 1
+                return wire.Rejected("superseded")
+            return self._reject(why, locked=True)
+        if aircraft_id not in self._entries and not self._room(now_us, for_zenoh=False):
+            return self._reject("capacity", locked=True)
+        return self._store(heard, view)
 
     def _store(self, heard: Heard, view) -> Heard:
         """(the lock held)"""
@@ -169,7 +212,7 @@ class ReportTable:
         """Whether an ADS-B report is away from the signed report, given the aircraft's own speed
         and how little an ADS-B report's time is known."""
         speed = math.hypot(*signed.state.vel_ned_m_s)
-        dt_s = abs(heard.t_us - signed.t_us) * 1e-6 + ADSB_TIME_UNCERTAINTY_S
+        dt_s = abs(heard.t_us - signed.t_us) * 1e-6 + TIME_UNCERTAINTY_S[heard.source]
         allowed = speed * dt_s + self.jump_tolerance_m
         return "disagrees-signed" if _distance_m(heard.state, signed.state) > allowed else None
 
@@ -205,7 +248,7 @@ class ReportTable:
     # --- housekeeping (the lock held) ------------------------------------------------------
 
     def _is_lost(self, heard: Heard, now_us: int) -> bool:
-        return now_us - heard.received_us > (self.adsb_stale_us if heard.source == ADSB else self.stale_us)
+        return now_us - heard.received_us > (self.adsb_stale_us if heard.source in UNSIGNED else self.stale_us)
 
     def _forget(self, now_us: int) -> None:
         old = {aid for aid, (h, _) in self._entries.items() if now_us - h.received_us > self.forget_us}
@@ -213,6 +256,7 @@ class ReportTable:
             self._drop(aid)
         if old:
             self._ids_by_icao = {icao: aid for icao, aid in self._ids_by_icao.items() if aid not in old}
+            self._ids_by_transmitter = {m: aid for m, aid in self._ids_by_transmitter.items() if aid not in old}
 
     def _room(self, now_us: int, for_zenoh: bool) -> bool:
         """Room for one more aircraft: free, or made by dropping the longest-lost one (or, for a
@@ -221,7 +265,7 @@ class ReportTable:
             return True
         lost = [h for h, _ in self._entries.values() if self._is_lost(h, now_us)]
         if not lost and for_zenoh:
-            lost = [h for h, _ in self._entries.values() if h.source == ADSB and h.id.startswith("icao-")]
+            lost = [h for h, _ in self._entries.values() if h.source in UNSIGNED and h.id.startswith(("icao-", "rid-"))]
         if not lost:
             return False
         self._drop(min(lost, key=lambda h: h.received_us).id)
@@ -229,7 +273,7 @@ class ReportTable:
 
     def _drop(self, aircraft_id: str) -> None:
         self._entries.pop(aircraft_id, None)
-        for source in (ZENOH, ADSB):
+        for source in (ZENOH, *UNSIGNED):
             self._last.pop((aircraft_id, source), None)
 
     def _ignore_own(self) -> wire.Rejected:

@@ -9,8 +9,11 @@ clock (ATTITUDE.time_boot_ms; wall time if the vehicle sends none), one visible 
     -> attitude setpoint -> broadcast our state -> publish the plan -> log the tick
 
 Traffic (``--traffic-source``): the Zenoh broadcasts (default), the vehicle's ADS-B receiver
-through MAVSDK's Transponder plugin (``mavlink``, as a companion computer hears traffic), or both,
-one track per aircraft; the rules are the report table's (:mod:`broadcast.reports`).
+through MAVSDK's Transponder plugin (``mavlink``, as a companion computer hears traffic), its Remote ID
+receiver (``remote-id``: OPEN_DRONE_ID_BASIC_ID and _LOCATION through MAVSDK's MAVLink-direct plugin,
+on the same connection, as MAVSDK has no Remote ID reader), or several of them joined by commas
+(``both`` = zenoh,mavlink), one track per aircraft; the rules are the report table's
+(:mod:`broadcast.reports`).
 
 Link health: telemetry older than 0.5 s is not trusted; the controller stops the setpoint stream
 (so the vehicle's offboard-loss failsafe acts, as it would if this computer died) and restarts
@@ -42,13 +45,12 @@ from fc.cmpc.predictors import PREDICTORS, contingency_names
 from fc.cmpc.solver import SOLVERS
 from fc.core import AttitudeCommand, ControlCore, HeardPlan, measured_state, plan_message
 from fc.frames import Origin
-from fc.options import OptionError, add_origin_argument, origin_from_args, parse_ned
+from fc.options import OptionError, add_origin_argument, origin_from_args, parse_ned, traffic_sources
 from fc.tracks import TrackTable
 
 log = logging.getLogger("cmpc.fc")
 
 PERIOD_S = 0.1
-TRAFFIC_SOURCES = ("zenoh", "mavlink", "both")
 ADSB_RATE_HZ = 10.0        # asked of the vehicle (SET_MESSAGE_INTERVAL of ADSB_VEHICLE)
 TELEMETRY_STALE_S = 0.5
 RESUME_WINDOW_S = 3.0     # after a gap in our own setpoints, how long a failsafe may take to show
@@ -109,6 +111,7 @@ class Telemetry:
 class FlightController:
     def __init__(self, opts: FcOptions):
         self.opts = opts
+        self.sources = set(traffic_sources(opts.traffic_source).split(","))
         self.cfg = load_cmpc_config(opts.config_file, opts.preset)
         self.core = ControlCore(self.cfg, opts.controller, tuple(opts.contingency.split(",")), solver=opts.solver,
                                 own_id=opts.id)
@@ -144,7 +147,7 @@ class FlightController:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
         self.bus.open()
-        if self.opts.traffic_source != "mavlink":
+        if "zenoh" in self.sources:
             self.bus.subscribe(wire.traffic_selector(self.opts.ns), self._on_traffic)
         self.bus.subscribe(wire.goal_key(self.opts.ns, self.opts.id), self._on_goal)
         if self.opts.controller == "cmpc-cooperative":
@@ -167,8 +170,11 @@ class FlightController:
                 return 1
             self._system = system
             tasks = self._start_telemetry(system)
-            if self.opts.traffic_source != "zenoh":
+            if "mavlink" in self.sources or "remote-id" in self.sources:
                 tasks.append(asyncio.create_task(self._adsb_traffic(system)))
+            if "remote-id" in self.sources:
+                tasks += [asyncio.create_task(self._remote_id_traffic(system, name))
+                          for name in ("OPEN_DRONE_ID_BASIC_ID", "OPEN_DRONE_ID_LOCATION")]
             if not await self._take_control(system):
                 return 1
             # What start-up made (the QP workspaces, compiled kernels, MAVSDK's plugins) lives as long
@@ -230,7 +236,8 @@ class FlightController:
         return [asyncio.create_task(f()) for f in (position, attitude, in_air, mode)]
 
     async def _adsb_traffic(self, system) -> None:
-        """Traffic from the vehicle's ADS-B receiver into the track table."""
+        """Traffic from the vehicle's ADS-B receiver into the track table (and the receiver's rate
+        asked, which its Remote ID relays follow too)."""
         from mavsdk.asyncio.plugins.transponder import TransponderAsync
 
         transponder = TransponderAsync(system)
@@ -241,12 +248,38 @@ class FlightController:
         while True:
             try:
                 async for a in transponder.subscribe_transponder():
-                    self.tracks.offer_adsb(_adsb_report(a), int(time.time() * 1e6))
+                    if "mavlink" in self.sources:
+                        self.tracks.offer_adsb(_adsb_report(a), int(time.time() * 1e6))
             except asyncio.CancelledError:
                 raise
             except Exception:  # noqa: BLE001 - a bad report must not leave the sky empty
                 self.adsb_errors += 1
                 log.exception("ADS-B traffic: reading the transponder failed; subscribing again")
+                await asyncio.sleep(0.5)
+
+    async def _remote_id_traffic(self, system, message: str) -> None:
+        """Remote ID heard by the vehicle's receiver, one message type: basic IDs name the aircraft,
+        locations place it."""
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+
+        direct = MavlinkDirectAsync(system)
+        while True:
+            try:
+                async for m in direct.subscribe_message(message):
+                    try:
+                        fields = json.loads(m.fields_json)
+                    except (TypeError, ValueError):
+                        self.tracks.rejected["bad-json"] += 1
+                        continue
+                    if message == "OPEN_DRONE_ID_BASIC_ID":
+                        self.tracks.offer_basic_id(fields)
+                    else:
+                        self.tracks.offer_remote_id(fields, int(time.time() * 1e6))
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # noqa: BLE001 - a bad message must not leave the sky empty
+                self.adsb_errors += 1
+                log.exception("Remote ID traffic: reading %s failed; subscribing again", message)
                 await asyncio.sleep(0.5)
 
     async def _take_control(self, system) -> bool:
@@ -525,10 +558,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="exact: the certified optimum each tick, the best found by the tick's budget when the "
                         "search runs out of time (its gap said); fast: the same search cut at a fixed number of "
                         "QPs (default: configs/cmpc.toml, exact)")
-    p.add_argument("--traffic-source", choices=TRAFFIC_SOURCES, default="zenoh",
+    p.add_argument("--traffic-source", type=traffic_sources, default="zenoh", metavar="SOURCE[,SOURCE]",
                    help="where other aircraft are heard: zenoh (their broadcasts, default), mavlink (the vehicle's "
-                        "ADS-B receiver, through MAVSDK's Transponder plugin) or both (one track per aircraft, "
-                        "the freshest report wins)")
+                        "ADS-B receiver, through MAVSDK's Transponder plugin), remote-id (its Remote ID receiver, "
+                        "through MAVSDK's MAVLink-direct plugin), or several joined by commas (both = "
+                        "zenoh,mavlink); one track per aircraft, a live Zenoh broadcast preferred")
     p.add_argument("--adsb-radius", type=float, default=0.3, metavar="M",
                    help="the radius assumed of an aircraft heard on ADS-B, which carries no size (default 0.3 m)")
     p.add_argument("--traffic-max-speed", type=float, default=wire.MAX_SPEED_M_S, metavar="M_S",

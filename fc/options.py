@@ -32,3 +32,16 @@ def parse_ned(text: str, option: str) -> tuple[float, float, float]:
     if not all(math.isfinite(x) for x in (n, e, d)):
         raise OptionError(f"{option}: values must be finite, got {text!r}")
     return n, e, d
+
+
+TRAFFIC_SOURCES = ("zenoh", "mavlink", "remote-id")
+
+
+def traffic_sources(text: str) -> str:
+    """``--traffic-source``: known names, joined by commas (``both``: zenoh,mavlink), in a fixed order."""
+    names = {n.strip() for n in text.replace("both", "zenoh,mavlink").split(",")}
+    unknown = names - set(TRAFFIC_SOURCES)
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"{text!r}: sources are {', '.join(TRAFFIC_SOURCES)} (or both), joined by "
+                                         "commas")
+    return ",".join(n for n in TRAFFIC_SOURCES if n in names)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from broadcast.reports import ADSB, ADSB_TIME_UNCERTAINTY_S, Heard, ReportTable
+from broadcast.reports import TIME_UNCERTAINTY_S, Heard, ReportTable
 from fc.frames import Origin, geodetic_to_ned
 from fc.tracker import KalmanTrack, TrackerConfig
 
@@ -29,7 +29,7 @@ class Track:
     vel_ned_m_s: np.ndarray
     radius_m: float
     seq: int | None
-    source: str = "zenoh"     # zenoh | adsb | truth
+    source: str = "zenoh"     # zenoh | adsb | remote-id | truth
     future: np.ndarray | None = None  # (M+1, 3) NED positions at the controller's steps from received_us,
                                       # where the truth is known (lockstep's oracle, which takes it at the
                                       # tick's own instant: received_us = the tick's); None: a report
@@ -94,13 +94,14 @@ class TrackTable(ReportTable):
 
 def filter_accuracies(heard: Heard, cfg: TrackerConfig) -> tuple[float, float, float]:
     """A report's 1-sigma accuracies (horizontal, vertical, velocity) for the filter: an ADS-B
-    report's time is known to a second, so its position is also off by up to its speed times that
-    (added in quadrature to what it says, or to the unknown accuracy when it says none)."""
+    report's time is known to a second, a Remote ID report's to 0.1 s, so its position is also off by
+    up to its speed times that (added in quadrature to what it says, or to the unknown accuracy when it
+    says none)."""
     s = heard.state
     h, v, vel = s.pos_acc_h_m, s.pos_acc_v_m, s.vel_acc_m_s
-    if heard.source != ADSB:
+    dt_s = TIME_UNCERTAINTY_S.get(heard.source)
+    if dt_s is None:
         return h, v, vel
     h, v = h or cfg.unknown_position_sigma_m, v or cfg.unknown_position_sigma_m
     vn, ve, vd = s.vel_ned_m_s
-    return (float(np.hypot(h, np.hypot(vn, ve) * ADSB_TIME_UNCERTAINTY_S)),
-            float(np.hypot(v, abs(vd) * ADSB_TIME_UNCERTAINTY_S)), vel)
+    return float(np.hypot(h, np.hypot(vn, ve) * dt_s)), float(np.hypot(v, abs(vd) * dt_s)), vel

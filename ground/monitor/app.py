@@ -59,8 +59,9 @@ class Monitor:
         self.plans: dict[str, tuple[wire.PlanMessage, float]] = {}
         self.rejected = collections.Counter()   # Zenoh payloads refused, by reason
         self.adsb_rejected = collections.Counter()  # ADSB_VEHICLE refused, by reason (the controller's rules)
+        self.remote_id_rejected = collections.Counter()  # OPEN_DRONE_ID_* refused, by reason (the same rules)
         self._adsb_rules = ReportTable(fleet_key=fleet_key, max_tracks=64)
-        link.on_adsb = self.on_adsb
+        link.on_adsb, link.on_remote_id = self.on_adsb, self.on_remote_id
         self.actions: collections.deque = collections.deque(maxlen=20)
         self._lock = threading.Lock()
         self._traffic_log, self._plan_log = recording or (None, None)
@@ -120,19 +121,33 @@ class Monitor:
         """An ADSB_VEHICLE heard on the GCS link (its thread): refused by the controller's rules, or
         the aircraft's track (while its Zenoh broadcast is not live), marked as ADS-B."""
         report = adsb.report_from_message(msg)
-        heard = report and self._adsb_rules.offer_adsb(report, int(now * 1e6))
+        self._show_unsigned(report and self._adsb_rules.offer_adsb(report, int(now * 1e6)), now, self.adsb_rejected)
+
+    def on_remote_id(self, msg, now: float) -> None:
+        """Remote ID heard on the GCS link (its thread): a basic ID names the aircraft of its
+        transmitter; a location, by the controller's rules, is its track, marked as Remote ID."""
+        fields = msg.to_dict()
+        if msg.get_type() == "OPEN_DRONE_ID_BASIC_ID":
+            named = self._adsb_rules.offer_basic_id(fields)
+            if not named:
+                with self._lock:
+                    self.remote_id_rejected[named.reason] += 1
+            return
+        self._show_unsigned(self._adsb_rules.offer_remote_id(fields, int(now * 1e6)), now, self.remote_id_rejected)
+
+    def _show_unsigned(self, heard, now: float, rejected: collections.Counter) -> None:
         if not heard:
             if heard.reason != "superseded":  # the aircraft's own broadcast is live: shown from it
                 with self._lock:
-                    self.adsb_rejected[heard.reason] += 1
+                    rejected[heard.reason] += 1
             return
         state = heard.state
         pos = geodetic_to_ned(state.lat_deg, state.lon_deg, state.alt_m, self.origin)
         with self._lock:
             if state.id not in self.tracks and not _room(self.tracks, lambda t: t.rx, now):
-                self.adsb_rejected["too-many"] += 1
+                rejected["too-many"] += 1
                 return
-            self.tracks[state.id] = TrafficTrack(state, pos, np.array(state.vel_ned_m_s, float), now, "adsb")
+            self.tracks[state.id] = TrafficTrack(state, pos, np.array(state.vel_ned_m_s, float), now, heard.source)
 
     def on_plan(self, key: str, payload: bytes) -> None:
         now = time.time()
@@ -200,7 +215,7 @@ class Monitor:
             tracks = dict(self.tracks)
             plans = dict(self.plans)
             rejected = dict(self.rejected)
-            adsb_rejected = dict(self.adsb_rejected)
+            adsb_rejected, remote_id_rejected = dict(self.adsb_rejected), dict(self.remote_id_rejected)
             actions = list(self.actions)
         # ownships: the MAVLink vehicles (ownship-<sysid-1>) and whatever publishes a plan, each
         # only while its position is fresh (a frozen position must not judge separations)
@@ -246,6 +261,7 @@ class Monitor:
         return {"t": now, "level": level, "alerts": alerts, "vehicles": vehicles, "traffic": traffic,
                 "plans": plan_rows, "actions": actions[-5:],
                 "counters": {"mavlink": link_counters, "zenoh_rejected": rejected, "adsb_rejected": adsb_rejected,
+                             "remote_id_rejected": remote_id_rejected,
                              "recording_errors": [w.error for w in self._writers() if w.error]},
                 "config": {"caution_m": cfg.caution_m, "warning_m": cfg.warning_m, "lookahead_s": cfg.lookahead_s,
                            "stale_s": cfg.stale_s, "trail_s": cfg.trail_s, "push_hz": cfg.push_hz,

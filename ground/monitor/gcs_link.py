@@ -123,6 +123,7 @@ class GcsLink:
         self.vehicles: dict[int, VehicleView] = {}
         self.counters = collections.Counter()  # messages, bad_data, unknown_sender...
         self.on_adsb = None  # on_adsb(msg, now): each ADSB_VEHICLE from a known vehicle
+        self.on_remote_id = None  # on_remote_id(msg, now): each OPEN_DRONE_ID_BASIC_ID / _LOCATION from one
         self._parsers: dict[tuple[str, int], mavlink.MAVLink] = {}
         self._sender = _Sender(self)
         self._out = mavlink.MAVLink(self._sender, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
@@ -201,6 +202,9 @@ class GcsLink:
         if kind == "ADSB_VEHICLE" and self.on_adsb is not None and sysid in self.vehicles \
                 and compid in (M.MAV_COMP_ID_AUTOPILOT1, M.MAV_COMP_ID_ADSB):
             self.on_adsb(msg, now)  # traffic a vehicle's ADS-B receiver hears (relayed, or its own component)
+        if kind in ("OPEN_DRONE_ID_BASIC_ID", "OPEN_DRONE_ID_LOCATION") and self.on_remote_id is not None \
+                and sysid in self.vehicles:
+            self.on_remote_id(msg, now)  # Remote ID its receiver relays
         with self._lock:
             self.counters["messages"] += 1
             if compid != M.MAV_COMP_ID_AUTOPILOT1 or sysid == 0:

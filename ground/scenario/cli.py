@@ -20,6 +20,7 @@ from fc.cmpc.config import CmpcConfig, load_cmpc_config
 from fc.cmpc.controller import CONTROLLERS
 from fc.cmpc.predictors import PREDICTORS, contingency_names
 from fc.cmpc.solver import SOLVERS
+from fc.options import traffic_sources
 from ground import pool
 from ground.progress import BatchProgress, Progress
 from ground.records import add_format_arguments, write_records
@@ -205,9 +206,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--monitor", metavar="HOST:PORT",
                    help="sitl mode: watch the run live on the monitor's dashboard at http://HOST:PORT/ "
                         "(e.g. 127.0.0.1:8080)")
-    r.add_argument("--traffic-source", choices=("zenoh", "mavlink", "both"), default="zenoh",
-                   help="sitl mode: how the controller hears the intruders: their Zenoh broadcasts (default), the "
-                        "vehicle's simulated ADS-B receiver over MAVLink, or both")
+    r.add_argument("--traffic-source", type=traffic_sources, default="zenoh", metavar="SOURCE[,SOURCE]",
+                   help="sitl mode: how the controller hears the intruders: zenoh (their broadcasts, default), "
+                        "mavlink (the vehicle's simulated ADS-B receiver), remote-id (its Remote ID relays), or "
+                        "several joined by commas (both = zenoh,mavlink)")
     q = sub.add_parser("paper", help="run every scenario with both of its controllers and write report.md",
                        description="Every scenario, each compared controller, then report.md with the metrics "
                                    "table, figure pairs (one controller above the other) and the paper's claims "

@@ -139,7 +139,8 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
     ``solver``: the controllers' (exact or fast; default: the configuration's). ``config_file``: the
     controllers' TOML (default: configs/cmpc.toml under the scenario's [controller], written to
     ``out_dir``). ``traffic_source``: the controller's (zenoh, mavlink: through the vehicle's
-    simulated ADS-B receiver at 10 Hz, or both); several ownships hear each other over Zenoh."""
+    simulated ADS-B receiver at 10 Hz, remote-id: its Remote ID relays, or several joined by commas);
+    several ownships hear each other over Zenoh."""
     if scn.fleet and traffic_source != "zenoh":
         raise StackError(f"{scn.name}: several ownships hear each other over Zenoh (--traffic-source zenoh)")
     origin = origin or Origin.load()
@@ -185,7 +186,8 @@ def run_sitl(scn: Scenario, variant: Variant, out_dir: Path, *, origin: Origin |
             instance = i if scn.fleet else None
             procs.start(names[i][0], Sitl(own.start_ned_m, off_to, off_bind, gcs_to, gcs_bind, origin=origin,
                                           instance=instance,
-                                          adsb=AdsbOut(own.id, ns, endpoint) if adsb else None))
+                                          adsb=AdsbOut(own.id, ns, endpoint) if adsb else None,
+                                          extra=("--remote-id",) if "remote-id" in traffic_source else ()))
             procs.start(names[i][1], Fc(off_to, own.start_ned_m, variant.controller, variant.contingency, own.id, ns,
                                         endpoint, origin=origin, log=fc_logs[own.id], traffic_source=traffic_source,
                                         solver=solver, config=config_file, instance=instance))

@@ -56,19 +56,22 @@ def test_a_teleporting_spoof_is_refused_and_counted(tmp_path):
     assert {i["id"] for i in seen} == {adsb.bridged_id(adsb.icao_address("intruder-1"))}
 
 
-def test_headon_through_adsb_avoids_as_through_zenoh(tmp_path):
+def test_headon_through_adsb_or_remote_id_avoids_as_through_zenoh(tmp_path):
     """The head-on encounter over the real stack, the intruder heard only through the vehicle's ADS-B
-    (10 Hz), keeps the separation of the run that hears its Zenoh broadcasts (50 Hz)."""
+    receiver, or only its Remote ID relays (10 Hz each, MAVSDK's Transponder and MAVLink-direct
+    plugins), keeps the separation of the run that hears its Zenoh broadcasts (50 Hz)."""
     metrics = {}
-    for source in ("zenoh", "mavlink"):
+    for source in ("zenoh", "mavlink", "remote-id"):
         out = tmp_path / source
         proc = subprocess.run([*CMPC, "scenario", "run", "headon", "--mode", "sitl", "--traffic-source", source,
                                "--out", str(out)], capture_output=True, text=True, timeout=240)
         assert proc.returncode == 0, proc.stderr[-3000:]
         metrics[source] = json.loads((out / "metrics.json").read_text())
-    z, a = metrics["zenoh"], metrics["mavlink"]
-    assert not z["collided"] and not a["collided"] and a["traffic_source"] == "mavlink"
-    fc_summary = json.loads((tmp_path / "mavlink" / "logs" / "fc.log").read_text().strip().splitlines()[-1])
-    assert set(fc_summary["traffic_by_source"]) == {"adsb"}
-    if not (z["starved"] or a["starved"]):  # a stalled machine flies late inputs (metrics.json says so)
-        assert abs(a["min_separation_m"] - z["min_separation_m"]) <= 0.05, (a, z)
+    z = metrics["zenoh"]
+    for source, kind, tolerance in (("mavlink", "adsb", 0.05), ("remote-id", "remote-id", 0.1)):
+        a = metrics[source]
+        assert not z["collided"] and not a["collided"] and a["traffic_source"] == source
+        fc_summary = json.loads((tmp_path / source / "logs" / "fc.log").read_text().strip().splitlines()[-1])
+        assert set(fc_summary["traffic_by_source"]) == {kind}
+        if not (z["starved"] or a["starved"]):  # a stalled machine flies late inputs (metrics.json says so)
+            assert abs(a["min_separation_m"] - z["min_separation_m"]) <= tolerance, (source, a, z)

@@ -35,7 +35,8 @@ def test_each_description_parses_as_its_command_and_its_values_land():
                   log=Path("/tmp/fc.jsonl"), traffic_source="both", solver="fast", duration_s=3.5,
                   connect_timeout_s=30.0, extra=("--adsb-radius", "150")))
     assert (f.command, f.mavlink, f.controller, f.contingency, f.id, f.zenoh_mode, f.traffic_source, f.solver,
-            f.duration, f.adsb_radius) == ("fc", "udpin://127.0.0.1:14540", "cmpc", "ballistic", "me", "client", "both",
+            f.duration, f.adsb_radius) == ("fc", "udpin://127.0.0.1:14540", "cmpc", "ballistic", "me", "client",
+                                           "zenoh,mavlink",
                                            "fast", 3.5, 150.0)
     t = parsed(Traffic("ns1", "tcp/127.0.0.1:7447", aircraft=Aircraft("i1", "line", start=(6, 6, -10),
                                                                        end=(-4, -4, -10), speed_m_s=1.0, rate_hz=20.0),

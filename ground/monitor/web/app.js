@@ -89,8 +89,9 @@ function renderHeader(snap) {
   const c = snap.counters;
   const z = Object.entries(c.zenoh_rejected).map(([k, n]) => `${k} ${n}`).join(", ") || "none";
   const a = Object.entries(c.adsb_rejected).map(([k, n]) => `${k} ${n}`).join(", ") || "none";
+  const r = Object.entries(c.remote_id_rejected || {}).map(([k, n]) => `${k} ${n}`).join(", ") || "none";
   $("counters").textContent = `MAVLink bad data ${c.mavlink.bad_data || 0}, bad fields ${c.mavlink.bad_field || 0}; ` +
-    `Zenoh rejected: ${z}; ADS-B refused: ${a}; HTTP bad requests ${c.http ? c.http.bad_requests : 0}; page errors ${stats.badMessages}`;
+    `Zenoh rejected: ${z}; ADS-B refused: ${a}; Remote ID refused: ${r}; HTTP bad requests ${c.http ? c.http.bad_requests : 0}; page errors ${stats.badMessages}`;
 }
 
 function li(text, cls) { const e = document.createElement("li"); e.textContent = text; if (cls) e.className = cls; return e; }
@@ -121,7 +122,7 @@ function renderVehicles(snap) {
 
 function renderTraffic(snap) {
   $("traffic-table").tBodies[0].replaceChildren(...snap.traffic.map((t) => row([
-    ["id", t.own ? `${t.id} (own)` : t.id], ["source", t.source === "adsb" ? "ADS-B" : "Zenoh"],
+    ["id", t.own ? `${t.id} (own)` : t.id], ["source", { adsb: "ADS-B", "remote-id": "Remote ID" }[t.source] || "Zenoh"],
     ["age", `${fmt(t.age_s, 1)} s`],
     ["distance", t.distance_m === null ? "-" : `${fmt(t.distance_m)} m`],
     ["closing", t.closing_m_s === null ? "-" : `${fmt(t.closing_m_s)} m/s`],

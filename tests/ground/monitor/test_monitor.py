@@ -681,3 +681,25 @@ def test_adsb_heard_by_the_vehicle_shows_as_traffic_and_a_spoof_is_refused():
                     traffic.terminate()
         finally:
             mon.close()
+
+
+def test_remote_id_relayed_by_the_vehicle_shows_as_traffic_named_by_its_basic_id():
+    """OPEN_DRONE_ID_* as the vehicle relays them (pymavlink's messages, the GCS link's form): the
+    location places the aircraft, marked Remote ID, under the id its basic ID names; one without a
+    position is refused and counted."""
+    from broadcast import remote_id
+
+    (port,) = free_udp_ports(1)
+    origin, now = Origin.load(), time.time()
+    mon = Monitor(CFG, origin, GcsLink(f"udpin:127.0.0.1:{port}"))
+    try:
+        s = _traffic("intruder-1", [4.0, -2.0, -10.0], [1.0, 0.0, 0.0], int(now * 1e6), origin)
+        mon.on_remote_id(mavlink.MAVLink_open_drone_id_basic_id_message(**remote_id.basic_id_fields(s)), now)
+        mon.on_remote_id(mavlink.MAVLink_open_drone_id_location_message(**remote_id.location_fields(s)), now + 0.05)
+        row = next(t for t in mon.snapshot(now + 0.1)["traffic"] if t["id"] == "intruder-1")
+        assert row["source"] == "remote-id" and row["pos_ned_m"] == pytest.approx([4.0, -2.0, -10.0], abs=0.02)
+        lost = remote_id.location_fields(s) | {"altitude_geodetic": remote_id.UNKNOWN_ALTITUDE_M}
+        mon.on_remote_id(mavlink.MAVLink_open_drone_id_location_message(**lost), now + 0.2)
+        assert mon.snapshot(now + 0.2)["counters"]["remote_id_rejected"] == {"no-altitude": 1}
+    finally:
+        mon.link.sock.close()
