@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--contingency", metavar="NAME",
                    help="the intruder hypothesis of mpc and of cmpc's contingency horizon (default constant-velocity)")
     r.add_argument("--model", metavar="FILE", help="encounter model (default configs/encounters.toml)")
+    r.add_argument("--surveillance", metavar="PROFILE",
+                   help="the intruders' reports as a medium gives them, in place of the model's [surveillance]: "
+                        "zenoh, adsb or remote-id (configs/surveillance.toml); the encounters stay the same")
     add_controller_arguments(r)
     where = r.add_mutually_exclusive_group()
     where.add_argument("--workers", type=int, metavar="W", help="local worker processes (default: one a core)")
@@ -99,14 +102,14 @@ def _run(args: argparse.Namespace) -> int:
     if not 1 <= args.batch <= 10_000:
         raise CampaignError(f"--batch must be within [1, 10000], got {args.batch}")
     given = any(v is not None for v in (args.encounters, args.seed, args.controllers, args.contingency, args.model,
-                                        args.config, args.preset)) or args.overrides
+                                        args.config, args.preset, args.surveillance)) or args.overrides
     defined = None
     if given or not args.resume:
         cfg = controller_config(args)
         controllers = tuple(c.strip() for c in args.controllers.split(",")) if args.controllers else DEFAULT_CONTROLLERS
         defined = campaign.new_campaign(args.model, 0 if args.seed is None else args.seed,
                                         100 if args.encounters is None else args.encounters, controllers,
-                                        _contingency(args.contingency), cfg)
+                                        _contingency(args.contingency), cfg, args.surveillance)
     if args.add_controllers is not None and not args.resume:
         raise CampaignError("--add-controllers continues a campaign: give --resume too")
     held = campaign.prepare(out, defined, args.resume)

@@ -37,6 +37,8 @@ from configschema import CONFIG_DIR, check_keys, parse_toml, read_toml, vector, 
 from fc.options import OptionError
 
 DEFAULT_MODEL = CONFIG_DIR / "encounters.toml"
+SURVEILLANCE_PROFILES = CONFIG_DIR / "surveillance.toml"
+PROFILE_STREAM = 1  # a profile's draws come from the encounter's stream [seed, index, 1]: the others stay as they are
 MAX_INTRUDERS = 4
 OWN_ID = "ownship-0"
 
@@ -143,6 +145,24 @@ def model_from_doc(doc: dict, path: Path) -> EncounterModel:
     return EncounterModel(path, float(duration), base, params)
 
 
+def load_profiles(path: str | Path | None = None) -> dict[str, dict]:
+    """The surveillance profiles (default ``configs/surveillance.toml``): name -> its table as written."""
+    path = Path(path) if path is not None else SURVEILLANCE_PROFILES
+    doc = read_toml(path, ModelError)
+    for name, table in doc.items():
+        profile_dists(table, f"{path}: [{name}]")
+    return doc
+
+
+def profile_dists(table: dict, at: str) -> dict[str, Dist]:
+    """A profile's table (the [surveillance] keys) as distributions, checked as the model's are."""
+    keys = PARAMETERS["surveillance"]
+    if not isinstance(table, dict) or set(table) != set(keys):
+        got = sorted(table) if isinstance(table, dict) else table
+        raise ModelError(f"{at}: a profile gives {', '.join(keys)}, got {got!r}")
+    return {k: _dist(table[k], keys[k], f"{at}.{k}") for k in keys}
+
+
 def _dist(table: object, allowed: tuple, at: str) -> Dist:
     if not isinstance(table, dict) or "dist" not in table:
         raise ModelError(f"{at}: expected a table {{dist = \"const\" | \"uniform\" | \"normal\" | \"choice\", ...}}")
@@ -240,13 +260,16 @@ def straight_path(start: np.ndarray, goal: np.ndarray, speed_m_s: float, duratio
 
 
 def sample(model: EncounterModel, seed: int, index: int,
-           path_of: Callable[[np.ndarray, np.ndarray], OwnPath] | None = None) -> Encounter:
+           path_of: Callable[[np.ndarray, np.ndarray], OwnPath] | None = None,
+           surveillance: dict[str, Dist] | None = None) -> Encounter:
     """Encounter ``index`` of the campaign with ``seed``. ``path_of(start, goal)`` gives the path the
     ownship flies without avoidance (the campaign runner flies it: windless, no intruders); by default
     a straight line at ``nominal_speed_m_s``. Each intruder's CPA geometry is set against that path;
     ``i<j>_nominal_min_m`` and ``_t_s`` record the closest approach of the two nominal paths over
     the whole flight (an intruder may pass closer before or after its CPA time, e.g. once the ownship
-    stops at its goal)."""
+    stops at its goal). ``surveillance``: a profile's distributions in place of the model's, drawn
+    from a stream of their own (the model's are drawn all the same), so that everything else about
+    the encounter is as without it."""
     rng = np.random.default_rng([seed, index])
     P = model.params
     own, intr, surv, wind = P["ownship"], P["intruders"], P["surveillance"], P["wind"]
@@ -262,6 +285,9 @@ def sample(model: EncounterModel, seed: int, index: int,
     params = {"task": task, "transit_distance_m": distance if transit else None,
               "transit_heading_deg": math.degrees(heading) if transit else None}
     report = {k: surv[k].sample(rng) for k in surv}
+    if surveillance is not None:
+        own_stream = np.random.default_rng([seed, index, PROFILE_STREAM])
+        report = {k: surveillance[k].sample(own_stream) for k in surv}
     params |= {f"surveillance_{k}": v for k, v in report.items()}
     air = {k: wind[k].sample(rng) for k in wind}
     params |= {f"wind_{k}": v for k, v in air.items()}

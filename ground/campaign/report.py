@@ -217,7 +217,9 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
     bins = by_parameter(records, controllers)
     lines = [f"# Encounter campaign: {summary['encounters']} encounters x {', '.join(controllers)}", "",
              f"Made by `{command}` (model `{campaign['model_file']}`, seed {campaign['seed']}, contingency "
-             f"`{campaign['contingency']}`)" + (f"; {duration_text(elapsed_s)} of flying." if elapsed_s else "."), "",
+             f"`{campaign['contingency']}`" + (f", surveillance profile `{campaign['surveillance']['name']}` in place "
+                                               "of the model's" if campaign.get("surveillance") else "") + ")"
+             + (f"; {duration_text(elapsed_s)} of flying." if elapsed_s else "."), "",
              f"NMAC: centre distance below the two radii summed. LoWC (loss of well clear): closer than the "
              f"radii summed plus {WELL_CLEAR_MARGIN_M:g} m (the controllers' default margin, as a centre distance). "
              "Intervals: "

@@ -25,7 +25,15 @@ import numpy as np
 from fc.cmpc.config import RETIRED, CmpcConfig
 from fc.options import OptionError
 from ground import pool
-from ground.campaign.model import Encounter, OwnPath, load_model, model_from_text, sample
+from ground.campaign.model import (
+    Encounter,
+    OwnPath,
+    load_model,
+    load_profiles,
+    model_from_text,
+    profile_dists,
+    sample,
+)
 from ground.scenario.flown import FLOWN
 from sitl.config import DEFAULT_VEHICLE_CONFIG, Wind, vehicle_config_from_text
 
@@ -63,6 +71,8 @@ class Campaign:
     vehicle_text: str = ""  # configs/vehicle.toml as the campaign began: every worker flies this vehicle
     overlays: dict = dataclasses.field(default_factory=dict)  # controller -> the keys it flies over cmpc (its own
                                                               # win over the campaign's --set)
+    surveillance: dict = dataclasses.field(default_factory=dict)  # {name, profile}: the reports' quality in place
+                                                                  # of the model's (none: the model's)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self) | {"controllers": list(self.controllers)}
@@ -80,7 +90,8 @@ class Campaign:
                   int(doc["encounters"]), controllers, str(doc["contingency"]), dataclasses.asdict(cfg),
                   str(doc["vehicle_text"]),
                   # a plan made before the overlays were written down flew this build's
-                  dict(doc["overlays"]) if "overlays" in doc else overlays_of(controllers))
+                  dict(doc["overlays"]) if "overlays" in doc else overlays_of(controllers),
+                  dict(doc.get("surveillance", {})))
         vehicle_config_from_text(out.vehicle_text, "plan.json vehicle_text")  # checked as the file was
         if hashlib.sha256(out.model_text.encode()).hexdigest() != out.model_sha256:
             raise ValueError("model_text does not match model_sha256")
@@ -90,6 +101,13 @@ class Campaign:
     @property
     def model(self):
         return model_from_text(self.model_text, self.model_file)
+
+    @property
+    def profile(self):
+        """The surveillance profile's distributions (None: the model's own)."""
+        if not self.surveillance:
+            return None
+        return profile_dists(self.surveillance["profile"], f"plan.json surveillance {self.surveillance['name']}")
 
     @property
     def vehicle(self):
@@ -137,11 +155,18 @@ def overlays_of(controllers: tuple[str, ...]) -> dict:
 
 
 def new_campaign(model_file: str | None, seed: int, encounters: int, controllers: tuple[str, ...],
-                 contingency: str, cfg: CmpcConfig) -> Campaign:
+                 contingency: str, cfg: CmpcConfig, surveillance: str | None = None) -> Campaign:
     model = load_model(model_file)  # checked now, with its file and key
     text = model.path.read_text()
+    profile = {}
+    if surveillance is not None:
+        profiles = load_profiles()
+        if surveillance not in profiles:
+            raise CampaignError(f"--surveillance: expected one of {', '.join(profiles)}, got {surveillance!r}")
+        profile = {"name": surveillance, "profile": profiles[surveillance]}
     c = Campaign(str(model.path), hashlib.sha256(text.encode()).hexdigest(), text, seed, encounters, controllers,
-                 contingency, dataclasses.asdict(cfg), DEFAULT_VEHICLE_CONFIG.read_text(), overlays_of(controllers))
+                 contingency, dataclasses.asdict(cfg), DEFAULT_VEHICLE_CONFIG.read_text(), overlays_of(controllers),
+                 profile)
     check(c)
     return c
 
@@ -196,7 +221,8 @@ def replay(c: Campaign, index: int, controller: str):
 def encounter(c: Campaign, index: int):
     """Encounter ``index`` of ``c``, its geometry set against the ownship's unmitigated path."""
     return sample(c.model, c.seed, index, lambda start, goal: _own_path(c.vehicle_text, c.model.duration_s,
-                                                                        tuple(start), tuple(goal), c.cmpc_json))
+                                                                        tuple(start), tuple(goal), c.cmpc_json),
+                  c.profile)
 
 
 @functools.lru_cache(maxsize=64)

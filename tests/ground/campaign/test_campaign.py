@@ -51,6 +51,48 @@ def test_the_sampler_matches_its_distributions():
     assert stats.kstest(wind, stats.uniform(loc=0.0, scale=3.0).cdf).pvalue > 1e-3
 
 
+def test_a_surveillance_profile_changes_the_reports_and_nothing_else():
+    from ground.campaign.model import load_profiles, profile_dists
+
+    profiles = load_profiles()
+    assert set(profiles) == {"zenoh", "adsb", "remote-id"}
+    rid = profile_dists(profiles["remote-id"], "remote-id")
+    for k in range(200):
+        a, b = sample(MODEL, 5, k), sample(MODEL, 5, k, surveillance=rid)
+        same = {n: v for n, v in a.params.items() if not n.startswith("surveillance_")}
+        assert same == {n: v for n, v in b.params.items() if not n.startswith("surveillance_")}
+        assert a.wind == b.wind and np.array_equal(a.goal_ned_m, b.goal_ned_m)
+        strip = ("rate_hz", "latency_s", "pos_noise_m", "vel_noise_m_s", "drop_probability")
+        assert [{n: v for n, v in i.items() if n not in strip} for i in a.intruders] == \
+            [{n: v for n, v in i.items() if n not in strip} for i in b.intruders]
+        p = b.params
+        assert p["surveillance_rate_hz"] == 1.0 and 0 <= p["surveillance_latency_s"] <= 1.0
+        assert 0 <= p["surveillance_position_noise_m"] <= 0.5 and 0 <= p["surveillance_drop_probability"] <= 0.3
+        assert all(i["rate_hz"] == 1.0 and i["pos_noise_m"] == p["surveillance_position_noise_m"] for i in b.intruders)
+
+
+def test_a_bad_surveillance_profile_is_refused_with_its_name_and_key(tmp_path):
+    from fc.cmpc.config import CmpcConfig
+    from ground.campaign.model import load_profiles
+    from ground.campaign.run import CampaignError, new_campaign
+
+    bad = tmp_path / "s.toml"
+    bad.write_text('[fast]\nrate_hz = {dist = "const", value = 100.0}\n')
+    with pytest.raises(ModelError, match=r"\[fast\]: a profile gives rate_hz, latency_s"):
+        load_profiles(bad)
+    full = "".join(f'{k} = {{dist = "const", value = 0.1}}\n' for k in
+                   ("latency_s", "position_noise_m", "velocity_noise_m_s", "drop_probability"))
+    bad.write_text('[fast]\nrate_hz = {dist = "const", value = 100.0}\n' + full)
+    with pytest.raises(ModelError, match=r"\[fast\]\.rate_hz: values must be within \[0.5, 50\]"):
+        load_profiles(bad)
+    with pytest.raises(CampaignError, match="--surveillance: expected one of zenoh, adsb, remote-id"):
+        new_campaign(None, 0, 3, ("none",), "constant-velocity", CmpcConfig(), "sonar")
+    c = new_campaign(None, 0, 3, ("none",), "constant-velocity", CmpcConfig(), "adsb")
+    from ground.campaign.run import Campaign
+    back = Campaign.from_json(json.loads(json.dumps(c.to_json())))
+    assert back == c and back.surveillance["name"] == "adsb" and back.profile["rate_hz"].sample(None) == 2.0
+
+
 def _flown_at(entry: dict, t: float) -> np.ndarray:
     """Where the traffic simulation has the intruder of ``entry`` at ``t`` (it starts at rest)."""
     from ground.traffic.sim import STEP_S
