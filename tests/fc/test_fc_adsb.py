@@ -3,7 +3,6 @@ processes (router, `cmpc sitl --adsb`, traffic, fc, MAVSDK's Transponder plugin)
 
 import json
 import socket
-import subprocess
 import time
 
 import pytest
@@ -14,7 +13,7 @@ from fc.frames import Origin, ned_to_geodetic
 from tests.fc.test_fc_e2e import fc_process, stop, ticks
 from tests.gcs import GroundStation
 from tests.sitl_process import sitl_process
-from tests.zenoh_procs import CMPC, process, router, unique_ns, wait_for
+from tests.zenoh_procs import process, router, unique_ns, wait_for
 
 pytestmark = pytest.mark.integration  # real processes, sockets or a browser
 
@@ -55,23 +54,3 @@ def test_a_teleporting_spoof_is_refused_and_counted(tmp_path):
     assert seen and all(abs(i["pos_ned_m"][0] - 6.0) < 1.0 for i in seen)  # the spoof never reached a plan
     assert {i["id"] for i in seen} == {adsb.bridged_id(adsb.icao_address("intruder-1"))}
 
-
-def test_headon_through_adsb_or_remote_id_avoids_as_through_zenoh(tmp_path):
-    """The head-on encounter over the real stack, the intruder heard only through the vehicle's ADS-B
-    receiver, or only its Remote ID relays (10 Hz each, MAVSDK's Transponder and MAVLink-direct
-    plugins), keeps the separation of the run that hears its Zenoh broadcasts (50 Hz)."""
-    metrics = {}
-    for source in ("zenoh", "mavlink", "remote-id"):
-        out = tmp_path / source
-        proc = subprocess.run([*CMPC, "scenario", "run", "headon", "--mode", "sitl", "--traffic-source", source,
-                               "--out", str(out)], capture_output=True, text=True, timeout=240)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        metrics[source] = json.loads((out / "metrics.json").read_text())
-    z = metrics["zenoh"]
-    for source, kind, tolerance in (("mavlink", "adsb", 0.05), ("remote-id", "remote-id", 0.1)):
-        a = metrics[source]
-        assert not z["collided"] and not a["collided"] and a["traffic_source"] == source
-        fc_summary = json.loads((tmp_path / source / "logs" / "fc.log").read_text().strip().splitlines()[-1])
-        assert set(fc_summary["traffic_by_source"]) == {kind}
-        if not (z["starved"] or a["starved"]):  # a stalled machine flies late inputs (metrics.json says so)
-            assert abs(a["min_separation_m"] - z["min_separation_m"]) <= tolerance, (source, a, z)

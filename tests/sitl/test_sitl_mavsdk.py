@@ -204,7 +204,7 @@ def test_a_mission_uploaded_and_flown_through_mavsdk_then_a_goto_each_end_within
     def geodetic(n, e, d=0.0):
         return pymap3d.ned2geodetic(n, e, d, *origin)
 
-    def item(n, e, speed=3.0):
+    def item(n, e, speed=5.0):
         lat, lon, _ = geodetic(n, e)
         return MissionItem(lat, lon, 10.0, speed, True, math.nan, math.nan, MissionItem.CameraAction.NONE,
                            math.nan, math.nan, 1.0, math.nan, math.nan, MissionItem.VehicleAction.NONE)
@@ -227,7 +227,7 @@ def test_a_mission_uploaded_and_flown_through_mavsdk_then_a_goto_each_end_within
             assert progress.total == 4
             await mission.pause_mission()
             await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
-            await asyncio.sleep(2.5)
+            await asyncio.sleep(1.5)
             still = (await ned(tel)).velocity
             assert math.hypot(still.north_m_s, still.east_m_s) < 0.2  # paused, holding
             await mission.start_mission()

@@ -195,9 +195,10 @@ def test_unwritable_output_is_a_clear_error():
     assert r.returncode == 1 and "cmpc scenario: /proc/no-such-dir" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_headon_over_the_real_stack(tmp_path):
+def test_headon_over_the_real_stack_heard_over_zenoh_adsb_or_remote_id(tmp_path):
     """`--mode sitl`: router, sitl, fc and traffic as processes; a clean run and its outputs; the
-    monitor's dashboard (--monitor) shows the vehicle, the intruder and the CMPC's plans meanwhile."""
+    monitor's dashboard (--monitor) shows the vehicle, the intruder and the CMPC's plans meanwhile;
+    the same heard only over ADS-B, or only over Remote ID, keeps its separation."""
     out, http = tmp_path / "sitl", free_tcp_port()
     code, err, seen = run_watching_dashboard(
         ["scenario", "run", "headon", "--mode", "sitl", "--out", str(out), "--monitor", f"127.0.0.1:{http}"], http, {
@@ -233,6 +234,19 @@ def test_headon_over_the_real_stack(tmp_path):
     for name in ("router", "sitl", "fc", "traffic"):
         assert (out / "logs" / f"{name}.log").exists()
     assert not _processes_mentioning(str(out)), "processes left behind"
+    # heard only through the vehicle's ADS-B receiver, or only its Remote ID relays (10 Hz each: MAVSDK's
+    # Transponder and MAVLink-direct plugins), it keeps the separation of this run over Zenoh (50 Hz)
+    for source, kind, tolerance in (("mavlink", "adsb", 0.05), ("remote-id", "remote-id", 0.1)):
+        heard = tmp_path / source
+        proc = subprocess.run([*CMPC, "scenario", "run", "headon", "--mode", "sitl", "--traffic-source", source,
+                               "--out", str(heard)], capture_output=True, text=True, timeout=240)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        a = json.loads((heard / "metrics.json").read_text())
+        assert not a["collided"] and a["traffic_source"] == source
+        fc_summary = json.loads((heard / "logs" / "fc.log").read_text().strip().splitlines()[-1])
+        assert set(fc_summary["traffic_by_source"]) == {kind}
+        if not (m["starved"] or a["starved"]):  # a stalled machine flies late inputs (metrics.json says so)
+            assert abs(a["min_separation_m"] - m["min_separation_m"]) <= tolerance, (source, a, m)
 
 
 def test_a_terminated_sitl_run_stops_every_process_it_started(tmp_path):
