@@ -4,9 +4,10 @@
 ================  ====================================================================================
 id_or_mac         for data received from another aircraft, its transmitter's MAC address: here a
                   locally administered unicast address from SHA-256 of the id, zero-padded to 20 bytes
-uas_id            the aircraft id in ASCII, its first 20 characters, zero-padded to 20 bytes (ids longer than
-                  that can collide; the transmitter address tells them apart); ``id_type`` SERIAL_NUMBER (a real
-                  one is ANSI/CTA-2063-A formatted), ``ua_type`` HELICOPTER_OR_MULTIROTOR
+uas_id            the aircraft id in ASCII, its first 20 characters, zero-padded to 20 bytes; ``id_type``
+                  SERIAL_NUMBER (a real one is ANSI/CTA-2063-A formatted), ``ua_type`` HELICOPTER_OR_MULTIROTOR.
+                  A reader names an aircraft by a uas_id that fills all 20 bytes by its transmitter
+                  (``rid-<address>``): it may be a longer id cut short, which another aircraft's could share
 direction         course over ground, cdeg 0..35999 (36100: unknown)
 speed_horizontal  cm/s, at most 25425 (25500: unknown)
 speed_vertical    cm/s, positive up, within +-6200 (6300: unknown)
@@ -30,7 +31,7 @@ import hashlib
 import math
 from dataclasses import dataclass
 
-from broadcast.wire import ID_PATTERN, MAX_SPEED_M_S, Rejected, TrafficState
+from broadcast.wire import ID_PATTERN, Rejected, TrafficState
 
 ID_TYPE_SERIAL_NUMBER, UA_TYPE_MULTIROTOR, STATUS_AIRBORNE, HEIGHT_REF_OVER_TAKEOFF = 1, 2, 2, 0
 UNKNOWN_ALTITUDE_M = -1000.0
@@ -103,7 +104,9 @@ def _fields(fields: dict, names: tuple[str, ...]) -> list | Rejected:
         values = [fields[n] for n in names]
     except (KeyError, TypeError):
         return Rejected("missing-field")
-    if not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+        return Rejected("bad-type")
+    if not all(math.isfinite(v) for v in values):
         return Rejected("nonfinite")
     return values
 
@@ -144,8 +147,6 @@ def location_report(fields: dict) -> RemoteIdLocation | Rejected:
     if not (0 <= direction < 36000 and 0 <= speed <= 25425 and abs(climb) <= 6200):
         return Rejected("range", f"velocity {direction}, {speed}, {climb}")
     course, ground = math.radians(direction / 100.0), speed / 100.0
-    if math.hypot(ground, climb / 100.0) > MAX_SPEED_M_S:
-        return Rejected("too-fast")
     return RemoteIdLocation(mac, lat * 1e-7, lon * 1e-7, float(alt),
                             (ground * math.cos(course), ground * math.sin(course), -climb / 100.0), float(stamp),
                             sigma(int(h_cat), HORIZONTAL), sigma(int(v_cat), VERTICAL), sigma(int(s_cat), SPEED))
@@ -162,7 +163,7 @@ def basic_id(fields: dict) -> tuple[tuple[int, ...], str] | Rejected:
     text = bytes(uas).split(b"\0", 1)[0].decode("ascii", errors="replace")
     if not ID_PATTERN.match(text):
         return Rejected("bad-id", repr(text))
-    return mac, text
+    return mac, (text if len(text) < 20 else bridged_id(mac))  # 20 bytes full: maybe cut short
 
 
 def bridged_id(mac: tuple[int, ...]) -> str:

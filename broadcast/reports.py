@@ -148,9 +148,13 @@ class ReportTable:
         mac, aircraft_id = named
         with self._lock:
             if len(self._ids_by_transmitter) >= 4 * self.max_tracks and mac not in self._ids_by_transmitter:
-                self._ids_by_transmitter.clear()  # a flood of made-up transmitters: start again
+                del self._ids_by_transmitter[next(iter(self._ids_by_transmitter))]  # a flood: the oldest goes
             self._ids_by_transmitter[mac] = aircraft_id
-            self._drop(remote_id.bridged_id(mac))  # heard before its basic ID
+            if aircraft_id != remote_id.bridged_id(mac):  # named: not by its transmitter
+                self._drop(remote_id.bridged_id(mac))     # heard before its basic ID
+                icao = adsb.icao_address(aircraft_id)     # its ADS-B reports are of the same aircraft
+                if self._ids_by_icao.setdefault(icao, aircraft_id) == aircraft_id:
+                    self._drop(adsb.bridged_id(icao))
         return aircraft_id
 
     def offer_remote_id(self, fields: dict, now_us: int) -> Heard | wire.Rejected:
@@ -190,6 +194,10 @@ class ReportTable:
         if aircraft_id not in self._entries and not self._room(now_us, for_zenoh=False):
             return self._reject("capacity", locked=True)
         return self._store(heard, view)
+
+    def reject(self, reason: str) -> wire.Rejected:
+        """A report refused before it reached the table (e.g. one that did not parse): counted."""
+        return self._reject(reason)
 
     def _store(self, heard: Heard, view) -> Heard:
         """(the lock held)"""

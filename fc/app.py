@@ -269,7 +269,7 @@ class FlightController:
                     try:
                         fields = json.loads(m.fields_json)
                     except (TypeError, ValueError):
-                        self.tracks.rejected["bad-json"] += 1
+                        self.tracks.reject("bad-json")
                         continue
                     if message == "OPEN_DRONE_ID_BASIC_ID":
                         self.tracks.offer_basic_id(fields)

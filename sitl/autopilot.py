@@ -224,6 +224,8 @@ class Autopilot:
         if not force and self.failsafe:
             return self._reject("Arming denied: failsafe active, change mode first")
         self.vehicle.arm()
+        if self.mode is Mode.MISSION and self._phase == "landed":
+            self._phase = None  # a mission that landed on its way goes on
         self._armed_t_us = t_us
         self._airborne_since_arming = not self.vehicle.landed
         self.home_ned_m = self.vehicle.position.copy()
@@ -594,6 +596,7 @@ class Autopilot:
         elif phase == "approach":  # a land item: over its point at this altitude first
             if self._horizontal_to(end) <= self.param("NAV_ACC_RAD"):
                 self._phase = "descend"
+                self._traj_p = self._traj_v = None  # what flies next starts from the vehicle's state
                 self.vehicle.set_position_target([end[0], end[1], math.nan], [0.0, 0.0, self.param("MPC_LAND_SPEED")])
         elif phase == "fly":
             if (self._horizontal_to(end) <= self._acceptance(step)
@@ -608,13 +611,15 @@ class Autopilot:
 
     def _begin_item(self, t_us: int) -> None:
         """Act on the items without a position up to the next that has one, and set out for it."""
-        for _ in range(len(self.mission) + 1):  # a loop of jumps with no position item between ends here
+        if self.mission_finished:
+            return self._finish()  # it stays finished until its current item is set again
+        for _ in range(len(self.mission) + 1):
             if self.mission_seq >= len(self.mission):
                 return self._finish()
             step = self.mission[self.mission_seq]
             if step.has_position:
                 return self._set_out(step)
-            if step.command == mission.JUMP:
+            if step.command == mission.JUMP and all(math.isfinite(p) for p in step.params[:2]):
                 target, repeat = int(step.params[0]), int(step.params[1])
                 done = self._jumps.get(self.mission_seq, 0)
                 if 0 <= target < len(self.mission) and (repeat < 0 or done < repeat):
@@ -625,14 +630,17 @@ class Autopilot:
                 self._mission_speed = step.params[1] if step.params[1] > 0 else None
                 self._cruise_m_s = self._mission_speed
             elif step.command == mission.RETURN:
-                self.reached.append(self.mission_seq)
-                self.rtl(t_us)
+                if self.rtl(t_us) is Result.ACCEPTED:
+                    self.reached.append(self.mission_seq)
+                else:  # on the ground: nothing to return from
+                    self._finish()
                 return
             elif step.command in mission.DELAYS:
                 self._start_route([self.braking_point()])
                 return self._hold(t_us, step.params[0])
             self.reached.append(self.mission_seq)
             self.mission_seq += 1
+        self._finish()  # jumps that loop with no place between: flown as far as they go
 
     def _set_out(self, step: Step) -> None:
         target, pos = self._target(step), self.vehicle.position
@@ -659,7 +667,7 @@ class Autopilot:
         landed = self.mission[self.mission_seq].command == mission.LAND
         self.mission_seq += 1
         self._phase = None
-        if landed:  # on the ground: the rest waits for the next arming, as the navigator does
+        if landed:  # on the ground: the rest waits for the next arming (the navigator runs only armed)
             if self.mission_seq >= len(self.mission):
                 self._finish()
             else:

@@ -63,7 +63,11 @@ PAYLOAD_COMMANDS = frozenset({
     M.MAV_CMD_DO_SET_CAM_TRIGG_DIST, M.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL, M.MAV_CMD_OBLIQUE_SURVEY,
     M.MAV_CMD_SET_CAMERA_MODE, M.MAV_CMD_DO_SET_ROI_WPNEXT_OFFSET, M.MAV_CMD_DO_SET_ROI_NONE,
     M.MAV_CMD_CONDITION_DISTANCE, M.MAV_CMD_DO_SET_ACTUATOR})
-MISSION_FRAME_COMMANDS = FLOWN_COMMANDS | PAYLOAD_COMMANDS
+ROI = frozenset({M.MAV_CMD_DO_SET_ROI, M.MAV_CMD_NAV_ROI})  # param1 the kind of region of interest
+MISSION_FRAME_COMMANDS = FLOWN_COMMANDS | PAYLOAD_COMMANDS | ROI
+# In a global frame beside the nav items: where the payload looks, a gate; accepted, and they pass
+GLOBAL_PAYLOAD_COMMANDS = ROI | {M.MAV_CMD_DO_SET_ROI_LOCATION, M.MAV_CMD_CONDITION_GATE}
+INT32 = 2**31 - 1
 
 
 @dataclass(frozen=True)
@@ -88,11 +92,23 @@ def parse_item(msg) -> Item | int:
     if msg.frame == M.MAV_FRAME_MISSION:
         if msg.command not in MISSION_FRAME_COMMANDS:
             return M.MAV_MISSION_UNSUPPORTED
+        if msg.command in ROI and params[0] not in (M.MAV_ROI_NONE, M.MAV_ROI_WPNEXT, M.MAV_ROI_WPINDEX):
+            return M.MAV_MISSION_INVALID_PARAM1
+        if msg.command == JUMP:  # the item to jump to and how often: whole numbers
+            for k, result in ((0, M.MAV_MISSION_INVALID_PARAM1), (1, M.MAV_MISSION_INVALID_PARAM2)):
+                if not (math.isfinite(params[k]) and abs(params[k]) <= INT32):
+                    return result
+        for v, result in ((msg.x, M.MAV_MISSION_INVALID_PARAM5_X), (msg.y, M.MAV_MISSION_INVALID_PARAM6_Y),
+                          (msg.z, M.MAV_MISSION_INVALID_PARAM7)):
+            if not (math.isfinite(v) and abs(v) <= INT32):  # they go back as int32 on a download
+                return result
         return Item(msg.command, None, params, float(msg.x), float(msg.y), float(msg.z), bool(msg.autocontinue))
     if msg.frame not in frames:
         return M.MAV_MISSION_UNSUPPORTED_FRAME
-    if msg.command not in POSITION_COMMANDS:
+    if msg.command not in POSITION_COMMANDS | GLOBAL_PAYLOAD_COMMANDS:
         return M.MAV_MISSION_UNSUPPORTED
+    if msg.command in ROI and params[0] not in (M.MAV_ROI_LOCATION, M.MAV_ROI_NONE):
+        return M.MAV_MISSION_INVALID_PARAM1
     lat, lon = (msg.x * 1e-7, msg.y * 1e-7) if int_mode else (float(msg.x), float(msg.y))
     if not (math.isfinite(lat) and -90.0 <= lat <= 90.0):
         return M.MAV_MISSION_INVALID_PARAM5_X
@@ -159,7 +175,7 @@ class MissionTransfer:
         self._partner = (0, 0)
         self._seq = 0              # the item to be asked for (upload) or that was sent last + 1 (download)
         self._count = 0
-        self._int_mode = True
+        self._int_mode = True      # asked with MISSION_REQUEST_INT; a station that answers UNSUPPORTED, the other way
         self._incoming: list[Item] = []
         self._current = 0          # the item marked current in the upload
         self._last_recv_us = self._last_sent_us = 0
@@ -262,8 +278,8 @@ class MissionTransfer:
     # --- download ---------------------------------------------------------------------------
 
     def _on_request_list(self, link, msg, t_us: int) -> bool:
-        if self.state == self.SENDLIST and self._seq >= self._count:
-            self.state = self.IDLE  # every item went out and the ack was lost: start again
+        if self.state == self.SENDLIST and (msg.get_srcSystem(), msg.get_srcComponent()) == self._partner:
+            self.state = self.IDLE  # the same ground station asks again (its count, or our ack, was lost)
         if self.state != self.IDLE:
             self._say(link, M.MAV_SEVERITY_INFO, "Mission download request ignored, already active")
             return False

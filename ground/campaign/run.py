@@ -93,6 +93,7 @@ class Campaign:
                   dict(doc["overlays"]) if "overlays" in doc else overlays_of(controllers),
                   dict(doc.get("surveillance", {})))
         vehicle_config_from_text(out.vehicle_text, "plan.json vehicle_text")  # checked as the file was
+        out.profile  # noqa: B018 - checked here, not in every worker
         if hashlib.sha256(out.model_text.encode()).hexdigest() != out.model_sha256:
             raise ValueError("model_text does not match model_sha256")
         check(out)

@@ -203,7 +203,7 @@ class GcsLink:
                 and compid in (M.MAV_COMP_ID_AUTOPILOT1, M.MAV_COMP_ID_ADSB):
             self.on_adsb(msg, now)  # traffic a vehicle's ADS-B receiver hears (relayed, or its own component)
         if kind in ("OPEN_DRONE_ID_BASIC_ID", "OPEN_DRONE_ID_LOCATION") and self.on_remote_id is not None \
-                and sysid in self.vehicles:
+                and sysid in self.vehicles and compid in (M.MAV_COMP_ID_AUTOPILOT1, M.MAV_COMP_ID_ODID_TXRX_1):
             self.on_remote_id(msg, now)  # Remote ID its receiver relays
         with self._lock:
             self.counters["messages"] += 1

@@ -53,7 +53,7 @@ def test_the_hour_is_the_one_nearest_the_receivers_clock():
     ({"speed_vertical": 6300}, "no-velocity"),
     ({"direction": 36050}, "range"),
     ({"latitude": math.nan}, "nonfinite"),
-    ({"latitude": "47"}, "nonfinite"),
+    ({"latitude": "47"}, "bad-type"),
     ({"id_or_mac": [0] * 20}, "bad-transmitter"),
     ({"id_or_mac": [1, 2, 3]}, "bad-transmitter"),
 ])
@@ -62,6 +62,9 @@ def test_a_location_that_cannot_place_the_aircraft_is_refused_and_counted(over, 
     assert remote_id.location_report(location(**over)).reason == reason
     assert not t.offer_remote_id(location(**over), NOW_US)
     assert t.counters() == {"accepted": 0, f"rejected_{reason}": 1}
+
+
+def test_a_location_missing_a_field_is_refused():
     missing = location()
     del missing["timestamp"]
     assert remote_id.location_report(missing).reason == "missing-field"
@@ -97,3 +100,20 @@ def test_remote_id_is_held_to_adsb_s_plausibility_rules():
     assert t.offer_remote_id(location(state(t_us=NOW_US + 2_000_000)), NOW_US).reason == "future"
     assert t.offer_remote_id(location(state(t_us=NOW_US - 4_000_000)), NOW_US).reason == "stale"
     assert t.counters()["accepted_remote-id"] == 1
+
+
+def test_one_aircraft_heard_on_adsb_and_remote_id_is_one_track_and_long_ids_stay_apart():
+    from broadcast import adsb
+
+    t = table()
+    s = state()
+    t.offer_basic_id(remote_id.basic_id_fields(s))
+    report = adsb.report_from_message(type("M", (), adsb.message_fields(s, 0.0))())
+    assert t.offer_adsb(report, NOW_US).id == "intruder-1"  # named by the basic ID, not icao-...
+    assert t.offer_remote_id(location(state(t_us=NOW_US + 100_000)), NOW_US + 100_000).id == "intruder-1"
+    assert [h.id for h in t.heard(NOW_US + 100_000)] == ["intruder-1"]
+    # two ids that share their first 20 characters: named by their transmitters, two aircraft
+    a, b = (state("a-very-long-aircraft-id-" + x, lat=47.3978 + d) for x, d in (("one", 0.0), ("two", 1e-4)))
+    named = {t.offer_basic_id(remote_id.basic_id_fields(x)) for x in (a, b)}
+    assert len(named) == 2 and all(n.startswith("rid-") for n in named)
+    assert t.offer_remote_id(location(a), NOW_US) and t.offer_remote_id(location(b), NOW_US)

@@ -121,6 +121,10 @@ def test_out_of_order_items_are_ignored_and_the_request_repeats_every_250_ms_unt
     (dict(lat=91.0), M.MAV_MISSION_INVALID_PARAM5_X),
     (dict(lon=-181.0), M.MAV_MISSION_INVALID_PARAM6_Y),
     (dict(alt=NAN), M.MAV_MISSION_INVALID_PARAM7),
+    (dict(command=M.MAV_CMD_DO_JUMP, frame=M.MAV_FRAME_MISSION, p1=NAN), M.MAV_MISSION_INVALID_PARAM1),
+    (dict(command=M.MAV_CMD_DO_JUMP, frame=M.MAV_FRAME_MISSION, p2=math.inf), M.MAV_MISSION_INVALID_PARAM2),
+    (dict(command=M.MAV_CMD_DO_SET_ROI, p1=7.0), M.MAV_MISSION_INVALID_PARAM1),
+    (dict(command=M.MAV_CMD_NAV_FENCE_RETURN_POINT), M.MAV_MISSION_UNSUPPORTED),
 ])
 def test_an_item_px4_refuses_ends_the_upload_with_its_result(kw, result):
     t, got = _transfer()
@@ -128,6 +132,27 @@ def test_an_item_px4_refuses_ends_the_upload_with_its_result(kw, result):
     replies = _upload(t, link, gcs, [_item(gcs, 0), _item(gcs, 1, **kw)])
     assert replies[-1].get_type() == "MISSION_ACK" and replies[-1].type == result
     assert t.state == t.IDLE and "items" not in got
+
+
+def test_payload_items_px4_takes_are_taken():
+    t, got = _transfer()
+    link, gcs = _Link(), _Gcs()
+    roi = _item(gcs, 1, command=M.MAV_CMD_DO_SET_ROI_LOCATION)
+    gimbal = gcs("mission_item_int", 1, 1, 2, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW, 0, 1,
+                 -45.0, 0.0, NAN, NAN, 0, 0, 0.0, M.MAV_MISSION_TYPE_MISSION)
+    assert _upload(t, link, gcs, [_item(gcs, 0), roi, gimbal])[-1].type == M.MAV_MISSION_ACCEPTED
+    assert [s.has_position for s in mission.steps(got["items"], ORIGIN)] == [True, False, False]
+
+
+def test_a_download_asked_again_starts_again():
+    t, _ = _transfer()
+    link, gcs = _Link(), _Gcs()
+    _upload(t, link, gcs, [_item(gcs, 0), _item(gcs, 1)])
+    for _ in range(2):  # the first MISSION_COUNT lost: the station asks again
+        t.handle(link, gcs("mission_request_list", 1, 1, M.MAV_MISSION_TYPE_MISSION), 0)
+        assert link.sent()[-1].get_type() == "MISSION_COUNT"
+    t.handle(link, gcs("mission_request_int", 1, 1, 0, M.MAV_MISSION_TYPE_MISSION), 0)
+    assert link.sent()[-1].get_type() == "MISSION_ITEM_INT"
 
 
 def test_counts_px4_has_no_room_for_and_plans_it_does_not_keep():
@@ -301,3 +326,37 @@ def test_mission_is_refused_without_one_and_its_items_act_as_px4_s():
     assert ap.set_mission_current(1) and not ap.set_mission_current(2)
     _fly(v, ap, 8.0, lambda _: ap.mission_finished)
     assert ap.mission_finished
+
+
+def test_a_mission_that_lands_on_its_way_goes_on_when_armed_again_and_a_finished_one_stays_finished():
+    v, ap = _landed_vehicle()
+    ap.set_mission([_step(n=1.0, e=0.0, up=1.5), _step(mission.LAND, n=1.0, e=0.0, up=0.0),
+                    _step(n=1.0, e=1.0, up=1.5), _step(mission.RETURN)])
+    assert ap.set_mode(0, 4, 4) is Result.ACCEPTED and ap.arm(0) is Result.ACCEPTED
+    _fly(v, ap, 40.0, lambda _: not ap.armed)
+    assert not ap.armed and ap.mission_seq == 2                  # landed at item 1, disarmed
+    assert ap.arm(v.clock.t_us) is Result.ACCEPTED
+    _fly(v, ap, 40.0, lambda _: ap.mode is not Mode.MISSION)
+    assert ap.mode is Mode.RTL and 2 in ap.reached and 3 in ap.reached  # took off again, flew on, returned
+    # a return item flown on the ground: the mission ends, once
+    v, ap = _landed_vehicle()
+    ap.set_mission([_step(mission.RETURN)])
+    ap.set_mode(0, 4, 4)
+    ap.arm(0)
+    _fly(v, ap, 1.0)
+    assert ap.mission_finished and ap.reached == [] and [e.text for e in ap.events].count(
+        "Mission finished, landed") == 1
+    # a finished mission entered again stays finished, holding where it is
+    v = Vehicle(CFG, (0.0, 0.0, -5.0), airborne=True)
+    v.warm_up()
+    ap = Autopilot(v)
+    ap.home_ned_m = np.zeros(3)
+    ap.set_mission([_step(n=1.0, e=0.0, up=5.0)])
+    ap.set_mode(0, 4, 4)
+    _fly(v, ap, 10.0, lambda _: ap.mission_finished)
+    ap.set_mode(0, 4, 3)
+    _fly(v, ap, 1.0)
+    ap.reached.clear()
+    assert ap.set_mode(0, 4, 4) is Result.ACCEPTED
+    _fly(v, ap, 2.0)
+    assert ap.mission_finished and ap.reached == []

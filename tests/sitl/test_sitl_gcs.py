@@ -117,10 +117,12 @@ def test_a_mission_over_pymavlink_upload_with_a_retried_request_download_fly_and
     plan = [(lat, lon), (lat + 1.0e-5, lon), (lat, lon)]  # 1.1 m north and back
     since = time.monotonic()
     gcs.mav.mission_count_send(1, 1, len(plan), M.MAV_MISSION_TYPE_MISSION)
-    gcs.wait_type("MISSION_REQUEST_INT", predicate=lambda m: m.seq == 0, since=since)
-    time.sleep(0.7)
-    asked = [m for m in gcs.received if m.get_type() == "MISSION_REQUEST_INT" and m.received_at >= since]
-    assert len(asked) >= 3 and {m.seq for m in asked} == {0}  # asked again, every 250 ms
+    first = gcs.wait_type("MISSION_REQUEST_INT", predicate=lambda m: m.seq == 0, since=since)
+    third = gcs.wait(lambda m: m.get_type() == "MISSION_REQUEST_INT" and m.received_at > first.received_at + 0.4,
+                     3.0, "the request asked again", since)  # every 250 ms of the vehicle's clock
+    asked = [m for m in gcs.received if m.get_type() == "MISSION_REQUEST_INT" and since <= m.received_at
+             <= third.received_at]
+    assert len(asked) >= 3 and {m.seq for m in asked} == {0}
     for seq, (la, lo) in enumerate(plan):
         gcs.mav.mission_item_int_send(1, 1, seq, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_CMD_NAV_WAYPOINT, 0, 1,
                                       0.5, 0.3, 0.0, math.nan, int(round(la * 1e7)), int(round(lo * 1e7)), 10.0,

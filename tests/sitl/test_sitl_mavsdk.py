@@ -227,9 +227,8 @@ def test_a_mission_uploaded_and_flown_through_mavsdk_then_a_goto_each_end_within
             assert progress.total == 4
             await mission.pause_mission()
             await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
-            await asyncio.sleep(1.5)
-            still = (await ned(tel)).velocity
-            assert math.hypot(still.north_m_s, still.east_m_s) < 0.2  # paused, holding
+            await first(tel.subscribe_position_velocity_ned(),  # paused: it stops and holds
+                        lambda pv: math.hypot(pv.velocity.north_m_s, pv.velocity.east_m_s) < 0.1, timeout_s=10)
             await mission.start_mission()
             for _ in range(300):
                 if await mission.is_mission_finished():
