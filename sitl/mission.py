@@ -98,9 +98,8 @@ def parse_item(msg) -> Item | int:
             for k, result in ((0, M.MAV_MISSION_INVALID_PARAM1), (1, M.MAV_MISSION_INVALID_PARAM2)):
                 if not (math.isfinite(params[k]) and abs(params[k]) <= INT32):
                     return result
-        for v, result in ((msg.x, M.MAV_MISSION_INVALID_PARAM5_X), (msg.y, M.MAV_MISSION_INVALID_PARAM6_Y),
-                          (msg.z, M.MAV_MISSION_INVALID_PARAM7)):
-            if not (math.isfinite(v) and abs(v) <= INT32):  # they go back as int32 on a download
+        for v, result in ((msg.x, M.MAV_MISSION_INVALID_PARAM5_X), (msg.y, M.MAV_MISSION_INVALID_PARAM6_Y)):
+            if not (math.isfinite(v) and abs(v) <= INT32):  # they go back as int32 on a download (z as sent)
                 return result
         return Item(msg.command, None, params, float(msg.x), float(msg.y), float(msg.z), bool(msg.autocontinue))
     if msg.frame not in frames:

@@ -139,7 +139,7 @@ def test_payload_items_px4_takes_are_taken():
     link, gcs = _Link(), _Gcs()
     roi = _item(gcs, 1, command=M.MAV_CMD_DO_SET_ROI_LOCATION)
     gimbal = gcs("mission_item_int", 1, 1, 2, M.MAV_FRAME_MISSION, M.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW, 0, 1,
-                 -45.0, 0.0, NAN, NAN, 0, 0, 0.0, M.MAV_MISSION_TYPE_MISSION)
+                 -45.0, 0.0, NAN, NAN, 0, 0, NAN, M.MAV_MISSION_TYPE_MISSION)  # z NaN, as MAVSDK sends
     assert _upload(t, link, gcs, [_item(gcs, 0), roi, gimbal])[-1].type == M.MAV_MISSION_ACCEPTED
     assert [s.has_position for s in mission.steps(got["items"], ORIGIN)] == [True, False, False]
 
