@@ -25,16 +25,18 @@ from ground.ports import free_udp_ports
 from ground.soak.faults import cpu_load, mavlink_flood
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; Python names it only on some builds
+STARTUP_S = 60.0  # at most, for the vehicle's first HEARTBEAT
 GCS_LPN_PERIOD_S = 1 / 30  # LOCAL_POSITION_NED on the GCS link (sitl.mavlink_endpoint.GCS_RATES_HZ)
 
 
-def _listen(sock: socket.socket, seconds: float) -> tuple[np.ndarray, np.ndarray]:
-    """Kernel arrival times (s) of every HEARTBEAT and LOCAL_POSITION_NED on ``sock`` for ``seconds``."""
+def _listen(sock: socket.socket, seconds: float, until_heard: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Kernel arrival times (s) of every HEARTBEAT and LOCAL_POSITION_NED on ``sock`` for ``seconds``
+    (``until_heard``: or until the first HEARTBEAT)."""
     mav = mavlink.MAVLink(None, 255, 190)
     mav.robust_parsing = True
     arrivals: dict[str, list[float]] = {"HEARTBEAT": [], "LOCAL_POSITION_NED": []}
     end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    while time.monotonic() < end and not (until_heard and arrivals["HEARTBEAT"]):
         try:
             data, anc, _, _ = sock.recvmsg(65535, 256)
         except TimeoutError:
@@ -58,7 +60,8 @@ def _measure(busy: int, flood: bool, seconds: float) -> tuple[float, float, int]
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     others = cpu_load(busy)
     try:
-        _listen(sock, 2.0)  # start-up
+        _listen(sock, STARTUP_S, until_heard=True)  # start-up: as long as a loaded machine takes
+        _listen(sock, 1.0)
         if flood:
             others.append(mavlink_flood([gcs_bind, offboard_bind], seconds))
         hb, lpn = _listen(sock, seconds)
