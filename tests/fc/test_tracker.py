@@ -1,5 +1,7 @@
 """The Kalman filter per intruder and the track table that feeds it."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -95,7 +97,7 @@ def test_a_report_without_accuracies_is_taken_as_unknown_and_ads_b_for_its_coars
     """Accuracy 0 says unknown (ADS-B as decoded here): the filter takes the configured unknown
     sigmas, not its floor; an ADS-B report's time is known to a second, so its position is also off
     by its speed times that."""
-    from broadcast.reports import ADSB, ADSB_TIME_UNCERTAINTY_S, ZENOH, Heard
+    from broadcast.reports import ADSB, ADSB_TIME_UNCERTAINTY_S, REMOTE_ID, ZENOH, Heard
     from fc.tracks import filter_accuracies
 
     cfg = TrackerConfig(unknown_position_sigma_m=2.0, unknown_velocity_sigma_m_s=0.7)
@@ -106,3 +108,7 @@ def test_a_report_without_accuracies_is_taken_as_unknown_and_ads_b_for_its_coars
     assert h == pytest.approx(np.hypot(2.0, 5.0 * ADSB_TIME_UNCERTAINTY_S))
     assert v == pytest.approx(np.hypot(2.0, 1.0 * ADSB_TIME_UNCERTAINTY_S)) and vel == 0.0
     assert filter_accuracies(Heard(state, 0, ZENOH), cfg) == (0.0, 0.0, 0.0)  # a broadcast's own time is exact
+    # Remote ID: its categories as 1-sigma (here < 1 m: 0.5 m), its time to 0.1 s along the velocity
+    rid = dataclasses.replace(state, pos_acc_h_m=0.5, pos_acc_v_m=0.5, vel_acc_m_s=0.15)
+    h, v, vel = filter_accuracies(Heard(rid, 0, REMOTE_ID), cfg)
+    assert (h, v, vel) == (pytest.approx(np.hypot(0.5, 5.0 * 0.1)), pytest.approx(np.hypot(0.5, 0.1)), 0.15)
