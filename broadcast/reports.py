@@ -48,7 +48,6 @@ ZENOH, ADSB, REMOTE_ID = "zenoh", "adsb", "remote-id"
 UNSIGNED = (ADSB, REMOTE_ID)    # the sources held to the plausibility rules, and staleness of adsb_stale_us
 TIME_UNCERTAINTY_S = {ADSB: 1.0,  # an ADS-B report's age is known to the second (tslc) at best
                       REMOTE_ID: remote_id.TIME_RESOLUTION_S}
-ADSB_TIME_UNCERTAINTY_S = TIME_UNCERTAINTY_S[ADSB]
 
 
 @dataclass(frozen=True)

@@ -129,7 +129,7 @@ class FlightController:
         self._plans: dict[str, HeardPlan] = {}  # the others' published nominal horizons (Zenoh's thread writes)
         self._plans_lock = threading.Lock()
         self.plans_rejected = 0
-        self.adsb_errors = 0
+        self.receiver_errors = 0  # the vehicle's ADS-B or Remote ID stream failed to read (subscribed again)
         self.stop_event = asyncio.Event()
         self.stale_ticks = 0
         self._last_setpoint_s: float | None = None  # monotonic time of the last setpoint sent
@@ -253,7 +253,7 @@ class FlightController:
             except asyncio.CancelledError:
                 raise
             except Exception:  # noqa: BLE001 - a bad report must not leave the sky empty
-                self.adsb_errors += 1
+                self.receiver_errors += 1
                 log.exception("ADS-B traffic: reading the transponder failed; subscribing again")
                 await asyncio.sleep(0.5)
 
@@ -278,7 +278,7 @@ class FlightController:
             except asyncio.CancelledError:
                 raise
             except Exception:  # noqa: BLE001 - a bad message must not leave the sky empty
-                self.adsb_errors += 1
+                self.receiver_errors += 1
                 log.exception("Remote ID traffic: reading %s failed; subscribing again", message)
                 await asyncio.sleep(0.5)
 
@@ -518,7 +518,7 @@ class FlightController:
                           "overruns": self.core.overruns, "stale_ticks": self.stale_ticks,
                           "traffic_accepted": self.tracks.accepted,
                           "traffic_by_source": dict(self.tracks.accepted_by_source), "traffic_rejected": rejected,
-                          "traffic_superseded": self.tracks.superseded, "adsb_errors": self.adsb_errors,
+                          "traffic_superseded": self.tracks.superseded, "receiver_errors": self.receiver_errors,
                           "goals_rejected": self.goal_rejected, "plans_heard": len(self._plans),
                           "plans_rejected": self.plans_rejected, "telemetry_rejected": self.telemetry.rejected,
                           "controller_rejected": dict(self.controller.rejected)}), flush=True)

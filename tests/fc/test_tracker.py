@@ -97,7 +97,7 @@ def test_a_report_without_accuracies_is_taken_as_unknown_and_ads_b_for_its_coars
     """Accuracy 0 says unknown (ADS-B as decoded here): the filter takes the configured unknown
     sigmas, not its floor; an ADS-B report's time is known to a second, so its position is also off
     by its speed times that."""
-    from broadcast.reports import ADSB, ADSB_TIME_UNCERTAINTY_S, REMOTE_ID, ZENOH, Heard
+    from broadcast.reports import ADSB, REMOTE_ID, TIME_UNCERTAINTY_S, ZENOH, Heard
     from fc.tracks import filter_accuracies
 
     cfg = TrackerConfig(unknown_position_sigma_m=2.0, unknown_velocity_sigma_m_s=0.7)
@@ -105,8 +105,8 @@ def test_a_report_without_accuracies_is_taken_as_unknown_and_ads_b_for_its_coars
     assert np.sqrt(f.P[:, 0, 0]) == pytest.approx([2.0, 2.0, 2.0]) and np.sqrt(f.P[:, 1, 1]) == pytest.approx(0.7)
     state = wire.TrafficState("a", 0, 0.0, 0.0, 10.0, (3.0, 4.0, -1.0), 0.3, 0.0, 0.0, 0.0, 0)
     h, v, vel = filter_accuracies(Heard(state, 0, ADSB), cfg)
-    assert h == pytest.approx(np.hypot(2.0, 5.0 * ADSB_TIME_UNCERTAINTY_S))
-    assert v == pytest.approx(np.hypot(2.0, 1.0 * ADSB_TIME_UNCERTAINTY_S)) and vel == 0.0
+    assert h == pytest.approx(np.hypot(2.0, 5.0 * TIME_UNCERTAINTY_S[ADSB]))
+    assert v == pytest.approx(np.hypot(2.0, 1.0 * TIME_UNCERTAINTY_S[ADSB])) and vel == 0.0
     assert filter_accuracies(Heard(state, 0, ZENOH), cfg) == (0.0, 0.0, 0.0)  # a broadcast's own time is exact
     # Remote ID: its categories as 1-sigma (here < 1 m: 0.5 m), its time to 0.1 s along the velocity
     rid = dataclasses.replace(state, pos_acc_h_m=0.5, pos_acc_v_m=0.5, vel_acc_m_s=0.15)
