@@ -189,7 +189,8 @@ def test_with_a_start_time_the_intruder_waits_at_its_start_reported_from_half_a_
     before = t_s < -0.005
     assert before.sum() >= 7
     assert np.all(np.abs(north[before]) < 0.01) and np.all(speed[before] == 0.0)
-    assert np.median(np.diff(t_s[before])) == pytest.approx(0.05, abs=0.01), t_s  # at its rate (20 Hz)
+    # at its rate (20 Hz) by the mean: on the 50 Hz kinematics step the gaps alternate 0.04 / 0.06 s
+    assert np.mean(np.diff(t_s[before])) == pytest.approx(0.05, abs=0.005), t_s
     assert speed[-1] > 0.9 and north[-1] > 0.5  # and it flew from T on
 
 
