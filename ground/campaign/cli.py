@@ -117,6 +117,10 @@ def _run(args: argparse.Namespace) -> int:
         held = campaign.add_controllers(out, held, tuple(c.strip() for c in args.add_controllers.split(",")))
     if not args.resume:
         (out / "command.txt").write_text(_command_line(args) + "\n")
+    elif args.add_controllers is not None:  # the commands that made the campaign, in order
+        with open(out / "command.txt", "a") as f:
+            f.write(shlex.join(["cmpc", "campaign", "run", "--resume", "--add-controllers", args.add_controllers,
+                                "--out", args.out]) + "\n")
     bar = BatchProgress("campaign")
     t0 = time.monotonic()
     before = _elapsed(out) or 0.0
@@ -175,7 +179,7 @@ def _command_line(args: argparse.Namespace) -> str:
     parts = ["cmpc", "campaign", "run"]
     for flag, value in (("--encounters", args.encounters), ("--seed", args.seed), ("--controllers", args.controllers),
                         ("--contingency", args.contingency), ("--model", args.model), ("--config", args.config),
-                        ("--preset", args.preset)):
+                        ("--preset", args.preset), ("--surveillance", args.surveillance)):
         if value is not None:
             parts += [flag, str(value)]
     for item in args.overrides:
@@ -191,7 +195,9 @@ def _elapsed(out: Path) -> float | None:
 
 
 def _command(out: Path) -> str:
+    """The commands that made the campaign, in order, each in backticks."""
     try:
-        return (out / "command.txt").read_text().strip()
+        lines = [line for line in (out / "command.txt").read_text().splitlines() if line.strip()]
     except OSError:
-        return f"cmpc campaign run --out {out}"
+        lines = []
+    return ", then ".join(f"`{line}`" for line in lines or [f"cmpc campaign run --out {out}"])

@@ -216,7 +216,7 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
     cdf = _cdf_png(out / "miss_cdf.png", records, controllers)
     bins = by_parameter(records, controllers)
     lines = [f"# Encounter campaign: {summary['encounters']} encounters x {', '.join(controllers)}", "",
-             f"Made by `{command}` (model `{campaign['model_file']}`, seed {campaign['seed']}, contingency "
+             f"Made by {command} (model `{campaign['model_file']}`, seed {campaign['seed']}, contingency "
              f"`{campaign['contingency']}`" + (f", surveillance profile `{campaign['surveillance']['name']}` in place "
                                                "of the model's" if campaign.get("surveillance") else "") + ")"
              + (f"; {duration_text(elapsed_s)} of flying." if elapsed_s else "."), "",
@@ -285,30 +285,35 @@ def _oracle(avoided: bool | None) -> str:
 
 
 def _cdf_png(path: Path, records: list[dict], controllers: tuple[str, ...]) -> bool:
+    """The miss-distance CDFs: every controller over its whole range, and near the NMAC line (where
+    the offboard controllers part); ten colours, then the same ten dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
-    drawn = False
+    curves = []
     for c in controllers:
         seps = np.sort([r["min_separation_m"] for r in records if r["controller"] == c and
                         r["min_separation_m"] is not None])
         if seps.size:
-            ax.step(seps, np.arange(1, seps.size + 1) / seps.size, where="post", label=c)
-            drawn = True
-    if not drawn:
-        plt.close(fig)
+            curves.append((c, seps))
+    if not curves:
         return False
     radii = [r["min_separation_m"] - r["min_clearance_m"] for r in records if r["min_clearance_m"] is not None]
-    if radii:
-        ax.axvline(min(radii), color="k", ls="--", lw=0.8, label="NMAC")
-    ax.set_xlabel("closest centre distance (m)")
-    ax.set_ylabel("share of encounters")
-    ax.set_xlim(left=0)
-    ax.grid(alpha=0.3)
-    ax.legend()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=110)
+    for ax, right in zip(axes, (None, 2.5 * min(radii) if radii else 1.5), strict=True):
+        for i, (c, seps) in enumerate(curves):
+            ax.step(seps, np.arange(1, seps.size + 1) / seps.size, where="post", label=c, color=f"C{i % 10}",
+                    ls="-" if i < 10 else "--")
+        if radii:
+            ax.axvline(min(radii), color="k", ls=":", lw=1.0, label="NMAC")
+        ax.set_xlabel("closest centre distance (m)")
+        ax.set_xlim(0, right)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("share of encounters")
+    axes[1].set_title("near the NMAC line", fontsize=9)
+    axes[1].legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -330,6 +330,20 @@ def test_a_campaign_takes_more_controllers_on_the_encounters_it_holds(tmp_path):
         campaign.add_controllers(tmp_path, grown, ("nope",))
 
 
+def test_the_report_names_every_command_that_made_the_campaign(tmp_path):
+    """A profile and the controllers added later are part of what made the records."""
+    from ground.cli import main
+
+    out = str(tmp_path / "c")
+    assert main(["campaign", "run", "--encounters", "1", "--seed", "5", "--controllers", "none", "--surveillance",
+                 "remote-id", "--workers", "1", "--out", out]) == 0
+    assert main(["campaign", "run", "--resume", "--add-controllers", "goto", "--workers", "1", "--out", out]) == 0
+    made_by = (tmp_path / "c" / "report.md").read_text().splitlines()[2]
+    assert made_by.startswith(f"Made by `cmpc campaign run --encounters 1 --seed 5 --controllers none --surveillance "
+                              f"remote-id --out {out}`, then `cmpc campaign run --resume --add-controllers goto "
+                              f"--out {out}` (model"), made_by
+
+
 def test_a_named_controller_s_configuration_travels_with_the_campaign(tmp_path):
     """plan.json holds what each named controller flies over the campaign's configuration, so a
     resume by a build that flies it otherwise is refused, not mixed into the same records."""
