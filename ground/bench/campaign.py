@@ -4,7 +4,8 @@ The same encounters (configs/encounters.toml, seed 0) are flown by the baseline 
 one, each in its own process from its own source tree (the baseline unpacked from git), one worker
 each, one after the other in the same bench run: per controller the encounters per core-hour by the
 mean wall time of a record, the median and p99 record, and the real-time factor of the
-no-controller lockstep flight alone; then this build with 2 workers against 1.
+no-controller lockstep flight alone; then this build with 2 workers against 1; then the CMPC alone
+on 300 encounters by both builds (the sample its target was set on).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 # The build before the campaign's throughput work (no node budget in lockstep, the OSQP recovery).
 BASELINE_REV = "f17968f"
 CONTROLLERS = "none,mpc,cmpc"
+LONG_ENCOUNTERS = 300  # the CMPC's throughput target was set on this many (the baseline's tail needs them)
 
 # Flies encounters with the no-controller lockstep runner and prints its real-time factor: the
 # flight alone (the unmitigated path each encounter is placed against is flown first, untimed).
@@ -60,10 +62,11 @@ def _env(tree: Path) -> dict:
     return env
 
 
-def _campaign(tree: Path, out: Path, n: int, workers: int) -> tuple[float, dict[str, np.ndarray]]:
+def _campaign(tree: Path, out: Path, n: int, workers: int,
+              controllers: str = CONTROLLERS) -> tuple[float, dict[str, np.ndarray]]:
     """Wall time of ``cmpc campaign run`` from ``tree`` and the records' wall times per controller."""
     cmd = [sys.executable, "-m", "ground.cli", "campaign", "run", "--encounters", str(n), "--seed", "0",
-           "--controllers", CONTROLLERS, "--workers", str(workers), "--out", str(out)]
+           "--controllers", controllers, "--workers", str(workers), "--out", str(out)]
     t0 = time.perf_counter()
     subprocess.run(cmd, cwd=tree, env=_env(tree), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                    timeout=3600)
@@ -115,6 +118,9 @@ def bench_campaign(cfg, size: Size) -> Section:
             wall, walls = _campaign(tree, tmp / f"run-{len(results)}", n, 1)
             results[name] = (wall, walls, _rtf(tree, size.pick(10, 3, 1)))
         wall_2, _ = _campaign(ROOT, tmp / "two-workers", n, 2)
+        # the CMPC alone on the sample its target was set on (300 encounters), both builds
+        long = {name: _campaign(tree, tmp / f"cmpc-{k}", LONG_ENCOUNTERS, 1, "cmpc")[1]["cmpc"]
+                for k, (name, tree) in enumerate(builds.items())} if base is not None else {}
     for name, (wall, walls, rtf) in results.items():
         key = "before" if name == "baseline" else "after"
         for ctl, w in walls.items():
@@ -132,6 +138,15 @@ def bench_campaign(cfg, size: Size) -> Section:
                   before[ctl].mean() / after[ctl].mean(), "{:.2f}x")
         s.add("none_rtf_ratio", "no-controller lockstep real-time factor, this build / baseline",
               results["this build"][2] / results["baseline"][2], "{:.2f}x")
+    for name, w in long.items():
+        key = "before" if name == "baseline" else "after"
+        p50, p90, p99 = np.percentile(w, [50, 90, 99])
+        s.add(f"{key}_cmpc_{LONG_ENCOUNTERS}_encounters_per_core_hour",
+              f"{name}, cmpc alone, {LONG_ENCOUNTERS} encounters: per core-hour (mean {w.mean():.3f} s, p50 "
+              f"{p50:.3f}, p90 {p90:.2f}, p99 {p99:.2f} s)", 3600.0 / w.mean(), "{:,.0f}")
+    if long:
+        s.add(f"cmpc_{LONG_ENCOUNTERS}_throughput_ratio", f"cmpc, {LONG_ENCOUNTERS} encounters: per core-hour, "
+              "this build / baseline", long["baseline"].mean() / long["this build"].mean(), "{:.2f}x")
     s.add("wall_2_workers_s", "this build, 2 workers: wall s", wall_2, "{:.1f}")
     s.add("speedup_2_workers", f"2 workers / 1 (this machine has {os.cpu_count()} cores)",
           results["this build"][0] / wall_2, "{:.2f}x")

@@ -114,13 +114,15 @@ def _run(args: argparse.Namespace) -> int:
         raise CampaignError("--add-controllers continues a campaign: give --resume too")
     held = campaign.prepare(out, defined, args.resume)
     if args.add_controllers is not None:
+        before = held.controllers
         held = campaign.add_controllers(out, held, tuple(c.strip() for c in args.add_controllers.split(",")))
+        added = [c for c in held.controllers if c not in before]
+        if added and (out / "command.txt").exists():  # the commands that made the campaign, in order
+            with open(out / "command.txt", "a") as f:
+                f.write(shlex.join(["cmpc", "campaign", "run", "--resume", "--add-controllers", ",".join(added),
+                                    "--out", args.out]) + "\n")
     if not args.resume:
         (out / "command.txt").write_text(_command_line(args) + "\n")
-    elif args.add_controllers is not None:  # the commands that made the campaign, in order
-        with open(out / "command.txt", "a") as f:
-            f.write(shlex.join(["cmpc", "campaign", "run", "--resume", "--add-controllers", args.add_controllers,
-                                "--out", args.out]) + "\n")
     bar = BatchProgress("campaign")
     t0 = time.monotonic()
     before = _elapsed(out) or 0.0

@@ -286,7 +286,7 @@ def _oracle(avoided: bool | None) -> str:
 
 def _cdf_png(path: Path, records: list[dict], controllers: tuple[str, ...]) -> bool:
     """The miss-distance CDFs: every controller over its whole range, and near the NMAC line (where
-    the offboard controllers part); ten colours, then the same ten dashed."""
+    the offboard controllers part); ten colours, solid, then dashed, dotted, dash-dotted."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -305,7 +305,7 @@ def _cdf_png(path: Path, records: list[dict], controllers: tuple[str, ...]) -> b
     for ax, right in zip(axes, (None, 2.5 * min(radii) if radii else 1.5), strict=True):
         for i, (c, seps) in enumerate(curves):
             ax.step(seps, np.arange(1, seps.size + 1) / seps.size, where="post", label=c, color=f"C{i % 10}",
-                    ls="-" if i < 10 else "--")
+                    ls=("-", "--", ":", "-.")[i // 10 % 4])
         if radii:
             ax.axvline(min(radii), color="k", ls=":", lw=1.0, label="NMAC")
         ax.set_xlabel("closest centre distance (m)")

@@ -337,11 +337,17 @@ def test_the_report_names_every_command_that_made_the_campaign(tmp_path):
     out = str(tmp_path / "c")
     assert main(["campaign", "run", "--encounters", "1", "--seed", "5", "--controllers", "none", "--surveillance",
                  "remote-id", "--workers", "1", "--out", out]) == 0
-    assert main(["campaign", "run", "--resume", "--add-controllers", "goto", "--workers", "1", "--out", out]) == 0
+    for _ in range(2):  # the second adds nothing, and says nothing
+        assert main(["campaign", "run", "--resume", "--add-controllers", "none,goto", "--workers", "1", "--out",
+                     out]) == 0
     made_by = (tmp_path / "c" / "report.md").read_text().splitlines()[2]
     assert made_by.startswith(f"Made by `cmpc campaign run --encounters 1 --seed 5 --controllers none --surveillance "
                               f"remote-id --out {out}`, then `cmpc campaign run --resume --add-controllers goto "
                               f"--out {out}` (model"), made_by
+    (tmp_path / "c" / "command.txt").unlink()  # a campaign from elsewhere: its commands unknown
+    assert main(["campaign", "run", "--resume", "--add-controllers", "px4-rtl", "--workers", "1", "--out", out]) == 0
+    assert (tmp_path / "c" / "report.md").read_text().splitlines()[2].startswith(
+        f"Made by `cmpc campaign run --out {out}` (model")
 
 
 def test_a_named_controller_s_configuration_travels_with_the_campaign(tmp_path):
