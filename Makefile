@@ -23,9 +23,13 @@ demo: $(STAMP)
 	$(VENV)/bin/cmpc scenario run headon --mode sitl --out runs/demo
 
 # The unit tests on both cores, then the integration tests (real processes and sockets, timed
-# against the wall clock) one at a time.
+# against the wall clock) one at a time; but the two-minute soak, which mostly waits on the clock,
+# has the batch tests (CPU-bound, no timing asserted) run beside it, their output after its own.
 test: test-unit
-	$(PY) -m pytest -q -m integration --durations=15
+	@log=$$(mktemp); $(PY) -m pytest -q -m "integration and batch" -p no:cacheprovider >$$log 2>&1 & batch=$$!; \
+	$(PY) -m pytest -q -m "integration and soak" -p no:cacheprovider; soak=$$?; \
+	wait $$batch; beside=$$?; cat $$log; rm -f $$log; test $$soak -eq 0 -a $$beside -eq 0
+	$(PY) -m pytest -q -m "integration and not soak and not batch" --durations=15
 
 # The unit tests alone (no processes, sockets or browser), on both cores: about a minute and a half.
 test-unit: $(STAMP)

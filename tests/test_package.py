@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.integration  # a build, a venv and a flight in processes
+pytestmark = [pytest.mark.integration, pytest.mark.batch]  # a build, a venv and a lockstep flight in processes
 
 ROOT = Path(__file__).resolve().parents[1]
 

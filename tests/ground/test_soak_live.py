@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-pytestmark = pytest.mark.integration  # real processes, sockets or a browser
+pytestmark = [pytest.mark.integration, pytest.mark.soak]  # real processes on the wall clock
 
 PROCESSES = {"router", "sitl", "fc", "traffic", "monitor"}
 

@@ -219,6 +219,7 @@ def _campaign(out, *extra, timeout=600):
 
 
 @pytest.mark.integration
+@pytest.mark.batch
 def test_a_campaign_gives_the_same_records_on_one_worker_two_and_after_a_sigterm(tmp_path):
     one = _campaign(tmp_path / "one", "--workers", "1")
     assert one.returncode == 0, one.stderr
@@ -258,6 +259,7 @@ def test_a_campaign_gives_the_same_records_on_one_worker_two_and_after_a_sigterm
 
 
 @pytest.mark.integration
+@pytest.mark.batch
 def test_a_campaign_on_a_local_ray_cluster_gives_the_same_records(tmp_path):
     pytest.importorskip("ray", reason="Ray is not installed (pip install '.[cluster]')")
     one = _campaign(tmp_path / "one", "--workers", "1")

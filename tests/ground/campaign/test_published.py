@@ -15,7 +15,7 @@ import pytest
 
 from tests.zenoh_procs import CMPC
 
-pytestmark = pytest.mark.integration  # a cmpc process
+pytestmark = [pytest.mark.integration, pytest.mark.batch]  # a cmpc process, lockstep
 
 PUBLISHED = Path(__file__).resolve().parents[3] / "docs" / "campaign"
 FIRST = 6  # the first records written: encounter 1, the six controllers the campaign began with
