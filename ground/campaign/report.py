@@ -6,7 +6,9 @@
                against the MPC and against each autopilot's own avoidance, each against the oracle
             -> the same against none over the encounters the oracle avoids (its NMACs stand for the
                encounters this vehicle cannot avoid)
-            -> NMACs per bin of each sampled parameter, the closest encounters, throughput
+            -> the encounters with an NMAC under one side of a ratio only (where a ratio comes from)
+            -> NMACs per bin of each sampled parameter, the closest encounters (and the CMPC's closest
+               that the MPC passes), throughput
             -> summary.json, report.md, miss_cdf.png
 
 A risk ratio is P(event | A) / P(event | B) over the same encounters. With no event under B it is
@@ -133,10 +135,27 @@ def summarize(records: list[dict], controllers: tuple[str, ...]) -> dict:
                 if v["note"]:
                     where = " (encounters the oracle avoids)" if s else ""
                     out["notes"].append(f"{a}/{b} {event}{where}: {v['note']}")
+    out["discordant"] = _discordant(pairs, ratios_of(controllers))
     out["pursued"] = _pursued(pairs, controllers)
     out["cost"] = _cost(pairs, controllers)
     out["acted"] = {c: sum(p[c]["avoidance_actions"] > 0 for p in pairs.values()) for c in controllers
                     if all("avoidance_actions" in p[c] for p in pairs.values())}  # the autopilots' own avoidance
+    return out
+
+
+def _discordant(pairs: dict[int, dict[str, dict]], ratios: list[tuple[str, str]]) -> dict:
+    """For each ratio a/b between two avoiders (not against none, goto or the oracle): the encounters
+    with an NMAC under one side only, and in those under a only, both sides' closest approach
+    (median m): where a pair's ratio comes from, encounter by encounter."""
+    out = {}
+    for a, b in ratios:
+        if {a, b} & {"none", "goto", "oracle"}:
+            continue
+        only_a = [p for p in pairs.values() if p[a]["nmac"] and not p[b]["nmac"]]
+        only_b = sum(p[b]["nmac"] and not p[a]["nmac"] for p in pairs.values())
+        closest = {c: float(np.median([p[c]["min_separation_m"] for p in only_a])) if only_a else None
+                   for c in (a, b)}
+        out[f"{a}/{b}"] = {"only_" + a: len(only_a), "only_" + b: only_b, "closest_m_median_where_only_" + a: closest}
     return out
 
 
@@ -243,6 +262,15 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
     lines += ["", "## Pursuers", "", "| controller | NMAC with a pursuer | NMAC without |", "|---|---|---|"]
     lines += [f"| {c} | {pursued['with_pursuer'][c]} of {pursued['with_pursuer']['encounters']} | "
               f"{pursued['without_pursuer'][c]} of {pursued['without_pursuer']['encounters']} |" for c in controllers]
+    if summary["discordant"]:
+        lines += ["", "## Encounter by encounter: an NMAC under one side of a ratio only", "",
+                  "| a/b | NMAC under a only | under b only | where a only: closest approach, median m, a / b |",
+                  "|---|---|---|---|"]
+        for name, d in summary["discordant"].items():
+            a, b = name.split("/")
+            closest = d[f"closest_m_median_where_only_{a}"]
+            lines.append(f"| {name} | {d['only_' + a]} | {d['only_' + b]} | "
+                         f"{_number(closest[a])} / {_number(closest[b])} |")
     if summary["acted"]:
         lines += ["", "## How often the autopilots' own avoidance acted", "",
                   "| controller | encounters it acted in |", "|---|---|"]
@@ -266,10 +294,17 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
         for b in bins:
             lines.append(f"| {b['parameter']} | {b['bin']} | {b['n']} | "
                          + " | ".join(str(b[f"nmac_{c}"]) for c in controllers) + " |")
-    bad = worst(records, "cmpc" if "cmpc" in controllers else controllers[-1])
-    if bad:
-        avoidable = oracle_avoided(records)
-        lines += ["", f"## The closest encounters of `{bad[0]['controller']}`", "",
+    focus = "cmpc" if "cmpc" in controllers else controllers[-1]
+    avoidable = oracle_avoided(records)
+    tables = [(f"## The closest encounters of `{focus}`", worst(records, focus))]
+    if focus == "cmpc" and "mpc" in controllers:  # its own failures: the NMACs the MPC does not have
+        mpc_nmac = {r["encounter"] for r in records if r["controller"] == "mpc" and r["nmac"]}
+        tables.append(("## The closest encounters of `cmpc` that `mpc` passes without an NMAC",
+                       worst([r for r in records if r["encounter"] not in mpc_nmac], focus)))
+    for title, bad in tables:
+        if not bad:
+            continue
+        lines += ["", title, "",
                   "| encounter | NMAC | min separation m | clearance m | intruders | task | oracle | replay |",
                   "|---|---|---|---|---|---|---|---|"]
         lines += [f"| {r['encounter']} | {'**yes**' if r['nmac'] else 'no'} | {r['min_separation_m']:.3f} | "

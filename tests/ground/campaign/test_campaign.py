@@ -318,6 +318,29 @@ def test_the_report_compares_each_with_none_the_cmpc_with_the_others_and_each_wi
     assert alone["risk_ratios"]["cmpc/oracle"] == s["risk_ratios"]["cmpc/oracle"]
 
 
+def test_the_report_counts_the_nmacs_only_one_side_of_a_pair_has_and_how_close_each_came(tmp_path):
+    """cmpc/mpc over 10 encounters: an NMAC under both in 0-1, the cmpc alone in 2-4 (it at 0.5 m,
+    the mpc at 0.7), the mpc alone in 5; none/goto/oracle pairs are left out."""
+    recs = []
+    for k in range(10):
+        for c, hit, sep in (("none", True, 0.1), ("mpc", k < 2 or k == 5, 0.7), ("cmpc", k < 5, 0.5),
+                            ("oracle", False, 1.0)):
+            recs.append({"encounter": k, "controller": c, "nmac": hit, "lowc": hit, "wall_s": 0.1,
+                         "min_separation_m": 0.3 if hit and c == "mpc" else sep, "min_clearance_m": sep - 0.6,
+                         "params": {"task": "hold", "intruders": 1, "i1_behavior": "line"},
+                         "mean_goal_deviation_m": 0.0, "time_to_goal_s": None})
+    flown = ("none", "mpc", "cmpc", "oracle")
+    s = report.summarize(recs, flown)
+    assert s["discordant"] == {"cmpc/mpc": {"only_cmpc": 3, "only_mpc": 1,
+                                            "closest_m_median_where_only_cmpc": {"cmpc": 0.5, "mpc": 0.7}}}
+    text = report.write(tmp_path, recs, flown, {"model_file": "m", "seed": 0, "contingency": "cv"}, None,
+                        "`cmpc campaign run`").read_text()
+    assert "| cmpc/mpc | 3 | 1 | 0.500 / 0.700 |" in text
+    passes = text.split("that `mpc` passes without an NMAC")[1]
+    assert [int(row.split("|")[1]) for row in passes.splitlines() if row.startswith("| ") and "**yes**" in row] \
+        == [2, 3, 4]  # the cmpc's NMACs where the mpc had none
+
+
 def test_a_campaign_takes_more_controllers_on_the_encounters_it_holds(tmp_path):
     from fc.cmpc.config import load_cmpc_config
     from ground.campaign import run as campaign
