@@ -1,10 +1,11 @@
-"""`cmpc campaign run | report | records | replay`: encounter Monte Carlo with risk ratios."""
+"""`cmpc campaign run | report | records | replay | check`: encounter Monte Carlo with risk ratios."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import random
 import shlex
 import time
 from pathlib import Path
@@ -67,6 +68,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     rp.add_argument("dir", metavar="DIR")
     rp.add_argument("index", type=int, metavar="INDEX")
     rp.add_argument("--out", metavar="DIR", help="where to write (default DIR/replay-INDEX)")
+    ck = sub.add_parser("check", help="fly a sample of a campaign's encounters again: are its records this build's?",
+                        description="Draw N of the encounters DIR holds every controller's record of (seeded), fly "
+                                    "each again with every controller on this build and compare every field but the "
+                                    "wall-clock times with the records. Exits 1 if any run differs (and names it).")
+    ck.add_argument("dir", metavar="DIR")
+    ck.add_argument("--encounters", type=int, default=40, metavar="N", help="how many to fly again (default 40)")
+    ck.add_argument("--seed", type=int, default=0, metavar="S", help="the sample's seed (default 0)")
+    ck.add_argument("--workers", type=int, metavar="W", help="local worker processes (default: one a core)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -91,6 +100,8 @@ def main(args: argparse.Namespace) -> int:
         path = report.write(out, records, held.controllers, held.to_json(), _elapsed(out), _command(out))
         print(f"report: {path} (summary.json, miss_cdf.png)")
         return 0
+    if args.action == "check":
+        return _check(held, records, args.encounters, args.seed, args.workers)
     return _replay(out, held, records, args.index, Path(args.out) if args.out else out / f"replay-{args.index}")
 
 
@@ -153,8 +164,8 @@ def _replay(out: Path, held, records: list[dict], index: int, dest: Path) -> int
         trajs.append((f"{controller}: min sep {rec['min_separation_m']:.3f} m"
                       + (" NMAC" if rec["nmac"] else ""), traj))
         same = recorded.get(controller)
-        agree = "not recorded" if same is None else "same as recorded" if all(
-            same[k] == rec[k] for k in rec if k not in campaign.TIMING_KEYS) else "DIFFERS from the record"
+        agree = "not recorded" if same is None else "same as recorded" if campaign.differs(same, rec) is None \
+            else "DIFFERS from the record"
         print(f"{controller:5s} min separation {rec['min_separation_m']:.3f} m, NMAC {rec['nmac']}, LoWC "
               f"{rec['lowc']}, fallbacks {rec['fallbacks']}: {agree}")
     enc = campaign.encounter(held, index)
@@ -165,6 +176,35 @@ def _replay(out: Path, held, records: list[dict], index: int, dest: Path) -> int
     print(f"figure: {dest / 'encounter.png'} (trajectories {', '.join(f'{c}.csv' for c in held.controllers)}, "
           "encounter.json)")
     return 0
+
+
+def _check(held, records: list[dict], n: int, seed: int, workers: int | None) -> int:
+    workers = workers if workers is not None else os.cpu_count() or 1
+    if not 1 <= workers <= 256:
+        raise CampaignError(f"--workers must be within [1, 256], got {workers}")
+    recorded = {campaign.key(r): r for r in records}
+    whole = [k for k in range(held.encounters) if all((k, c) in recorded for c in held.controllers)]
+    if not 1 <= n <= len(whole):
+        raise CampaignError(f"--encounters must be within [1, {len(whole)}] (the encounters with every controller's "
+                            f"record), got {n}")
+    sample = sorted(random.Random(seed).sample(whole, n))
+    bar = BatchProgress("check")
+    bar.begin(n * len(held.controllers), 0)
+    doc, flown, differ = held.to_json(), 0, []
+    for _, recs in pool.imap(campaign.fly, [(doc, k, held.controllers) for k in sample], workers):
+        if isinstance(recs, pool.WorkerDied):
+            raise CampaignError(f"a worker died (exit code {recs.exitcode})")
+        for rec in recs:
+            where = rec.get("error") or campaign.differs(recorded[campaign.key(rec)], rec)
+            if where is not None:
+                differ.append(f"encounter {rec['encounter']}, {rec['controller']}: {where}")
+            flown += 1
+            bar.step(flown)
+    bar.done(f"{flown - len(differ)} of {flown} runs as recorded")
+    print(f"check: {flown - len(differ)} of {flown} runs as recorded (encounters {', '.join(map(str, sample))})")
+    for line in differ:
+        print(f"DIFFERS: {line}")
+    return 1 if differ else 0
 
 
 def _contingency(text: str | None) -> str:

@@ -317,6 +317,11 @@ def metrics_time_to_goal(traj) -> float | None:
     return time_to_goal(traj, GOAL_TOLERANCE_M)
 
 
+def differs(recorded: dict, flown: dict) -> str | None:
+    """The first field but wall-clock time in which a run flown again differs from its record."""
+    return next((k for k in flown if k not in TIMING_KEYS and recorded.get(k) != flown[k]), None)
+
+
 def key(rec: dict) -> tuple[int, str]:
     return int(rec["encounter"]), str(rec["controller"])
 

@@ -375,6 +375,28 @@ def test_the_report_names_every_command_that_made_the_campaign(tmp_path):
         f"Made by `cmpc campaign run --out {out}` (model")
 
 
+def test_a_check_flies_a_sample_again_and_names_a_record_that_differs(tmp_path, capsys):
+    from ground.cli import main
+
+    out = str(tmp_path / "c")
+    assert main(["campaign", "run", "--encounters", "2", "--seed", "5", "--controllers", "none,goto", "--workers", "1",
+                 "--out", out]) == 0
+    check = ["campaign", "check", out, "--encounters", "2", "--workers", "1"]
+    assert main(check) == 0
+    runs = tmp_path / "c" / "runs.jsonl"
+    lines = runs.read_text().splitlines()
+    rec = json.loads(lines[1])
+    rec["min_separation_m"] += 1e-9  # a last bit's worth: not this build's record any more
+    runs.write_text("\n".join([lines[0], json.dumps(rec), *lines[2:]]) + "\n")
+    capsys.readouterr()
+    assert main(check) == 1
+    printed = capsys.readouterr().out
+    assert "check: 3 of 4 runs as recorded" in printed
+    assert f"DIFFERS: encounter {rec['encounter']}, {rec['controller']}: min_separation_m" in printed
+    assert main([*check[:3], "--encounters", "3"]) == 2  # more than the campaign holds
+    assert "within [1, 2]" in capsys.readouterr().err
+
+
 def test_a_named_controller_s_configuration_travels_with_the_campaign(tmp_path):
     """plan.json holds what each named controller flies over the campaign's configuration, so a
     resume by a build that flies it otherwise is refused, not mixed into the same records."""
