@@ -184,27 +184,45 @@ def _check(held, records: list[dict], n: int, seed: int, workers: int | None) ->
         raise CampaignError(f"--workers must be within [1, 256], got {workers}")
     recorded = {campaign.key(r): r for r in records}
     whole = [k for k in range(held.encounters) if all((k, c) in recorded for c in held.controllers)]
+    if not whole:
+        raise CampaignError("no encounter holds every controller's record yet: nothing to check")
     if not 1 <= n <= len(whole):
         raise CampaignError(f"--encounters must be within [1, {len(whole)}] (the encounters with every controller's "
                             f"record), got {n}")
     sample = sorted(random.Random(seed).sample(whole, n))
+    items = [(held.to_json(), k, held.controllers) for k in sample]
     bar = BatchProgress("check")
     bar.begin(n * len(held.controllers), 0)
-    doc, flown, differ = held.to_json(), 0, []
-    for _, recs in pool.imap(campaign.fly, [(doc, k, held.controllers) for k in sample], workers):
-        if isinstance(recs, pool.WorkerDied):
-            raise CampaignError(f"a worker died (exit code {recs.exitcode})")
-        for rec in recs:
-            where = rec.get("error") or campaign.differs(recorded[campaign.key(rec)], rec)
-            if where is not None:
-                differ.append(f"encounter {rec['encounter']}, {rec['controller']}: {where}")
-            flown += 1
-            bar.step(flown)
-    bar.done(f"{flown - len(differ)} of {flown} runs as recorded")
-    print(f"check: {flown - len(differ)} of {flown} runs as recorded (encounters {', '.join(map(str, sample))})")
+    flown, differ, failed = 0, [], []
+    try:
+        for i, recs in pool.imap(campaign.fly, items, workers):
+            if isinstance(recs, pool.WorkerDied):
+                recs = [{"encounter": sample[i], "controller": c, "error": f"its worker died (exit code "
+                         f"{recs.exitcode})"} for c in held.controllers]
+            for rec in recs:
+                run = f"encounter {rec['encounter']}, {rec['controller']}"
+                if "error" in rec:
+                    failed.append(f"{run}: {rec['error']}")
+                elif (field := campaign.differs(recorded[campaign.key(rec)], rec)) is not None:
+                    differ.append(f"{run}: {field}")
+                flown += 1
+                bar.step(flown)
+    except BaseException:  # Ctrl-C or SIGTERM: say what was found before going
+        bar.done(f"{flown} of {n * len(held.controllers)} runs flown", stopped=True)
+        _print_check(flown, differ, failed, sample)
+        raise
+    bar.done(f"{flown - len(differ) - len(failed)} of {flown} runs as recorded")
+    _print_check(flown, differ, failed, sample)
+    return 1 if differ or failed else 0
+
+
+def _print_check(flown: int, differ: list[str], failed: list[str], sample: list[int]) -> None:
+    print(f"check: {flown - len(differ) - len(failed)} of {flown} runs as recorded (encounters "
+          f"{', '.join(map(str, sample))})")
     for line in differ:
         print(f"DIFFERS: {line}")
-    return 1 if differ else 0
+    for line in failed:
+        print(f"FAILED: {line}")
 
 
 def _contingency(text: str | None) -> str:

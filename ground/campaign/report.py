@@ -143,19 +143,22 @@ def summarize(records: list[dict], controllers: tuple[str, ...]) -> dict:
     return out
 
 
-def _discordant(pairs: dict[int, dict[str, dict]], ratios: list[tuple[str, str]]) -> dict:
+def _discordant(pairs: dict[int, dict[str, dict]], ratios: list[tuple[str, str]]) -> list[dict]:
     """For each ratio a/b between two avoiders (not against none, goto or the oracle): the encounters
     with an NMAC under one side only, and in those under a only, both sides' closest approach
     (median m): where a pair's ratio comes from, encounter by encounter."""
-    out = {}
+    out = []
     for a, b in ratios:
         if {a, b} & {"none", "goto", "oracle"}:
             continue
         only_a = [p for p in pairs.values() if p[a]["nmac"] and not p[b]["nmac"]]
-        only_b = sum(p[b]["nmac"] and not p[a]["nmac"] for p in pairs.values())
-        closest = {c: float(np.median([p[c]["min_separation_m"] for p in only_a])) if only_a else None
-                   for c in (a, b)}
-        out[f"{a}/{b}"] = {"only_" + a: len(only_a), "only_" + b: only_b, "closest_m_median_where_only_" + a: closest}
+        closest = {}
+        for side, c in (("a", a), ("b", b)):
+            seps = [p[c]["min_separation_m"] for p in only_a if p[c]["min_separation_m"] is not None]
+            closest[side] = float(np.median(seps)) if seps else None
+        out.append({"a": a, "b": b, "only_a": len(only_a),
+                    "only_b": sum(p[b]["nmac"] and not p[a]["nmac"] for p in pairs.values()),
+                    "closest_m_median_where_only_a": closest})
     return out
 
 
@@ -266,11 +269,10 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
         lines += ["", "## Encounter by encounter: an NMAC under one side of a ratio only", "",
                   "| a/b | NMAC under a only | under b only | where a only: closest approach, median m, a / b |",
                   "|---|---|---|---|"]
-        for name, d in summary["discordant"].items():
-            a, b = name.split("/")
-            closest = d[f"closest_m_median_where_only_{a}"]
-            lines.append(f"| {name} | {d['only_' + a]} | {d['only_' + b]} | "
-                         f"{_number(closest[a])} / {_number(closest[b])} |")
+        for d in summary["discordant"]:
+            closest = d["closest_m_median_where_only_a"]
+            lines.append(f"| {d['a']}/{d['b']} | {d['only_a']} | {d['only_b']} | "
+                         f"{_number(closest['a'])} / {_number(closest['b'])} |")
     if summary["acted"]:
         lines += ["", "## How often the autopilots' own avoidance acted", "",
                   "| controller | encounters it acted in |", "|---|---|"]
@@ -298,9 +300,9 @@ def write(out: Path, records: list[dict], controllers: tuple[str, ...], campaign
     avoidable = oracle_avoided(records)
     tables = [(f"## The closest encounters of `{focus}`", worst(records, focus))]
     if focus == "cmpc" and "mpc" in controllers:  # its own failures: the NMACs the MPC does not have
-        mpc_nmac = {r["encounter"] for r in records if r["controller"] == "mpc" and r["nmac"]}
+        passed = {r["encounter"] for r in records if r["controller"] == "mpc" and not r["nmac"]}
         tables.append(("## The closest encounters of `cmpc` that `mpc` passes without an NMAC",
-                       worst([r for r in records if r["encounter"] not in mpc_nmac], focus)))
+                       worst([r for r in records if r["encounter"] in passed], focus)))
     for title, bad in tables:
         if not bad:
             continue

@@ -318,8 +318,14 @@ def metrics_time_to_goal(traj) -> float | None:
 
 
 def differs(recorded: dict, flown: dict) -> str | None:
-    """The first field but wall-clock time in which a run flown again differs from its record."""
-    return next((k for k in flown if k not in TIMING_KEYS and recorded.get(k) != flown[k]), None)
+    """The first field but wall-clock time in which a run flown again differs from its record (a field
+    on one side only differs too), compared as the records keep them: as JSON."""
+    for k in sorted((recorded.keys() | flown.keys()) - set(TIMING_KEYS)):
+        if k not in recorded or k not in flown:
+            return f"{k} (only {'recorded' if k in recorded else 'flown'})"
+        if json.dumps(recorded[k], sort_keys=True) != json.dumps(flown[k], sort_keys=True):
+            return k
+    return None
 
 
 def key(rec: dict) -> tuple[int, str]:

@@ -331,8 +331,8 @@ def test_the_report_counts_the_nmacs_only_one_side_of_a_pair_has_and_how_close_e
                          "mean_goal_deviation_m": 0.0, "time_to_goal_s": None})
     flown = ("none", "mpc", "cmpc", "oracle")
     s = report.summarize(recs, flown)
-    assert s["discordant"] == {"cmpc/mpc": {"only_cmpc": 3, "only_mpc": 1,
-                                            "closest_m_median_where_only_cmpc": {"cmpc": 0.5, "mpc": 0.7}}}
+    assert s["discordant"] == [{"a": "cmpc", "b": "mpc", "only_a": 3, "only_b": 1,
+                                "closest_m_median_where_only_a": {"a": 0.5, "b": 0.7}}]
     text = report.write(tmp_path, recs, flown, {"model_file": "m", "seed": 0, "contingency": "cv"}, None,
                         "`cmpc campaign run`").read_text()
     assert "| cmpc/mpc | 3 | 1 | 0.500 / 0.700 |" in text
@@ -393,6 +393,10 @@ def test_a_check_flies_a_sample_again_and_names_a_record_that_differs(tmp_path, 
     printed = capsys.readouterr().out
     assert "check: 3 of 4 runs as recorded" in printed
     assert f"DIFFERS: encounter {rec['encounter']}, {rec['controller']}: min_separation_m" in printed
+    del rec["min_separation_m"]  # a field the build writes and the record lacks differs too
+    runs.write_text("\n".join([lines[0], json.dumps(rec), *lines[2:]]) + "\n")
+    assert main(check) == 1
+    assert "min_separation_m (only flown)" in capsys.readouterr().out
     assert main([*check[:3], "--encounters", "3"]) == 2  # more than the campaign holds
     assert "within [1, 2]" in capsys.readouterr().err
 
