@@ -134,12 +134,9 @@ def _run(args: argparse.Namespace) -> int:
                                     "--out", args.out]) + "\n")
     if not args.resume:
         (out / "command.txt").write_text(_command_line(args) + "\n")
-    bar = BatchProgress("campaign")
-    t0 = time.monotonic()
-    before = _elapsed(out) or 0.0
+    bar = _Clocked(out / "elapsed.json", _elapsed(out) or 0.0)
     outcome = campaign.run(held, out, workers, args.ray, bar, args.batch)
-    elapsed = before + time.monotonic() - t0
-    (out / "elapsed.json").write_text(json.dumps({"elapsed_s": elapsed}) + "\n")
+    elapsed = bar.write()
     total = len(held.tasks())
     bar.done(f"{len(outcome.records)} of {total} runs", bool(outcome.stopped))
     from ground.campaign import report
@@ -148,6 +145,30 @@ def _run(args: argparse.Namespace) -> int:
     print(f"report: {path} (summary.json, runs.jsonl, miss_cdf.png)")
     return pool.finish(outcome.stopped, len(outcome.failures), len(outcome.records), total,
                        out / campaign.FAILURES_FILE, f"cmpc campaign run --resume --out {out}")
+
+
+class _Clocked(BatchProgress):
+    """The campaign's progress bar, keeping ``elapsed.json`` (the time spent flying it, over every
+    resume) up to date as records come in, so a campaign killed outright loses at most ``every_s``."""
+
+    def __init__(self, path: Path, before_s: float, every_s: float = 10.0):
+        super().__init__("campaign")
+        self.path, self.before_s, self.every_s = path, before_s, every_s
+        self.t0 = self.last = time.monotonic()
+
+    def step(self, done: int) -> None:
+        super().step(done)
+        if time.monotonic() - self.last >= self.every_s:
+            self.write()
+
+    def write(self) -> float:
+        """Write elapsed.json now; the seconds it says."""
+        self.last = time.monotonic()
+        elapsed = self.before_s + self.last - self.t0
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"elapsed_s": elapsed}) + "\n")
+        tmp.replace(self.path)  # whole or not at all: a kill mid-write keeps the last one
+        return elapsed
 
 
 def _replay(out: Path, held, records: list[dict], index: int, dest: Path) -> int:

@@ -375,6 +375,24 @@ def test_the_report_names_every_command_that_made_the_campaign(tmp_path):
         f"Made by `cmpc campaign run --out {out}` (model")
 
 
+def test_the_time_spent_flying_is_kept_as_records_come_in_and_adds_up_over_resumes(tmp_path):
+    from ground.campaign.cli import _Clocked, _elapsed
+
+    bar = _Clocked(tmp_path / "elapsed.json", before_s=100.0, every_s=0.0)  # a resumed campaign's 100 s
+    bar.begin(4, 0)
+    bar.step(1)  # a record: written now, as a kill could come next
+    first = _elapsed(tmp_path)
+    assert 100.0 <= first < 101.0
+    bar.step(2)
+    assert _elapsed(tmp_path) >= first and not (tmp_path / "elapsed.tmp").exists()
+    bar.done("2 of 4 runs", stopped=True)
+    rare = _Clocked(tmp_path / "other.json", before_s=0.0, every_s=3600.0)
+    rare.begin(4, 0)
+    rare.step(1)
+    assert not (tmp_path / "other.json").exists()  # not every record: once in every_s
+    rare.done("1 of 4 runs")
+
+
 def test_a_check_flies_a_sample_again_and_names_a_record_that_differs(tmp_path, capsys):
     from ground.cli import main
 
