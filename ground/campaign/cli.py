@@ -134,7 +134,7 @@ def _run(args: argparse.Namespace) -> int:
                                     "--out", args.out]) + "\n")
     if not args.resume:
         (out / "command.txt").write_text(_command_line(args) + "\n")
-    bar = _Clocked(out / "elapsed.json", _elapsed(out) or 0.0)
+    bar = ClockedProgress(out / "elapsed.json", _elapsed(out) or 0.0)
     outcome = campaign.run(held, out, workers, args.ray, bar, args.batch)
     elapsed = bar.write()
     total = len(held.tasks())
@@ -147,7 +147,7 @@ def _run(args: argparse.Namespace) -> int:
                        out / campaign.FAILURES_FILE, f"cmpc campaign run --resume --out {out}")
 
 
-class _Clocked(BatchProgress):
+class ClockedProgress(BatchProgress):
     """The campaign's progress bar, keeping ``elapsed.json`` (the time spent flying it, over every
     resume) up to date as records come in, so a campaign killed outright loses at most ``every_s``."""
 

@@ -376,9 +376,12 @@ def test_the_report_names_every_command_that_made_the_campaign(tmp_path):
 
 
 def test_the_time_spent_flying_is_kept_as_records_come_in_and_adds_up_over_resumes(tmp_path):
-    from ground.campaign.cli import _Clocked, _elapsed
+    from ground.campaign.cli import ClockedProgress
 
-    bar = _Clocked(tmp_path / "elapsed.json", before_s=100.0, every_s=0.0)  # a resumed campaign's 100 s
+    def _elapsed(path):
+        return json.loads((path / "elapsed.json").read_text())["elapsed_s"]
+
+    bar = ClockedProgress(tmp_path / "elapsed.json", before_s=100.0, every_s=0.0)  # a resumed campaign's 100 s
     bar.begin(4, 0)
     bar.step(1)  # a record: written now, as a kill could come next
     first = _elapsed(tmp_path)
@@ -386,7 +389,7 @@ def test_the_time_spent_flying_is_kept_as_records_come_in_and_adds_up_over_resum
     bar.step(2)
     assert _elapsed(tmp_path) >= first and not (tmp_path / "elapsed.tmp").exists()
     bar.done("2 of 4 runs", stopped=True)
-    rare = _Clocked(tmp_path / "other.json", before_s=0.0, every_s=3600.0)
+    rare = ClockedProgress(tmp_path / "other.json", before_s=0.0, every_s=3600.0)
     rare.begin(4, 0)
     rare.step(1)
     assert not (tmp_path / "other.json").exists()  # not every record: once in every_s
